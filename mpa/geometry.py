@@ -1,0 +1,146 @@
+"""Vectorized planar geometry: frames, oriented boxes, overlap tests.
+
+Boxes are arrays (..., 5) = (x, y, yaw, length, width) unless stated otherwise.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
+    """Wrap to [-pi, pi) (nuPlan's principal_value)."""
+    return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def rotation(yaw: np.ndarray) -> np.ndarray:
+    """(...,) yaw -> (..., 2, 2) rotation matrices."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+
+
+def ego_to_world(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """Ego-frame points (..., N, 2) to world with poses (..., 3) = (x, y, yaw)."""
+    c, s = np.cos(pose[..., 2])[..., None], np.sin(pose[..., 2])[..., None]
+    px, py = points[..., 0], points[..., 1]
+    return np.stack([pose[..., 0:1] + c * px - s * py, pose[..., 1:2] + s * px + c * py], -1)
+
+
+def world_to_ego(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """World points (..., N, 2) into the ego frames of poses (..., 3)."""
+    c, s = np.cos(pose[..., 2])[..., None], np.sin(pose[..., 2])[..., None]
+    dx, dy = points[..., 0] - pose[..., 0:1], points[..., 1] - pose[..., 1:2]
+    return np.stack([c * dx + s * dy, -s * dx + c * dy], -1)
+
+
+def box_corners(boxes: np.ndarray) -> np.ndarray:
+    """(..., 5) boxes -> (..., 4, 2) corners, counter-clockwise from front-left."""
+    x, y, yaw, length, width = (boxes[..., i] for i in range(5))
+    c, s = np.cos(yaw), np.sin(yaw)
+    hl, hw = length / 2.0, width / 2.0
+    sx = np.array([1.0, -1.0, -1.0, 1.0])
+    sy = np.array([1.0, 1.0, -1.0, -1.0])
+    ox = hl[..., None] * sx
+    oy = hw[..., None] * sy
+    cx = x[..., None] + ox * c[..., None] - oy * s[..., None]
+    cy = y[..., None] + ox * s[..., None] + oy * c[..., None]
+    return np.stack([cx, cy], -1)
+
+
+def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Separating-axis test of oriented rectangles, broadcasting (..., 5) against (..., 5).
+
+    Touching counts as overlap, as shapely's ``intersects`` does (HUGSIM's collision test).
+    A bounding-circle broad phase leaves the exact test to the few pairs that are close.
+    """
+    a, b = np.broadcast_arrays(np.asarray(a, float), np.asarray(b, float))
+    shape = a.shape[:-1]
+    a, b = a.reshape(-1, 5), b.reshape(-1, 5)
+    ra = 0.5 * np.hypot(a[:, 3], a[:, 4])
+    rb = 0.5 * np.hypot(b[:, 3], b[:, 4])
+    d2 = (a[:, 0] - b[:, 0]) ** 2 + (a[:, 1] - b[:, 1]) ** 2
+    out = np.zeros(len(a), dtype=bool)
+    near = np.flatnonzero(d2 <= (ra + rb) ** 2 + 1e-9)
+    if len(near):
+        out[near] = _sat_overlap(a[near], b[near])
+    return out.reshape(shape)
+
+
+def _sat_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    ca, cb = box_corners(a), box_corners(b)  # (n, 4, 2)
+    eps = 1e-9  # tolerance for floating error on exactly touching edges
+    separated = np.zeros(len(a), dtype=bool)
+    for yaw in (a[:, 2], b[:, 2]):
+        c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+        for ax, ay in ((c, s), (-s, c)):
+            pa = ca[..., 0] * ax + ca[..., 1] * ay
+            pb = cb[..., 0] * ax + cb[..., 1] * ay
+            separated |= (pa.max(-1) < pb.min(-1) - eps) | (pb.max(-1) < pa.min(-1) - eps)
+    return ~separated
+
+
+def points_in_boxes_count(points: np.ndarray, boxes3d: np.ndarray) -> np.ndarray:
+    """Count points strictly inside 3D boxes resting at their z (HUGSIM's bg_collision_det).
+
+    points: (N, 3). boxes3d: (M, 7) = (x, y, z, w, l, h, yaw) with z the bottom face.
+    Returns (M,) int counts. Uses a KD-tree to visit only nearby points.
+    """
+    from scipy.spatial import cKDTree
+
+    boxes3d = np.asarray(boxes3d, float).reshape(-1, 7)
+    if len(points) == 0 or len(boxes3d) == 0:
+        return np.zeros(len(boxes3d), dtype=np.int64)
+    tree = cKDTree(points[:, :2])
+    radius = 0.5 * np.hypot(boxes3d[:, 3], boxes3d[:, 4]) + 1e-6
+    neighbours = tree.query_ball_point(boxes3d[:, :2], r=radius)
+    lengths = np.fromiter((len(n) for n in neighbours), dtype=np.int64, count=len(neighbours))
+    if lengths.sum() == 0:
+        return np.zeros(len(boxes3d), dtype=np.int64)
+    owner = np.repeat(np.arange(len(boxes3d)), lengths)
+    idx = np.concatenate([np.asarray(n, dtype=np.int64) for n in neighbours if len(n)])
+    p = points[idx]
+    bx = boxes3d[owner]
+    local = world_to_ego(p[:, None, :2], bx[:, [0, 1, 6]])[:, 0]
+    dz = p[:, 2] - bx[:, 2]
+    inside = (
+        (np.abs(local[:, 0]) < bx[:, 4] / 2) & (np.abs(local[:, 1]) < bx[:, 3] / 2) & (dz > 0) & (dz < bx[:, 5])
+    )
+    return np.bincount(owner[inside], minlength=len(boxes3d))
+
+
+def polyline_project(points: np.ndarray, line: np.ndarray, cumlen: np.ndarray | None = None):
+    """Project points (..., 2) onto a polyline (R, 2).
+
+    Returns (arc length s (...,), signed lateral offset (...,), segment index (...,)).
+    Lateral offset is positive to the left of the direction of travel.
+    """
+    seg = np.diff(line, axis=0)  # (R-1, 2)
+    seglen2 = np.maximum((seg**2).sum(-1), 1e-12)
+    if cumlen is None:
+        cumlen = np.concatenate([[0.0], np.cumsum(np.sqrt(seglen2))])
+    rel = points[..., None, :] - line[:-1]  # (..., R-1, 2)
+    t = np.clip((rel * seg).sum(-1) / seglen2, 0.0, 1.0)
+    proj = line[:-1] + t[..., None] * seg
+    d2 = ((points[..., None, :] - proj) ** 2).sum(-1)
+    k = d2.argmin(-1)
+    tk = np.take_along_axis(t, k[..., None], -1)[..., 0]
+    s = cumlen[k] + tk * np.sqrt(seglen2[k])
+    relk = np.take_along_axis(rel, k[..., None, None].repeat(2, -1), -2)[..., 0, :]
+    segk = seg[k]
+    cross = segk[..., 0] * relk[..., 1] - segk[..., 1] * relk[..., 0]
+    dist = np.sqrt(np.take_along_axis(d2, k[..., None], -1)[..., 0])
+    return s, np.where(cross >= 0, dist, -dist), k
+
+
+def polyline_interp(line: np.ndarray, cumlen: np.ndarray, s: np.ndarray):
+    """Point (..., 2) and heading (...,) at arc lengths s along a polyline (clamped)."""
+    s = np.clip(s, 0.0, cumlen[-1])
+    k = np.clip(np.searchsorted(cumlen, s, side="right") - 1, 0, len(line) - 2)
+    seg = line[k + 1] - line[k]
+    seglen = np.maximum(cumlen[k + 1] - cumlen[k], 1e-12)
+    t = ((s - cumlen[k]) / seglen)[..., None]
+    return line[k] + t * seg, np.arctan2(seg[..., 1], seg[..., 0])
+
+
+def cumulative_length(line: np.ndarray) -> np.ndarray:
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=-1))])

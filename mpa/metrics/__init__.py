@@ -1,0 +1,6 @@
+"""HUGSIM closed-loop metrics (NC, DAC, TTC, COM, RC, HDScore), vectorized over frames."""
+
+from mpa.metrics.episode import ScoringEpisode
+from mpa.metrics.hugsim import METRICS, MetricResult, ScoreConfig, SubMetric, score_episode
+
+__all__ = ["METRICS", "MetricResult", "ScoreConfig", "ScoringEpisode", "SubMetric", "score_episode"]

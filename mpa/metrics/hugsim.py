@@ -1,0 +1,261 @@
+"""HUGSIM's ScoreCalculator, vectorized over frames, planned points and objects.
+
+Each sub-metric is a small stateless function (prepared frames -> MetricResult with a
+per-frame value and valid mask), looked up by name in ``METRICS``; ``ScoreConfig`` says
+which to run and how they aggregate: multiplicative NC x DAC times the weighted mean of
+TTC and COM (NAVSIM's PDM scorer shape), as in HUGSIM.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mpa.geometry import boxes_overlap, points_in_boxes_count, world_to_ego
+from mpa.metrics.episode import ScoringEpisode
+
+OBJ_X, OBJ_Y, OBJ_Z, OBJ_W, OBJ_L, OBJ_H, OBJ_YAW = range(7)
+
+
+class SubMetric(enum.IntEnum):
+    NC = 0
+    DAC = 1
+    TTC = 2
+    COM = 3
+
+
+@dataclass(frozen=True)
+class ComfortBounds:
+    """HUGSIM's comfort boundaries. Some HUGSIM revisions compare the longitudinal
+    acceleration with ``max_abs_lat_accel`` (4.89); the reference evaluator that produced
+    tests/data/hugsim_episodes/*/expected.json uses 2.40, as documented. Set
+    ``max_lon_accel=4.89`` to reproduce the other revisions."""
+
+    max_abs_lat_accel: float = 4.89
+    max_lon_accel: float = 2.40
+    min_lon_accel: float = -4.05
+    max_abs_yaw_accel: float = 1.93
+    max_abs_lon_jerk: float = 8.37
+    max_abs_yaw_rate: float = 0.95
+
+
+@dataclass(frozen=True)
+class ScoreConfig:
+    metrics: tuple[str, ...] = ("nc", "dac", "ttc", "com")
+    multiplicative: tuple[str, ...] = ("nc", "dac")
+    weights: dict[str, float] = field(default_factory=lambda: {"ttc": 5.0, "com": 2.0})
+    ttc_times: tuple[float, ...] = (0.5, 1.0)
+    background_points: int = 100
+    short_plan_distance: float = 1.0  # below this plan span every yaw becomes the current yaw
+    dac_cells: tuple[int, int] = (2, 2)
+    comfort: ComfortBounds = ComfortBounds()
+
+
+@dataclass(frozen=True)
+class MetricResult:
+    value: np.ndarray  # (F,) per scored frame
+    valid: np.ndarray  # (F,) bool
+
+
+@dataclass(frozen=True)
+class PreparedFrames:
+    """Scored frames only. traj: (F, P, 3) current pose + plan; mask: (F, P) valid points;
+    obs_frame: (F, P) index of the recorded frame whose boxes meet each point."""
+
+    traj: np.ndarray
+    mask: np.ndarray
+    obs_frame: np.ndarray
+    ego_box: np.ndarray
+    dt: np.ndarray
+    episode: ScoringEpisode
+    frame_index: np.ndarray  # (F,) index in the episode
+
+
+def prepare(ep: ScoringEpisode, cfg: ScoreConfig) -> PreparedFrames:
+    scored = np.flatnonzero(ep.is_key_frame & (ep.plan_len >= 2))
+    ego = ep.ego_box[scored]
+    n_pts = ep.plan.shape[1] + 1
+    traj = np.concatenate([ego[:, None, [OBJ_X, OBJ_Y, OBJ_YAW]], ep.plan[scored]], axis=1)
+    length = ep.plan_len[scored] + 1
+    mask = np.arange(n_pts)[None] < length[:, None]
+    traj = np.where(mask[..., None], traj, 0.0)
+    last = traj[np.arange(len(scored)), length - 1, :2]
+    short = np.linalg.norm(last - traj[:, 0, :2], axis=-1) < cfg.short_plan_distance
+    traj[..., 2] = np.where(short[:, None], traj[:, :1, 2], traj[..., 2])
+    # Boxes of the recorded frames at t, t+dt, ..., t+len*dt (HUGSIM's timestamp walk): the
+    # walk stops at the first time no frame matches; later points reuse the last found frame.
+    dt = ep.plan_dt[scored]
+    k = np.arange(n_pts)
+    targets = ep.timestamps[scored][:, None] + np.cumsum(np.where(k == 0, 0.0, 1.0)[None] * dt[:, None], axis=1)
+    pos = np.clip(np.searchsorted(ep.timestamps, targets - 1e-5), 0, ep.num_frames - 1)
+    hit = np.abs(ep.timestamps[pos] - targets) < 1e-5
+    hit &= mask  # targets beyond planned_last_timestamp are never walked
+    found = np.cumprod(hit, axis=1).astype(bool)
+    count = found.sum(1)
+    idx = np.minimum(k[None], count[:, None] - 1)
+    obs_frame = np.take_along_axis(pos, idx, axis=1)
+    return PreparedFrames(traj, mask, obs_frame, ego, dt, ep, scored)
+
+
+def _collides(pf: PreparedFrames, traj: np.ndarray, cfg: ScoreConfig) -> np.ndarray:
+    """(F, P) whether the ego box at each planned point hits a car box or the background."""
+    ep = pf.episode
+    ego = pf.ego_box
+    f, p = traj.shape[:2]
+    ego5 = np.stack(
+        [traj[..., 0], traj[..., 1], traj[..., 2], np.repeat(ego[:, None, OBJ_L], p, 1), np.repeat(ego[:, None, OBJ_W], p, 1)],
+        -1,
+    )
+    obj = ep.obj_boxes[pf.obs_frame]  # (F, P, N, 7)
+    obj5 = obj[..., [OBJ_X, OBJ_Y, OBJ_YAW, OBJ_L, OBJ_W]]
+    cars = (ep.obj_valid & ep.obj_is_car)[pf.obs_frame]
+    hit_car = (boxes_overlap(ego5[:, :, None], obj5) & cars).any(-1)
+    boxes3d = np.stack(
+        [
+            traj[..., 0],
+            traj[..., 1],
+            np.repeat(ego[:, None, OBJ_Z], p, 1),
+            np.repeat(ego[:, None, OBJ_W], p, 1),
+            np.repeat(ego[:, None, OBJ_L], p, 1),
+            np.repeat(ego[:, None, OBJ_H], p, 1),
+            traj[..., 2],
+        ],
+        -1,
+    )
+    flat = boxes3d[pf.mask]
+    counts = np.zeros((f, p), dtype=np.int64)
+    counts[pf.mask] = points_in_boxes_count(ep.scene_xyz, flat)
+    return (hit_car | (counts > cfg.background_points)) & pf.mask
+
+
+def no_collision(pf: PreparedFrames, cfg: ScoreConfig) -> MetricResult:
+    hit = _collides(pf, pf.traj, cfg)
+    return MetricResult(np.where(hit.any(1), 0.0, 1.0), np.ones(len(hit), bool))
+
+
+def time_to_collision(pf: PreparedFrames, cfg: ScoreConfig) -> MetricResult:
+    vel = np.diff(pf.traj[..., :2], axis=1) / pf.dt[:, None, None]
+    vel = np.concatenate([vel[:, :1], vel], axis=1)
+    fail = np.zeros(len(pf.traj), bool)
+    for t in cfg.ttc_times:  # two shifts; vectorized over frames and points
+        shifted = pf.traj.copy()
+        shifted[..., :2] += vel * t
+        fail |= _collides(pf, shifted, cfg).any(1)
+    return MetricResult(np.where(fail, 0.0, 1.0), np.ones(len(fail), bool))
+
+
+def drivable_area_compliance(pf: PreparedFrames, cfg: ScoreConfig) -> MetricResult:
+    from scipy.spatial import cKDTree
+
+    ep = pf.episode
+    m, n = cfg.dac_cells
+    f, p = pf.traj.shape[:2]
+    length = np.repeat(pf.ego_box[:, None, OBJ_L], p, 1)[pf.mask]
+    width = np.repeat(pf.ego_box[:, None, OBJ_W], p, 1)[pf.mask]
+    poses = pf.traj[pf.mask]
+    ratio = np.zeros(len(poses))
+    if len(ep.ground_xy) and len(poses):
+        tree = cKDTree(ep.ground_xy)
+        near = tree.query_ball_point(poses[:, :2], r=0.5 * np.hypot(length, width) + 1e-6)
+        sizes = np.fromiter((len(x) for x in near), dtype=np.int64, count=len(near))
+        if sizes.sum():
+            owner = np.repeat(np.arange(len(poses)), sizes)
+            pts = ep.ground_xy[np.concatenate([np.asarray(x, np.int64) for x in near if len(x)])]
+            local = world_to_ego(pts[:, None], poses[owner])[:, 0]
+            lo, wo = length[owner], width[owner]
+            # HUGSIM's bins: strict inequalities on both edges of every cell
+            fx = (local[:, 0] + lo / 2) / (lo / m)
+            fy = (local[:, 1] + wo / 2) / (wo / n)
+            cx, cy = np.floor(fx).astype(np.int64), np.floor(fy).astype(np.int64)
+            inside = (cx >= 0) & (cx < m) & (cy >= 0) & (cy < n) & (fx > cx) & (fy > cy)
+            cell = owner[inside] * (m * n) + cx[inside] * n + cy[inside]
+            occupied = np.zeros(len(poses) * m * n, bool)
+            occupied[cell] = True
+            ratio = occupied.reshape(len(poses), m * n).sum(1) / (m * n)
+    per_point = np.ones((f, p))
+    per_point[pf.mask] = np.where(ratio < 0.3, 0.0, np.where(ratio < 0.5, 0.5, 1.0))
+    return MetricResult(per_point.min(1), np.ones(f, bool))
+
+
+def comfort(pf: PreparedFrames, cfg: ScoreConfig) -> MetricResult:
+    """HUGSIM's comfort check on the plan in the current ego frame (lateral accel is 0)."""
+    b = cfg.comfort
+    ego_pose = pf.ego_box[:, [OBJ_X, OBJ_Y, OBJ_YAW]]
+    xy = world_to_ego(pf.traj[..., :2], ego_pose)
+    yaw = pf.traj[..., 2] - ego_pose[:, None, 2]
+    dt = pf.dt[:, None]
+    v = np.diff(xy, axis=1) / dt[..., None]
+    dyaw = np.diff(yaw, axis=1)
+    dyaw = np.where(dyaw > np.pi, dyaw - 2 * np.pi, dyaw)
+    dyaw = np.where(dyaw < -np.pi, dyaw + 2 * np.pi, dyaw)
+    yaw_rate = dyaw / dt
+    yaw_acc = np.diff(yaw_rate, axis=1) / dt
+    speed = np.linalg.norm(v, axis=-1)
+    acc = np.diff(speed, axis=1) / dt
+    jerk = np.diff(acc, axis=1) / dt
+    m = pf.mask
+    ok_rate = np.where(m[:, 1:], np.abs(yaw_rate) <= b.max_abs_yaw_rate, True).all(1)
+    ok_yaw_acc = np.where(m[:, 2:], np.abs(yaw_acc) <= b.max_abs_yaw_accel, True).all(1)
+    ok_acc = np.where(m[:, 2:], (acc <= b.max_lon_accel) & (acc >= b.min_lon_accel), True).all(1)
+    ok_jerk = np.where(m[:, 3:], np.abs(jerk) <= b.max_abs_lon_jerk, True).all(1)
+    ok_lat = 0.0 <= b.max_abs_lat_accel
+    ok = ok_rate & ok_yaw_acc & ok_acc & ok_jerk & ok_lat
+    ok |= m.sum(1) < 4  # HUGSIM: trajectories shorter than 4 points are comfortable
+    return MetricResult(ok.astype(float), np.ones(len(ok), bool))
+
+
+METRICS: dict[str, Callable[[PreparedFrames, ScoreConfig], MetricResult]] = {
+    "nc": no_collision,
+    "dac": drivable_area_compliance,
+    "ttc": time_to_collision,
+    "com": comfort,
+}
+
+
+@dataclass(frozen=True)
+class EpisodeScore:
+    """Per-frame sub-metrics (F_scored, 4) indexed by SubMetric, frame scores and totals."""
+
+    frame_metrics: np.ndarray
+    frame_score: np.ndarray
+    frame_index: np.ndarray
+    rc: float
+
+    @property
+    def means(self) -> np.ndarray:
+        return self.frame_metrics.mean(0) if len(self.frame_metrics) else np.full(4, np.nan)
+
+    @property
+    def hdscore(self) -> float:
+        return float(self.frame_score.mean() * self.rc) if len(self.frame_score) else float("nan")
+
+    def as_dict(self) -> dict[str, float]:
+        """The six HUGSIM numbers x100."""
+        m = self.means
+        return {
+            "rc": 100.0 * self.rc,
+            "nc": 100.0 * float(m[SubMetric.NC]),
+            "dac": 100.0 * float(m[SubMetric.DAC]),
+            "ttc": 100.0 * float(m[SubMetric.TTC]),
+            "com": 100.0 * float(m[SubMetric.COM]),
+            "hdscore": 100.0 * self.hdscore,
+        }
+
+
+def score_episode(ep: ScoringEpisode, cfg: ScoreConfig = ScoreConfig()) -> EpisodeScore:
+    pf = prepare(ep, cfg)
+    f = len(pf.traj)
+    values = np.ones((f, len(SubMetric)))
+    for name in cfg.metrics:
+        if name not in METRICS:
+            raise KeyError(f"unknown metric {name!r}; known: {sorted(METRICS)}")
+        res = METRICS[name](pf, cfg)
+        values[:, SubMetric[name.upper()]] = np.where(res.valid, res.value, 1.0)
+    mult = np.prod([values[:, SubMetric[n.upper()]] for n in cfg.multiplicative], axis=0) if f else np.zeros(0)
+    wsum = sum(cfg.weights.values())
+    weighted = sum(w * values[:, SubMetric[n.upper()]] for n, w in cfg.weights.items()) / wsum
+    rc = float(min(np.max(ep.rc), 1.0))
+    return EpisodeScore(values, mult * weighted, pf.frame_index, rc)

@@ -1,0 +1,1 @@
+"""Episode records: our own format and HUGSIM's export format."""

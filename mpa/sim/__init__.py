@@ -1,0 +1,1 @@
+"""Closed-loop simulation: dynamics, tracker, agents, engine, environment."""

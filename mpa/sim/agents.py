@@ -1,0 +1,259 @@
+"""Agent controllers, vectorized over worlds (B) and agents (A).
+
+Every agent has a controller code; each controller computes its update for the agents it
+drives (masks, no Python loop over agents or worlds), and the results are merged.
+  log                replay of the recorded rows; invalid where the log is invalid.
+  constant_velocity  straight motion at the first logged speed and heading.
+  idm                Intelligent Driver Model along a lane path, leader = nearest agent or
+                     the ego within the lane ahead.
+  pedestrian         walks a path at a set speed from a start time.
+  attacker           HUGSIM's AttackPlanner idea: among a lattice of kinematically feasible
+                     constant-(acceleration, yaw rate) trajectories, drive the one that gets
+                     closest to the ego's predicted positions while keeping clear of others.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mpa.geometry import cumulative_length, polyline_interp, wrap_angle
+from mpa.scene.model import CONTROLLERS, Scene
+
+LOG, CONST_VEL, IDM, PEDESTRIAN, ATTACKER = range(len(CONTROLLERS))
+LOOKAHEAD = 60.0  # [m] leader search distance along an agent's path
+LOOKAHEAD_SAMPLES = 31
+
+
+@dataclass(frozen=True)
+class AgentContext:
+    """Static per-agent data of a scene (A agents, paths padded to L points)."""
+
+    controller: np.ndarray  # (A,) int
+    length: np.ndarray
+    width: np.ndarray
+    height: np.ndarray
+    is_car: np.ndarray  # (A,) bool: vehicles (NC counts only these)
+    names: tuple[str, ...]  # HUGSIM class names
+    path: np.ndarray  # (A, L, 2)
+    path_cum: np.ndarray  # (A, L)
+    path_total: np.ndarray  # (A,)
+    lane_half_width: np.ndarray  # (A,)
+    v0: np.ndarray
+    headway: np.ndarray
+    min_gap: np.ndarray
+    a_max: np.ndarray
+    b_comf: np.ndarray
+    ped_speed: np.ndarray
+    start_time: np.ndarray
+    attack_v_max: np.ndarray
+    log: np.ndarray  # (A, T, 4)
+    log_valid: np.ndarray  # (A, T)
+
+    @property
+    def num_agents(self) -> int:
+        return len(self.controller)
+
+
+def build_agent_context(scene: Scene) -> AgentContext:
+    a = scene.num_agents
+    paths, widths = [], []
+    ctrl = np.array([CONTROLLERS.index(s.controller) for s in scene.agents], dtype=np.int64)
+    for i, spec in enumerate(scene.agents):
+        if spec.controller == "idm":
+            path = scene.lane_path(spec.params["lanes"])
+            widths.append(min(scene.lane(lid).width for lid in spec.params["lanes"]) / 2)
+        elif spec.controller == "pedestrian":
+            path = np.asarray(spec.params["path"], float)
+            widths.append(0.5)
+        else:
+            row = scene.agent_log[i, 0]
+            path = np.stack([row[:2], row[:2] + 1e-3 * np.array([np.cos(row[2]), np.sin(row[2])])])
+            widths.append(1.75)
+        paths.append(path)
+    lmax = max((len(p) for p in paths), default=2)
+    path = np.zeros((a, lmax, 2))
+    cum = np.zeros((a, lmax))
+    for i, p in enumerate(paths):  # one-off padding at load time
+        c = cumulative_length(p)
+        path[i, : len(p)], cum[i, : len(p)] = p, c
+        # pad by extending the last segment direction so interpolation stays defined
+        d = p[-1] - p[-2]
+        d = d / max(np.linalg.norm(d), 1e-9)
+        extra = np.arange(1, lmax - len(p) + 1)
+        path[i, len(p) :] = p[-1] + extra[:, None] * d * 1e-6
+        cum[i, len(p) :] = c[-1] + extra * 1e-6
+
+    def param(key, default, controllers=None):
+        return np.array(
+            [float(s.params.get(key, default)) if controllers is None or s.controller in controllers else default for s in scene.agents]
+        )
+
+    return AgentContext(
+        controller=ctrl,
+        length=np.array([s.length for s in scene.agents]),
+        width=np.array([s.width for s in scene.agents]),
+        height=np.array([s.height for s in scene.agents]),
+        is_car=np.array([s.kind in ("car", "truck", "bus") for s in scene.agents], bool),
+        names=tuple("pedestrian" if s.kind == "pedestrian" else ("car" if s.kind in ("car", "truck", "bus") else s.kind) for s in scene.agents),
+        path=path,
+        path_cum=cum,
+        path_total=np.array([cumulative_length(p)[-1] for p in paths]) if a else np.zeros(0),
+        lane_half_width=np.array(widths),
+        v0=param("v0", scene.speed_limit),
+        headway=param("time_headway", 1.5),
+        min_gap=param("min_gap", 2.0),
+        a_max=param("a_max", 1.5),
+        b_comf=param("b_comf", 2.0),
+        ped_speed=param("speed", 1.4),
+        start_time=param("start_time", 0.0),
+        attack_v_max=param("v_max", 15.0),
+        log=scene.agent_log,
+        log_valid=scene.agent_log_valid,
+    )
+
+
+def _interp_paths(ctx: AgentContext, s: np.ndarray):
+    """Positions (B, A, 2) and headings (B, A) at arc lengths s (B, A) along each agent path."""
+    b, a = s.shape
+    lmax = ctx.path.shape[1]
+    s = np.clip(s, 0.0, ctx.path_total[None])
+    k = np.empty((b, a), dtype=np.int64)
+    for j in range(a):  # searchsorted has no batched form; A is small and fixed per scene
+        k[:, j] = np.searchsorted(ctx.path_cum[j], s[:, j], side="right") - 1
+    k = np.clip(k, 0, lmax - 2)
+    aj = np.arange(a)[None]
+    p0, p1 = ctx.path[aj, k], ctx.path[aj, k + 1]
+    c0, c1 = ctx.path_cum[aj, k], ctx.path_cum[aj, k + 1]
+    t = ((s - c0) / np.maximum(c1 - c0, 1e-12))[..., None]
+    seg = p1 - p0
+    return p0 + t * seg, np.arctan2(seg[..., 1], seg[..., 0])
+
+
+def idm_accel(v, v0, gap, dv, headway, min_gap, a_max, b_comf):
+    s_star = min_gap + np.maximum(0.0, v * headway + v * dv / (2 * np.sqrt(a_max * b_comf)))
+    free = 1.0 - (v / np.maximum(v0, 1e-3)) ** 4
+    return a_max * (free - (s_star / np.maximum(gap, 0.1)) ** 2)
+
+
+def step_agents(ctx: AgentContext, agents, agent_s, valid, v0, headway, ego, t_next: int, dt: float, ego_length, ego_width):
+    """Advance all agents one step. Returns (agents (B, A, 4), agent_s, valid)."""
+    b, a = valid.shape
+    if a == 0:
+        return agents, agent_s, valid
+    ctrl = ctx.controller[None].repeat(b, 0)
+    new = agents.copy()
+    new_s = agent_s.copy()
+    new_valid = valid.copy()
+
+    # --- log replay
+    tlog = min(t_next, ctx.log.shape[1] - 1)
+    is_log = ctrl == LOG
+    in_log = t_next < ctx.log.shape[1]
+    log_rows = np.broadcast_to(ctx.log[:, tlog], (b, a, 4))
+    log_ok = np.broadcast_to(ctx.log_valid[:, tlog] & in_log, (b, a))
+    new = np.where(is_log[..., None], log_rows, new)
+    new_valid = np.where(is_log, log_ok, new_valid)
+
+    # --- constant velocity
+    cv = ctrl == CONST_VEL
+    moved = agents.copy()
+    moved[..., 0] += agents[..., 3] * np.cos(agents[..., 2]) * dt
+    moved[..., 1] += agents[..., 3] * np.sin(agents[..., 2]) * dt
+    new = np.where(cv[..., None], moved, new)
+
+    # --- IDM along the lane path with leader detection (others + ego)
+    idm = (ctrl == IDM) & valid
+    if idm.any():
+        others_xy = np.concatenate([agents[..., :2], ego[:, None, :2]], 1)  # (B, A+1, 2)
+        others_v = np.concatenate([agents[..., 3], ego[:, None, 3]], 1)
+        others_len = np.concatenate([np.broadcast_to(ctx.length, (b, a)), np.broadcast_to(ego_length, (b, 1))], 1)
+        others_w = np.concatenate([np.broadcast_to(ctx.width, (b, a)), np.broadcast_to(ego_width, (b, 1))], 1)
+        others_ok = np.concatenate([valid, np.ones((b, 1), bool)], 1)
+        ds = np.linspace(0.0, LOOKAHEAD, LOOKAHEAD_SAMPLES)
+        samples, _ = _interp_paths_multi(ctx, agent_s[..., None] + ds)  # (B, A, K, 2)
+        d2 = ((samples[:, :, None] - others_xy[:, None, :, None]) ** 2).sum(-1)  # (B, A, A+1, K)
+        kmin = d2.argmin(-1)
+        dmin = np.sqrt(np.take_along_axis(d2, kmin[..., None], -1)[..., 0])
+        on_path = dmin < (ctx.lane_half_width[None, :, None] + 0.5 * others_w[:, None])
+        on_path &= others_ok[:, None] & (kmin > 0) & (kmin < LOOKAHEAD_SAMPLES - 1)
+        on_path[:, np.arange(a), np.arange(a)] = False
+        gap = ds[kmin] - 0.5 * (ctx.length[None, :, None] + others_len[:, None])
+        gap = np.where(on_path, gap, np.inf)
+        lead = gap.argmin(-1)
+        lead_gap = np.take_along_axis(gap, lead[..., None], -1)[..., 0]
+        lead_v = np.take_along_axis(others_v[:, None].repeat(a, 1), lead[..., None], -1)[..., 0]
+        v = agents[..., 3]
+        has_lead = np.isfinite(lead_gap)
+        acc = idm_accel(
+            v, v0, np.where(has_lead, lead_gap, 1e6), np.where(has_lead, v - lead_v, 0.0),
+            headway, ctx.min_gap, ctx.a_max, ctx.b_comf,
+        )
+        acc = np.clip(acc, -8.0, ctx.a_max)
+        v_next = np.maximum(v + acc * dt, 0.0)
+        s_next = agent_s + v_next * dt
+        pos, head = _interp_paths(ctx, s_next)
+        idm_rows = np.concatenate([pos, head[..., None], v_next[..., None]], -1)
+        new = np.where(idm[..., None], idm_rows, new)
+        new_s = np.where(idm, s_next, new_s)
+        new_valid = np.where(idm, s_next < ctx.path_total[None], new_valid)
+
+    # --- pedestrians walking a path from their start time
+    ped = (ctrl == PEDESTRIAN) & valid
+    if ped.any():
+        walking = (t_next * dt) >= ctx.start_time[None]
+        v_next = np.broadcast_to(np.where(walking, ctx.ped_speed[None], 0.0), (b, a))
+        s_next = agent_s + v_next * dt
+        pos, head = _interp_paths(ctx, s_next)
+        rows = np.concatenate([pos, head[..., None], v_next[..., None]], -1)
+        new = np.where(ped[..., None], rows, new)
+        new_s = np.where(ped, np.minimum(s_next, ctx.path_total[None]), new_s)
+
+    # --- attackers
+    att = (ctrl == ATTACKER) & valid
+    if att.any():
+        new = np.where(att[..., None], attacker_step(ctx, agents, valid, ego, dt), new)
+    return new, new_s, new_valid
+
+
+def _interp_paths_multi(ctx: AgentContext, s: np.ndarray):
+    """Like _interp_paths for s (B, A, K)."""
+    b, a, k = s.shape
+    flat = s.transpose(0, 2, 1).reshape(b * k, a)
+    pos, head = _interp_paths(ctx, flat)
+    return pos.reshape(b, k, a, 2).transpose(0, 2, 1, 3), head.reshape(b, k, a).transpose(0, 2, 1)
+
+
+ATTACK_ACCELS = np.array([-4.0, -2.0, 0.0, 1.5, 3.0])
+ATTACK_YAW_RATES = np.array([-0.5, -0.25, 0.0, 0.25, 0.5])
+ATTACK_HORIZON = 8  # steps (2 s)
+
+
+def attacker_step(ctx: AgentContext, agents, valid, ego, dt):
+    """One step of every attacker, (B, A, 4); non-attacker rows are garbage (masked by caller)."""
+    b, a = valid.shape
+    acc, yr = np.meshgrid(ATTACK_ACCELS, ATTACK_YAW_RATES, indexing="ij")
+    acc, yr = acc.ravel(), yr.ravel()  # (S,)
+    n = len(acc)
+    x = np.repeat(agents[..., None, :], n, -2)  # (B, A, S, 4)
+    traj = np.empty((b, a, n, ATTACK_HORIZON, 4))
+    vmax = ctx.attack_v_max[None, :, None]
+    for k in range(ATTACK_HORIZON):  # loop over the short horizon only
+        v = np.clip(x[..., 3] + acc * dt, 0.0, vmax)
+        yaw = wrap_angle(x[..., 2] + yr * dt * np.minimum(v, 1.0))
+        x = np.stack([x[..., 0] + v * np.cos(yaw) * dt, x[..., 1] + v * np.sin(yaw) * dt, yaw, v], -1)
+        traj[..., k, :] = x
+    t = (np.arange(ATTACK_HORIZON) + 1) * dt
+    ego_pred = ego[:, None, :2] + t[:, None] * (ego[:, None, 3:4] * np.stack([np.cos(ego[:, 2]), np.sin(ego[:, 2])], -1)[:, None])
+    dist_ego = np.linalg.norm(traj[..., :2] - ego_pred[:, None, None], axis=-1)  # (B, A, S, H)
+    cost = dist_ego.min(-1) + 0.1 * dist_ego.mean(-1)
+    # keep clear of the other agents (predicted at constant velocity)
+    vel = agents[..., 3:4] * np.stack([np.cos(agents[..., 2]), np.sin(agents[..., 2])], -1)
+    others = agents[:, :, None, :2] + t[None, None, :, None] * vel[:, :, None]  # (B, A, H, 2)
+    d_oth = np.linalg.norm(traj[:, :, :, None, :, :2] - others[:, None, None], axis=-1).min(-1)  # (B, A, S, A)
+    self_mask = np.eye(a, dtype=bool)[None, :, None, :] | ~valid[:, None, None, :]
+    clash = ((d_oth < 3.0) & ~self_mask).any(-1)
+    cost = cost + 1e3 * clash
+    best = cost.argmin(-1)
+    return np.take_along_axis(traj[..., 0, :], best[..., None, None], -2)[..., 0, :]

@@ -1,0 +1,242 @@
+"""The batched closed-loop engine: B worlds of one scene stepped together.
+
+``step`` takes controls (B, 2); ``step_plans`` takes ego-frame plans (B, H, 2) and runs the
+batched iLQR tracker first. Worlds are independent: a batch of B worlds gives the same
+numbers as B single runs, and ``WorldState.fork`` rolls many candidates out of one state.
+Order inside a step follows HUGSIM: time advances, agents move (seeing the ego's pre-step
+state), the ego moves, then collisions, route completion and termination are evaluated.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+
+from mpa.config import SimConfig
+from mpa.errors import InputError
+from mpa.geometry import boxes_overlap, cumulative_length, polyline_interp, polyline_project
+from mpa.scene.model import Scene
+from mpa.sim.agents import AgentContext, build_agent_context, step_agents
+from mpa.sim.dynamics import KinematicBicycle
+from mpa.sim.rewards import principle_rewards
+from mpa.sim.state import StepOutput, WorldState
+from mpa.sim.tracker import ILQRTracker, validate_plans
+
+
+class DrivableRaster:
+    """Occupancy grid of the drivable polygons for O(1) on-road lookups."""
+
+    def __init__(self, polygons: tuple[np.ndarray, ...], resolution: float = 0.25):
+        area = shapely.union_all([shapely.Polygon(p) for p in polygons]) if polygons else shapely.Polygon()
+        minx, miny, maxx, maxy = area.bounds if not area.is_empty else (0, 0, 1, 1)
+        self.origin = np.array([minx - 1.0, miny - 1.0])
+        self.res = resolution
+        nx = int(np.ceil((maxx - minx + 2) / resolution))
+        ny = int(np.ceil((maxy - miny + 2) / resolution))
+        xs = self.origin[0] + (np.arange(nx) + 0.5) * resolution
+        ys = self.origin[1] + (np.arange(ny) + 0.5) * resolution
+        gx, gy = np.meshgrid(xs, ys, indexing="ij")
+        self.grid = shapely.contains_xy(area, gx, gy) if not area.is_empty else np.zeros((nx, ny), bool)
+
+    def contains(self, xy: np.ndarray) -> np.ndarray:
+        ij = np.floor((xy - self.origin) / self.res).astype(np.int64)
+        ok = (ij[..., 0] >= 0) & (ij[..., 0] < self.grid.shape[0]) & (ij[..., 1] >= 0) & (ij[..., 1] < self.grid.shape[1])
+        ij = np.where(ok[..., None], ij, 0)
+        return ok & self.grid[ij[..., 0], ij[..., 1]]
+
+
+@dataclass
+class SceneContext:
+    """Everything static about a scene that the engine needs, precomputed once."""
+
+    scene: Scene
+    agents: AgentContext
+    route: np.ndarray
+    route_cum: np.ndarray
+    drivable: DrivableRaster
+    obstacle_points: np.ndarray
+    obstacle_tree: object
+
+    @staticmethod
+    def build(scene: Scene) -> SceneContext:
+        from scipy.spatial import cKDTree
+
+        obstacles = np.asarray(scene.obstacle_points, float).reshape(-1, 3)
+        return SceneContext(
+            scene=scene,
+            agents=build_agent_context(scene),
+            route=scene.route,
+            route_cum=cumulative_length(scene.route),
+            drivable=DrivableRaster(scene.drivable_area),
+            obstacle_points=obstacles,
+            obstacle_tree=cKDTree(obstacles[:, :2]) if len(obstacles) else None,
+        )
+
+
+class Engine:
+    def __init__(self, scene: Scene, config: SimConfig = SimConfig()):
+        if abs(scene.dt - config.dt) > 1e-9:
+            raise InputError(f"scene {scene.id!r} has dt={scene.dt}, the simulator runs at dt={config.dt}")
+        self.config = config
+        self.ctx = SceneContext.build(scene)
+        self.dynamics = KinematicBicycle(config.vehicle, config.dt)
+        self.tracker = ILQRTracker(config.tracker)
+        self.v_max = float(scene.speed_limit)
+
+    @property
+    def scene(self) -> Scene:
+        return self.ctx.scene
+
+    # ------------------------------------------------------------------ reset
+    def reset(self, batch_size: int = 1, seed: int = 0) -> WorldState:
+        """B identical worlds at the start of the expert log; traffic jitter drawn from seed."""
+        scene, cfg = self.scene, self.config
+        a = scene.num_agents
+        rng = np.random.default_rng(seed)
+        jitter_v = 1.0 + cfg.traffic_jitter * rng.uniform(-1, 1, a)
+        jitter_h = 1.0 + cfg.traffic_jitter * rng.uniform(-1, 1, a)
+        e0 = scene.ego_log[0]
+        ego = np.tile([e0[0], e0[1], e0[2], e0[3], 0.0], (batch_size, 1))
+        agents = np.tile(scene.agent_log[:, 0][None], (batch_size, 1, 1)) if a else np.zeros((batch_size, 0, 4))
+        s0 = np.zeros((batch_size, a))
+        if a:
+            # arc position of each agent's start on its own path
+            for j in range(a):  # once per episode, not per step
+                path = self.ctx.agents.path[j]
+                s0[:, j] = polyline_project(scene.agent_log[j, 0, :2][None], path, self.ctx.agents.path_cum[j])[0][0]
+        progress = self._route_progress(ego[:, :2])[0]
+        return WorldState(
+            ego=ego,
+            agents=agents,
+            agent_s=s0,
+            agent_valid=np.tile(scene.agent_log_valid[:, 0][None], (batch_size, 1)) if a else np.zeros((batch_size, 0), bool),
+            idm_v0=np.tile((self.ctx.agents.v0 * jitter_v)[None], (batch_size, 1)),
+            idm_headway=np.tile((self.ctx.agents.headway * jitter_h)[None], (batch_size, 1)),
+            step=np.zeros(batch_size, np.int64),
+            progress=progress,
+            rc=self.route_completion(ego[:, :2]),
+            done=np.zeros(batch_size, bool),
+            last_control=np.zeros((batch_size, 2)),
+        )
+
+    # ------------------------------------------------------------- route helpers
+    def _route_progress(self, xy: np.ndarray):
+        s, lat, _ = polyline_project(xy, self.ctx.route, self.ctx.route_cum)
+        return s, np.abs(lat)
+
+    def route_completion(self, xy: np.ndarray) -> np.ndarray:
+        """HUGSIM: (index of the nearest route point + 1) / (0.9 x number of points)."""
+        d2 = ((xy[:, None] - self.ctx.route[None]) ** 2).sum(-1)
+        return (d2.argmin(1) + 1) / (0.9 * len(self.ctx.route))
+
+    def route_point(self, s: np.ndarray):
+        return polyline_interp(self.ctx.route, self.ctx.route_cum, s)
+
+    # ------------------------------------------------------------------ boxes
+    def ego_box5(self, ego: np.ndarray) -> np.ndarray:
+        vp = self.config.vehicle
+        return np.stack([ego[:, 0], ego[:, 1], ego[:, 2], np.full(len(ego), vp.length), np.full(len(ego), vp.width)], -1)
+
+    def agent_box5(self, agents: np.ndarray) -> np.ndarray:
+        b, a = agents.shape[:2]
+        c = self.ctx.agents
+        return np.concatenate([agents[..., :3], np.broadcast_to(c.length, (b, a))[..., None], np.broadcast_to(c.width, (b, a))[..., None]], -1)
+
+    def static_collision(self, ego: np.ndarray) -> np.ndarray:
+        """> N static obstacle points strictly inside the ego box (HUGSIM bg_collision_det)."""
+        from mpa.geometry import points_in_boxes_count
+
+        vp = self.config.vehicle
+        if self.ctx.obstacle_tree is None:
+            return np.zeros(len(ego), bool)
+        boxes = np.stack([ego[:, 0], ego[:, 1], np.zeros(len(ego)), np.full(len(ego), vp.width), np.full(len(ego), vp.length), np.full(len(ego), vp.height), ego[:, 2]], -1)
+        return points_in_boxes_count(self.ctx.obstacle_points, boxes) > self.config.background_collision_points
+
+    # ------------------------------------------------------------------- step
+    def step_plans(self, state: WorldState, plans: np.ndarray) -> tuple[WorldState, StepOutput]:
+        plans = validate_plans(plans, self.config.plan_horizon)
+        if len(plans) != state.batch_size:
+            raise InputError(f"got {len(plans)} plans for {state.batch_size} worlds")
+        controls = self.tracker.track(plans, state.ego[:, 3], state.ego[:, 4]).control
+        return self.step(state, controls)
+
+    def step(self, state: WorldState, controls: np.ndarray) -> tuple[WorldState, StepOutput]:
+        cfg = self.config
+        controls = np.asarray(controls, float)
+        if controls.shape != (state.batch_size, 2):
+            raise InputError(f"controls must have shape ({state.batch_size}, 2), got {controls.shape}")
+        controls = self.dynamics.clip_control(controls)
+        live = ~state.done
+        t_next = int(state.step.max()) + 1 if np.all(state.step == state.step[0]) else None
+        if t_next is None:
+            raise InputError("all worlds of a batch must be at the same step")
+        vp = cfg.vehicle
+        agents, agent_s, agent_valid = step_agents(
+            self.ctx.agents, state.agents, state.agent_s, state.agent_valid, state.idm_v0, state.idm_headway,
+            state.ego, t_next, cfg.dt, vp.length, vp.width,
+        )
+        ego = self.dynamics.forward(state.ego, controls)
+        hit_agent = (boxes_overlap(self.ego_box5(ego)[:, None], self.agent_box5(agents)) & agent_valid).any(1) if agents.shape[1] else np.zeros(len(ego), bool)
+        hit_static = self.static_collision(ego)
+        corners = np.stack(
+            [ego[:, :2] + np.stack([np.cos(ego[:, 2]) * dx - np.sin(ego[:, 2]) * dy, np.sin(ego[:, 2]) * dx + np.cos(ego[:, 2]) * dy], -1)
+             for dx, dy in ((vp.length / 2, vp.width / 2), (vp.length / 2, -vp.width / 2), (-vp.length / 2, vp.width / 2), (-vp.length / 2, -vp.width / 2))],
+            1,
+        )
+        off_road = self.ctx.drivable.contains(corners).sum(1) < 2
+        progress, route_dist = self._route_progress(ego[:, :2])
+        rc_now = self.route_completion(ego[:, :2])
+        off_route = route_dist > cfg.off_route_distance
+        complete = rc_now >= 1.0
+        rewards = principle_rewards(state.progress, progress, route_dist, hit_agent | hit_static | off_road, ego[:, 3], self.v_max)
+        terminated = hit_agent | hit_static | off_route | complete
+        truncated = ~terminated & (t_next >= cfg.max_steps)
+        # finished worlds stay frozen (their outputs are masked by ``live``)
+        keep = lambda new, old: np.where(live.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)  # noqa: E731
+        new_state = state.replace(
+            ego=keep(ego, state.ego),
+            agents=keep(agents, state.agents),
+            agent_s=keep(agent_s, state.agent_s),
+            agent_valid=keep(agent_valid, state.agent_valid),
+            step=state.step + 1,
+            progress=keep(progress, state.progress),
+            rc=keep(np.maximum(state.rc, rc_now), state.rc),
+            done=state.done | terminated | truncated,
+            last_control=keep(controls, state.last_control),
+        )
+        out = StepOutput(
+            rewards=np.where(live[:, None], rewards, 0.0),
+            collision_agent=hit_agent & live,
+            collision_static=hit_static & live,
+            off_road=off_road & live,
+            off_route=off_route & live,
+            route_complete=complete & live,
+            terminated=terminated & live,
+            truncated=truncated & live,
+            rc=rc_now,
+            control=controls,
+        )
+        return new_state, out
+
+    # ------------------------------------------------------------- rollouts
+    def rollout_plans(self, state: WorldState, plans: np.ndarray, steps: int) -> tuple[WorldState, np.ndarray]:
+        """Follow each world's fixed plan (B, H, 2) for ``steps`` steps: at elapsed time tau the
+        tracker gets the plan resampled at tau + k * plan_dt (linear in time, extrapolated
+        past the end) in the current ego frame. Returns final state and rewards (steps, B, 4)."""
+        from mpa.geometry import ego_to_world, world_to_ego
+
+        cfg = self.config
+        plans = validate_plans(plans, cfg.plan_horizon)
+        world = np.concatenate([state.ego[:, None, :2], ego_to_world(plans, state.ego_pose)], 1)  # (B, H+1, 2)
+        times = np.arange(cfg.plan_horizon + 1) * cfg.plan_dt
+        rewards = []
+        for i in range(steps):  # loop over time only
+            tau = (i * cfg.dt) + times[1:]
+            k = np.clip(np.searchsorted(times, tau, side="right") - 1, 0, len(times) - 2)
+            w = ((tau - times[k]) / cfg.plan_dt)[None, :, None]
+            targets = world[:, k] + w * (world[:, k + 1] - world[:, k])
+            state, out = self.step_plans(state, world_to_ego(targets, state.ego_pose))
+            rewards.append(out.rewards)
+        return state, np.stack(rewards)

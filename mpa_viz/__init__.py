@@ -1,0 +1,1 @@
+"""mpa_viz: the browser viewer (issue 4)."""
