@@ -6,6 +6,7 @@ Boxes are arrays (..., 5) = (x, y, yaw, length, width) unless stated otherwise.
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 
 def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
@@ -85,7 +86,7 @@ def points_in_boxes_count(points: np.ndarray, boxes3d: np.ndarray) -> np.ndarray
     points: (N, 3). boxes3d: (M, 7) = (x, y, z, w, l, h, yaw) with z the bottom face.
     Returns (M,) int counts. Uses a KD-tree to visit only nearby points.
     """
-    from scipy.spatial import cKDTree
+
 
     boxes3d = np.asarray(boxes3d, float).reshape(-1, 7)
     if len(points) == 0 or len(boxes3d) == 0:

@@ -41,6 +41,10 @@ class ScoringEpisode:
     source: str = "<memory>"
 
     def __post_init__(self) -> None:
+        for name, dtype in (("is_key_frame", bool), ("obj_valid", bool), ("obj_is_car", bool), ("plan_len", np.int64)):
+            object.__setattr__(self, name, np.asarray(getattr(self, name)).astype(dtype))
+        for name in ("timestamps", "ego_box", "obj_boxes", "plan", "plan_dt", "rc", "ground_xy", "scene_xyz"):
+            object.__setattr__(self, name, np.asarray(getattr(self, name), dtype=np.float64))
         f = len(self.timestamps)
         checks = {
             "time_stamp": (self.timestamps, (f,)),

@@ -13,6 +13,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from mpa.geometry import boxes_overlap, points_in_boxes_count, world_to_ego
 from mpa.metrics.episode import ScoringEpisode
@@ -148,7 +149,7 @@ def time_to_collision(pf: PreparedFrames, cfg: ScoreConfig) -> MetricResult:
 
 
 def drivable_area_compliance(pf: PreparedFrames, cfg: ScoreConfig) -> MetricResult:
-    from scipy.spatial import cKDTree
+
 
     ep = pf.episode
     m, n = cfg.dac_cells

@@ -1,0 +1,43 @@
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mpa.scene.model import AgentSpec, Lane, Scene
+
+DATA = Path(__file__).parent / "data"
+REPO = Path(__file__).resolve().parents[1]
+
+
+def straight_scene(agents=(), agent_rows=None, obstacles=None, length=200.0, steps=80) -> Scene:
+    """A synthetic straight road along +x (lane centre y = 0), built in code."""
+    lane = Lane("l0", np.stack([np.linspace(-10, length, 50), np.zeros(50)], -1), 3.5, (), 13.9)
+    route = np.stack([np.linspace(0, length - 20, int(length - 20) + 1), np.zeros(int(length - 20) + 1)], -1)
+    ego_log = np.zeros((steps, 4))
+    ego_log[:, 0] = np.arange(steps) * 2.0
+    ego_log[:, 3] = 8.0
+    a = len(agents)
+    rows = np.zeros((a, steps, 4)) if agent_rows is None else agent_rows
+    gx, gy = np.meshgrid(np.arange(-10, length, 0.5), np.arange(-3.5, 3.5, 0.5), indexing="ij")
+    ground = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], -1)
+    return Scene(
+        id="synthetic",
+        lanes=(lane,),
+        drivable_area=(np.array([[-10, -3.5], [length, -3.5], [length, 3.5], [-10, 3.5]]),),
+        route=route,
+        ego_log=ego_log,
+        agents=tuple(agents),
+        agent_log=rows,
+        agent_log_valid=np.ones((a, steps), bool),
+        ground_points=ground,
+        obstacle_points=np.zeros((0, 3)) if obstacles is None else obstacles,
+    )
+
+
+@pytest.fixture
+def empty_road() -> Scene:
+    return straight_scene()
+
+
+def car(id_, controller="log", **params):
+    return AgentSpec(id_, "car", 4.5, 1.9, 1.6, controller, params)
