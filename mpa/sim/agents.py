@@ -202,7 +202,7 @@ def step_agents(ctx: AgentContext, agents, agent_s, valid, v0, headway, ego, t_n
     # --- pedestrians walking a path from their start time
     ped = (ctrl == PEDESTRIAN) & valid
     if ped.any():
-        walking = (t_next * dt) >= ctx.start_time[None]
+        walking = ((t_next - 1) * dt) >= ctx.start_time[None] - 1e-9  # the step that starts at start_time moves
         v_next = np.broadcast_to(np.where(walking, ctx.ped_speed[None], 0.0), (b, a))
         s_next = agent_s + v_next * dt
         pos, head = _interp_paths(ctx, s_next)

@@ -1,0 +1,70 @@
+import json
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from mpa.errors import InputError
+from mpa.scene.catalog import resolve_scene
+from mpa.scene.io import load_scene
+from mpa.sim.env import ClosedLoopEnv
+from mpa.sim.observers import BEVRasterObserver
+
+HUGSIM_INFO_KEYS = {"ego_pos", "ego_rot", "ego_velo", "ego_steer", "accelerate", "steer_rate", "timestamp", "command", "ego_box", "obj_boxes", "rc", "collision"}
+
+
+def test_env_api_and_info_keys():
+    env = ClosedLoopEnv(load_scene(resolve_scene("straight_lead")))
+    obs, info = env.reset(seed=0)
+    assert HUGSIM_INFO_KEYS <= set(info)
+    assert env.observation_space.contains(obs)
+    plan = np.stack([np.arange(1, 7) * 4.0, np.zeros(6)], -1)
+    obs, reward, terminated, truncated, info = env.step(plan)
+    assert isinstance(reward, float) and not terminated and not truncated
+    assert info["timestamp"] == 0.25 and info["rewards"].shape == (4,)
+    assert len(info["ego_box"]) == 7 and all(len(b) == 7 for b in info["obj_boxes"])
+    with pytest.raises(InputError):
+        env.step(np.full((6, 2), np.nan))
+
+
+def test_env_control_mode_and_bev_observer():
+    env = ClosedLoopEnv(load_scene(resolve_scene("intersection_left")), observer=BEVRasterObserver(64, 0.5), action_mode="control")
+    obs, info = env.reset(seed=1)
+    assert obs.shape == (5, 64, 64) and obs[0].sum() > 0 and obs[4].sum() > 0
+    obs, *_ = env.step({"acc": 1.0, "steer_rate": 0.0})
+    assert env.observation_space.contains(obs)
+    assert isinstance(env, gym.Env)
+
+
+def run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "mpa.cli", *args], capture_output=True, text=True, timeout=300)
+
+
+def test_cli_contract(tmp_path):
+    res = run_cli("scenes", "list", "--json")
+    assert res.returncode == 0, res.stderr
+    scenes = json.loads(res.stdout)
+    assert {"straight_lead", "intersection_left"} <= {s["id"] for s in scenes}
+    assert all(set(s) == {"id", "split", "path"} for s in scenes)
+    out = tmp_path / "ep"
+    res = run_cli("sim", "run", "--scene", scenes[0]["path"], "--agent", "route-follower", "--seed", "3", "--out", str(out), "--export-hugsim", "--max-steps", "40")
+    assert res.returncode == 0, res.stderr
+    metrics = json.loads((out / "metrics.json").read_text())
+    keys = {"rc", "nc", "dac", "ttc", "com", "hdscore", "seconds"}
+    assert set(metrics) == keys
+    ours = json.loads(run_cli("score", str(out), "--json").stdout)
+    theirs = json.loads(run_cli("score", "--hugsim", str(out / "hugsim"), "--json").stdout)
+    assert set(ours) == keys
+    for k in keys - {"seconds"}:
+        assert ours[k] == pytest.approx(metrics[k]) and theirs[k] == pytest.approx(metrics[k])
+
+
+def test_cli_bad_input_exits_with_a_message(tmp_path):
+    res = run_cli("score", str(tmp_path), "--json")
+    assert res.returncode == 2 and "record.json" in res.stderr
+    res = run_cli("sim", "run", "--scene", str(tmp_path / "nope"), "--out", str(tmp_path / "o"))
+    assert res.returncode == 2 and "nope" in res.stderr
+    res = run_cli("sim", "run", "--agent", "teleporter", "--out", str(tmp_path / "o"))
+    assert res.returncode == 2 and "teleporter" in res.stderr
