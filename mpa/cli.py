@@ -49,7 +49,9 @@ def sim_run(
         cfg = SimConfig(max_steps=max_steps)
         with Progress(transient=True, disable=not sys.stderr.isatty()) as bar:
             task = bar.add_task(f"{sc.id} / {agent}", total=max_steps)
-            rec = run_episode(sc, driver, seed=seed, config=cfg, agent_name=agent, progress=lambda n: bar.advance(task, n))
+            rec = run_episode(
+                sc, driver, seed=seed, config=cfg, agent_name=agent, progress=lambda n: bar.advance(task, n)
+            )
         rec.meta["path"] = str(out)
         rec.save(out)
         t0 = time.perf_counter()
@@ -59,16 +61,24 @@ def sim_run(
         metrics["seconds"] = time.perf_counter() - t0
         write_text(out / "metrics.json", json.dumps(metrics))
         if export_hugsim:
-            write_hugsim(out / "hugsim", rec.hugsim_frames(), rec.arrays["ground_points"], rec.arrays["obstacle_points"])
+            write_hugsim(
+                out / "hugsim", rec.hugsim_frames(), rec.arrays["ground_points"], rec.arrays["obstacle_points"]
+            )
     except (MPAError, KeyError) as exc:
         _fail(exc)
-    typer.echo(json.dumps({"scene": sc.id, "agent": agent, "steps": rec.num_steps, "termination": rec.meta["termination"], **metrics}))
+    typer.echo(
+        json.dumps(
+            {"scene": sc.id, "agent": agent, "steps": rec.num_steps, "termination": rec.meta["termination"], **metrics}
+        )
+    )
 
 
 @app.command("score")
 def score(
     folder: Path = typer.Argument(..., help="episode record folder (or HUGSIM folder with --hugsim)"),
-    hugsim: bool = typer.Option(False, "--hugsim", help="FOLDER is in HUGSIM's format (data.pkl, ground.ply, scene.ply)"),
+    hugsim: bool = typer.Option(
+        False, "--hugsim", help="FOLDER is in HUGSIM's format (data.pkl, ground.ply, scene.ply)"
+    ),
     as_json: bool = typer.Option(False, "--json", help="print one JSON line"),
 ) -> None:
     """Score an episode with HUGSIM's metrics (x100)."""

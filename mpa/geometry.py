@@ -80,18 +80,17 @@ def _sat_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return ~separated
 
 
-def points_in_boxes_count(points: np.ndarray, boxes3d: np.ndarray) -> np.ndarray:
+def points_in_boxes_count(points: np.ndarray, boxes3d: np.ndarray, tree: cKDTree | None = None) -> np.ndarray:
     """Count points strictly inside 3D boxes resting at their z (HUGSIM's bg_collision_det).
 
     points: (N, 3). boxes3d: (M, 7) = (x, y, z, w, l, h, yaw) with z the bottom face.
     Returns (M,) int counts. Uses a KD-tree to visit only nearby points.
     """
 
-
     boxes3d = np.asarray(boxes3d, float).reshape(-1, 7)
     if len(points) == 0 or len(boxes3d) == 0:
         return np.zeros(len(boxes3d), dtype=np.int64)
-    tree = cKDTree(points[:, :2])
+    tree = cKDTree(points[:, :2]) if tree is None else tree
     radius = 0.5 * np.hypot(boxes3d[:, 3], boxes3d[:, 4]) + 1e-6
     neighbours = tree.query_ball_point(boxes3d[:, :2], r=radius)
     lengths = np.fromiter((len(n) for n in neighbours), dtype=np.int64, count=len(neighbours))
@@ -103,9 +102,7 @@ def points_in_boxes_count(points: np.ndarray, boxes3d: np.ndarray) -> np.ndarray
     bx = boxes3d[owner]
     local = world_to_ego(p[:, None, :2], bx[:, [0, 1, 6]])[:, 0]
     dz = p[:, 2] - bx[:, 2]
-    inside = (
-        (np.abs(local[:, 0]) < bx[:, 4] / 2) & (np.abs(local[:, 1]) < bx[:, 3] / 2) & (dz > 0) & (dz < bx[:, 5])
-    )
+    inside = (np.abs(local[:, 0]) < bx[:, 4] / 2) & (np.abs(local[:, 1]) < bx[:, 3] / 2) & (dz > 0) & (dz < bx[:, 5])
     return np.bincount(owner[inside], minlength=len(boxes3d))
 
 

@@ -29,7 +29,9 @@ def test_collision_with_agent_terminates_at_known_step():
 
 
 def test_static_collision_needs_more_than_100_points():
-    pts = np.stack(np.meshgrid(np.linspace(20.2, 21.8, 11), np.linspace(-0.6, 0.6, 10), np.linspace(0.2, 1.2, 2)), -1).reshape(-1, 3)
+    pts = np.stack(
+        np.meshgrid(np.linspace(20.2, 21.8, 11), np.linspace(-0.6, 0.6, 10), np.linspace(0.2, 1.2, 2)), -1
+    ).reshape(-1, 3)
     eng = Engine(straight_scene(obstacles=pts))  # 220 points in a block ahead
     st = eng.reset(1)
     for _ in range(20):
@@ -62,7 +64,9 @@ def test_off_route_and_route_completion_and_step_limit():
 
 def test_reward_signs():
     eng = Engine(straight_scene())
-    st = eng.reset(2).replace(ego=np.array([[10.0, 0, 0, 8.0, 0], [10.0, 2.0, 0, 20.0, 0]]), progress=np.array([10.0, 10.0]))
+    st = eng.reset(2).replace(
+        ego=np.array([[10.0, 0, 0, 8.0, 0], [10.0, 2.0, 0, 20.0, 0]]), progress=np.array([10.0, 10.0])
+    )
     st, out = eng.step(st, np.zeros((2, 2)))
     r = out.rewards
     assert r[0, Principle.ROUTE] == pytest.approx(2.0) and r[1, Principle.ROUTE] == pytest.approx(5.0)
@@ -152,7 +156,9 @@ def test_pedestrian_waits_then_walks():
 
     rows = np.zeros((1, 80, 4))
     rows[0, 0] = [50.0, 5.0, -np.pi / 2, 0.0]
-    ped = AgentSpec("p", "pedestrian", 0.6, 0.6, 1.8, "pedestrian", {"path": [[50, 5], [50, -5]], "speed": 1.0, "start_time": 1.0})
+    ped = AgentSpec(
+        "p", "pedestrian", 0.6, 0.6, 1.8, "pedestrian", {"path": [[50, 5], [50, -5]], "speed": 1.0, "start_time": 1.0}
+    )
     eng = Engine(straight_scene([ped], rows))
     st = eng.reset(1)
     ys = []

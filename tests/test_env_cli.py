@@ -12,7 +12,20 @@ from mpa.scene.io import load_scene
 from mpa.sim.env import ClosedLoopEnv
 from mpa.sim.observers import BEVRasterObserver
 
-HUGSIM_INFO_KEYS = {"ego_pos", "ego_rot", "ego_velo", "ego_steer", "accelerate", "steer_rate", "timestamp", "command", "ego_box", "obj_boxes", "rc", "collision"}
+HUGSIM_INFO_KEYS = {
+    "ego_pos",
+    "ego_rot",
+    "ego_velo",
+    "ego_steer",
+    "accelerate",
+    "steer_rate",
+    "timestamp",
+    "command",
+    "ego_box",
+    "obj_boxes",
+    "rc",
+    "collision",
+}
 
 
 def test_env_api_and_info_keys():
@@ -30,7 +43,9 @@ def test_env_api_and_info_keys():
 
 
 def test_env_control_mode_and_bev_observer():
-    env = ClosedLoopEnv(load_scene(resolve_scene("intersection_left")), observer=BEVRasterObserver(64, 0.5), action_mode="control")
+    env = ClosedLoopEnv(
+        load_scene(resolve_scene("intersection_left")), observer=BEVRasterObserver(64, 0.5), action_mode="control"
+    )
     obs, info = env.reset(seed=1)
     assert obs.shape == (5, 64, 64) and obs[0].sum() > 0 and obs[4].sum() > 0
     obs, *_ = env.step({"acc": 1.0, "steer_rate": 0.0})
@@ -49,7 +64,21 @@ def test_cli_contract(tmp_path):
     assert {"straight_lead", "intersection_left"} <= {s["id"] for s in scenes}
     assert all(set(s) == {"id", "split", "path"} for s in scenes)
     out = tmp_path / "ep"
-    res = run_cli("sim", "run", "--scene", scenes[0]["path"], "--agent", "route-follower", "--seed", "3", "--out", str(out), "--export-hugsim", "--max-steps", "40")
+    res = run_cli(
+        "sim",
+        "run",
+        "--scene",
+        scenes[0]["path"],
+        "--agent",
+        "route-follower",
+        "--seed",
+        "3",
+        "--out",
+        str(out),
+        "--export-hugsim",
+        "--max-steps",
+        "40",
+    )
     assert res.returncode == 0, res.stderr
     metrics = json.loads((out / "metrics.json").read_text())
     keys = {"rc", "nc", "dac", "ttc", "com", "hdscore", "seconds"}

@@ -26,7 +26,11 @@ def scene_dir(tmp_path):
 def test_scene_round_trip(scene_dir):
     a = BUILDERS["straight_lead"](steps=40)
     b = load_scene(scene_dir)
-    assert b.id == a.id and len(b.lanes) == len(a.lanes) and [x.controller for x in b.agents] == [x.controller for x in a.agents]
+    assert (
+        b.id == a.id
+        and len(b.lanes) == len(a.lanes)
+        and [x.controller for x in b.agents] == [x.controller for x in a.agents]
+    )
     np.testing.assert_allclose(b.agent_log, a.agent_log)
     np.testing.assert_allclose(b.lanes[0].centerline, a.lanes[0].centerline, atol=1e-4)
 
@@ -86,7 +90,9 @@ def test_record_round_trip_and_hugsim_export_import_scores(tmp_path, episode):
     loaded = EpisodeRecord.load(tmp_path / "rec")
     ours = score_episode(loaded.to_scoring()).as_dict()
     assert ours == pytest.approx(episode.meta["metrics"])
-    write_hugsim(tmp_path / "h", loaded.hugsim_frames(), loaded.arrays["ground_points"], loaded.arrays["obstacle_points"])
+    write_hugsim(
+        tmp_path / "h", loaded.hugsim_frames(), loaded.arrays["ground_points"], loaded.arrays["obstacle_points"]
+    )
     theirs = score_episode(episode_from_hugsim(tmp_path / "h")).as_dict()
     for k in ours:
         assert theirs[k] == pytest.approx(ours[k], abs=1e-6), k

@@ -24,10 +24,18 @@ def make_episode(n=8, speed=4.0, objs=None, names=None, ground=None, scene=None,
         gx, gy = np.meshgrid(np.arange(-10, 100, 0.3), np.arange(-3, 3, 0.3), indexing="ij")
         ground = np.stack([gx.ravel(), gy.ravel()], -1)
     return ScoringEpisode(
-        timestamps=t, is_key_frame=np.ones(n, bool), ego_box=ego, obj_boxes=objs,
-        obj_valid=np.ones(objs.shape[:2], bool), obj_is_car=np.array([[nm == "car" for nm in names]] * n).reshape(n, -1),
-        plan=plan, plan_len=np.full(n, 6), plan_dt=np.full(n, 0.5), rc=np.linspace(0.1, 0.5, n),
-        ground_xy=ground, scene_xyz=np.zeros((0, 3)) if scene is None else scene,
+        timestamps=t,
+        is_key_frame=np.ones(n, bool),
+        ego_box=ego,
+        obj_boxes=objs,
+        obj_valid=np.ones(objs.shape[:2], bool),
+        obj_is_car=np.array([[nm == "car" for nm in names]] * n).reshape(n, -1),
+        plan=plan,
+        plan_len=np.full(n, 6),
+        plan_dt=np.full(n, 0.5),
+        rc=np.linspace(0.1, 0.5, n),
+        ground_xy=ground,
+        scene_xyz=np.zeros((0, 3)) if scene is None else scene,
     )
 
 

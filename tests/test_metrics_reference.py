@@ -24,7 +24,10 @@ def test_reference_episode_scores_match_hugsim(case):
 
 def _rect(x, y, w, l, yaw):
     c, s = np.cos(yaw), np.sin(yaw)
-    pts = [(x + dx * c - dy * s, y + dx * s + dy * c) for dx, dy in ((l / 2, w / 2), (l / 2, -w / 2), (-l / 2, -w / 2), (-l / 2, w / 2))]
+    pts = [
+        (x + dx * c - dy * s, y + dx * s + dy * c)
+        for dx, dy in ((l / 2, w / 2), (l / 2, -w / 2), (-l / 2, -w / 2), (-l / 2, w / 2))
+    ]
     return Polygon(pts)
 
 

@@ -19,7 +19,13 @@ def closed_loop(plan_fn, v0, steps=24):
     for _ in range(steps):
         c, si = np.cos(s[2]), np.sin(s[2])
         world = plan_fn(s)
-        local = np.stack([c * (world[:, 0] - s[0]) + si * (world[:, 1] - s[1]), -si * (world[:, 0] - s[0]) + c * (world[:, 1] - s[1])], -1)
+        local = np.stack(
+            [
+                c * (world[:, 0] - s[0]) + si * (world[:, 1] - s[1]),
+                -si * (world[:, 0] - s[0]) + c * (world[:, 1] - s[1]),
+            ],
+            -1,
+        )
         u = trk.track(local[None], s[3], s[4]).control[0]
         s = dyn.forward(s, u)
         out.append(s)

@@ -61,7 +61,16 @@ class RouteFollower:
         sk = np.empty((b, h))
         gap_k = np.where(has, gap, 1e6)
         for k in range(h):  # loop over the 6 plan steps, vectorized over worlds
-            acc = idm_accel(vk, v_des, np.maximum(gap_k, 0.1), np.where(has, vk - lead_v, 0.0), self.time_headway, self.min_gap, self.a_max, self.b_comf)
+            acc = idm_accel(
+                vk,
+                v_des,
+                np.maximum(gap_k, 0.1),
+                np.where(has, vk - lead_v, 0.0),
+                self.time_headway,
+                self.min_gap,
+                self.a_max,
+                self.b_comf,
+            )
             acc = np.clip(acc, -4.0, self.a_max)
             v_next = np.maximum(vk + acc * dt, 0.0)
             s = s + 0.5 * (vk + v_next) * dt

@@ -107,7 +107,13 @@ def _collides(pf: PreparedFrames, traj: np.ndarray, cfg: ScoreConfig) -> np.ndar
     ego = pf.ego_box
     f, p = traj.shape[:2]
     ego5 = np.stack(
-        [traj[..., 0], traj[..., 1], traj[..., 2], np.repeat(ego[:, None, OBJ_L], p, 1), np.repeat(ego[:, None, OBJ_W], p, 1)],
+        [
+            traj[..., 0],
+            traj[..., 1],
+            traj[..., 2],
+            np.repeat(ego[:, None, OBJ_L], p, 1),
+            np.repeat(ego[:, None, OBJ_W], p, 1),
+        ],
         -1,
     )
     obj = ep.obj_boxes[pf.obs_frame]  # (F, P, N, 7)
@@ -149,7 +155,6 @@ def time_to_collision(pf: PreparedFrames, cfg: ScoreConfig) -> MetricResult:
 
 
 def drivable_area_compliance(pf: PreparedFrames, cfg: ScoreConfig) -> MetricResult:
-
 
     ep = pf.episode
     m, n = cfg.dac_cells

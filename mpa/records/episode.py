@@ -26,9 +26,23 @@ from mpa.records.atomic import write_bytes, write_text
 RECORD_JSON = "record.json"
 RECORD_ARRAYS = "record.safetensors"
 ARRAY_KEYS = (
-    "timestamps", "ego_state", "ego_box", "agent_boxes", "agent_valid", "plan", "control", "rewards",
-    "collision", "rc", "candidates", "candidate_q", "candidate_q_true", "chosen", "ground_points",
-    "obstacle_points", "frame_metrics",
+    "timestamps",
+    "ego_state",
+    "ego_box",
+    "agent_boxes",
+    "agent_valid",
+    "plan",
+    "control",
+    "rewards",
+    "collision",
+    "rc",
+    "candidates",
+    "candidate_q",
+    "candidate_q_true",
+    "chosen",
+    "ground_points",
+    "obstacle_points",
+    "frame_metrics",
 )
 
 
@@ -118,7 +132,10 @@ class EpisodeRecord:
                     "ego_box": a["ego_box"][i].tolist(),
                     "obj_boxes": a["agent_boxes"][i][valid].tolist(),
                     "obj_names": [n for n, v in zip(self.agent_names, valid) if v],
-                    "planned_traj": {"traj": [tuple(p) for p in plan[i].tolist()], "timestep": float(self.meta.get("plan_dt", 0.5))},
+                    "planned_traj": {
+                        "traj": [tuple(p) for p in plan[i].tolist()],
+                        "timestep": float(self.meta.get("plan_dt", 0.5)),
+                    },
                     "collision": bool(a["collision"][i]),
                     "rc": float(a["rc"][i]),
                 }

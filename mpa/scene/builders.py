@@ -135,7 +135,13 @@ def intersection_left_turn(steps: int = 120) -> Scene:
     oncoming_path = np.concatenate([lanes[5].centerline, lanes[6].centerline[1:], lanes[7].centerline[1:]])
     agents = (
         AgentSpec("oncoming", "car", *CAR, "idm", {"lanes": ["n_in", "s_straight", "s_out"], "v0": 9.0}),
-        AgentSpec("cross_walker", "pedestrian", *PED, "pedestrian", {"path": [[-12, 9], [-12, -9]], "speed": 1.2, "start_time": 4.0}),
+        AgentSpec(
+            "cross_walker",
+            "pedestrian",
+            *PED,
+            "pedestrian",
+            {"path": [[-12, 9], [-12, -9]], "speed": 1.2, "start_time": 4.0},
+        ),
     )
     logs = np.stack(
         [
@@ -150,8 +156,14 @@ def intersection_left_turn(steps: int = 120) -> Scene:
     )
     corners = [(-7, -7), (7, -7), (7, 7), (-7, 7)]
     obstacles = np.concatenate(
-        [wall([cx + 3 * np.sign(cx), cy + 3 * np.sign(cy)], [cx + 60 * np.sign(cx), cy + 3 * np.sign(cy)]) for cx, cy in corners]
-        + [wall([cx + 3 * np.sign(cx), cy + 3 * np.sign(cy)], [cx + 3 * np.sign(cx), cy + 60 * np.sign(cy)]) for cx, cy in corners]
+        [
+            wall([cx + 3 * np.sign(cx), cy + 3 * np.sign(cy)], [cx + 60 * np.sign(cx), cy + 3 * np.sign(cy)])
+            for cx, cy in corners
+        ]
+        + [
+            wall([cx + 3 * np.sign(cx), cy + 3 * np.sign(cy)], [cx + 3 * np.sign(cx), cy + 60 * np.sign(cy)])
+            for cx, cy in corners
+        ]
     )
     return Scene(
         id="intersection_left",

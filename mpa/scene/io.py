@@ -89,7 +89,9 @@ def _need(obj: dict, key: str, path: Path, where: str, kind=None):
         raise FormatError(path, f"{where}{key}", "missing")
     value = obj[key]
     if kind is not None and not isinstance(value, kind):
-        raise FormatError(path, f"{where}{key}", f"expected {getattr(kind, '__name__', kind)}, got {type(value).__name__}")
+        raise FormatError(
+            path, f"{where}{key}", f"expected {getattr(kind, '__name__', kind)}, got {type(value).__name__}"
+        )
     return value
 
 
@@ -98,7 +100,9 @@ def _number(obj: dict, key: str, path: Path, where: str, positive: bool = True, 
         return float(default)
     value = _need(obj, key, path, where, (int, float))
     if isinstance(value, bool) or not math.isfinite(value) or (positive and value <= 0):
-        raise FormatError(path, f"{where}{key}", f"must be a {'positive ' if positive else ''}finite number, got {value!r}")
+        raise FormatError(
+            path, f"{where}{key}", f"must be a {'positive ' if positive else ''}finite number, got {value!r}"
+        )
     return float(value)
 
 
@@ -157,7 +161,9 @@ def load_scene(folder: str | Path) -> Scene:
             raise FormatError(jpath, where + "kind", f"unknown kind {kind!r}; known: {', '.join(AGENT_KINDS)}")
         controller = _need(a, "controller", jpath, where, str)
         if controller not in CONTROLLERS:
-            raise FormatError(jpath, where + "controller", f"unknown controller {controller!r}; known: {', '.join(CONTROLLERS)}")
+            raise FormatError(
+                jpath, where + "controller", f"unknown controller {controller!r}; known: {', '.join(CONTROLLERS)}"
+            )
         size = _need(a, "size", jpath, where, list)
         if len(size) != 3 or not all(isinstance(s, (int, float)) and s > 0 and math.isfinite(s) for s in size):
             raise FormatError(jpath, where + "size", f"expected 3 positive numbers [l, w, h], got {size!r}")
@@ -194,11 +200,15 @@ def load_scene(folder: str | Path) -> Scene:
     if len(arrays["ego_log"]) < 1:
         raise FormatError(apath, "ego_log", "needs at least 1 row")
     if arrays["agent_log"].shape[0] != len(agents) or arrays["agent_log_valid"].shape != arrays["agent_log"].shape[:2]:
-        raise FormatError(apath, "agent_log", f"holds {arrays['agent_log'].shape[0]} agents, scene.json lists {len(agents)}")
+        raise FormatError(
+            apath, "agent_log", f"holds {arrays['agent_log'].shape[0]} agents, scene.json lists {len(agents)}"
+        )
     valid = arrays["agent_log_valid"].astype(bool)
     for i, a in enumerate(agents):
         if a.controller != "log" and not valid[i, 0]:
-            raise FormatError(apath, f"agent_log_valid[{i}]", f"agent {a.id!r} ({a.controller}) needs a valid first row")
+            raise FormatError(
+                apath, f"agent_log_valid[{i}]", f"agent {a.id!r} ({a.controller}) needs a valid first row"
+            )
     return Scene(
         id=scene_id,
         lanes=tuple(lanes),

@@ -126,7 +126,9 @@ def _backward(states, inputs, jac, ref, q, r, qtr, rtr, dt, K_all, kappa_all, P,
                 Pn[a, c] = s
         for a in range(5):
             for c in range(5):
-                s = (r[0] + rtr[0]) * K_all[i, 0, a] * K_all[i, 0, c] + (r[1] + rtr[1]) * K_all[i, 1, a] * K_all[i, 1, c]
+                s = (r[0] + rtr[0]) * K_all[i, 0, a] * K_all[i, 0, c] + (r[1] + rtr[1]) * K_all[i, 1, a] * K_all[
+                    i, 1, c
+                ]
                 for m in range(5):
                     s += Acl[m, a] * Pn[m, c]
                 if a == c:
@@ -187,6 +189,20 @@ def _solve_one(x0, ref, inputs0, q, r, qtr, rtr, prm, iterations, threshold, out
     out_states[:, :] = states
     out_inputs[:, :] = applied
     return iters
+
+
+@njit(cache=True)
+def solve_serial(x0, ref, inputs0, q, r, qtr, rtr, prm, iterations, threshold):
+    """Same as ``solve_batch`` on one thread (small batches: no thread start-up cost)."""
+    b, n = inputs0.shape[0], inputs0.shape[1]
+    out_states = np.empty((b, n + 1, 5))
+    out_inputs = np.empty((b, n, 2))
+    iters = np.zeros(b, dtype=np.int64)
+    for p in range(b):
+        iters[p] = _solve_one(
+            x0[p], ref[p], inputs0[p], q, r, qtr, rtr, prm, iterations, threshold, out_states[p], out_inputs[p]
+        )
+    return out_states, out_inputs, iters
 
 
 @njit(cache=True, parallel=True)

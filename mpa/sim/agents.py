@@ -24,6 +24,8 @@ from mpa.scene.model import CONTROLLERS, Scene
 LOG, CONST_VEL, IDM, PEDESTRIAN, ATTACKER = range(len(CONTROLLERS))
 LOOKAHEAD = 60.0  # [m] leader search distance along an agent's path
 LOOKAHEAD_SAMPLES = 31
+PATH_SPACING = 0.5  # [m]
+LEADER_BACKEND = "numba"  # "numpy" runs the reference form
 
 
 @dataclass(frozen=True)
@@ -36,9 +38,8 @@ class AgentContext:
     height: np.ndarray
     is_car: np.ndarray  # (A,) bool: vehicles (NC counts only these)
     names: tuple[str, ...]  # HUGSIM class names
-    path: np.ndarray  # (A, L, 2)
-    path_cum: np.ndarray  # (A, L)
-    path_total: np.ndarray  # (A,)
+    path: np.ndarray  # (A, L, 2) resampled every PATH_SPACING metres of arc length
+    path_total: np.ndarray  # (A,) true path lengths
     lane_half_width: np.ndarray  # (A,)
     v0: np.ndarray
     headway: np.ndarray
@@ -72,22 +73,26 @@ def build_agent_context(scene: Scene) -> AgentContext:
             path = np.stack([row[:2], row[:2] + 1e-3 * np.array([np.cos(row[2]), np.sin(row[2])])])
             widths.append(1.75)
         paths.append(path)
-    lmax = max((len(p) for p in paths), default=2)
+    # Resample every path at a uniform arc spacing so that arc length -> point is an O(1)
+    # index (no per-agent searchsorted in the hot loop).
+    totals = np.array([cumulative_length(p)[-1] for p in paths]) if a else np.zeros(0)
+    lmax = int(np.ceil(max(totals.max() if a else 0.0, PATH_SPACING) / PATH_SPACING)) + 2
     path = np.zeros((a, lmax, 2))
-    cum = np.zeros((a, lmax))
-    for i, p in enumerate(paths):  # one-off padding at load time
+    for i, p in enumerate(paths):  # once per scene load
         c = cumulative_length(p)
-        path[i, : len(p)], cum[i, : len(p)] = p, c
-        # pad by extending the last segment direction so interpolation stays defined
+        sk = np.arange(lmax) * PATH_SPACING
+        inside, _ = polyline_interp(p, c, np.minimum(sk, c[-1]))
         d = p[-1] - p[-2]
         d = d / max(np.linalg.norm(d), 1e-9)
-        extra = np.arange(1, lmax - len(p) + 1)
-        path[i, len(p) :] = p[-1] + extra[:, None] * d * 1e-6
-        cum[i, len(p) :] = c[-1] + extra * 1e-6
+        beyond = np.maximum(sk - c[-1], 0.0)[:, None] * d  # straight extension past the end
+        path[i] = inside + beyond
 
     def param(key, default, controllers=None):
         return np.array(
-            [float(s.params.get(key, default)) if controllers is None or s.controller in controllers else default for s in scene.agents]
+            [
+                float(s.params.get(key, default)) if controllers is None or s.controller in controllers else default
+                for s in scene.agents
+            ]
         )
 
     return AgentContext(
@@ -96,10 +101,12 @@ def build_agent_context(scene: Scene) -> AgentContext:
         width=np.array([s.width for s in scene.agents]),
         height=np.array([s.height for s in scene.agents]),
         is_car=np.array([s.kind in ("car", "truck", "bus") for s in scene.agents], bool),
-        names=tuple("pedestrian" if s.kind == "pedestrian" else ("car" if s.kind in ("car", "truck", "bus") else s.kind) for s in scene.agents),
+        names=tuple(
+            "pedestrian" if s.kind == "pedestrian" else ("car" if s.kind in ("car", "truck", "bus") else s.kind)
+            for s in scene.agents
+        ),
         path=path,
-        path_cum=cum,
-        path_total=np.array([cumulative_length(p)[-1] for p in paths]) if a else np.zeros(0),
+        path_total=totals,
         lane_half_width=np.array(widths),
         v0=param("v0", scene.speed_limit),
         headway=param("time_headway", 1.5),
@@ -115,20 +122,49 @@ def build_agent_context(scene: Scene) -> AgentContext:
 
 
 def _interp_paths(ctx: AgentContext, s: np.ndarray):
-    """Positions (B, A, 2) and headings (B, A) at arc lengths s (B, A) along each agent path."""
-    b, a = s.shape
+    """Positions (B, A, ..., 2) and headings at arc lengths s (B, A, ...) along each agent's path."""
     lmax = ctx.path.shape[1]
-    s = np.clip(s, 0.0, ctx.path_total[None])
-    k = np.empty((b, a), dtype=np.int64)
-    for j in range(a):  # searchsorted has no batched form; A is small and fixed per scene
-        k[:, j] = np.searchsorted(ctx.path_cum[j], s[:, j], side="right") - 1
-    k = np.clip(k, 0, lmax - 2)
-    aj = np.arange(a)[None]
+    s = np.clip(s, 0.0, ctx.path_total.reshape((1, -1) + (1,) * (s.ndim - 2)))
+    f = s / PATH_SPACING
+    k = np.clip(np.floor(f).astype(np.int64), 0, lmax - 2)
+    t = (f - k)[..., None]
+    aj = np.arange(s.shape[1]).reshape((1, -1) + (1,) * (s.ndim - 2))
     p0, p1 = ctx.path[aj, k], ctx.path[aj, k + 1]
-    c0, c1 = ctx.path_cum[aj, k], ctx.path_cum[aj, k + 1]
-    t = ((s - c0) / np.maximum(c1 - c0, 1e-12))[..., None]
     seg = p1 - p0
     return p0 + t * seg, np.arctan2(seg[..., 1], seg[..., 0])
+
+
+def _path_points(ctx: AgentContext, agent_index: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Points (n, K, 2) at arc lengths s (n, K) along the paths of agents ``agent_index`` (n,)."""
+    lmax = ctx.path.shape[1]
+    s = np.clip(s, 0.0, ctx.path_total[agent_index][:, None])
+    f = s / PATH_SPACING
+    k = np.clip(np.floor(f).astype(np.int64), 0, lmax - 2)
+    t = (f - k)[..., None]
+    p0 = ctx.path[agent_index[:, None], k]
+    return p0 + t * (ctx.path[agent_index[:, None], k + 1] - p0)
+
+
+def find_leaders_numpy(ctx, agents, agent_s, follower, others_xy, others_len, others_w, others_ok):
+    """Reference NumPy form of the compiled leader search: gap (B, A) and leader index."""
+    b, a = follower.shape
+    ds = np.linspace(0.0, LOOKAHEAD, LOOKAHEAD_SAMPLES)
+    rel = others_xy[:, None] - agents[:, :, None, :2]  # (B, A, A+1, 2)
+    fwd = rel[..., 0] * np.cos(agents[..., 2])[..., None] + rel[..., 1] * np.sin(agents[..., 2])[..., None]
+    cand = follower[..., None] & others_ok[:, None] & ((rel**2).sum(-1) <= (LOOKAHEAD + 10.0) ** 2) & (fwd >= -5.0)
+    cand[:, np.arange(a), np.arange(a)] = False
+    bi, ai, oi = np.nonzero(cand)
+    gap = np.full((b, a, others_xy.shape[1]), np.inf)
+    if len(bi):
+        samples = _path_points(ctx, ai, agent_s[bi, ai][:, None] + ds)
+        d2 = ((samples - others_xy[bi, oi][:, None]) ** 2).sum(-1)
+        kmin = d2.argmin(-1)
+        dmin = np.sqrt(d2[np.arange(len(kmin)), kmin])
+        ok = (dmin < ctx.lane_half_width[ai] + 0.5 * others_w[bi, oi]) & (kmin > 0) & (kmin < LOOKAHEAD_SAMPLES - 1)
+        gap[bi, ai, oi] = np.where(ok, ds[kmin] - 0.5 * (ctx.length[ai] + others_len[bi, oi]), np.inf)
+    lead = gap.argmin(-1)
+    lead_gap = np.take_along_axis(gap, lead[..., None], -1)[..., 0]
+    return lead_gap, np.where(np.isfinite(lead_gap), lead, -1)
 
 
 def idm_accel(v, v0, gap, dv, headway, min_gap, a_max, b_comf):
@@ -137,7 +173,9 @@ def idm_accel(v, v0, gap, dv, headway, min_gap, a_max, b_comf):
     return a_max * (free - (s_star / np.maximum(gap, 0.1)) ** 2)
 
 
-def step_agents(ctx: AgentContext, agents, agent_s, valid, v0, headway, ego, t_next: int, dt: float, ego_length, ego_width):
+def step_agents(
+    ctx: AgentContext, agents, agent_s, valid, v0, headway, ego, t_next: int, dt: float, ego_length, ego_width
+):
     """Advance all agents one step. Returns (agents (B, A, 4), agent_s, valid)."""
     b, a = valid.shape
     if a == 0:
@@ -171,24 +209,40 @@ def step_agents(ctx: AgentContext, agents, agent_s, valid, v0, headway, ego, t_n
         others_len = np.concatenate([np.broadcast_to(ctx.length, (b, a)), np.broadcast_to(ego_length, (b, 1))], 1)
         others_w = np.concatenate([np.broadcast_to(ctx.width, (b, a)), np.broadcast_to(ego_width, (b, 1))], 1)
         others_ok = np.concatenate([valid, np.ones((b, 1), bool)], 1)
-        ds = np.linspace(0.0, LOOKAHEAD, LOOKAHEAD_SAMPLES)
-        samples, _ = _interp_paths_multi(ctx, agent_s[..., None] + ds)  # (B, A, K, 2)
-        d2 = ((samples[:, :, None] - others_xy[:, None, :, None]) ** 2).sum(-1)  # (B, A, A+1, K)
-        kmin = d2.argmin(-1)
-        dmin = np.sqrt(np.take_along_axis(d2, kmin[..., None], -1)[..., 0])
-        on_path = dmin < (ctx.lane_half_width[None, :, None] + 0.5 * others_w[:, None])
-        on_path &= others_ok[:, None] & (kmin > 0) & (kmin < LOOKAHEAD_SAMPLES - 1)
-        on_path[:, np.arange(a), np.arange(a)] = False
-        gap = ds[kmin] - 0.5 * (ctx.length[None, :, None] + others_len[:, None])
-        gap = np.where(on_path, gap, np.inf)
-        lead = gap.argmin(-1)
-        lead_gap = np.take_along_axis(gap, lead[..., None], -1)[..., 0]
-        lead_v = np.take_along_axis(others_v[:, None].repeat(a, 1), lead[..., None], -1)[..., 0]
+        if LEADER_BACKEND == "numba":
+            from mpa.sim._leader_kernel import find_leaders
+
+            lead_gap, lead = find_leaders(
+                np.ascontiguousarray(agents[..., :2]),
+                np.ascontiguousarray(agents[..., 2]),
+                agent_s,
+                idm,
+                others_xy,
+                others_len,
+                others_w,
+                others_ok,
+                ctx.path,
+                ctx.path_total,
+                PATH_SPACING,
+                ctx.lane_half_width,
+                ctx.length,
+                LOOKAHEAD,
+                LOOKAHEAD_SAMPLES,
+            )
+        else:
+            lead_gap, lead = find_leaders_numpy(ctx, agents, agent_s, idm, others_xy, others_len, others_w, others_ok)
+        lead_v = np.take_along_axis(others_v, np.maximum(lead, 0), -1)
         v = agents[..., 3]
         has_lead = np.isfinite(lead_gap)
         acc = idm_accel(
-            v, v0, np.where(has_lead, lead_gap, 1e6), np.where(has_lead, v - lead_v, 0.0),
-            headway, ctx.min_gap, ctx.a_max, ctx.b_comf,
+            v,
+            v0,
+            np.where(has_lead, lead_gap, 1e6),
+            np.where(has_lead, v - lead_v, 0.0),
+            headway,
+            ctx.min_gap,
+            ctx.a_max,
+            ctx.b_comf,
         )
         acc = np.clip(acc, -8.0, ctx.a_max)
         v_next = np.maximum(v + acc * dt, 0.0)
@@ -217,14 +271,6 @@ def step_agents(ctx: AgentContext, agents, agent_s, valid, v0, headway, ego, t_n
     return new, new_s, new_valid
 
 
-def _interp_paths_multi(ctx: AgentContext, s: np.ndarray):
-    """Like _interp_paths for s (B, A, K)."""
-    b, a, k = s.shape
-    flat = s.transpose(0, 2, 1).reshape(b * k, a)
-    pos, head = _interp_paths(ctx, flat)
-    return pos.reshape(b, k, a, 2).transpose(0, 2, 1, 3), head.reshape(b, k, a).transpose(0, 2, 1)
-
-
 ATTACK_ACCELS = np.array([-4.0, -2.0, 0.0, 1.5, 3.0])
 ATTACK_YAW_RATES = np.array([-0.5, -0.25, 0.0, 0.25, 0.5])
 ATTACK_HORIZON = 8  # steps (2 s)
@@ -245,7 +291,9 @@ def attacker_step(ctx: AgentContext, agents, valid, ego, dt):
         x = np.stack([x[..., 0] + v * np.cos(yaw) * dt, x[..., 1] + v * np.sin(yaw) * dt, yaw, v], -1)
         traj[..., k, :] = x
     t = (np.arange(ATTACK_HORIZON) + 1) * dt
-    ego_pred = ego[:, None, :2] + t[:, None] * (ego[:, None, 3:4] * np.stack([np.cos(ego[:, 2]), np.sin(ego[:, 2])], -1)[:, None])
+    ego_pred = ego[:, None, :2] + t[:, None] * (
+        ego[:, None, 3:4] * np.stack([np.cos(ego[:, 2]), np.sin(ego[:, 2])], -1)[:, None]
+    )
     dist_ego = np.linalg.norm(traj[..., :2] - ego_pred[:, None, None], axis=-1)  # (B, A, S, H)
     cost = dist_ego.min(-1) + 0.1 * dist_ego.mean(-1)
     # keep clear of the other agents (predicted at constant velocity)

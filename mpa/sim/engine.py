@@ -18,7 +18,7 @@ from mpa.config import SimConfig
 from mpa.errors import InputError
 from mpa.geometry import boxes_overlap, cumulative_length, polyline_interp, polyline_project
 from mpa.scene.model import Scene
-from mpa.sim.agents import AgentContext, build_agent_context, step_agents
+from mpa.sim.agents import PATH_SPACING, AgentContext, build_agent_context, step_agents
 from mpa.sim.dynamics import KinematicBicycle
 from mpa.sim.rewards import principle_rewards
 from mpa.sim.state import StepOutput, WorldState
@@ -42,7 +42,12 @@ class DrivableRaster:
 
     def contains(self, xy: np.ndarray) -> np.ndarray:
         ij = np.floor((xy - self.origin) / self.res).astype(np.int64)
-        ok = (ij[..., 0] >= 0) & (ij[..., 0] < self.grid.shape[0]) & (ij[..., 1] >= 0) & (ij[..., 1] < self.grid.shape[1])
+        ok = (
+            (ij[..., 0] >= 0)
+            & (ij[..., 0] < self.grid.shape[0])
+            & (ij[..., 1] >= 0)
+            & (ij[..., 1] < self.grid.shape[1])
+        )
         ij = np.where(ok[..., None], ij, 0)
         return ok & self.grid[ij[..., 0], ij[..., 1]]
 
@@ -58,12 +63,16 @@ class SceneContext:
     drivable: DrivableRaster
     obstacle_points: np.ndarray
     obstacle_tree: object
+    route_tree: object
+    route_window: int  # route segments searched around the previous progress
 
     @staticmethod
     def build(scene: Scene) -> SceneContext:
         from scipy.spatial import cKDTree
 
         obstacles = np.asarray(scene.obstacle_points, float).reshape(-1, 3)
+        seg = np.linalg.norm(np.diff(scene.route, axis=0), axis=-1)
+        window = int(np.clip(np.ceil(60.0 / max(np.median(seg), 1e-3)), 16, len(scene.route) - 1))
         return SceneContext(
             scene=scene,
             agents=build_agent_context(scene),
@@ -72,6 +81,8 @@ class SceneContext:
             drivable=DrivableRaster(scene.drivable_area),
             obstacle_points=obstacles,
             obstacle_tree=cKDTree(obstacles[:, :2]) if len(obstacles) else None,
+            route_tree=cKDTree(scene.route),
+            route_window=window,
         )
 
 
@@ -104,14 +115,17 @@ class Engine:
         if a:
             # arc position of each agent's start on its own path
             for j in range(a):  # once per episode, not per step
-                path = self.ctx.agents.path[j]
-                s0[:, j] = polyline_project(scene.agent_log[j, 0, :2][None], path, self.ctx.agents.path_cum[j])[0][0]
+                n_pts = int(np.ceil(self.ctx.agents.path_total[j] / PATH_SPACING)) + 1
+                path = self.ctx.agents.path[j, :n_pts]
+                s0[:, j] = polyline_project(scene.agent_log[j, 0, :2][None], path)[0][0]
         progress = self._route_progress(ego[:, :2])[0]
         return WorldState(
             ego=ego,
             agents=agents,
             agent_s=s0,
-            agent_valid=np.tile(scene.agent_log_valid[:, 0][None], (batch_size, 1)) if a else np.zeros((batch_size, 0), bool),
+            agent_valid=np.tile(scene.agent_log_valid[:, 0][None], (batch_size, 1))
+            if a
+            else np.zeros((batch_size, 0), bool),
             idm_v0=np.tile((self.ctx.agents.v0 * jitter_v)[None], (batch_size, 1)),
             idm_headway=np.tile((self.ctx.agents.headway * jitter_h)[None], (batch_size, 1)),
             step=np.zeros(batch_size, np.int64),
@@ -122,14 +136,31 @@ class Engine:
         )
 
     # ------------------------------------------------------------- route helpers
-    def _route_progress(self, xy: np.ndarray):
-        s, lat, _ = polyline_project(xy, self.ctx.route, self.ctx.route_cum)
-        return s, np.abs(lat)
+    def _route_progress(self, xy: np.ndarray, s_prev: np.ndarray | None = None):
+        """Arc length along the route and distance to it. With ``s_prev`` only a window of
+        segments around the previous progress is searched (cheaper, and a route passing
+        near itself cannot make the ego jump ahead)."""
+        ctx = self.ctx
+        if s_prev is None or ctx.route_window >= len(ctx.route) - 1:
+            s, lat, _ = polyline_project(xy, ctx.route, ctx.route_cum)
+            return s, np.abs(lat)
+        w = ctx.route_window
+        k0 = np.clip(np.searchsorted(ctx.route_cum, s_prev - 15.0) - 1, 0, len(ctx.route) - 1 - w)
+        idx = k0[:, None] + np.arange(w + 1)  # (B, W+1) points of the window
+        a, seg = ctx.route[idx[:, :-1]], ctx.route[idx[:, 1:]] - ctx.route[idx[:, :-1]]
+        seglen2 = np.maximum((seg**2).sum(-1), 1e-12)
+        rel = xy[:, None] - a
+        t = np.clip((rel * seg).sum(-1) / seglen2, 0.0, 1.0)
+        d2 = ((rel - t[..., None] * seg) ** 2).sum(-1)
+        k = d2.argmin(1)
+        rows = np.arange(len(xy))
+        s = ctx.route_cum[idx[rows, k]] + t[rows, k] * np.sqrt(seglen2[rows, k])
+        return s, np.sqrt(d2[rows, k])
 
     def route_completion(self, xy: np.ndarray) -> np.ndarray:
         """HUGSIM: (index of the nearest route point + 1) / (0.9 x number of points)."""
-        d2 = ((xy[:, None] - self.ctx.route[None]) ** 2).sum(-1)
-        return (d2.argmin(1) + 1) / (0.9 * len(self.ctx.route))
+        _, nearest = self.ctx.route_tree.query(xy)
+        return (nearest + 1) / (0.9 * len(self.ctx.route))
 
     def route_point(self, s: np.ndarray):
         return polyline_interp(self.ctx.route, self.ctx.route_cum, s)
@@ -137,12 +168,21 @@ class Engine:
     # ------------------------------------------------------------------ boxes
     def ego_box5(self, ego: np.ndarray) -> np.ndarray:
         vp = self.config.vehicle
-        return np.stack([ego[:, 0], ego[:, 1], ego[:, 2], np.full(len(ego), vp.length), np.full(len(ego), vp.width)], -1)
+        return np.stack(
+            [ego[:, 0], ego[:, 1], ego[:, 2], np.full(len(ego), vp.length), np.full(len(ego), vp.width)], -1
+        )
 
     def agent_box5(self, agents: np.ndarray) -> np.ndarray:
         b, a = agents.shape[:2]
         c = self.ctx.agents
-        return np.concatenate([agents[..., :3], np.broadcast_to(c.length, (b, a))[..., None], np.broadcast_to(c.width, (b, a))[..., None]], -1)
+        return np.concatenate(
+            [
+                agents[..., :3],
+                np.broadcast_to(c.length, (b, a))[..., None],
+                np.broadcast_to(c.width, (b, a))[..., None],
+            ],
+            -1,
+        )
 
     def static_collision(self, ego: np.ndarray) -> np.ndarray:
         """> N static obstacle points strictly inside the ego box (HUGSIM bg_collision_det)."""
@@ -151,8 +191,22 @@ class Engine:
         vp = self.config.vehicle
         if self.ctx.obstacle_tree is None:
             return np.zeros(len(ego), bool)
-        boxes = np.stack([ego[:, 0], ego[:, 1], np.zeros(len(ego)), np.full(len(ego), vp.width), np.full(len(ego), vp.length), np.full(len(ego), vp.height), ego[:, 2]], -1)
-        return points_in_boxes_count(self.ctx.obstacle_points, boxes) > self.config.background_collision_points
+        boxes = np.stack(
+            [
+                ego[:, 0],
+                ego[:, 1],
+                np.zeros(len(ego)),
+                np.full(len(ego), vp.width),
+                np.full(len(ego), vp.length),
+                np.full(len(ego), vp.height),
+                ego[:, 2],
+            ],
+            -1,
+        )
+        return (
+            points_in_boxes_count(self.ctx.obstacle_points, boxes, self.ctx.obstacle_tree)
+            > self.config.background_collision_points
+        )
 
     # ------------------------------------------------------------------- step
     def step_plans(self, state: WorldState, plans: np.ndarray) -> tuple[WorldState, StepOutput]:
@@ -174,23 +228,49 @@ class Engine:
             raise InputError("all worlds of a batch must be at the same step")
         vp = cfg.vehicle
         agents, agent_s, agent_valid = step_agents(
-            self.ctx.agents, state.agents, state.agent_s, state.agent_valid, state.idm_v0, state.idm_headway,
-            state.ego, t_next, cfg.dt, vp.length, vp.width,
+            self.ctx.agents,
+            state.agents,
+            state.agent_s,
+            state.agent_valid,
+            state.idm_v0,
+            state.idm_headway,
+            state.ego,
+            t_next,
+            cfg.dt,
+            vp.length,
+            vp.width,
         )
         ego = self.dynamics.forward(state.ego, controls)
-        hit_agent = (boxes_overlap(self.ego_box5(ego)[:, None], self.agent_box5(agents)) & agent_valid).any(1) if agents.shape[1] else np.zeros(len(ego), bool)
+        hit_agent = (
+            (boxes_overlap(self.ego_box5(ego)[:, None], self.agent_box5(agents)) & agent_valid).any(1)
+            if agents.shape[1]
+            else np.zeros(len(ego), bool)
+        )
         hit_static = self.static_collision(ego)
         corners = np.stack(
-            [ego[:, :2] + np.stack([np.cos(ego[:, 2]) * dx - np.sin(ego[:, 2]) * dy, np.sin(ego[:, 2]) * dx + np.cos(ego[:, 2]) * dy], -1)
-             for dx, dy in ((vp.length / 2, vp.width / 2), (vp.length / 2, -vp.width / 2), (-vp.length / 2, vp.width / 2), (-vp.length / 2, -vp.width / 2))],
+            [
+                ego[:, :2]
+                + np.stack(
+                    [np.cos(ego[:, 2]) * dx - np.sin(ego[:, 2]) * dy, np.sin(ego[:, 2]) * dx + np.cos(ego[:, 2]) * dy],
+                    -1,
+                )
+                for dx, dy in (
+                    (vp.length / 2, vp.width / 2),
+                    (vp.length / 2, -vp.width / 2),
+                    (-vp.length / 2, vp.width / 2),
+                    (-vp.length / 2, -vp.width / 2),
+                )
+            ],
             1,
         )
         off_road = self.ctx.drivable.contains(corners).sum(1) < 2
-        progress, route_dist = self._route_progress(ego[:, :2])
+        progress, route_dist = self._route_progress(ego[:, :2], state.progress)
         rc_now = self.route_completion(ego[:, :2])
         off_route = route_dist > cfg.off_route_distance
         complete = rc_now >= 1.0
-        rewards = principle_rewards(state.progress, progress, route_dist, hit_agent | hit_static | off_road, ego[:, 3], self.v_max)
+        rewards = principle_rewards(
+            state.progress, progress, route_dist, hit_agent | hit_static | off_road, ego[:, 3], self.v_max
+        )
         terminated = hit_agent | hit_static | off_route | complete
         truncated = ~terminated & (t_next >= cfg.max_steps)
         # finished worlds stay frozen (their outputs are masked by ``live``)

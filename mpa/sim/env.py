@@ -36,7 +36,9 @@ class ClosedLoopEnv(gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, scene: Scene, config: SimConfig = SimConfig(), observer=None, action_mode: str = "plan", weights=None):
+    def __init__(
+        self, scene: Scene, config: SimConfig = SimConfig(), observer=None, action_mode: str = "plan", weights=None
+    ):
         if action_mode not in ("plan", "control"):
             raise InputError(f"action_mode must be 'plan' or 'control', got {action_mode!r}")
         self.engine = Engine(scene, config)
@@ -50,7 +52,10 @@ class ClosedLoopEnv(gym.Env):
             self.action_space = spaces.Box(-200.0, 200.0, (config.plan_horizon, 2), np.float64)
         else:
             self.action_space = spaces.Dict(
-                {"acc": spaces.Box(vp.min_accel, vp.max_accel, (), np.float64), "steer_rate": spaces.Box(-vp.max_steer_rate, vp.max_steer_rate, (), np.float64)}
+                {
+                    "acc": spaces.Box(vp.min_accel, vp.max_accel, (), np.float64),
+                    "steer_rate": spaces.Box(-vp.max_steer_rate, vp.max_steer_rate, (), np.float64),
+                }
             )
         self.observation_space = self.observer.space(self.engine)
         self.state = None
@@ -111,4 +116,10 @@ class ClosedLoopEnv(gym.Env):
             ctrl = np.array([[float(action["acc"]), float(action["steer_rate"])]])
             self.state, out = self.engine.step(self.state, ctrl)
         reward = float(out.rewards[0] @ self.weights)
-        return self.observer.observe(self.engine, self.state), reward, bool(out.terminated[0]), bool(out.truncated[0]), self._info(out)
+        return (
+            self.observer.observe(self.engine, self.state),
+            reward,
+            bool(out.terminated[0]),
+            bool(out.truncated[0]),
+            self._info(out),
+        )

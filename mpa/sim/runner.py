@@ -18,12 +18,32 @@ def boxes7(engine: Engine, state: WorldState) -> tuple[np.ndarray, np.ndarray]:
     """Ego (B, 7) and agent (B, A, 7) boxes as [x, y, z, w, l, h, yaw] (HUGSIM layout)."""
     vp = engine.config.vehicle
     e = state.ego
-    ego = np.stack([e[:, 0], e[:, 1], np.zeros(len(e)), np.full(len(e), vp.width), np.full(len(e), vp.length), np.full(len(e), vp.height), e[:, 2]], -1)
+    ego = np.stack(
+        [
+            e[:, 0],
+            e[:, 1],
+            np.zeros(len(e)),
+            np.full(len(e), vp.width),
+            np.full(len(e), vp.length),
+            np.full(len(e), vp.height),
+            e[:, 2],
+        ],
+        -1,
+    )
     c = engine.ctx.agents
     ag = state.agents
     b, a = ag.shape[:2]
     agents = np.stack(
-        [ag[..., 0], ag[..., 1], np.zeros((b, a)), np.broadcast_to(c.width, (b, a)), np.broadcast_to(c.length, (b, a)), np.broadcast_to(c.height, (b, a)), ag[..., 2]], -1
+        [
+            ag[..., 0],
+            ag[..., 1],
+            np.zeros((b, a)),
+            np.broadcast_to(c.width, (b, a)),
+            np.broadcast_to(c.length, (b, a)),
+            np.broadcast_to(c.height, (b, a)),
+            ag[..., 2],
+        ],
+        -1,
     )
     return ego, agents
 
@@ -33,7 +53,21 @@ class EpisodeRecorder:
 
     def __init__(self, engine: Engine):
         self.engine = engine
-        self.rows: dict[str, list] = {k: [] for k in ("timestamps", "ego_state", "ego_box", "agent_boxes", "agent_valid", "plan", "control", "rewards", "collision", "rc")}
+        self.rows: dict[str, list] = {
+            k: []
+            for k in (
+                "timestamps",
+                "ego_state",
+                "ego_box",
+                "agent_boxes",
+                "agent_valid",
+                "plan",
+                "control",
+                "rewards",
+                "collision",
+                "rc",
+            )
+        }
         self.candidates: list[np.ndarray] = []
         self.candidate_q: list[np.ndarray] = []
         self.candidate_q_true: list[np.ndarray] = []
@@ -88,11 +122,19 @@ class EpisodeRecorder:
             if len(self.candidate_q_true[i]):
                 qt[i, :n] = self.candidate_q_true[i]
         arrays.update(
-            candidates=cand, candidate_q=q, candidate_q_true=qt, chosen=np.asarray(self.chosen, np.int64),
-            ground_points=np.asarray(eng.scene.ground_points, float), obstacle_points=np.asarray(eng.scene.obstacle_points, float),
+            candidates=cand,
+            candidate_q=q,
+            candidate_q_true=qt,
+            chosen=np.asarray(self.chosen, np.int64),
+            ground_points=np.asarray(eng.scene.ground_points, float),
+            obstacle_points=np.asarray(eng.scene.obstacle_points, float),
             frame_metrics=np.zeros((t, 5)),
         )
-        rec = EpisodeRecord({**meta, "termination": self.termination, "plan_dt": eng.config.plan_dt, "dt": eng.config.dt}, arrays, list(eng.ctx.agents.names))
+        rec = EpisodeRecord(
+            {**meta, "termination": self.termination, "plan_dt": eng.config.plan_dt, "dt": eng.config.dt},
+            arrays,
+            list(eng.ctx.agents.names),
+        )
         score = score_episode(rec.to_scoring())
         fm = np.zeros((t, 5))
         fm[score.frame_index, :4] = score.frame_metrics

@@ -19,6 +19,20 @@ from mpa.errors import InputError
 from mpa.geometry import wrap_angle
 
 N_STATES, N_INPUTS = 5, 2
+PARALLEL_MIN_BATCH = 64  # below this, thread start-up costs more than it saves
+
+
+def _lstsq_solve(normal: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """nuPlan solves its regularised normal equations with pinv; a Cholesky-free solve gives
+    the same answer for the (positive definite) systems met in practice at a fraction of the
+    cost, and we fall back to pinv for any singular batch."""
+    try:
+        sol = np.linalg.solve(normal, rhs)
+        if np.all(np.isfinite(sol)):
+            return sol
+    except np.linalg.LinAlgError:
+        pass
+    return np.linalg.pinv(normal) @ rhs
 
 
 def plan_headings(waypoints: np.ndarray) -> np.ndarray:
@@ -108,7 +122,9 @@ class ILQRTracker:
         d_next = np.clip(d + u[:, 1] * dt, -p.max_steering_angle, p.max_steering_angle)
         nxt[:, 4] = d_next
         u = np.stack([u[:, 0], (d_next - d) / dt], -1)
-        vl = np.where(np.abs(v) <= p.min_velocity_linearization, np.where(v >= 0, 1.0, -1.0) * p.min_velocity_linearization, v)
+        vl = np.where(
+            np.abs(v) <= p.min_velocity_linearization, np.where(v >= 0, 1.0, -1.0) * p.min_velocity_linearization, v
+        )
         A = np.broadcast_to(np.eye(N_STATES), (len(state), N_STATES, N_STATES)).copy()
         A[:, 0, 2] = -vl * np.sin(h) * dt
         A[:, 0, 3] = np.cos(h) * dt
@@ -152,7 +168,7 @@ class ILQRTracker:
         else:
             reg = np.zeros((m, m))
         At = np.swapaxes(A, 1, 2)
-        sol = np.linalg.pinv(At @ A + reg) @ At @ disp.reshape(b, 2 * m, 1)
+        sol = _lstsq_solve(At @ A + reg, At @ disp.reshape(b, 2 * m, 1))
         v0, acc = sol[:, 0, 0], sol[:, 1:, 0]
         vel = v0[:, None] + np.concatenate([np.zeros((b, 1)), np.cumsum(acc * dt, 1)], 1)  # (B, M)
         # curvature / curvature rate least squares
@@ -162,7 +178,7 @@ class ILQRTracker:
         Qc = p.curvature_rate_penalty_warm_start_fit * np.eye(m)
         Qc[0, 0] = 1e-10
         Act = np.swapaxes(Ac, 1, 2)
-        solc = np.linalg.pinv(Act @ Ac + Qc) @ Act @ dheading[:, :, None]
+        solc = _lstsq_solve(Act @ Ac + Qc, Act @ dheading[:, :, None])
         k0, krate = solc[:, 0, 0], solc[:, 1:, 0]
         curv = k0[:, None] + np.concatenate([np.zeros((b, 1)), np.cumsum(krate * dt, 1)], 1)
         steer = np.arctan(p.wheelbase * curv)
@@ -258,14 +274,26 @@ class ILQRTracker:
         x0[:, 3], x0[:, 4] = speed, steer
         warm_inputs = self._warm_start(x0, ref)
         if self.backend == "numba":
-            from mpa.sim._ilqr_kernel import solve_batch
+            from mpa.sim._ilqr_kernel import solve_batch, solve_serial
 
-            states, inputs, iters = solve_batch(
-                x0, ref, warm_inputs, np.diag(self.Q).copy(), np.diag(self.R).copy(), np.diag(self.Qtr).copy(), np.diag(self.Rtr).copy(), self._prm,
-                self.p.iterations, self.p.convergence_threshold,
+            solve = solve_batch if b >= PARALLEL_MIN_BATCH else solve_serial
+            states, inputs, iters = solve(
+                x0,
+                ref,
+                warm_inputs,
+                np.diag(self.Q).copy(),
+                np.diag(self.R).copy(),
+                np.diag(self.Qtr).copy(),
+                np.diag(self.Rtr).copy(),
+                self._prm,
+                self.p.iterations,
+                self.p.convergence_threshold,
             )
             return TrackerResult(
-                control=inputs[:, 0].copy(), states=states, inputs=inputs, iterations_run=iters,
+                control=inputs[:, 0].copy(),
+                states=states,
+                inputs=inputs,
+                iterations_run=iters,
                 cost=self.cost(states, inputs, ref),
             )
         states, inputs, jac = self._rollout(x0, warm_inputs)
@@ -283,5 +311,9 @@ class ILQRTracker:
             if not active.any():
                 break
         return TrackerResult(
-            control=inputs[:, 0].copy(), states=states, inputs=inputs, iterations_run=iters, cost=self.cost(states, inputs, ref)
+            control=inputs[:, 0].copy(),
+            states=states,
+            inputs=inputs,
+            iterations_run=iters,
+            cost=self.cost(states, inputs, ref),
         )
