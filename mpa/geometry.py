@@ -63,11 +63,12 @@ def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     out = np.zeros(len(a), dtype=bool)
     near = np.flatnonzero(d2 <= (ra + rb) ** 2 + 1e-9)
     if len(near):
-        out[near] = _sat_overlap(a[near], b[near])
+        out[near] = sat_overlap(a[near], b[near])
     return out.reshape(shape)
 
 
-def _sat_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def sat_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Exact separating-axis overlap of paired boxes a[i], b[i], both (n, 5); touching overlaps."""
     ca, cb = box_corners(a), box_corners(b)  # (n, 4, 2)
     eps = 1e-9  # tolerance for floating error on exactly touching edges
     separated = np.zeros(len(a), dtype=bool)
@@ -76,8 +77,30 @@ def _sat_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         for ax, ay in ((c, s), (-s, c)):
             pa = ca[..., 0] * ax + ca[..., 1] * ay
             pb = cb[..., 0] * ax + cb[..., 1] * ay
-            separated |= (pa.max(-1) < pb.min(-1) - eps) | (pb.max(-1) < pa.min(-1) - eps)
+            amax = np.maximum(np.maximum(pa[:, 0], pa[:, 1]), np.maximum(pa[:, 2], pa[:, 3]))
+            amin = np.minimum(np.minimum(pa[:, 0], pa[:, 1]), np.minimum(pa[:, 2], pa[:, 3]))
+            bmax = np.maximum(np.maximum(pb[:, 0], pb[:, 1]), np.maximum(pb[:, 2], pb[:, 3]))
+            bmin = np.minimum(np.minimum(pb[:, 0], pb[:, 1]), np.minimum(pb[:, 2], pb[:, 3]))
+            separated |= (amax < bmin - eps) | (bmax < amin - eps)
     return ~separated
+
+
+def neighbours_within(tree: cKDTree, centers: np.ndarray, radius: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """All (query, point) pairs with the point within ``radius`` of the query centre.
+
+    Returns flat arrays (owner, index). Uses fixed-width k-nearest queries (no per-query
+    Python lists): first the largest neighbour count, then one vectorized query.
+    """
+    radius = np.broadcast_to(np.asarray(radius, float), (len(centers),))
+    counts = tree.query_ball_point(centers, r=radius, return_length=True)
+    kmax = int(counts.max()) if len(counts) else 0
+    if kmax == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    dist, idx = tree.query(centers, k=kmax, distance_upper_bound=float(radius.max()))
+    dist, idx = dist.reshape(len(centers), kmax), idx.reshape(len(centers), kmax)
+    keep = dist <= radius[:, None]
+    owner = np.broadcast_to(np.arange(len(centers))[:, None], idx.shape)
+    return owner[keep], idx[keep]
 
 
 def points_in_boxes_count(points: np.ndarray, boxes3d: np.ndarray, tree: cKDTree | None = None) -> np.ndarray:
@@ -92,12 +115,9 @@ def points_in_boxes_count(points: np.ndarray, boxes3d: np.ndarray, tree: cKDTree
         return np.zeros(len(boxes3d), dtype=np.int64)
     tree = cKDTree(points[:, :2]) if tree is None else tree
     radius = 0.5 * np.hypot(boxes3d[:, 3], boxes3d[:, 4]) + 1e-6
-    neighbours = tree.query_ball_point(boxes3d[:, :2], r=radius)
-    lengths = np.fromiter((len(n) for n in neighbours), dtype=np.int64, count=len(neighbours))
-    if lengths.sum() == 0:
+    owner, idx = neighbours_within(tree, boxes3d[:, :2], radius)
+    if len(idx) == 0:
         return np.zeros(len(boxes3d), dtype=np.int64)
-    owner = np.repeat(np.arange(len(boxes3d)), lengths)
-    idx = np.concatenate([np.asarray(n, dtype=np.int64) for n in neighbours if len(n)])
     p = points[idx]
     bx = boxes3d[owner]
     local = world_to_ego(p[:, None, :2], bx[:, [0, 1, 6]])[:, 0]

@@ -177,3 +177,47 @@ def test_bad_controls_and_plans_raise():
         eng.step(st, np.full((2, 2), np.nan))
     with pytest.raises(InputError):
         eng.step_plans(st, np.zeros((2, 5, 2)))
+
+
+def test_compiled_leader_search_matches_numpy_reference():
+    from mpa.sim import agents as ag
+    from tests.conftest import straight_scene as mk
+
+    rng = np.random.default_rng(0)
+    n = 12
+    rows = np.zeros((n, 80, 4))
+    rows[:, 0, 0] = rng.uniform(0, 150, n)
+    rows[:, 0, 1] = rng.normal(0, 1.0, n)
+    scene = mk([car(f"c{i}", "idm", lanes=["l0"]) for i in range(n)], rows)
+    eng = Engine(scene)
+    st = eng.reset(6)
+    agents = st.agents + rng.normal(0, 2.0, st.agents.shape) * [1, 0.5, 0.05, 0]
+    c = eng.ctx.agents
+    others = np.concatenate([agents[..., :2], st.ego[:, None, :2]], 1)
+    lens = np.concatenate([np.broadcast_to(c.length, (6, n)), np.full((6, 1), 3.0)], 1)
+    widths = np.concatenate([np.broadcast_to(c.width, (6, n)), np.full((6, 1), 1.6)], 1)
+    ok = np.ones((6, n + 1), bool)
+    follower = rng.uniform(size=(6, n)) < 0.8
+    from mpa.sim._leader_kernel import find_leaders
+
+    g1, l1 = find_leaders(
+        np.ascontiguousarray(agents[..., :2]),
+        np.ascontiguousarray(agents[..., 2]),
+        st.agent_s,
+        follower,
+        others,
+        lens,
+        widths,
+        ok,
+        c.path,
+        c.path_total,
+        ag.PATH_SPACING,
+        c.lane_half_width,
+        c.length,
+        ag.LOOKAHEAD,
+        ag.LOOKAHEAD_SAMPLES,
+    )
+    g2, l2 = ag.find_leaders_numpy(c, agents, st.agent_s, follower, others, lens, widths, ok)
+    np.testing.assert_allclose(g1, g2)
+    np.testing.assert_array_equal(l1, l2)
+    assert np.isfinite(g1).sum() > 10  # the case actually has leaders

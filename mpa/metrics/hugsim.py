@@ -13,9 +13,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial import cKDTree
 
-from mpa.geometry import boxes_overlap, points_in_boxes_count, world_to_ego
+from mpa._points_kernel import PointGrid, cell_occupancy, count_in_boxes
+from mpa.geometry import sat_overlap, world_to_ego
 from mpa.metrics.episode import ScoringEpisode
 
 OBJ_X, OBJ_Y, OBJ_Z, OBJ_W, OBJ_L, OBJ_H, OBJ_YAW = range(7)
@@ -73,6 +73,8 @@ class PreparedFrames:
     dt: np.ndarray
     episode: ScoringEpisode
     frame_index: np.ndarray  # (F,) index in the episode
+    scene_grid: PointGrid  # static points bucketed once for NC and TTC
+    cache: dict = field(default_factory=dict)  # collision tests shared by NC and TTC
 
 
 def prepare(ep: ScoringEpisode, cfg: ScoreConfig) -> PreparedFrames:
@@ -98,7 +100,7 @@ def prepare(ep: ScoringEpisode, cfg: ScoreConfig) -> PreparedFrames:
     count = found.sum(1)
     idx = np.minimum(k[None], count[:, None] - 1)
     obs_frame = np.take_along_axis(pos, idx, axis=1)
-    return PreparedFrames(traj, mask, obs_frame, ego, dt, ep, scored)
+    return PreparedFrames(traj, mask, obs_frame, ego, dt, ep, scored, PointGrid.build(ep.scene_xyz))
 
 
 def _collides(pf: PreparedFrames, traj: np.ndarray, cfg: ScoreConfig) -> np.ndarray:
@@ -106,20 +108,21 @@ def _collides(pf: PreparedFrames, traj: np.ndarray, cfg: ScoreConfig) -> np.ndar
     ep = pf.episode
     ego = pf.ego_box
     f, p = traj.shape[:2]
-    ego5 = np.stack(
-        [
-            traj[..., 0],
-            traj[..., 1],
-            traj[..., 2],
-            np.repeat(ego[:, None, OBJ_L], p, 1),
-            np.repeat(ego[:, None, OBJ_W], p, 1),
-        ],
-        -1,
-    )
-    obj = ep.obj_boxes[pf.obs_frame]  # (F, P, N, 7)
-    obj5 = obj[..., [OBJ_X, OBJ_Y, OBJ_YAW, OBJ_L, OBJ_W]]
-    cars = (ep.obj_valid & ep.obj_is_car)[pf.obs_frame]
-    hit_car = (boxes_overlap(ego5[:, :, None], obj5) & cars).any(-1)
+    # broad phase on centre distances, exact separating-axis test on the close pairs only
+    obj = ep.obj_boxes
+    cars = (ep.obj_valid & ep.obj_is_car)[pf.obs_frame] & pf.mask[..., None]  # (F, P, N)
+    r_obj = 0.5 * np.hypot(obj[..., OBJ_W], obj[..., OBJ_L])[pf.obs_frame]
+    r_ego = 0.5 * np.hypot(ego[:, OBJ_W], ego[:, OBJ_L])[:, None, None]
+    dx = obj[..., OBJ_X][pf.obs_frame] - traj[..., 0, None]
+    dy = obj[..., OBJ_Y][pf.obs_frame] - traj[..., 1, None]
+    fi, pi, ni = np.nonzero(cars & (dx * dx + dy * dy <= (r_ego + r_obj) ** 2 + 1e-9))
+    hit_car = np.zeros((f, p), bool)
+    if len(fi):
+        e5 = np.stack([traj[fi, pi, 0], traj[fi, pi, 1], traj[fi, pi, 2], ego[fi, OBJ_L], ego[fi, OBJ_W]], -1)
+        o = obj[pf.obs_frame[fi, pi], ni]
+        o5 = np.stack([o[:, OBJ_X], o[:, OBJ_Y], o[:, OBJ_YAW], o[:, OBJ_L], o[:, OBJ_W]], -1)
+        exact = sat_overlap(e5, o5)
+        hit_car[fi[exact], pi[exact]] = True
     boxes3d = np.stack(
         [
             traj[..., 0],
@@ -134,23 +137,48 @@ def _collides(pf: PreparedFrames, traj: np.ndarray, cfg: ScoreConfig) -> np.ndar
     )
     flat = boxes3d[pf.mask]
     counts = np.zeros((f, p), dtype=np.int64)
-    counts[pf.mask] = points_in_boxes_count(ep.scene_xyz, flat)
+    counts[pf.mask] = count_in_boxes(pf.scene_grid, flat)
     return (hit_car | (counts > cfg.background_points)) & pf.mask
 
 
+def _collisions_by_shift(pf: PreparedFrames, cfg: ScoreConfig) -> dict[float, np.ndarray]:
+    """(F, P) collision masks of the plan shifted by velocity x t, t in {0} + ttc_times, all
+    tested in one batched call (NC uses t = 0, TTC the others)."""
+    if "shifts" not in pf.cache:
+        shifts = (0.0, *cfg.ttc_times)
+        vel = np.diff(pf.traj[..., :2], axis=1) / pf.dt[:, None, None]
+        vel = np.concatenate([vel[:, :1], vel], axis=1)
+        trajs = []
+        for t in shifts:
+            shifted = pf.traj.copy()
+            shifted[..., :2] += vel * t
+            trajs.append(shifted)
+        f = len(pf.traj)
+        stacked = PreparedFrames(
+            np.concatenate(trajs),
+            np.tile(pf.mask, (len(shifts), 1)),
+            np.tile(pf.obs_frame, (len(shifts), 1)),
+            np.tile(pf.ego_box, (len(shifts), 1)),
+            np.tile(pf.dt, len(shifts)),
+            pf.episode,
+            pf.frame_index,
+            pf.scene_grid,
+        )
+        hits = _collides(stacked, stacked.traj, cfg)
+        pf.cache["shifts"] = {t: hits[i * f : (i + 1) * f] for i, t in enumerate(shifts)}
+    return pf.cache["shifts"]
+
+
 def no_collision(pf: PreparedFrames, cfg: ScoreConfig) -> MetricResult:
-    hit = _collides(pf, pf.traj, cfg)
+    hit = _collisions_by_shift(pf, cfg)[0.0]
     return MetricResult(np.where(hit.any(1), 0.0, 1.0), np.ones(len(hit), bool))
 
 
 def time_to_collision(pf: PreparedFrames, cfg: ScoreConfig) -> MetricResult:
-    vel = np.diff(pf.traj[..., :2], axis=1) / pf.dt[:, None, None]
-    vel = np.concatenate([vel[:, :1], vel], axis=1)
+    hits = _collisions_by_shift(pf, cfg)
     fail = np.zeros(len(pf.traj), bool)
-    for t in cfg.ttc_times:  # two shifts; vectorized over frames and points
-        shifted = pf.traj.copy()
-        shifted[..., :2] += vel * t
-        fail |= _collides(pf, shifted, cfg).any(1)
+    for t in cfg.ttc_times:
+        fail |= hits[t].any(1)
     return MetricResult(np.where(fail, 0.0, 1.0), np.ones(len(fail), bool))
 
 
@@ -162,25 +190,9 @@ def drivable_area_compliance(pf: PreparedFrames, cfg: ScoreConfig) -> MetricResu
     length = np.repeat(pf.ego_box[:, None, OBJ_L], p, 1)[pf.mask]
     width = np.repeat(pf.ego_box[:, None, OBJ_W], p, 1)[pf.mask]
     poses = pf.traj[pf.mask]
-    ratio = np.zeros(len(poses))
-    if len(ep.ground_xy) and len(poses):
-        tree = cKDTree(ep.ground_xy)
-        near = tree.query_ball_point(poses[:, :2], r=0.5 * np.hypot(length, width) + 1e-6)
-        sizes = np.fromiter((len(x) for x in near), dtype=np.int64, count=len(near))
-        if sizes.sum():
-            owner = np.repeat(np.arange(len(poses)), sizes)
-            pts = ep.ground_xy[np.concatenate([np.asarray(x, np.int64) for x in near if len(x)])]
-            local = world_to_ego(pts[:, None], poses[owner])[:, 0]
-            lo, wo = length[owner], width[owner]
-            # HUGSIM's bins: strict inequalities on both edges of every cell
-            fx = (local[:, 0] + lo / 2) / (lo / m)
-            fy = (local[:, 1] + wo / 2) / (wo / n)
-            cx, cy = np.floor(fx).astype(np.int64), np.floor(fy).astype(np.int64)
-            inside = (cx >= 0) & (cx < m) & (cy >= 0) & (cy < n) & (fx > cx) & (fy > cy)
-            cell = owner[inside] * (m * n) + cx[inside] * n + cy[inside]
-            occupied = np.zeros(len(poses) * m * n, bool)
-            occupied[cell] = True
-            ratio = occupied.reshape(len(poses), m * n).sum(1) / (m * n)
+    ground = np.concatenate([ep.ground_xy, np.zeros((len(ep.ground_xy), 1))], 1)
+    occupied = cell_occupancy(PointGrid.build(ground), poses, length, width, m, n)
+    ratio = occupied.sum(1) / (m * n)
     per_point = np.ones((f, p))
     per_point[pf.mask] = np.where(ratio < 0.3, 0.0, np.where(ratio < 0.5, 0.5, 1.0))
     return MetricResult(per_point.min(1), np.ones(f, bool))

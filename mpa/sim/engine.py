@@ -62,7 +62,7 @@ class SceneContext:
     route_cum: np.ndarray
     drivable: DrivableRaster
     obstacle_points: np.ndarray
-    obstacle_tree: object
+    obstacle_grid: PointGrid
     route_tree: object
     route_window: int  # route segments searched around the previous progress
 
@@ -80,7 +80,7 @@ class SceneContext:
             route_cum=cumulative_length(scene.route),
             drivable=DrivableRaster(scene.drivable_area),
             obstacle_points=obstacles,
-            obstacle_tree=cKDTree(obstacles[:, :2]) if len(obstacles) else None,
+            obstacle_grid=PointGrid.build(obstacles),
             route_tree=cKDTree(scene.route),
             route_window=window,
         )
@@ -186,10 +186,8 @@ class Engine:
 
     def static_collision(self, ego: np.ndarray) -> np.ndarray:
         """> N static obstacle points strictly inside the ego box (HUGSIM bg_collision_det)."""
-        from mpa.geometry import points_in_boxes_count
-
         vp = self.config.vehicle
-        if self.ctx.obstacle_tree is None:
+        if len(self.ctx.obstacle_points) == 0:
             return np.zeros(len(ego), bool)
         boxes = np.stack(
             [
@@ -203,10 +201,7 @@ class Engine:
             ],
             -1,
         )
-        return (
-            points_in_boxes_count(self.ctx.obstacle_points, boxes, self.ctx.obstacle_tree)
-            > self.config.background_collision_points
-        )
+        return count_in_boxes(self.ctx.obstacle_grid, boxes) > self.config.background_collision_points
 
     # ------------------------------------------------------------------- step
     def step_plans(self, state: WorldState, plans: np.ndarray) -> tuple[WorldState, StepOutput]:
