@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 
+from mpa._points_kernel import PointGrid, count_in_boxes
 from mpa.config import SimConfig
 from mpa.errors import InputError
 from mpa.geometry import boxes_overlap, cumulative_length, polyline_interp, polyline_project
