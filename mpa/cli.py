@@ -32,7 +32,7 @@ def sim_run(
     export_hugsim: bool = typer.Option(False, "--export-hugsim", help="also write OUT/hugsim/ in HUGSIM's format"),
     max_steps: int = typer.Option(200, help="episode step limit"),
 ) -> None:
-    """Run one closed-loop episode; write the record and OUT/metrics.json."""
+    """Run one closed-loop episode; write the record, OUT/metrics.json and OUT/episode.png."""
     from rich.progress import Progress
 
     from mpa.agents import make_agent
@@ -60,6 +60,9 @@ def sim_run(
         metrics = score_episode(rec.to_scoring()).as_dict()
         metrics["seconds"] = time.perf_counter() - t0
         write_text(out / "metrics.json", json.dumps(metrics))
+        from mpa.records.figures import render_episode_png
+
+        render_episode_png(rec, sc, out / "episode.png")
         if export_hugsim:
             write_hugsim(
                 out / "hugsim", rec.hugsim_frames(), rec.arrays["ground_points"], rec.arrays["obstacle_points"]

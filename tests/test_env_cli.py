@@ -97,3 +97,28 @@ def test_cli_bad_input_exits_with_a_message(tmp_path):
     assert res.returncode == 2 and "nope" in res.stderr
     res = run_cli("sim", "run", "--agent", "teleporter", "--out", str(tmp_path / "o"))
     assert res.returncode == 2 and "teleporter" in res.stderr
+
+
+def test_env_passes_gymnasium_checker():
+    import warnings
+
+    from gymnasium.utils.env_checker import check_env
+
+    env = ClosedLoopEnv(load_scene(resolve_scene("straight_lead")))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # unbounded Box warnings: positions have no natural bound
+        check_env(env, skip_render_check=True)
+
+
+def test_episode_png_is_written_and_not_blank(tmp_path):
+    import cv2
+
+    from mpa.agents import make_agent
+    from mpa.config import SimConfig
+    from mpa.records.figures import render_episode_png
+    from mpa.sim.runner import run_episode
+
+    scene = load_scene(resolve_scene("intersection_left"))
+    rec = run_episode(scene, make_agent("route-follower"), seed=0, config=SimConfig(max_steps=30))
+    img = cv2.imread(str(render_episode_png(rec, scene, tmp_path / "e.png")))
+    assert img is not None and img.shape[0] > 200 and img.std() > 10

@@ -25,6 +25,8 @@ class RouteFollower:
     b_comf: float = 2.0
     max_lat_accel: float = 2.0
     corridor: float = 2.2  # [m] half width in which an agent counts as on the route
+    conflict_margin: float = 6.0  # [m] along-route clearance kept from a crossing agent
+    prediction_times: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0)
 
     def plan_batch(self, engine: Engine, state: WorldState) -> np.ndarray:
         cfg = engine.config
@@ -40,18 +42,34 @@ class RouteFollower:
         dh = np.abs(np.angle(np.exp(1j * (head[:, 1:] - head[:, :-1])))).max(1) / 2.0
         curv = dh + 1e-6
         v_des = np.minimum(v_des, np.sqrt(self.max_lat_accel / curv))
-        # leader on the route corridor
+        # leader on the route corridor, now or predicted: each agent moves at constant
+        # velocity over the next seconds; where it will stand on the corridor when the ego
+        # would get there, it counts as a stopped obstacle (yielding at crossings)
         gap = np.full(b, np.inf)
         lead_v = np.zeros(b)
         if state.agents.shape[1]:
-            sa, lat, _ = polyline_project(state.agents[..., :2], ctx.route, ctx.route_cum)  # (B, A)
-            width = ctx.agents.width[None]
-            on = state.agent_valid & (np.abs(lat) < self.corridor + width / 2) & (sa > s0[:, None])
-            g = sa - s0[:, None] - 0.5 * (ctx.agents.length[None] + cfg.vehicle.length)
-            g = np.where(on, g, np.inf)
-            k = g.argmin(1)
-            gap = g[np.arange(b), k]
-            lead_v = np.where(np.isfinite(gap), state.agents[np.arange(b), k, 3], 0.0)
+            ag = state.agents
+            a = ag.shape[1]
+            times = np.asarray(self.prediction_times)
+            vel = ag[..., 3:4] * np.stack([np.cos(ag[..., 2]), np.sin(ag[..., 2])], -1)  # (B, A, 2)
+            pred = ag[:, :, None, :2] + times[None, None, :, None] * vel[:, :, None]  # (B, A, T, 2)
+            sa, lat, _ = polyline_project(pred, ctx.route, ctx.route_cum)  # (B, A, T)
+            half = self.corridor + ctx.agents.width[None, :, None] / 2
+            on = state.agent_valid[..., None] & (np.abs(lat) < half) & (sa > s0[:, None, None])
+            length = 0.5 * (ctx.agents.length[None, :, None] + cfg.vehicle.length)
+            g = sa - s0[:, None, None] - length
+            now = on[..., 0]
+            # following: the agent is on the route now -> IDM against its current gap and speed
+            g_now = np.where(now, g[..., 0], np.inf)
+            # crossing: it will be on the route where the ego, keeping its speed, would be then
+            ego_s = s0[:, None, None] + np.maximum(v, 2.0)[:, None, None] * times[None, None]
+            conflict = on & ~now[..., None] & (np.abs(ego_s - sa) < self.conflict_margin + length)
+            g_cross = np.where(conflict, g, np.inf).min(-1)
+            both = np.concatenate([g_now, g_cross], 1)  # (B, 2A)
+            k = both.argmin(1)
+            gap = both[np.arange(b), k]
+            speed_now = np.where(k < a, ag[np.arange(b), np.minimum(k, a - 1), 3], 0.0)
+            lead_v = np.where(np.isfinite(gap), speed_now, 0.0)
         has = np.isfinite(gap)
         # IDM acceleration, held over the plan horizon
         h, dt = cfg.plan_horizon, cfg.plan_dt
