@@ -75,7 +75,8 @@ def render_episode_png(
     cv2.fillPoly(img, [px(box_corners(np.array([eb[0], eb[1], eb[6], eb[4], eb[3]])))], colour, cv2.LINE_AA)
     m = record.meta.get("metrics", {})
     lines = [
-        f"{scene.id}  agent={record.meta.get('agent')}  seed={record.meta.get('seed')}  {record.meta.get('termination')}",
+        f"{scene.id}  agent={record.meta.get('agent')}  seed={record.meta.get('seed')}"
+        f"  {record.meta.get('termination')}",
         "  ".join(f"{k.upper()} {m[k]:.1f}" for k in ("rc", "nc", "dac", "ttc", "com", "hdscore") if k in m),
     ]
     for i, text in enumerate(lines):
