@@ -83,6 +83,7 @@ def score(
         False, "--hugsim", help="FOLDER is in HUGSIM's format (data.pkl, ground.ply, scene.ply)"
     ),
     as_json: bool = typer.Option(False, "--json", help="print one JSON line"),
+    seed: int = typer.Option(0, help="scoring is deterministic; accepted so every command takes --seed"),
 ) -> None:
     """Score an episode with HUGSIM's metrics (x100)."""
     from mpa.metrics.hugsim import score_episode
@@ -104,7 +105,10 @@ def score(
 
 
 @scenes_app.command("list")
-def scenes_list(as_json: bool = typer.Option(False, "--json", help="print JSON")) -> None:
+def scenes_list(
+    as_json: bool = typer.Option(False, "--json", help="print JSON"),
+    seed: int = typer.Option(0, help="listing is deterministic; accepted so every command takes --seed"),
+) -> None:
     """List the bundled scenes."""
     from mpa.scene.catalog import list_scenes
 

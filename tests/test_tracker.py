@@ -112,3 +112,14 @@ def test_bad_parameters_raise():
         TrackerParams(iterations=0)
     with pytest.raises(InputError):
         TrackerParams(max_acceleration=-1.0)
+
+
+def test_out_of_range_sim_and_vehicle_parameters_raise():
+    from mpa.config import SimConfig, VehicleParams
+
+    with pytest.raises(InputError, match="dt"):
+        SimConfig(dt=-0.25)
+    with pytest.raises(InputError, match="max_steer"):
+        VehicleParams(max_steer=2.0)
+    with pytest.raises(InputError, match="traffic_jitter"):
+        SimConfig(traffic_jitter=1.5)
