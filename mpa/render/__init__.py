@@ -1,0 +1,1 @@
+"""Gaussian-splat scenes and the six-camera rasterizer."""

@@ -1,0 +1,150 @@
+"""Compiled tile rasterizer for 3D gaussians (numba): EWA projection, frustum culling, tile
+binning in depth order, front-to-back compositing with early termination.
+
+``mpa.render.reference`` is the simple per-pixel NumPy version the tests compare against.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+ALPHA_MIN = 1.0 / 255.0
+ALPHA_MAX = 0.99
+T_MIN = 1e-4
+LOW_PASS = 0.3  # pixel^2 added to the 2D covariance (3DGS anti-aliasing)
+TILE = 16
+
+
+@njit(cache=True, parallel=True)
+def project(means, cov3d, R, t, fx, fy, cx, cy, width, height, near):
+    """Per gaussian: pixel centre (u, v), depth z, conic (a, b, c) of the inverse 2D covariance,
+    and radius in pixels (0 = culled). cov3d holds (xx, xy, xz, yy, yz, zz)."""
+    n = means.shape[0]
+    uv = np.zeros((n, 2))
+    depth = np.zeros(n)
+    conic = np.zeros((n, 3))
+    radius = np.zeros(n, np.int64)
+    for i in prange(n):
+        px = R[0, 0] * means[i, 0] + R[0, 1] * means[i, 1] + R[0, 2] * means[i, 2] + t[0]
+        py = R[1, 0] * means[i, 0] + R[1, 1] * means[i, 1] + R[1, 2] * means[i, 2] + t[1]
+        pz = R[2, 0] * means[i, 0] + R[2, 1] * means[i, 1] + R[2, 2] * means[i, 2] + t[2]
+        if pz < near:
+            continue
+        # clamp the Jacobian's lateral terms like 3DGS (stabilises far-off-axis splats)
+        lim_x = 1.3 * (0.5 * width / fx)
+        lim_y = 1.3 * (0.5 * height / fy)
+        tx = min(lim_x, max(-lim_x, px / pz)) * pz
+        ty = min(lim_y, max(-lim_y, py / pz)) * pz
+        j00, j02 = fx / pz, -fx * tx / (pz * pz)
+        j11, j12 = fy / pz, -fy * ty / (pz * pz)
+        # camera-frame covariance W S W^T
+        S = np.empty((3, 3))
+        S[0, 0], S[0, 1], S[0, 2] = cov3d[i, 0], cov3d[i, 1], cov3d[i, 2]
+        S[1, 0], S[1, 1], S[1, 2] = cov3d[i, 1], cov3d[i, 3], cov3d[i, 4]
+        S[2, 0], S[2, 1], S[2, 2] = cov3d[i, 2], cov3d[i, 4], cov3d[i, 5]
+        C = R @ S @ R.T
+        # 2D covariance J C J^T with J = [[j00, 0, j02], [0, j11, j12]]
+        a = j00 * j00 * C[0, 0] + 2 * j00 * j02 * C[0, 2] + j02 * j02 * C[2, 2] + LOW_PASS
+        b = j00 * j11 * C[0, 1] + j00 * j12 * C[0, 2] + j02 * j11 * C[2, 1] + j02 * j12 * C[2, 2]
+        c = j11 * j11 * C[1, 1] + 2 * j11 * j12 * C[1, 2] + j12 * j12 * C[2, 2] + LOW_PASS
+        det = a * c - b * b
+        if det <= 0.0:
+            continue
+        mid = 0.5 * (a + c)
+        lam = mid + math.sqrt(max(0.1, mid * mid - det))
+        r = int(math.ceil(3.0 * math.sqrt(lam)))
+        u = fx * px / pz + cx
+        v = fy * py / pz + cy
+        if u + r < 0 or u - r > width or v + r < 0 or v - r > height:
+            continue
+        uv[i, 0], uv[i, 1] = u, v
+        depth[i] = pz
+        conic[i, 0], conic[i, 1], conic[i, 2] = c / det, -b / det, a / det
+        radius[i] = r
+    return uv, depth, conic, radius
+
+
+@njit(cache=True)
+def bin_tiles(order, uv, radius, width, height):
+    """Per-tile lists of gaussian indices in depth order (``order`` sorts by depth)."""
+    tx, ty = (width + TILE - 1) // TILE, (height + TILE - 1) // TILE
+    counts = np.zeros(tx * ty + 1, np.int64)
+    for g in order:
+        r = radius[g]
+        x0, x1 = max(int((uv[g, 0] - r) // TILE), 0), min(int((uv[g, 0] + r) // TILE), tx - 1)
+        y0, y1 = max(int((uv[g, 1] - r) // TILE), 0), min(int((uv[g, 1] + r) // TILE), ty - 1)
+        for yy in range(y0, y1 + 1):
+            for xx in range(x0, x1 + 1):
+                counts[yy * tx + xx + 1] += 1
+    start = np.cumsum(counts)
+    fill = start[:-1].copy()
+    lists = np.empty(start[-1], np.int64)
+    for g in order:
+        r = radius[g]
+        x0, x1 = max(int((uv[g, 0] - r) // TILE), 0), min(int((uv[g, 0] + r) // TILE), tx - 1)
+        y0, y1 = max(int((uv[g, 1] - r) // TILE), 0), min(int((uv[g, 1] + r) // TILE), ty - 1)
+        for yy in range(y0, y1 + 1):
+            for xx in range(x0, x1 + 1):
+                k = yy * tx + xx
+                lists[fill[k]] = g
+                fill[k] += 1
+    return start, lists
+
+
+@njit(cache=True, parallel=True)
+def rasterize(start, lists, uv, depth, conic, radius, opacity, colors, semantic, n_classes, width, height, background):
+    tx = (width + TILE - 1) // TILE
+    ty = (height + TILE - 1) // TILE
+    rgb = np.zeros((height, width, 3), np.float32)
+    dep = np.zeros((height, width), np.float32)
+    sem = np.zeros((height, width), np.uint8)
+    alpha_out = np.zeros((height, width), np.float32)
+    for tile in prange(tx * ty):
+        tyi, txi = tile // tx, tile % tx
+        weights = np.zeros(n_classes)
+        for py in range(tyi * TILE, min((tyi + 1) * TILE, height)):
+            for px in range(txi * TILE, min((txi + 1) * TILE, width)):
+                fxp, fyp = px + 0.5, py + 0.5
+                T = 1.0
+                r0 = r1 = r2 = 0.0
+                d = 0.0
+                for k in range(n_classes):
+                    weights[k] = 0.0
+                for q in range(start[tile], start[tile + 1]):
+                    g = lists[q]
+                    dx, dy = fxp - uv[g, 0], fyp - uv[g, 1]
+                    rg = radius[g]
+                    if abs(dx) > rg or abs(dy) > rg:
+                        continue
+                    power = -0.5 * (conic[g, 0] * dx * dx + conic[g, 2] * dy * dy) - conic[g, 1] * dx * dy
+                    if power > 0.0:
+                        continue
+                    alpha = min(ALPHA_MAX, opacity[g] * math.exp(power))
+                    if alpha < ALPHA_MIN:
+                        continue
+                    test_t = T * (1.0 - alpha)
+                    if test_t < T_MIN:
+                        break
+                    w = alpha * T
+                    r0 += colors[g, 0] * w
+                    r1 += colors[g, 1] * w
+                    r2 += colors[g, 2] * w
+                    d += depth[g] * w
+                    if semantic[g] < n_classes:
+                        weights[semantic[g]] += w
+                    T = test_t
+                rgb[py, px, 0] = r0 + T * background[0]
+                rgb[py, px, 1] = r1 + T * background[1]
+                rgb[py, px, 2] = r2 + T * background[2]
+                acc = 1.0 - T
+                alpha_out[py, px] = acc
+                dep[py, px] = d / acc if acc > 1e-6 else 0.0
+                best, kbest = T, n_classes - 1  # the sky / background class wins ties
+                for k in range(n_classes):
+                    if weights[k] > best:
+                        best, kbest = weights[k], k
+                sem[py, px] = kbest
+    return rgb, dep, sem, alpha_out

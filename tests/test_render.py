@@ -1,0 +1,104 @@
+import numpy as np
+import pytest
+
+from mpa.errors import FormatError
+from mpa.render.cameras import CameraSpec, camera_from_spec, rig_cameras
+from mpa.render.rasterizer import SplatRenderer
+from mpa.render.reference import render_reference
+from mpa.render.splats import GaussianCloud, Semantic, read_ply, write_ply
+
+
+def cloud_of(means, scales, colors, opacity, semantic, quats=None):
+    n = len(means)
+    if quats is None:
+        quats = np.tile([1.0, 0, 0, 0], (n, 1))
+    return GaussianCloud(np.asarray(means, float), np.asarray(scales, float), np.asarray(quats, float),
+                         np.asarray(opacity, float), np.asarray(colors, float), np.asarray(semantic, np.uint8))
+
+
+def random_cloud(rng, n=60):
+    means = np.column_stack([rng.uniform(3, 15, n), rng.uniform(-4, 4, n), rng.uniform(0, 3, n)])
+    q = rng.normal(size=(n, 4))
+    return cloud_of(means, rng.uniform(0.05, 0.8, (n, 3)), rng.uniform(0, 1, (n, 3)), rng.uniform(0.05, 1.0, n),
+                    rng.integers(0, 10, n), q / np.linalg.norm(q, axis=1, keepdims=True))
+
+
+FRONT = CameraSpec("F", 0.0, 65.0, 0.0, 0.0, 1.5)
+
+
+def test_tile_rasterizer_matches_per_pixel_reference():
+    rng = np.random.default_rng(0)
+    for trial in range(3):
+        cloud = random_cloud(rng)
+        cam = camera_from_spec(FRONT, np.array([0.0, 0.0, 0.3 * trial]), 24, 40)
+        fast = SplatRenderer(cloud).render(cam)
+        ref = render_reference(cam, cloud)
+        assert np.abs(fast.rgb.astype(int) - ref.rgb.astype(int)).max() <= 1
+        np.testing.assert_allclose(fast.depth, ref.depth, rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(fast.alpha, ref.alpha, atol=1e-5)
+        assert (fast.semantic == ref.semantic).mean() > 0.999
+        assert fast.alpha.max() > 0.5  # the scene is actually visible
+
+
+def test_single_gaussian_lands_at_its_projected_pixel_in_the_right_camera():
+    p = np.array([10.0, 10.0, 1.5])  # 45 degrees to the left of the ego at the origin, facing +x
+    cloud = cloud_of([p], [[0.2] * 3], [[1.0, 0.0, 0.0]], [0.99], [Semantic.POLE])
+    renderer = SplatRenderer(cloud)
+    outs = renderer.render_rig(np.zeros(3), height=90, width=160)
+    hits = {name: o.alpha.max() for name, o in outs.items()}
+    assert hits["CAM_FRONT_LEFT"] > 0.9 and hits["CAM_FRONT_RIGHT"] < 1e-6 and hits["CAM_BACK"] < 1e-6
+    cam = [c for c in rig_cameras(np.zeros(3), 90, 160) if c.name == "CAM_FRONT_LEFT"][0]
+    (u, v), z = cam.project(p[None])[0][0], cam.project(p[None])[1][0]
+    out = outs["CAM_FRONT_LEFT"]
+    peak = np.unravel_index(np.argmax(out.alpha), out.alpha.shape)
+    assert abs(peak[1] + 0.5 - u) <= 1.0 and abs(peak[0] + 0.5 - v) <= 1.0
+    assert out.semantic[peak] == Semantic.POLE
+    assert out.depth[peak] == pytest.approx(z, rel=1e-3)
+
+
+def test_opaque_near_splat_hides_a_far_one():
+    near = cloud_of([[5.0, 0.0, 1.5]], [[1.0, 1.0, 1.0]], [[0.0, 1.0, 0.0]], [0.99], [Semantic.VEHICLE])
+    far = cloud_of([[20.0, 0.0, 1.5]], [[2.0, 2.0, 2.0]], [[1.0, 0.0, 0.0]], [0.99], [Semantic.BUILDING])
+    cam = camera_from_spec(FRONT, np.zeros(3), 32, 48)
+    out = SplatRenderer(GaussianCloud.concat([far, near])).render(cam)
+    c = out.rgb[16, 24]
+    assert c[1] > 200 and c[0] < 30
+    assert out.semantic[16, 24] == Semantic.VEHICLE
+    assert out.depth[16, 24] == pytest.approx(5.0, abs=0.3)  # alpha-weighted: the far splat adds ~1 %
+
+
+def test_ply_round_trip_and_third_party_file_without_semantics(tmp_path):
+    rng = np.random.default_rng(1)
+    cloud = random_cloud(rng, 30)
+    write_ply(tmp_path / "s.ply", cloud)
+    back = read_ply(tmp_path / "s.ply")
+    np.testing.assert_allclose(back.means, cloud.means, atol=1e-5)
+    np.testing.assert_allclose(back.scales, cloud.scales, rtol=1e-5)
+    np.testing.assert_allclose(back.opacity, cloud.opacity, atol=1e-5)
+    np.testing.assert_allclose(back.colors, cloud.colors, atol=1e-5)
+    np.testing.assert_array_equal(back.semantic, cloud.semantic)
+    # strip the semantic property as other 3DGS tools write files
+    from plyfile import PlyData, PlyElement
+
+    v = PlyData.read(str(tmp_path / "s.ply"))["vertex"].data
+    names = [n for n in v.dtype.names if n != "semantic"]
+    from numpy.lib import recfunctions as rfn
+
+    PlyData([PlyElement.describe(rfn.repack_fields(v[names]), "vertex")]).write(str(tmp_path / "third.ply"))
+    other = read_ply(tmp_path / "third.ply")
+    assert np.all(other.semantic == Semantic.UNKNOWN)
+    cam = camera_from_spec(FRONT, np.zeros(3), 16, 24)
+    assert SplatRenderer(other).render(cam).alpha.max() > 0
+
+
+def test_malformed_ply_is_named(tmp_path):
+    (tmp_path / "bad.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nend_header\n1\n")
+    with pytest.raises(FormatError, match="bad.ply"):
+        read_ply(tmp_path / "bad.ply")
+    from plyfile import PlyData, PlyElement
+
+    v = np.zeros(3, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")])
+    PlyData([PlyElement.describe(v, "vertex")]).write(str(tmp_path / "xyz.ply"))
+    with pytest.raises(FormatError) as err:
+        read_ply(tmp_path / "xyz.ply")
+    assert err.value.field == "vertex.f_dc_0"
