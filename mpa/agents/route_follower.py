@@ -24,9 +24,10 @@ class RouteFollower:
     a_max: float = 1.5
     b_comf: float = 2.0
     max_lat_accel: float = 2.0
-    corridor: float = 2.2  # [m] half width in which an agent counts as on the route
+    corridor: float = 1.2  # [m] ego half width + margin: an agent whose box comes closer to the route is in the way
     conflict_margin: float = 6.0  # [m] along-route clearance kept from a crossing agent
     prediction_times: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0)
+    ignore_agents: bool = False  # the "naive" driver of the safety-critical checks
 
     def plan_batch(self, engine: Engine, state: WorldState) -> np.ndarray:
         cfg = engine.config
@@ -47,7 +48,7 @@ class RouteFollower:
         # would get there, it counts as a stopped obstacle (yielding at crossings)
         gap = np.full(b, np.inf)
         lead_v = np.zeros(b)
-        if state.agents.shape[1]:
+        if state.agents.shape[1] and not self.ignore_agents:
             ag = state.agents
             a = ag.shape[1]
             times = np.asarray(self.prediction_times)

@@ -27,7 +27,9 @@ class RenderOutput:
 
 def packed_covariances(cloud: GaussianCloud) -> np.ndarray:
     cov = covariances(cloud)
-    return np.ascontiguousarray(np.stack([cov[:, 0, 0], cov[:, 0, 1], cov[:, 0, 2], cov[:, 1, 1], cov[:, 1, 2], cov[:, 2, 2]], -1))
+    return np.ascontiguousarray(
+        np.stack([cov[:, 0, 0], cov[:, 0, 1], cov[:, 0, 2], cov[:, 1, 1], cov[:, 1, 2], cov[:, 2, 2]], -1)
+    )
 
 
 class SplatRenderer:
@@ -41,7 +43,9 @@ class SplatRenderer:
     def _scene(self, dynamic: GaussianCloud | None):
         if dynamic is None or len(dynamic) == 0:
             return self.static, self.static_cov
-        return GaussianCloud.concat([self.static, dynamic]), np.concatenate([self.static_cov, packed_covariances(dynamic)])
+        return GaussianCloud.concat([self.static, dynamic]), np.concatenate(
+            [self.static_cov, packed_covariances(dynamic)]
+        )
 
     def render(self, camera: Camera, dynamic: GaussianCloud | None = None) -> RenderOutput:
         from mpa.render import _raster_kernel as K
@@ -51,24 +55,52 @@ class SplatRenderer:
             h, w = camera.height, camera.width
             return RenderOutput(
                 np.broadcast_to((self.background * 255).astype(np.uint8), (h, w, 3)).copy(),
-                np.zeros((h, w), np.float32), np.full((h, w), NUM_CLASSES - 1, np.uint8), np.zeros((h, w), np.float32),
+                np.zeros((h, w), np.float32),
+                np.full((h, w), NUM_CLASSES - 1, np.uint8),
+                np.zeros((h, w), np.float32),
             )
         means = np.ascontiguousarray(cloud.means, dtype=np.float64)
         uv, depth, conic, radius = K.project(
-            means, cov, np.ascontiguousarray(camera.R), np.ascontiguousarray(camera.t),
-            camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height, NEAR,
+            means,
+            cov,
+            np.ascontiguousarray(camera.R),
+            np.ascontiguousarray(camera.t),
+            camera.fx,
+            camera.fy,
+            camera.cx,
+            camera.cy,
+            camera.width,
+            camera.height,
+            NEAR,
         )
         visible = np.flatnonzero(radius > 0)
         order = visible[np.argsort(depth[visible], kind="stable")]
         start, lists = K.bin_tiles(order, uv, radius, camera.width, camera.height)
         rgb, dep, sem, alpha = K.rasterize(
-            start, lists, uv, depth, conic, radius, np.ascontiguousarray(cloud.opacity, dtype=np.float64),
-            np.ascontiguousarray(cloud.colors, dtype=np.float64), np.ascontiguousarray(cloud.semantic, dtype=np.uint8),
-            NUM_CLASSES, camera.width, camera.height, self.background,
+            start,
+            lists,
+            uv,
+            depth,
+            conic,
+            radius,
+            np.ascontiguousarray(cloud.opacity, dtype=np.float64),
+            np.ascontiguousarray(cloud.colors, dtype=np.float64),
+            np.ascontiguousarray(cloud.semantic, dtype=np.uint8),
+            NUM_CLASSES,
+            camera.width,
+            camera.height,
+            self.background,
         )
         return RenderOutput(np.clip(rgb * 255.0 + 0.5, 0, 255).astype(np.uint8), dep, sem, alpha)
 
-    def render_rig(self, ego_pose: np.ndarray, dynamic: GaussianCloud | None = None, height: int = 112, width: int = 200, rig=NUSCENES_RIG) -> dict[str, RenderOutput]:
+    def render_rig(
+        self,
+        ego_pose: np.ndarray,
+        dynamic: GaussianCloud | None = None,
+        height: int = 112,
+        width: int = 200,
+        rig=NUSCENES_RIG,
+    ) -> dict[str, RenderOutput]:
         if not np.all(np.isfinite(ego_pose)):
             raise InputError("ego pose holds NaN or inf")
         return {cam.name: self.render(cam, dynamic) for cam in rig_cameras(ego_pose, height, width, rig)}

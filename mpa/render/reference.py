@@ -70,4 +70,6 @@ def render_reference(camera: Camera, cloud: GaussianCloud, background=SKY_RGB) -
             depth[py, px] = dd / (1 - T) if 1 - T > 1e-6 else 0.0
             if weights.max() > T:
                 sem[py, px] = int(np.argmax(weights))
-    return RenderOutput(np.clip(rgb * 255.0 + 0.5, 0, 255).astype(np.uint8), depth.astype(np.float32), sem, alpha_img.astype(np.float32))
+    return RenderOutput(
+        np.clip(rgb * 255.0 + 0.5, 0, 255).astype(np.uint8), depth.astype(np.float32), sem, alpha_img.astype(np.float32)
+    )

@@ -44,8 +44,17 @@ NUM_CLASSES = 11
 # display colours of the semantic classes (RGB)
 SEMANTIC_COLORS = np.array(
     [
-        [90, 90, 95], [240, 240, 240], [170, 160, 150], [200, 200, 190], [180, 120, 90], [60, 140, 60],
-        [120, 120, 130], [60, 90, 200], [30, 60, 220], [220, 40, 160], [150, 190, 235],
+        [90, 90, 95],
+        [240, 240, 240],
+        [170, 160, 150],
+        [200, 200, 190],
+        [180, 120, 90],
+        [60, 140, 60],
+        [120, 120, 130],
+        [60, 90, 200],
+        [30, 60, 220],
+        [220, 40, 160],
+        [150, 190, 235],
     ],
     dtype=np.uint8,
 )
@@ -67,7 +76,9 @@ class GaussianCloud:
         return len(self.means)
 
     def select(self, mask: np.ndarray) -> GaussianCloud:
-        return GaussianCloud(*(getattr(self, f)[mask] for f in ("means", "scales", "quats", "opacity", "colors", "semantic")))
+        return GaussianCloud(
+            *(getattr(self, f)[mask] for f in ("means", "scales", "quats", "opacity", "colors", "semantic"))
+        )
 
     @staticmethod
     def concat(clouds: list[GaussianCloud]) -> GaussianCloud:
@@ -75,7 +86,10 @@ class GaussianCloud:
         if not clouds:
             return empty_cloud()
         return GaussianCloud(
-            *(np.concatenate([getattr(c, f) for c in clouds]) for f in ("means", "scales", "quats", "opacity", "colors", "semantic"))
+            *(
+                np.concatenate([getattr(c, f) for c in clouds])
+                for f in ("means", "scales", "quats", "opacity", "colors", "semantic")
+            )
         )
 
     def points_of(self, classes) -> np.ndarray:
@@ -87,11 +101,15 @@ class GaussianCloud:
         c, s = np.cos(yaw), np.sin(yaw)
         means = self.means @ np.array([[c, s, 0], [-s, c, 0], [0, 0, 1.0]]) + [x, y, 0.0]
         qz = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
-        return GaussianCloud(means, self.scales, quat_multiply(qz, self.quats), self.opacity, self.colors, self.semantic)
+        return GaussianCloud(
+            means, self.scales, quat_multiply(qz, self.quats), self.opacity, self.colors, self.semantic
+        )
 
 
 def empty_cloud() -> GaussianCloud:
-    return GaussianCloud(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 4)), np.zeros(0), np.zeros((0, 3)), np.zeros(0, np.uint8))
+    return GaussianCloud(
+        np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 4)), np.zeros(0), np.zeros((0, 3)), np.zeros(0, np.uint8)
+    )
 
 
 def quat_multiply(q: np.ndarray, r: np.ndarray) -> np.ndarray:
@@ -136,7 +154,25 @@ def _logit(p: np.ndarray) -> np.ndarray:
 
 def write_ply(path: str | Path, cloud: GaussianCloud) -> Path:
     n = len(cloud)
-    names = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
+    names = [
+        "x",
+        "y",
+        "z",
+        "nx",
+        "ny",
+        "nz",
+        "f_dc_0",
+        "f_dc_1",
+        "f_dc_2",
+        "opacity",
+        "scale_0",
+        "scale_1",
+        "scale_2",
+        "rot_0",
+        "rot_1",
+        "rot_2",
+        "rot_3",
+    ]
     vertex = np.empty(n, dtype=[(k, "f4") for k in names] + [("semantic", "u1")])
     vertex["x"], vertex["y"], vertex["z"] = cloud.means.T
     for k in ("nx", "ny", "nz"):
@@ -156,7 +192,22 @@ def write_ply(path: str | Path, cloud: GaussianCloud) -> Path:
     return path
 
 
-REQUIRED = ("x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3")
+REQUIRED = (
+    "x",
+    "y",
+    "z",
+    "f_dc_0",
+    "f_dc_1",
+    "f_dc_2",
+    "opacity",
+    "scale_0",
+    "scale_1",
+    "scale_2",
+    "rot_0",
+    "rot_1",
+    "rot_2",
+    "rot_3",
+)
 
 
 def read_ply(path: str | Path) -> GaussianCloud:
@@ -186,5 +237,9 @@ def read_ply(path: str | Path) -> GaussianCloud:
     norm = np.linalg.norm(quats, axis=1, keepdims=True)
     if np.any(norm < 1e-12):
         raise FormatError(path, "vertex.rot_0..3", "zero quaternion")
-    semantic = np.asarray(v["semantic"], dtype=np.uint8) if "semantic" in have else np.full(len(means), Semantic.UNKNOWN, np.uint8)
+    semantic = (
+        np.asarray(v["semantic"], dtype=np.uint8)
+        if "semantic" in have
+        else np.full(len(means), Semantic.UNKNOWN, np.uint8)
+    )
     return GaussianCloud(means, scales, quats / norm, opacity, colors, semantic)

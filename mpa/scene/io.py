@@ -28,6 +28,7 @@ from mpa.scene.model import AGENT_KINDS, CONTROLLERS, AgentSpec, Lane, Scene
 
 SCENE_JSON = "scene.json"
 ARRAYS = "arrays.safetensors"
+SPLATS = "splats.ply"
 _ARRAY_SHAPES = {
     "route": (None, 2),
     "ego_log": (None, 4),
@@ -49,6 +50,7 @@ def save_scene(scene: Scene, folder: str | Path) -> Path:
         "dt": scene.dt,
         "speed_limit": scene.speed_limit,
         "description": scene.description,
+        "meta": scene.meta,
         "lanes": [
             {
                 "id": lane.id,
@@ -79,6 +81,11 @@ def save_scene(scene: Scene, folder: str | Path) -> Path:
         "ground_points": np.asarray(scene.ground_points, np.float64).reshape(-1, 3),
         "obstacle_points": np.asarray(scene.obstacle_points, np.float64).reshape(-1, 3),
     }
+    if scene.splats is not None:
+        from mpa.render.splats import write_ply
+
+        write_ply(folder / SPLATS, scene.splats)
+        del arrays["ground_points"], arrays["obstacle_points"]  # derived from the splats on load
     write_bytes(folder / ARRAYS, save({k: np.ascontiguousarray(v) for k, v in arrays.items()}))
     write_text(folder / SCENE_JSON, json.dumps(meta, indent=1))
     return folder
@@ -187,9 +194,18 @@ def load_scene(folder: str | Path) -> Scene:
         arrays = load_file(str(apath))
     except Exception as exc:  # safetensors raises its own error types
         raise FormatError(apath, None, f"cannot read safetensors ({exc})") from exc
+    splats = None
+    if (folder / SPLATS).is_file():
+        from mpa.render.splats import GROUND_CLASSES, OBSTACLE_CLASSES, read_ply
+
+        splats = read_ply(folder / SPLATS)
+        arrays["ground_points"] = splats.points_of(GROUND_CLASSES)
+        arrays["obstacle_points"] = splats.points_of(OBSTACLE_CLASSES)
     for name, shape in _ARRAY_SHAPES.items():
         if name not in arrays:
-            raise FormatError(apath, name, "missing")
+            raise FormatError(
+                apath, name, "missing (and no splats.ply to derive it from)" if "points" in name else "missing"
+            )
         arr = arrays[name]
         if arr.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, arr.shape)):
             raise FormatError(apath, name, f"expected shape {shape}, got {arr.shape}")
@@ -225,4 +241,6 @@ def load_scene(folder: str | Path) -> Scene:
         town=meta.get("town", "handmade"),
         split=meta.get("split", "demo"),
         description=meta.get("description", ""),
+        splats=splats,
+        meta=meta.get("meta", {}),
     )

@@ -70,6 +70,8 @@ class Scene:
     town: str = "handmade"
     split: str = "demo"
     description: str = ""
+    splats: object = None  # GaussianCloud of the static world, when the scene has one
+    meta: dict = field(default_factory=dict)  # layout, seed, safety-critical kind, ...
 
     @property
     def num_agents(self) -> int:

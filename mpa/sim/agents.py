@@ -49,6 +49,7 @@ class AgentContext:
     ped_speed: np.ndarray
     start_time: np.ndarray
     attack_v_max: np.ndarray
+    attack_until: np.ndarray  # [s] end of each attacker's attack window
     log: np.ndarray  # (A, T, 4)
     log_valid: np.ndarray  # (A, T)
 
@@ -116,6 +117,7 @@ def build_agent_context(scene: Scene) -> AgentContext:
         ped_speed=param("speed", 1.4),
         start_time=param("start_time", 0.0),
         attack_v_max=param("v_max", 15.0),
+        attack_until=param("attack_until", np.inf),
         log=scene.agent_log,
         log_valid=scene.agent_log_valid,
     )
@@ -267,7 +269,7 @@ def step_agents(
     # --- attackers
     att = (ctrl == ATTACKER) & valid
     if att.any():
-        new = np.where(att[..., None], attacker_step(ctx, agents, valid, ego, dt), new)
+        new = np.where(att[..., None], attacker_step(ctx, agents, valid, ego, dt, (t_next - 1) * dt), new)
     return new, new_s, new_valid
 
 
@@ -276,7 +278,7 @@ ATTACK_YAW_RATES = np.array([-0.5, -0.25, 0.0, 0.25, 0.5])
 ATTACK_HORIZON = 8  # steps (2 s)
 
 
-def attacker_step(ctx: AgentContext, agents, valid, ego, dt):
+def attacker_step(ctx: AgentContext, agents, valid, ego, dt, time_s: float):
     """One step of every attacker, (B, A, 4); non-attacker rows are garbage (masked by caller)."""
     b, a = valid.shape
     acc, yr = np.meshgrid(ATTACK_ACCELS, ATTACK_YAW_RATES, indexing="ij")
@@ -294,8 +296,10 @@ def attacker_step(ctx: AgentContext, agents, valid, ego, dt):
     ego_pred = ego[:, None, :2] + t[:, None] * (
         ego[:, None, 3:4] * np.stack([np.cos(ego[:, 2]), np.sin(ego[:, 2])], -1)[:, None]
     )
+    # aim at where the ego will be at the end of the horizon (cut into its path) and stay
+    # close to its predicted positions on the way
     dist_ego = np.linalg.norm(traj[..., :2] - ego_pred[:, None, None], axis=-1)  # (B, A, S, H)
-    cost = dist_ego.min(-1) + 0.1 * dist_ego.mean(-1)
+    cost = dist_ego[..., -1] + 0.1 * dist_ego.mean(-1)
     # keep clear of the other agents (predicted at constant velocity)
     vel = agents[..., 3:4] * np.stack([np.cos(agents[..., 2]), np.sin(agents[..., 2])], -1)
     others = agents[:, :, None, :2] + t[None, None, :, None] * vel[:, :, None]  # (B, A, H, 2)
@@ -304,4 +308,16 @@ def attacker_step(ctx: AgentContext, agents, valid, ego, dt):
     clash = ((d_oth < 3.0) & ~self_mask).any(-1)
     cost = cost + 1e3 * clash
     best = cost.argmin(-1)
-    return np.take_along_axis(traj[..., 0, :], best[..., None, None], -2)[..., 0, :]
+    attack = np.take_along_axis(traj[..., 0, :], best[..., None, None], -2)[..., 0, :]
+    # after its attack window the attacker drives off straight ahead, speeding up
+    v = np.minimum(agents[..., 3] + 2.0 * dt, ctx.attack_v_max[None])
+    away = np.stack(
+        [
+            agents[..., 0] + v * np.cos(agents[..., 2]) * dt,
+            agents[..., 1] + v * np.sin(agents[..., 2]) * dt,
+            agents[..., 2],
+            v,
+        ],
+        -1,
+    )
+    return np.where((time_s < ctx.attack_until)[None, :, None], attack, away)
