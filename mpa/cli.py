@@ -123,6 +123,95 @@ def scenes_list(
             typer.echo(f"{e['id']:<24} {e['split']:<8} {e['path']}")
 
 
+@scenes_app.command("build")
+def scenes_build(
+    out: Path = typer.Option(None, help="output folder (default: the bundled scenes/suite)"),
+    seed: int = typer.Option(0, help="random seed of the suite"),
+    preset: str = typer.Option("default", help="default (60/20/30/10) or paper (290/70/70/10)"),
+    town: str = typer.Option(None, help="with --count: A (train town) or B (unseen town)"),
+    count: int = typer.Option(None, help="build this many scenes of the chosen kind instead of a preset suite"),
+    safety_critical: bool = typer.Option(False, "--safety-critical", help="with --count: adversarial scenes"),
+    workers: int = typer.Option(2, help="worker processes"),
+) -> None:
+    """Build procedural scenes (deterministic from the seed) and their manifest."""
+    from rich.progress import Progress
+
+    from mpa.scene import suite
+    from mpa.scene.catalog import scenes_root
+
+    try:
+        if count is not None:
+            jobs = suite.custom_jobs(seed, town or "A", count, safety_critical)
+        else:
+            if town is not None or safety_critical:
+                raise MPAError("--town and --safety-critical need --count")
+            jobs = suite.suite_jobs(preset, seed)
+        target = out or scenes_root() / "suite"
+        with Progress(disable=not sys.stderr.isatty()) as bar:
+            task = bar.add_task("building scenes", total=len(jobs))
+            results = suite.build_jobs(jobs, target, workers, progress=lambda: bar.advance(task))
+        in_domain = 0 if count is not None else suite.PRESETS[preset]["in_domain"]
+        entries = suite.manifest_entries(results, in_domain)
+        suite.write_manifest(target / "manifest.json", entries, preset=preset if count is None else "custom", seed=seed)
+    except MPAError as exc:
+        _fail(exc)
+    typer.echo(json.dumps({"out": str(target), "scenes": len(results)}))
+
+
+@scenes_app.command("import-commonroad")
+def scenes_import_commonroad(
+    xml: Path = typer.Argument(..., help="CommonRoad scenario file (.xml)"),
+    out: Path = typer.Option(..., help="scene folder to write"),
+    ego_obstacle: int = typer.Option(None, help="use this recorded vehicle as the ego instead of the planning problem"),
+    town: str = typer.Option("B", help="splat style: A or B"),
+    seed: int = typer.Option(0, help="random seed of the generated splats"),
+) -> None:
+    """Import a CommonRoad scenario (lanelets, obstacles, planning problem) as a scene."""
+    import os
+    import shutil
+
+    from mpa.scene.commonroad_import import import_commonroad
+    from mpa.scene.io import save_scene
+
+    try:
+        scene = import_commonroad(xml, ego_obstacle=ego_obstacle, town=town, seed=seed)
+        tmp = out.parent / f".tmp-{out.name}-{os.getpid()}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        save_scene(scene, tmp)
+        shutil.rmtree(out, ignore_errors=True)
+        os.replace(tmp, out)  # no partial scene folder is ever left behind
+    except MPAError as exc:
+        _fail(exc)
+    typer.echo(
+        json.dumps({"id": scene.id, "path": str(out), "agents": scene.num_agents, "gaussians": len(scene.splats)})
+    )
+
+
+@scenes_app.command("figures")
+def scenes_figures(
+    scenes: list[str] = typer.Argument(..., help="scene folders or bundled scene ids"),
+    out: Path = typer.Option(Path("out/figures"), help="output folder"),
+    height: int = typer.Option(225, help="camera image height"),
+    width: int = typer.Option(400, help="camera image width"),
+    step: int = typer.Option(8, help="expert-log step of the camera views"),
+    seed: int = typer.Option(0, help="figures are deterministic; accepted so every command takes --seed"),
+) -> None:
+    """Write a top view and a six-camera contact sheet per scene."""
+    from mpa.scene.catalog import resolve_scene
+    from mpa.scene.figures import camera_sheet, top_view
+    from mpa.scene.io import load_scene
+
+    try:
+        for name in scenes:
+            sc = load_scene(resolve_scene(name))
+            top_view(sc, out / f"{sc.id}_top.png")
+            if sc.splats is not None:
+                camera_sheet(sc, out / f"{sc.id}_cameras.png", height, width, step)
+            typer.echo(f"wrote {out / sc.id}_*.png")
+    except MPAError as exc:
+        _fail(exc)
+
+
 @scenes_app.command("build-demo")
 def scenes_build_demo(
     out: Path = typer.Option(None, help="scenes root (default: the bundled scenes/ folder)"),

@@ -12,15 +12,27 @@ def cloud_of(means, scales, colors, opacity, semantic, quats=None):
     n = len(means)
     if quats is None:
         quats = np.tile([1.0, 0, 0, 0], (n, 1))
-    return GaussianCloud(np.asarray(means, float), np.asarray(scales, float), np.asarray(quats, float),
-                         np.asarray(opacity, float), np.asarray(colors, float), np.asarray(semantic, np.uint8))
+    return GaussianCloud(
+        np.asarray(means, float),
+        np.asarray(scales, float),
+        np.asarray(quats, float),
+        np.asarray(opacity, float),
+        np.asarray(colors, float),
+        np.asarray(semantic, np.uint8),
+    )
 
 
 def random_cloud(rng, n=60):
     means = np.column_stack([rng.uniform(3, 15, n), rng.uniform(-4, 4, n), rng.uniform(0, 3, n)])
     q = rng.normal(size=(n, 4))
-    return cloud_of(means, rng.uniform(0.05, 0.8, (n, 3)), rng.uniform(0, 1, (n, 3)), rng.uniform(0.05, 1.0, n),
-                    rng.integers(0, 10, n), q / np.linalg.norm(q, axis=1, keepdims=True))
+    return cloud_of(
+        means,
+        rng.uniform(0.05, 0.8, (n, 3)),
+        rng.uniform(0, 1, (n, 3)),
+        rng.uniform(0.05, 1.0, n),
+        rng.integers(0, 10, n),
+        q / np.linalg.norm(q, axis=1, keepdims=True),
+    )
 
 
 FRONT = CameraSpec("F", 0.0, 65.0, 0.0, 0.0, 1.5)

@@ -1,4 +1,4 @@
-"""The README's test command is the one CI runs; the bundled manifest lists real scenes."""
+"""The README's test command is the one CI runs; the bundled manifest is well formed."""
 
 import re
 
@@ -19,8 +19,15 @@ def test_ci_runs_the_readme_test_command():
     assert tail in ci
 
 
-def test_bundled_scenes_load():
+def test_manifest_lists_demo_scenes_and_the_suite_splits():
     entries = list_scenes()
-    assert {e["id"] for e in entries} >= {"straight_lead", "intersection_left"}
+    splits = {e["split"] for e in entries}
+    assert {"demo", "train", "in_domain", "unseen", "safety_critical"} <= splits
+    assert all(set(e) == {"id", "split", "path"} for e in entries)
     for e in entries:
-        assert load_scene(e["path"]).id == e["id"]
+        if e["split"] == "demo":  # committed; the suite is built by `mpa scenes build`
+            assert load_scene(e["path"]).id == e["id"]
+    train = {e["id"] for e in entries if e["split"] == "train"}
+    assert {e["id"] for e in entries if e["split"] == "in_domain"} <= train
+    assert all(e["id"].startswith("A_") for e in entries if e["split"] == "train")
+    assert all(e["id"].startswith("B_") for e in entries if e["split"] == "unseen")

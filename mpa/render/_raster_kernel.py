@@ -40,16 +40,23 @@ def project(means, cov3d, R, t, fx, fy, cx, cy, width, height, near):
         ty = min(lim_y, max(-lim_y, py / pz)) * pz
         j00, j02 = fx / pz, -fx * tx / (pz * pz)
         j11, j12 = fy / pz, -fy * ty / (pz * pz)
-        # camera-frame covariance W S W^T
-        S = np.empty((3, 3))
-        S[0, 0], S[0, 1], S[0, 2] = cov3d[i, 0], cov3d[i, 1], cov3d[i, 2]
-        S[1, 0], S[1, 1], S[1, 2] = cov3d[i, 1], cov3d[i, 3], cov3d[i, 4]
-        S[2, 0], S[2, 1], S[2, 2] = cov3d[i, 2], cov3d[i, 4], cov3d[i, 5]
-        C = R @ S @ R.T
-        # 2D covariance J C J^T with J = [[j00, 0, j02], [0, j11, j12]]
-        a = j00 * j00 * C[0, 0] + 2 * j00 * j02 * C[0, 2] + j02 * j02 * C[2, 2] + LOW_PASS
-        b = j00 * j11 * C[0, 1] + j00 * j12 * C[0, 2] + j02 * j11 * C[2, 1] + j02 * j12 * C[2, 2]
-        c = j11 * j11 * C[1, 1] + 2 * j11 * j12 * C[1, 2] + j12 * j12 * C[2, 2] + LOW_PASS
+        # T = J W (2 x 3), then the 2D covariance T S T^T, in scalars (no per-gaussian arrays)
+        t00 = j00 * R[0, 0] + j02 * R[2, 0]
+        t01 = j00 * R[0, 1] + j02 * R[2, 1]
+        t02 = j00 * R[0, 2] + j02 * R[2, 2]
+        t10 = j11 * R[1, 0] + j12 * R[2, 0]
+        t11 = j11 * R[1, 1] + j12 * R[2, 1]
+        t12 = j11 * R[1, 2] + j12 * R[2, 2]
+        sxx, sxy, sxz, syy, syz, szz = cov3d[i, 0], cov3d[i, 1], cov3d[i, 2], cov3d[i, 3], cov3d[i, 4], cov3d[i, 5]
+        u0 = t00 * sxx + t01 * sxy + t02 * sxz
+        u1 = t00 * sxy + t01 * syy + t02 * syz
+        u2 = t00 * sxz + t01 * syz + t02 * szz
+        w0 = t10 * sxx + t11 * sxy + t12 * sxz
+        w1 = t10 * sxy + t11 * syy + t12 * syz
+        w2 = t10 * sxz + t11 * syz + t12 * szz
+        a = u0 * t00 + u1 * t01 + u2 * t02 + LOW_PASS
+        b = u0 * t10 + u1 * t11 + u2 * t12
+        c = w0 * t10 + w1 * t11 + w2 * t12 + LOW_PASS
         det = a * c - b * b
         if det <= 0.0:
             continue
@@ -95,7 +102,25 @@ def bin_tiles(order, uv, radius, width, height):
 
 
 @njit(cache=True, parallel=True)
-def rasterize(start, lists, uv, depth, conic, radius, opacity, colors, semantic, n_classes, width, height, background):
+def pack(lists, uv, depth, conic, radius, opacity, colors, semantic):
+    """Per-entry copies of the gaussian data in tile-list order (sequential reads later)."""
+    m = lists.shape[0]
+    f = np.empty((m, 11))
+    sem = np.empty(m, np.int64)
+    for q in prange(m):
+        g = lists[q]
+        f[q, 0], f[q, 1] = uv[g, 0], uv[g, 1]
+        f[q, 2], f[q, 3], f[q, 4] = conic[g, 0], conic[g, 1], conic[g, 2]
+        f[q, 5] = opacity[g]
+        f[q, 6] = radius[g]
+        f[q, 7] = depth[g]
+        f[q, 8], f[q, 9], f[q, 10] = colors[g, 0], colors[g, 1], colors[g, 2]
+        sem[q] = semantic[g]
+    return f, sem
+
+
+@njit(cache=True, parallel=True)
+def rasterize(start, packed, packed_sem, n_classes, width, height, background):
     tx = (width + TILE - 1) // TILE
     ty = (height + TILE - 1) // TILE
     rgb = np.zeros((height, width, 3), np.float32)
@@ -114,27 +139,26 @@ def rasterize(start, lists, uv, depth, conic, radius, opacity, colors, semantic,
                 for k in range(n_classes):
                     weights[k] = 0.0
                 for q in range(start[tile], start[tile + 1]):
-                    g = lists[q]
-                    dx, dy = fxp - uv[g, 0], fyp - uv[g, 1]
-                    rg = radius[g]
+                    dx, dy = fxp - packed[q, 0], fyp - packed[q, 1]
+                    rg = packed[q, 6]
                     if abs(dx) > rg or abs(dy) > rg:
                         continue
-                    power = -0.5 * (conic[g, 0] * dx * dx + conic[g, 2] * dy * dy) - conic[g, 1] * dx * dy
+                    power = -0.5 * (packed[q, 2] * dx * dx + packed[q, 4] * dy * dy) - packed[q, 3] * dx * dy
                     if power > 0.0:
                         continue
-                    alpha = min(ALPHA_MAX, opacity[g] * math.exp(power))
+                    alpha = min(ALPHA_MAX, packed[q, 5] * math.exp(power))
                     if alpha < ALPHA_MIN:
                         continue
                     test_t = T * (1.0 - alpha)
                     if test_t < T_MIN:
                         break
                     w = alpha * T
-                    r0 += colors[g, 0] * w
-                    r1 += colors[g, 1] * w
-                    r2 += colors[g, 2] * w
-                    d += depth[g] * w
-                    if semantic[g] < n_classes:
-                        weights[semantic[g]] += w
+                    r0 += packed[q, 8] * w
+                    r1 += packed[q, 9] * w
+                    r2 += packed[q, 10] * w
+                    d += packed[q, 7] * w
+                    if packed_sem[q] < n_classes:
+                        weights[packed_sem[q]] += w
                     T = test_t
                 rgb[py, px, 0] = r0 + T * background[0]
                 rgb[py, px, 1] = r1 + T * background[1]

@@ -47,10 +47,10 @@ class SplatRenderer:
             [self.static_cov, packed_covariances(dynamic)]
         )
 
-    def render(self, camera: Camera, dynamic: GaussianCloud | None = None) -> RenderOutput:
+    def render(self, camera: Camera, dynamic: GaussianCloud | None = None, _prepared=None) -> RenderOutput:
         from mpa.render import _raster_kernel as K
 
-        cloud, cov = self._scene(dynamic)
+        cloud, cov = _prepared if _prepared is not None else self._scene(dynamic)
         if len(cloud) == 0:
             h, w = camera.height, camera.width
             return RenderOutput(
@@ -76,8 +76,7 @@ class SplatRenderer:
         visible = np.flatnonzero(radius > 0)
         order = visible[np.argsort(depth[visible], kind="stable")]
         start, lists = K.bin_tiles(order, uv, radius, camera.width, camera.height)
-        rgb, dep, sem, alpha = K.rasterize(
-            start,
+        packed, packed_sem = K.pack(
             lists,
             uv,
             depth,
@@ -86,10 +85,9 @@ class SplatRenderer:
             np.ascontiguousarray(cloud.opacity, dtype=np.float64),
             np.ascontiguousarray(cloud.colors, dtype=np.float64),
             np.ascontiguousarray(cloud.semantic, dtype=np.uint8),
-            NUM_CLASSES,
-            camera.width,
-            camera.height,
-            self.background,
+        )
+        rgb, dep, sem, alpha = K.rasterize(
+            start, packed, packed_sem, NUM_CLASSES, camera.width, camera.height, self.background
         )
         return RenderOutput(np.clip(rgb * 255.0 + 0.5, 0, 255).astype(np.uint8), dep, sem, alpha)
 
@@ -103,4 +101,5 @@ class SplatRenderer:
     ) -> dict[str, RenderOutput]:
         if not np.all(np.isfinite(ego_pose)):
             raise InputError("ego pose holds NaN or inf")
-        return {cam.name: self.render(cam, dynamic) for cam in rig_cameras(ego_pose, height, width, rig)}
+        prepared = self._scene(dynamic)  # static + posed agents, covariances, once for all cameras
+        return {cam.name: self.render(cam, _prepared=prepared) for cam in rig_cameras(ego_pose, height, width, rig)}

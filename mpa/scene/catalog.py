@@ -15,6 +15,7 @@ def scenes_root() -> Path:
 
 
 def list_scenes(root: Path | None = None) -> list[dict]:
+    """Entries of scenes/manifest.json; it may include a sub-manifest (the built suite)."""
     root = root or scenes_root()
     manifest = root / "manifest.json"
     if not manifest.is_file():

@@ -294,9 +294,13 @@ def add_adversary(
     )
     side = 1.0 if not style.left_hand else -1.0  # the other same-direction lane is on this side
     if kind == "sudden_brake":
+        # brakes hard to a stop, waits, then drives on
         t_b = float(rng.uniform(2.5, 4.0))
         v0 = v_nom + 0.5
+        t_stop = t_b + v0 / 4.0
+        t_go = t_stop + float(rng.uniform(1.5, 3.0))
         v = np.where(t < t_b, v0, np.maximum(v0 - 4.0 * (t - t_b), 0.0))
+        v = np.where(t > t_go, np.minimum(1.5 * (t - t_go), v0), v)
         s = naive_s[0] + 30.0 + np.concatenate([[0.0], np.cumsum(v[:-1] * DT)])
         xy, h = _route_frame(route, s)
         draft.add(AgentSpec("adv_brake", "car", *CAR, "log", {"adversary": kind}), np.column_stack([xy, h, v]))
@@ -330,7 +334,7 @@ def add_adversary(
         t_arr = abs(d0) / v_p + float(rng.uniform(0.5, 1.5))
         s_cross = float(np.interp(t_arr, t[: len(naive_s)], naive_s))
         a, _ = _route_frame(route, np.array([s_cross]), np.array([d0]))
-        b, _ = _route_frame(route, np.array([s_cross]), np.array([-d0 - side * 4.0]))
+        b, _ = _route_frame(route, np.array([s_cross]), np.array([-d0 + side * w]))  # across the road
         path = np.stack([a[0], b[0]])
         start = np.array([a[0][0], a[0][1], np.arctan2(*(b[0] - a[0])[::-1]), 0.0])
         draft.add(
@@ -344,15 +348,15 @@ def add_adversary(
             start,
         )
     elif kind == "attacker":
-        xy, h = _route_frame(route, np.array([naive_s[0] - 6.0]), np.array([side * w]))
-        start = np.array([xy[0][0], xy[0][1], float(h[0]), v_nom + 2.0])
+        xy, h = _route_frame(route, np.array([naive_s[0] + float(rng.uniform(12.0, 20.0))]), np.array([side * w]))
+        start = np.array([xy[0][0], xy[0][1], float(h[0]), v_nom])
         draft.add(
             AgentSpec(
                 "adv_attacker",
                 "car",
                 *CAR,
                 "attacker",
-                {"v_max": v_nom + 4.0, "attack_until": float(rng.uniform(4.0, 6.0)), "adversary": kind},
+                {"v_max": v_nom + 4.0, "attack_until": float(rng.uniform(3.0, 4.5)), "adversary": kind},
             ),
             start,
         )
@@ -400,11 +404,12 @@ def _scene_from(
 
 
 def _drive(scene: Scene, naive: bool, steps: int = LOG_STEPS - 1):
-    """Closed-loop drive of the route follower (or of a driver ignoring agents)."""
+    """Closed-loop drive of the route follower (or of a driver ignoring agents), with the
+    simulator's default configuration at seed 0, as ``mpa sim run`` drives it."""
     from mpa.agents.route_follower import RouteFollower
     from mpa.sim.engine import Engine
 
-    eng = Engine(scene, SimConfig(max_steps=steps, traffic_jitter=0.0))
+    eng = Engine(scene, SimConfig(max_steps=steps))
     st = eng.reset(1, seed=0)
     driver = RouteFollower(ignore_agents=naive)
     ego, agents, valid = [st.ego[0]], [st.agents[0]], [st.agent_valid[0]]
@@ -477,11 +482,9 @@ def build_scene(
             if naive_outcome != "collision":
                 continue
         # the expert log: the route follower's drive; agents as they moved in it
-        n = len(ego_log)
-        pad = lambda x: np.concatenate([x, np.repeat(x[-1:], LOG_STEPS - n, 0)]) if n < LOG_STEPS else x[:LOG_STEPS]  # noqa: E731
-        ego_rows = pad(ego_log)[:, :4]
+        ego_rows = _pad_rows(ego_log)[:, :4]
         logs = [
-            r if s.controller == "log" else pad(agent_rows[:, i])
+            r if s.controller == "log" else _pad_rows(agent_rows[:, i])
             for i, (s, r) in enumerate(zip(draft.specs, draft.rows))
         ]
         draft.rows = logs
@@ -490,6 +493,24 @@ def build_scene(
     raise InputError(
         f"no feasible scene for seed {seed}, town {town}, layout {layout}, safety {safety} in {max_tries} tries"
     )
+
+
+SPLAT_RADIUS = 70.0  # [m] the world is splatted only this close to the route (the cameras' reach)
+
+
+def _near_route(cloud: GaussianCloud, route: np.ndarray, radius: float) -> GaussianCloud:
+    from scipy.spatial import cKDTree
+
+    dense = resample(route, 1.0)
+    d, _ = cKDTree(dense).query(cloud.means[:, :2], distance_upper_bound=radius + 1.0)
+    return cloud.select(d <= radius)
+
+
+def _pad_rows(x: np.ndarray) -> np.ndarray:
+    """Rows of a drive padded (last row repeated) or cut to LOG_STEPS."""
+    if len(x) >= LOG_STEPS:
+        return x[:LOG_STEPS]
+    return np.concatenate([x, np.repeat(x[-1:], LOG_STEPS - len(x), 0)])
 
 
 def _with_points(scene: Scene, road) -> Scene:

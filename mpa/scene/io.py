@@ -177,7 +177,7 @@ def load_scene(folder: str | Path) -> Scene:
         params = a.get("params", {})
         if not isinstance(params, dict):
             raise FormatError(jpath, where + "params", "must be an object")
-        if controller == "idm":
+        if controller in ("idm", "log_idm"):
             lane_ids = _need(params, "lanes", jpath, where + "params.", list)
             for lid in lane_ids:
                 if lid not in ids:
@@ -219,6 +219,16 @@ def load_scene(folder: str | Path) -> Scene:
         raise FormatError(
             apath, "agent_log", f"holds {arrays['agent_log'].shape[0]} agents, scene.json lists {len(agents)}"
         )
+    if drivable:
+        import shapely
+
+        area = shapely.union_all([shapely.Polygon(p).buffer(0) for p in drivable]).buffer(0.75)
+        inside = shapely.contains_xy(area, arrays["route"][:, 0], arrays["route"][:, 1])
+        if not inside.all():
+            k = int(np.argmin(inside))
+            raise FormatError(
+                apath, f"route[{k}]", f"point {arrays['route'][k].round(2).tolist()} leaves the drivable area"
+            )
     valid = arrays["agent_log_valid"].astype(bool)
     for i, a in enumerate(agents):
         if a.controller != "log" and not valid[i, 0]:

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-CONTROLLERS = ("log", "constant_velocity", "idm", "pedestrian", "attacker")
+CONTROLLERS = ("log", "constant_velocity", "idm", "pedestrian", "attacker", "log_idm")
 AGENT_KINDS = ("car", "truck", "bus", "cyclist", "pedestrian")
 
 
@@ -34,7 +34,9 @@ class AgentSpec:
       constant_velocity: none (starts from the log's first row).
       idm: lanes (list of lane ids forming its path), v0, time_headway, min_gap, a_max, b_comf.
       pedestrian: path ([[x, y], ...]), speed, start_time.
-      attacker: target ('ego'), v_max, horizon_steps.
+      attacker: v_max, attack_until (s; afterwards it drives off).
+      log_idm: replays its first ``log_steps`` log rows, then IDM along ``lanes`` (imported
+        recordings that end before the episode does).
     """
 
     id: str

@@ -111,9 +111,9 @@ def _rings(geom) -> list[np.ndarray]:
 
 
 def road_splats(road, markings, style: TownStyle, rng) -> list[GaussianCloud]:
-    pts = _grid_in(road, 0.5, rng, 0.0)
+    pts = _grid_in(road, 0.6, rng, 0.0)
     shade = rng.normal(0, 0.03, (len(pts), 1))
-    clouds = [_cloud(pts, (0.32, 0.32, 0.02), np.asarray(style.asphalt) + shade, 0.98, Semantic.ROAD)]
+    clouds = [_cloud(pts, (0.38, 0.38, 0.02), np.asarray(style.asphalt) + shade, 0.98, Semantic.ROAD)]
     for line, kind in markings:
         p, _ = _along(line, 0.3)
         if kind == "dashed":
@@ -170,7 +170,7 @@ def roadside_splats(road, style: TownStyle, rng, parked: list[tuple[np.ndarray, 
         for b in base:
             clouds.append(_pole(b, 6.0, rng))
     for pose, size in parked:
-        car = asset_splats("car", *size, count=1500, seed=int(rng.integers(1 << 30))).transformed(pose)
+        car = asset_splats("car", *size, count=500, seed=int(rng.integers(1 << 30))).transformed(pose)
         clouds.append(
             GaussianCloud(
                 car.means,
@@ -190,7 +190,7 @@ def _facades(ring: np.ndarray, style: TownStyle, rng) -> list[GaussianCloud]:
     while s < ls.length - 4.0:
         length = rng.uniform(12.0, 30.0)
         e = min(s + length, ls.length)
-        seg = np.array([ls.interpolate(v).coords[0] for v in np.arange(s, e, 0.25)])
+        seg = np.array([ls.interpolate(v).coords[0] for v in np.arange(s, e, 0.2)])
         if len(seg) > 4:
             h = rng.uniform(*style.building_height)
             color = np.asarray(style.facade_colors[rng.integers(len(style.facade_colors))])
@@ -203,18 +203,18 @@ def _facade(seg: np.ndarray, height: float, color: np.ndarray, rng) -> GaussianC
     d = np.gradient(seg, axis=0)
     n = np.stack([-d[:, 1], d[:, 0]], -1)
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-9)
-    low_z = np.arange(0.1, 2.0, 0.2)
-    high_z = np.arange(2.0, height, 0.5)
+    low_z = np.arange(0.1, 1.65, 0.15)
+    high_z = np.arange(1.9, height, 0.75)
     pts, cols = [], []
     for depth in (0.0, 0.3):  # two layers near the ground so a crash holds > 100 points
         p = seg + n * depth
         pz = np.repeat(p, len(low_z), 0)
         pts.append(np.concatenate([pz, np.tile(low_z, len(p))[:, None]], 1))
         cols.append(np.tile(color * 0.85, (len(pz), 1)))
-    p = seg[::2]
+    p = seg[::4]
     pz = np.repeat(p, len(high_z), 0)
     z = np.tile(high_z, len(p))
-    along = np.repeat(np.arange(len(p)) * 0.5, len(high_z))
+    along = np.repeat(np.arange(len(p)) * 0.8, len(high_z))
     window = ((along % 3.0) > 1.0) & ((z % 3.2) > 1.2)  # window grid
     c = np.where(window[:, None], np.array([0.25, 0.32, 0.40]), color)
     pts.append(np.concatenate([pz, z[:, None]], 1))

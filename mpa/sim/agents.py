@@ -21,7 +21,7 @@ import numpy as np
 from mpa.geometry import cumulative_length, polyline_interp, wrap_angle
 from mpa.scene.model import CONTROLLERS, Scene
 
-LOG, CONST_VEL, IDM, PEDESTRIAN, ATTACKER = range(len(CONTROLLERS))
+LOG, CONST_VEL, IDM, PEDESTRIAN, ATTACKER, LOG_IDM = range(len(CONTROLLERS))
 LOOKAHEAD = 60.0  # [m] leader search distance along an agent's path
 LOOKAHEAD_SAMPLES = 31
 PATH_SPACING = 0.5  # [m]
@@ -52,6 +52,8 @@ class AgentContext:
     attack_until: np.ndarray  # [s] end of each attacker's attack window
     log: np.ndarray  # (A, T, 4)
     log_valid: np.ndarray  # (A, T)
+    log_steps: np.ndarray  # (A,) recorded steps of log_idm agents (0 for the others)
+    log_s: np.ndarray  # (A, T) arc length of each log row along the agent's path
 
     @property
     def num_agents(self) -> int:
@@ -63,7 +65,7 @@ def build_agent_context(scene: Scene) -> AgentContext:
     paths, widths = [], []
     ctrl = np.array([CONTROLLERS.index(s.controller) for s in scene.agents], dtype=np.int64)
     for i, spec in enumerate(scene.agents):
-        if spec.controller == "idm":
+        if spec.controller in ("idm", "log_idm"):
             path = scene.lane_path(spec.params["lanes"])
             widths.append(min(scene.lane(lid).width for lid in spec.params["lanes"]) / 2)
         elif spec.controller == "pedestrian":
@@ -120,7 +122,21 @@ def build_agent_context(scene: Scene) -> AgentContext:
         attack_until=param("attack_until", np.inf),
         log=scene.agent_log,
         log_valid=scene.agent_log_valid,
+        log_steps=np.array(
+            [int(s.params.get("log_steps", 0)) if s.controller == "log_idm" else 0 for s in scene.agents], np.int64
+        ),
+        log_s=_log_arc_positions(scene, paths),
     )
+
+
+def _log_arc_positions(scene: Scene, paths: list[np.ndarray]) -> np.ndarray:
+    from mpa.geometry import polyline_project
+
+    out = np.zeros(scene.agent_log.shape[:2])
+    for i, spec in enumerate(scene.agents):  # once per scene load
+        if spec.controller == "log_idm":
+            out[i] = polyline_project(scene.agent_log[i, :, :2], paths[i])[0]
+    return out
 
 
 def _interp_paths(ctx: AgentContext, s: np.ndarray):
@@ -196,6 +212,11 @@ def step_agents(
     new = np.where(is_log[..., None], log_rows, new)
     new_valid = np.where(is_log, log_ok, new_valid)
 
+    # --- recorded agents continued by IDM: replay while the recording lasts
+    replaying = (ctrl == LOG_IDM) & (t_next < ctx.log_steps[None])
+    new = np.where(replaying[..., None], log_rows, new)
+    new_s = np.where(replaying, ctx.log_s[:, tlog][None], new_s)
+
     # --- constant velocity
     cv = ctrl == CONST_VEL
     moved = agents.copy()
@@ -204,7 +225,7 @@ def step_agents(
     new = np.where(cv[..., None], moved, new)
 
     # --- IDM along the lane path with leader detection (others + ego)
-    idm = (ctrl == IDM) & valid
+    idm = ((ctrl == IDM) | ((ctrl == LOG_IDM) & ~replaying)) & valid
     if idm.any():
         others_xy = np.concatenate([agents[..., :2], ego[:, None, :2]], 1)  # (B, A+1, 2)
         others_v = np.concatenate([agents[..., 3], ego[:, None, 3]], 1)

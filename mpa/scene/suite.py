@@ -1,0 +1,110 @@
+"""The benchmark scene suite: presets, splits and the manifest.
+
+Splits: ``train`` (town A), ``in_domain`` (every third train scene, evaluated in the town it
+trained in), ``unseen`` (town B), ``safety_critical`` (both towns, the five adversary kinds in
+turn). Building is deterministic from the seed; each scene folder appears atomically.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+from mpa.errors import InputError
+from mpa.records.atomic import write_text
+from mpa.scene.generator import LAYOUTS, SAFETY_KINDS, build_scene
+from mpa.scene.io import save_scene
+
+PRESETS = {
+    "default": {"train": 60, "in_domain": 20, "unseen": 30, "safety_critical": 10},
+    "paper": {"train": 290, "in_domain": 70, "unseen": 70, "safety_critical": 10},
+}
+
+
+@dataclass(frozen=True)
+class SceneJob:
+    seed: int
+    town: str
+    layout: str | None
+    safety: str | None
+    split: str
+
+
+def suite_jobs(preset: str, seed: int) -> list[SceneJob]:
+    if preset not in PRESETS:
+        raise InputError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
+    n = PRESETS[preset]
+    base = seed * 1_000_000
+    jobs = [SceneJob(base + i, "A", LAYOUTS[i % len(LAYOUTS)], None, "train") for i in range(n["train"])]
+    jobs += [SceneJob(base + 100_000 + i, "B", LAYOUTS[i % len(LAYOUTS)], None, "unseen") for i in range(n["unseen"])]
+    jobs += [
+        SceneJob(
+            base + 200_000 + i,
+            "AB"[(i // len(SAFETY_KINDS)) % 2],
+            None,
+            SAFETY_KINDS[i % len(SAFETY_KINDS)],
+            "safety_critical",
+        )
+        for i in range(n["safety_critical"])
+    ]
+    return jobs
+
+
+def custom_jobs(seed: int, town: str, count: int, safety_critical: bool) -> list[SceneJob]:
+    if count < 1:
+        raise InputError("--count must be >= 1")
+    base = seed * 1_000_000 + 500_000
+    if safety_critical:
+        return [
+            SceneJob(base + i, town, None, SAFETY_KINDS[i % len(SAFETY_KINDS)], "safety_critical") for i in range(count)
+        ]
+    return [
+        SceneJob(base + i, town, LAYOUTS[i % len(LAYOUTS)], None, "train" if town == "A" else "unseen")
+        for i in range(count)
+    ]
+
+
+def _build_one(job: SceneJob, out: str) -> dict:
+    scene = build_scene(job.seed, job.town, job.layout, job.safety, split=job.split)
+    final = Path(out) / scene.id
+    if not (final / "scene.json").is_file():
+        tmp = Path(out) / f".tmp-{scene.id}-{os.getpid()}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        save_scene(scene, tmp)
+        shutil.rmtree(final, ignore_errors=True)
+        os.replace(tmp, final)  # the folder appears whole or not at all
+    return {"id": scene.id, "split": job.split, "town": job.town, "layout": scene.meta["layout"], "safety": job.safety}
+
+
+def build_jobs(jobs: list[SceneJob], out: Path, workers: int = 1, progress=None) -> list[dict]:
+    out.mkdir(parents=True, exist_ok=True)
+    results: list[dict] = []
+    if workers <= 1:
+        for job in jobs:
+            results.append(_build_one(job, str(out)))
+            if progress:
+                progress()
+    else:
+        with ProcessPoolExecutor(workers) as pool:
+            for r in pool.map(_build_one, jobs, [str(out)] * len(jobs)):
+                results.append(r)
+                if progress:
+                    progress()
+    return results
+
+
+def manifest_entries(results: list[dict], in_domain: int, prefix: str = "") -> list[dict]:
+    entries = [{"id": r["id"], "split": r["split"], "path": f"{prefix}{r['id']}"} for r in results]
+    train = [r for r in results if r["split"] == "train"]
+    # every third train scene, the offset cycling so that all layouts are represented
+    picks = [train[i * 3 + i % 3] for i in range(in_domain) if i * 3 + i % 3 < len(train)]
+    entries += [{"id": r["id"], "split": "in_domain", "path": f"{prefix}{r['id']}"} for r in picks]
+    return entries
+
+
+def write_manifest(path: Path, entries: list[dict], **info) -> None:
+    write_text(path, json.dumps({"format": "mpa-scene-manifest/1", **info, "scenes": entries}, indent=1))

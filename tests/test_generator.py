@@ -1,0 +1,113 @@
+import json
+
+import numpy as np
+import pytest
+
+from mpa.agents import make_agent
+from mpa.agents.route_follower import RouteFollower
+from mpa.config import SimConfig
+from mpa.errors import FormatError, InputError
+from mpa.scene.generator import LAYOUTS, build_scene
+from mpa.scene.io import load_scene, save_scene
+from mpa.sim.engine import Engine
+from mpa.sim.runner import run_episode
+from tests.conftest import REPO
+
+
+def test_generator_is_deterministic():
+    a, b = build_scene(7, "B", "merge"), build_scene(7, "B", "merge")
+    assert a.id == b.id
+    np.testing.assert_array_equal(a.ego_log, b.ego_log)
+    np.testing.assert_array_equal(a.agent_log, b.agent_log)
+    np.testing.assert_array_equal(a.splats.means, b.splats.means)
+    c = build_scene(8, "B", "merge")
+    assert not np.array_equal(a.splats.means[:100], c.splats.means[:100])
+
+
+def test_towns_drive_on_opposite_sides():
+    for town, sign in (("A", 1.0), ("B", -1.0)):  # A keeps left (y > 0 heading +x), B keeps right
+        s = build_scene(3, town, "straight")
+        assert np.sign(np.median(s.route[:, 1])) == sign
+        assert s.town == town and s.lanes[0].width == (3.2 if town == "A" else 3.7)
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_each_layout_builds_with_splat_derived_geometry(layout, tmp_path):
+    s = build_scene(11, "A", layout)
+    folder = save_scene(s, tmp_path / s.id)
+    loaded = load_scene(folder)
+    assert len(loaded.ground_points) > 1000 and len(loaded.obstacle_points) > 1000
+    assert loaded.meta["layout"] == layout
+    rec = run_episode(loaded, make_agent("route-follower"), seed=0)
+    assert rec.meta["termination"] == "route_complete" and not rec.arrays["collision"].any()
+
+
+def test_ego_driving_into_a_building_is_a_static_collision():
+    from mpa.render.splats import Semantic
+
+    s = build_scene(3, "B", "straight")
+    eng = Engine(s, SimConfig(traffic_jitter=0.0, off_route_distance=50.0))
+    walls = s.splats.means[(s.splats.semantic == Semantic.BUILDING) & (s.splats.means[:, 2] < 1.0)]
+    walls = walls[walls[:, 1] < 0]
+
+    # a point in the middle of a façade (walls on both sides of it)
+    def inside_a_facade(p):
+        return len(np.unique(np.round(walls[np.abs(walls[:, 0] - p[0]) < 1.2, 0], 2))) >= 11  # 0.2 m spacing
+
+    mid = [p for p in walls[np.argsort(np.abs(walls[:, 0] - 60.0))][:400] if inside_a_facade(p)]
+    target = mid[0]
+    st = eng.reset(1)
+    st = st.replace(ego=np.array([[target[0], target[1] + 4.0, -np.pi / 2, 4.0, 0.0]]), progress=np.array([60.0]))
+    hit = False
+    for _ in range(8):
+        st, out = eng.step(st, np.zeros((1, 2)))
+        hit |= bool(out.collision_static[0])
+    assert hit
+
+
+def test_bad_generator_arguments():
+    with pytest.raises(InputError):
+        build_scene(0, "C")
+    with pytest.raises(InputError):
+        build_scene(0, "A", "spiral")
+    with pytest.raises(InputError):
+        build_scene(0, "A", safety="meteor")
+
+
+def test_route_leaving_the_drivable_area_is_rejected(tmp_path):
+    from safetensors.numpy import load_file, save_file
+
+    from mpa.scene.builders import BUILDERS
+
+    folder = save_scene(BUILDERS["straight_lead"](steps=20), tmp_path / "s")
+    arrays = load_file(str(folder / "arrays.safetensors"))
+    arrays["route"][50, 1] = 40.0
+    save_file(arrays, str(folder / "arrays.safetensors"))
+    with pytest.raises(FormatError) as err:
+        load_scene(folder)
+    assert err.value.field == "route[50]"
+
+
+@pytest.fixture(scope="session")
+def default_suite(tmp_path_factory):
+    from mpa.scene import suite
+
+    out = tmp_path_factory.mktemp("suite")
+    results = suite.build_jobs(suite.suite_jobs("default", 0), out, workers=2)
+    return out, results
+
+
+@pytest.mark.slow
+def test_default_suite_matches_the_manifest_and_is_feasible(default_suite):
+    out, results = default_suite
+    manifest = json.loads((REPO / "scenes" / "manifest.json").read_text())
+    listed = {e["id"] for e in manifest["scenes"] if e["split"] not in ("demo", "in_domain")}
+    assert {r["id"] for r in results} == listed
+    for r in results:
+        scene = load_scene(out / r["id"])
+        rec = run_episode(scene, make_agent("route-follower"), seed=0)
+        assert rec.meta["termination"] == "route_complete", r["id"]
+        assert rec.meta["metrics"]["rc"] == 100.0 and not rec.arrays["collision"].any(), r["id"]
+        if r["split"] == "safety_critical":
+            naive = run_episode(scene, RouteFollower(ignore_agents=True), seed=0)
+            assert naive.meta["termination"] == "collision_agent", r["id"]
