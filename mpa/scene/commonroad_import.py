@@ -305,7 +305,7 @@ def _finish(
     ego_obstacle,
 ):
     from mpa.render.splats import GaussianCloud
-    from mpa.scene.generator import _near_route, _pad_rows, _drive
+    from mpa.scene.generator import _drive, _near_route, _pad_rows
     from mpa.scene.splatting import TOWNS, road_splats, roadside_splats
 
     style = TOWNS[town]
