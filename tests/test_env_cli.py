@@ -47,7 +47,8 @@ def test_env_control_mode_and_bev_observer():
         load_scene(resolve_scene("intersection_left")), observer=BEVRasterObserver(64, 0.5), action_mode="control"
     )
     obs, info = env.reset(seed=1)
-    assert obs.shape == (5, 64, 64) and obs[0].sum() > 0 and obs[4].sum() > 0
+    assert obs.shape == (6, 64, 64) and obs[0].sum() > 0 and obs[1].sum() > 0 and obs[5].sum() > 0
+    assert (obs[1] <= obs[0]).mean() > 0.95  # lane centre lines lie on the drivable area
     obs, *_ = env.step({"acc": 1.0, "steer_rate": 0.0})
     assert env.observation_space.contains(obs)
     assert isinstance(env, gym.Env)
@@ -122,3 +123,19 @@ def test_episode_png_is_written_and_not_blank(tmp_path):
     rec = run_episode(scene, make_agent("route-follower"), seed=0, config=SimConfig(max_steps=30))
     img = cv2.imread(str(render_episode_png(rec, scene, tmp_path / "e.png")))
     assert img is not None and img.shape[0] > 200 and img.std() > 10
+
+
+def test_env_with_camera_observations_like_hugsim():
+    from mpa.render.observer import CameraObserver
+    from mpa.render.splats import Semantic
+
+    env = ClosedLoopEnv(load_scene(resolve_scene("straight_lead")), observer=CameraObserver(48, 80))
+    obs, _ = env.reset(seed=0)
+    assert set(obs) == {"rgb", "semantic", "depth"} and len(obs["rgb"]) == 6
+    assert env.observation_space.contains(obs)
+    front = obs["semantic"]["CAM_FRONT"]
+    assert (front[-5:] == Semantic.ROAD).mean() > 0.5  # the road is in front of the ego
+    assert (front[:3] == Semantic.SKY).mean() > 0.2 or (front[:3] == Semantic.BUILDING).mean() > 0.2
+    assert obs["depth"]["CAM_FRONT"][-1].mean() < obs["depth"]["CAM_FRONT"][30].mean()  # near ground is closer
+    obs2, *_ = env.step(np.stack([np.arange(1, 7) * 4.0, np.zeros(6)], -1))
+    assert not np.array_equal(obs["rgb"]["CAM_FRONT"], obs2["rgb"]["CAM_FRONT"])  # the view moved

@@ -121,6 +121,9 @@ def pack(lists, uv, depth, conic, radius, opacity, colors, semantic):
 
 @njit(cache=True, parallel=True)
 def rasterize(start, packed, packed_sem, n_classes, width, height, background):
+    """Per tile, gaussians in depth order; each one visits only the pixels of its 3-sigma
+    square inside the tile, so small far-away splats cost a few pixels, not the whole tile.
+    Per-pixel state (transmittance, sums, done flag) keeps the exact front-to-back result."""
     tx = (width + TILE - 1) // TILE
     ty = (height + TILE - 1) // TILE
     rgb = np.zeros((height, width, 3), np.float32)
@@ -129,46 +132,63 @@ def rasterize(start, packed, packed_sem, n_classes, width, height, background):
     alpha_out = np.zeros((height, width), np.float32)
     for tile in prange(tx * ty):
         tyi, txi = tile // tx, tile % tx
-        weights = np.zeros(n_classes)
-        for py in range(tyi * TILE, min((tyi + 1) * TILE, height)):
-            for px in range(txi * TILE, min((txi + 1) * TILE, width)):
-                fxp, fyp = px + 0.5, py + 0.5
-                T = 1.0
-                r0 = r1 = r2 = 0.0
-                d = 0.0
-                for k in range(n_classes):
-                    weights[k] = 0.0
-                for q in range(start[tile], start[tile + 1]):
-                    dx, dy = fxp - packed[q, 0], fyp - packed[q, 1]
-                    rg = packed[q, 6]
-                    if abs(dx) > rg or abs(dy) > rg:
+        x0, y0 = txi * TILE, tyi * TILE
+        x1, y1 = min(x0 + TILE, width), min(y0 + TILE, height)
+        T = np.ones((TILE, TILE))
+        acc = np.zeros((TILE, TILE, 4))  # r, g, b, depth
+        weights = np.zeros((TILE, TILE, n_classes))
+        done = np.zeros((TILE, TILE), np.bool_)
+        active = (x1 - x0) * (y1 - y0)
+        for q in range(start[tile], start[tile + 1]):
+            if active == 0:
+                break
+            u, v, rg = packed[q, 0], packed[q, 1], packed[q, 6]
+            ca, cb, cc, op = packed[q, 2], packed[q, 3], packed[q, 4], packed[q, 5]
+            # pixels whose centre lies within the gaussian's square: |px + 0.5 - u| <= r
+            px0 = max(x0, int(math.ceil(u - rg - 0.5)))
+            px1 = min(x1 - 1, int(math.floor(u + rg - 0.5)))
+            py0 = max(y0, int(math.ceil(v - rg - 0.5)))
+            py1 = min(y1 - 1, int(math.floor(v + rg - 0.5)))
+            for py in range(py0, py1 + 1):
+                dy = py + 0.5 - v
+                for px in range(px0, px1 + 1):
+                    ly, lx = py - y0, px - x0
+                    if done[ly, lx]:
                         continue
-                    power = -0.5 * (packed[q, 2] * dx * dx + packed[q, 4] * dy * dy) - packed[q, 3] * dx * dy
+                    dx = px + 0.5 - u
+                    power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy
                     if power > 0.0:
                         continue
-                    alpha = min(ALPHA_MAX, packed[q, 5] * math.exp(power))
+                    alpha = min(ALPHA_MAX, op * math.exp(power))
                     if alpha < ALPHA_MIN:
                         continue
-                    test_t = T * (1.0 - alpha)
+                    t_now = T[ly, lx]
+                    test_t = t_now * (1.0 - alpha)
                     if test_t < T_MIN:
-                        break
-                    w = alpha * T
-                    r0 += packed[q, 8] * w
-                    r1 += packed[q, 9] * w
-                    r2 += packed[q, 10] * w
-                    d += packed[q, 7] * w
+                        done[ly, lx] = True
+                        active -= 1
+                        continue
+                    w = alpha * t_now
+                    acc[ly, lx, 0] += packed[q, 8] * w
+                    acc[ly, lx, 1] += packed[q, 9] * w
+                    acc[ly, lx, 2] += packed[q, 10] * w
+                    acc[ly, lx, 3] += packed[q, 7] * w
                     if packed_sem[q] < n_classes:
-                        weights[packed_sem[q]] += w
-                    T = test_t
-                rgb[py, px, 0] = r0 + T * background[0]
-                rgb[py, px, 1] = r1 + T * background[1]
-                rgb[py, px, 2] = r2 + T * background[2]
-                acc = 1.0 - T
-                alpha_out[py, px] = acc
-                dep[py, px] = d / acc if acc > 1e-6 else 0.0
-                best, kbest = T, n_classes - 1  # the sky / background class wins ties
+                        weights[ly, lx, packed_sem[q]] += w
+                    T[ly, lx] = test_t
+        for py in range(y0, y1):
+            for px in range(x0, x1):
+                ly, lx = py - y0, px - x0
+                t_end = T[ly, lx]
+                rgb[py, px, 0] = acc[ly, lx, 0] + t_end * background[0]
+                rgb[py, px, 1] = acc[ly, lx, 1] + t_end * background[1]
+                rgb[py, px, 2] = acc[ly, lx, 2] + t_end * background[2]
+                a = 1.0 - t_end
+                alpha_out[py, px] = a
+                dep[py, px] = acc[ly, lx, 3] / a if a > 1e-6 else 0.0
+                best, kbest = t_end, n_classes - 1  # the sky / background class wins ties
                 for k in range(n_classes):
-                    if weights[k] > best:
-                        best, kbest = weights[k], k
+                    if weights[ly, lx, k] > best:
+                        best, kbest = weights[ly, lx, k], k
                 sem[py, px] = kbest
     return rgb, dep, sem, alpha_out

@@ -61,6 +61,56 @@ def drive_log(path: np.ndarray, speeds: np.ndarray, steps: int, s0: float = 0.0)
     return np.asarray(rows)
 
 
+def markings_from_lanes(lanes) -> list[tuple[np.ndarray, str]]:
+    """Boundary lines of the lanes: a left boundary shared with an opposite lane is the centre
+    line, every other boundary is solid."""
+    from mpa.scene.roads import offset_line
+
+    out = []
+    lefts = [offset_line(ln.centerline, ln.width / 2) for ln in lanes]
+    for i, ln in enumerate(lanes):
+        out.append((offset_line(ln.centerline, -ln.width / 2), "solid"))
+        shared = False
+        for j, other in enumerate(lanes):
+            if (
+                j != i
+                and len(lefts[j])
+                and np.min(np.linalg.norm(lefts[j][:, None] - lefts[i][None, ::5], axis=-1), axis=0).mean() < 0.3
+            ):
+                shared = True
+        if not shared:
+            out.append((lefts[i], "solid"))
+        else:
+            out.append((lefts[i], "centre"))
+    return out
+
+
+def with_splats(scene: Scene, town: str = "B", seed: int = 0) -> Scene:
+    """Replace hand-made ground / obstacle points by a splat world derived from the map."""
+    from dataclasses import replace
+
+    from mpa.render.splats import GROUND_CLASSES, OBSTACLE_CLASSES, GaussianCloud
+    from mpa.scene.splatting import TOWNS, road_splats, roadside_splats
+
+    rng = np.random.default_rng(seed)
+    style = TOWNS[town]
+    area = unary_union([Polygon(p) for p in scene.drivable_area]).buffer(0)
+    parked = [
+        (scene.agent_log[i, 0, :3], (a.length, a.width, a.height))
+        for i, a in enumerate(scene.agents)
+        if a.params.get("parked")
+    ]
+    splats = GaussianCloud.concat(
+        road_splats(area, markings_from_lanes(scene.lanes), style, rng) + roadside_splats(area, style, rng, parked)
+    )
+    return replace(
+        scene,
+        splats=splats,
+        ground_points=splats.points_of(GROUND_CLASSES),
+        obstacle_points=splats.points_of(OBSTACLE_CLASSES),
+    )
+
+
 def _polygons(area) -> tuple[np.ndarray, ...]:
     geoms = getattr(area, "geoms", [area])
     return tuple(np.asarray(g.exterior.coords)[:-1] for g in geoms)
@@ -182,4 +232,7 @@ def intersection_left_turn(steps: int = 120) -> Scene:
     )
 
 
-BUILDERS = {"straight_lead": straight_lead_car, "intersection_left": intersection_left_turn}
+BUILDERS = {
+    "straight_lead": lambda steps=120: with_splats(straight_lead_car(steps)),
+    "intersection_left": lambda steps=120: with_splats(intersection_left_turn(steps)),
+}

@@ -41,6 +41,30 @@ class DrivableRaster:
         gx, gy = np.meshgrid(xs, ys, indexing="ij")
         self.grid = shapely.contains_xy(area, gx, gy) if not area.is_empty else np.zeros((nx, ny), bool)
 
+    @staticmethod
+    def from_lines(lines, resolution: float = 0.25, half_width: float = 0.3) -> DrivableRaster:
+        """Grid marking the cells within ``half_width`` of any polyline (lane centre lines)."""
+        from mpa.scene.roads import resample
+
+        pts = (
+            np.concatenate([resample(np.asarray(ln, float), resolution / 2) for ln in lines])
+            if lines
+            else np.zeros((1, 2))
+        )
+        r = DrivableRaster.__new__(DrivableRaster)
+        r.res = resolution
+        r.origin = pts.min(0) - 1.0
+        size = np.ceil((pts.max(0) - r.origin + 1.0) / resolution).astype(int) + 1
+        r.grid = np.zeros(tuple(size), bool)
+        k = int(np.ceil(half_width / resolution))
+        ij = np.floor((pts - r.origin) / resolution).astype(np.int64)
+        for dx in range(-k, k + 1):  # a small stencil, once per scene
+            for dy in range(-k, k + 1):
+                if (dx * dx + dy * dy) * resolution**2 <= half_width**2 + 1e-9:
+                    q = np.clip(ij + [dx, dy], 0, np.array(size) - 1)
+                    r.grid[q[:, 0], q[:, 1]] = True
+        return r
+
     def contains(self, xy: np.ndarray) -> np.ndarray:
         ij = np.floor((xy - self.origin) / self.res).astype(np.int64)
         ok = (
@@ -62,6 +86,7 @@ class SceneContext:
     route: np.ndarray
     route_cum: np.ndarray
     drivable: DrivableRaster
+    lane_raster: DrivableRaster
     obstacle_points: np.ndarray
     obstacle_grid: PointGrid
     route_tree: object
@@ -80,6 +105,7 @@ class SceneContext:
             route=scene.route,
             route_cum=cumulative_length(scene.route),
             drivable=DrivableRaster(scene.drivable_area),
+            lane_raster=DrivableRaster.from_lines([ln.centerline for ln in scene.lanes]),
             obstacle_points=obstacles,
             obstacle_grid=PointGrid.build(obstacles),
             route_tree=cKDTree(scene.route),

@@ -49,10 +49,10 @@ class GroundTruthObserver:
 
 
 class BEVRasterObserver:
-    """Ego-centred bird's-eye raster (C, H, W): drivable, route, vehicles, pedestrians, ego.
+    """Ego-centred bird's-eye raster (C, H, W): drivable, lanes, route, vehicles, pedestrians, ego.
     The ego sits at 3/4 of the height facing up; ``resolution`` metres per pixel."""
 
-    CHANNELS = ("drivable", "route", "vehicles", "pedestrians", "ego")
+    CHANNELS = ("drivable", "lanes", "route", "vehicles", "pedestrians", "ego")
 
     def __init__(self, size: int = 128, resolution: float = 0.5):
         self.size, self.res = size, resolution
@@ -75,8 +75,9 @@ class BEVRasterObserver:
         xy, fwd, left = self._pixel_centres_world(ego)
         out = np.zeros((len(self.CHANNELS), self.size, self.size), np.uint8)
         out[0] = engine.ctx.drivable.contains(xy)
+        out[1] = engine.ctx.lane_raster.contains(xy)
         _, lat, _ = polyline_project(xy.reshape(-1, 2), engine.ctx.route, engine.ctx.route_cum)
-        out[1] = (np.abs(lat) < 1.0).reshape(self.size, self.size)
+        out[2] = (np.abs(lat) < 1.0).reshape(self.size, self.size)
         ag = state.agents[world]
         c = engine.ctx.agents
         if len(ag):
@@ -84,10 +85,10 @@ class BEVRasterObserver:
             inside = (np.abs(local[..., 0]) <= c.length[:, None] / 2) & (np.abs(local[..., 1]) <= c.width[:, None] / 2)
             inside &= state.agent_valid[world][:, None]
             ped = np.array([n == "pedestrian" for n in c.names])
-            out[2] = inside[~ped].any(0).reshape(self.size, self.size) if (~ped).any() else 0
-            out[3] = inside[ped].any(0).reshape(self.size, self.size) if ped.any() else 0
+            out[3] = inside[~ped].any(0).reshape(self.size, self.size) if (~ped).any() else 0
+            out[4] = inside[ped].any(0).reshape(self.size, self.size) if ped.any() else 0
         vp = engine.config.vehicle
-        out[4] = (np.abs(fwd) <= vp.length / 2) & (np.abs(left) <= vp.width / 2)
+        out[5] = (np.abs(fwd) <= vp.length / 2) & (np.abs(left) <= vp.width / 2)
         return out
 
 
