@@ -74,25 +74,53 @@ def _sampled(name: str, count: int, seed: int):
     mesh = trimesh.load(path, force="mesh") if path.is_file() else (car_mesh() if name == "car" else pedestrian_mesh())
     points, faces = trimesh.sample.sample_surface(mesh, count, seed=seed)
     colors = np.asarray(mesh.visual.face_colors)[faces, :3] / 255.0
-    return np.asarray(points), colors, mesh.extents
+    return np.asarray(points), colors, np.asarray(mesh.face_normals)[faces], mesh.extents
+
+
+BODY_COLORS = np.array(
+    [
+        [0.78, 0.78, 0.80],
+        [0.15, 0.15, 0.17],
+        [0.65, 0.10, 0.10],
+        [0.12, 0.25, 0.55],
+        [0.85, 0.85, 0.85],
+        [0.45, 0.47, 0.50],
+    ]
+)
+
+
+def _normal_quats(normals: np.ndarray) -> np.ndarray:
+    """Quaternions (w, x, y, z) turning +z onto each unit normal (flat splats on the surface)."""
+    n = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    axis = np.stack([-n[:, 1], n[:, 0], np.zeros(len(n))], -1)  # e_z x n
+    s = np.linalg.norm(axis, axis=1)
+    angle = np.arccos(np.clip(n[:, 2], -1.0, 1.0))
+    axis = np.where(s[:, None] > 1e-9, axis / np.maximum(s[:, None], 1e-12), np.array([1.0, 0.0, 0.0]))
+    return np.concatenate([np.cos(angle / 2)[:, None], axis * np.sin(angle / 2)[:, None]], 1)
 
 
 def asset_splats(
-    kind: str, length: float, width: float, height: float, count: int = 600, seed: int = 0
+    kind: str, length: float, width: float, height: float, count: int = 800, seed: int = 0
 ) -> GaussianCloud:
-    """Splats of a car (any vehicle) or pedestrian scaled to the box (length, width, height)."""
+    """Splats of a car (any vehicle) or pedestrian scaled to the box (length, width, height);
+    flat splats lying on the mesh surface; ``seed`` picks the vehicle's body colour."""
     name = "pedestrian" if kind == "pedestrian" else "car"
-    points, colors, extents = _sampled(name, count, seed)
+    points, colors, normals, extents = _sampled(name, count, 0)
     scale = np.array([length, width, height]) / np.maximum(extents, 1e-6)
     means = points * scale
     means[:, 2] -= means[:, 2].min()
-    size = 0.6 * np.sqrt(length * width / count) if name == "car" else 0.05
+    colors = colors.copy()
+    if name == "car":  # each vehicle gets a body colour of its own (the grey body faces)
+        body = np.all(np.abs(colors - 200 / 255) < 1e-3, axis=1)
+        colors[body] = BODY_COLORS[seed % len(BODY_COLORS)]
     n = len(means)
+    area = 2 * (length * width + length * height + width * height) if name == "car" else 2.5
+    size = 1.2 * np.sqrt(area / count)
     sem = Semantic.PEDESTRIAN if name == "pedestrian" else Semantic.VEHICLE
     return GaussianCloud(
         means,
-        np.full((n, 3), size),
-        np.tile([1.0, 0, 0, 0], (n, 1)),
+        np.tile([size, size, 0.01], (n, 1)),
+        _normal_quats(normals),
         np.full(n, 0.95),
         colors,
         np.full(n, sem, np.uint8),
