@@ -111,3 +111,49 @@ def test_default_suite_matches_the_manifest_and_is_feasible(default_suite):
         if r["split"] == "safety_critical":
             naive = run_episode(scene, RouteFollower(ignore_agents=True), seed=0)
             assert naive.meta["termination"] == "collision_agent", r["id"]
+
+
+def test_presets_have_the_paper_split_sizes():
+    from mpa.scene.suite import PRESETS, suite_jobs
+
+    for name, sizes in PRESETS.items():
+        jobs = suite_jobs(name, 0)
+        counts = {s: sum(j.split == s for j in jobs) for s in ("train", "unseen", "safety_critical")}
+        assert counts == {k: sizes[k] for k in counts}
+        assert {j.town for j in jobs if j.split == "safety_critical"} == {"A", "B"}
+    assert PRESETS["paper"] == {"train": 290, "in_domain": 70, "unseen": 70, "safety_critical": 10}
+
+
+def test_cli_build_count_writes_scenes_and_a_manifest(tmp_path):
+    import subprocess
+    import sys
+
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "mpa.cli",
+            "scenes",
+            "build",
+            "--out",
+            str(tmp_path),
+            "--count",
+            "2",
+            "--town",
+            "B",
+            "--safety-critical",
+            "--seed",
+            "4",
+            "--workers",
+            "1",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert res.returncode == 0, res.stderr
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    assert [e["split"] for e in manifest["scenes"]] == ["safety_critical"] * 2
+    for e in manifest["scenes"]:
+        assert load_scene(tmp_path / e["path"]).meta["safety"] in ("sudden_brake", "cut_in")
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".tmp")]

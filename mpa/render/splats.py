@@ -152,27 +152,27 @@ def _logit(p: np.ndarray) -> np.ndarray:
     return np.log(p / (1 - p))
 
 
+REQUIRED = (
+    "x",
+    "y",
+    "z",
+    "f_dc_0",
+    "f_dc_1",
+    "f_dc_2",
+    "opacity",
+    "scale_0",
+    "scale_1",
+    "scale_2",
+    "rot_0",
+    "rot_1",
+    "rot_2",
+    "rot_3",
+)
+
+
 def write_ply(path: str | Path, cloud: GaussianCloud) -> Path:
     n = len(cloud)
-    names = [
-        "x",
-        "y",
-        "z",
-        "nx",
-        "ny",
-        "nz",
-        "f_dc_0",
-        "f_dc_1",
-        "f_dc_2",
-        "opacity",
-        "scale_0",
-        "scale_1",
-        "scale_2",
-        "rot_0",
-        "rot_1",
-        "rot_2",
-        "rot_3",
-    ]
+    names = [*REQUIRED[:3], "nx", "ny", "nz", *REQUIRED[3:]]
     vertex = np.empty(n, dtype=[(k, "f4") for k in names] + [("semantic", "u1")])
     vertex["x"], vertex["y"], vertex["z"] = cloud.means.T
     for k in ("nx", "ny", "nz"):
@@ -190,24 +190,6 @@ def write_ply(path: str | Path, cloud: GaussianCloud) -> Path:
     with atomic_path(path) as tmp:
         PlyData([PlyElement.describe(vertex, "vertex")], byte_order="<").write(str(tmp))
     return path
-
-
-REQUIRED = (
-    "x",
-    "y",
-    "z",
-    "f_dc_0",
-    "f_dc_1",
-    "f_dc_2",
-    "opacity",
-    "scale_0",
-    "scale_1",
-    "scale_2",
-    "rot_0",
-    "rot_1",
-    "rot_2",
-    "rot_3",
-)
 
 
 def read_ply(path: str | Path) -> GaussianCloud:

@@ -269,41 +269,28 @@ def import_commonroad(xml: str | Path, ego_obstacle: int | None = None, town: st
     return _finish(
         path,
         scenario,
-        lanes,
-        area,
-        route - offset,
-        start_xy - offset,
-        start_yaw,
-        start_v,
-        specs,
-        rows,
-        valid,
-        parked,
         town,
         seed,
-        offset,
-        ego_obstacle,
+        dict(
+            lanes=lanes,
+            area=area,
+            route=route - offset,
+            start=(start_xy - offset, start_yaw, start_v),
+            specs=specs,
+            rows=rows,
+            valid=valid,
+            parked=parked,
+            offset=offset,
+            ego_obstacle=ego_obstacle,
+        ),
     )
 
 
-def _finish(
-    path,
-    scenario,
-    lanes,
-    area,
-    route,
-    start_xy,
-    start_yaw,
-    start_v,
-    specs,
-    rows,
-    valid,
-    parked,
-    town,
-    seed,
-    offset,
-    ego_obstacle,
-):
+def _finish(path, scenario, town, seed, parts: dict):
+    """Splats, the Scene and the route follower's expert drive for an imported scenario."""
+    lanes, area, route, specs, rows = parts["lanes"], parts["area"], parts["route"], parts["specs"], parts["rows"]
+    valid, parked, offset, ego_obstacle = parts["valid"], parts["parked"], parts["offset"], parts["ego_obstacle"]
+    start_xy, start_yaw, start_v = parts["start"]
     from mpa.render.splats import GaussianCloud
     from mpa.scene.generator import _drive, _near_route, _pad_rows
     from mpa.scene.splatting import TOWNS, road_splats, roadside_splats

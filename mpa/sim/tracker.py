@@ -252,6 +252,15 @@ class ILQRTracker:
             new_states[:, k + 1], new_inputs[:, k], jac[:, k] = self._step(cur, u)
         return new_states, new_inputs, jac
 
+    def _result(self, states, inputs, iters, ref) -> TrackerResult:
+        return TrackerResult(
+            control=inputs[:, 0].copy(),
+            states=states,
+            inputs=inputs,
+            iterations_run=iters,
+            cost=self.cost(states, inputs, ref),
+        )
+
     def cost(self, states, inputs, ref) -> np.ndarray:
         err = states - ref
         err[..., 2] = wrap_angle(err[..., 2])
@@ -289,13 +298,7 @@ class ILQRTracker:
                 self.p.iterations,
                 self.p.convergence_threshold,
             )
-            return TrackerResult(
-                control=inputs[:, 0].copy(),
-                states=states,
-                inputs=inputs,
-                iterations_run=iters,
-                cost=self.cost(states, inputs, ref),
-            )
+            return self._result(states, inputs, iters, ref)
         states, inputs, jac = self._rollout(x0, warm_inputs)
         active = np.ones(b, dtype=bool)
         iters = np.zeros(b, dtype=np.int64)
@@ -310,10 +313,4 @@ class ILQRTracker:
             active = active & (diff >= self.p.convergence_threshold)
             if not active.any():
                 break
-        return TrackerResult(
-            control=inputs[:, 0].copy(),
-            states=states,
-            inputs=inputs,
-            iterations_run=iters,
-            cost=self.cost(states, inputs, ref),
-        )
+        return self._result(states, inputs, iters, ref)
