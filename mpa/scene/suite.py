@@ -89,7 +89,11 @@ def build_jobs(jobs: list[SceneJob], out: Path, workers: int = 1, progress=None)
             if progress:
                 progress()
     else:
-        with ProcessPoolExecutor(workers) as pool:
+        import multiprocessing
+
+        # spawn, not fork: the parent may already run numba's OpenMP threads, and forking a
+        # process that uses GNU OpenMP aborts the child
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
             for r in pool.map(_build_one, jobs, [str(out)] * len(jobs)):
                 results.append(r)
                 if progress:
