@@ -31,6 +31,13 @@ def sim_run(
     out: Path = typer.Option(Path("out/episode"), help="output folder for the record"),
     export_hugsim: bool = typer.Option(False, "--export-hugsim", help="also write OUT/hugsim/ in HUGSIM's format"),
     max_steps: int = typer.Option(200, help="episode step limit"),
+    select: str = typer.Option(
+        "base", help="base: execute the agent's plan; oracle: argmax of weighted oracle Q over 21 candidates"
+    ),
+    weights: str = typer.Option("1,1,1,1", help="principle weights route,dist,collision,speed (oracle selection)"),
+    candidates: bool = typer.Option(
+        False, "--candidates", help="score and record the 21 candidates also with --select base"
+    ),
 ) -> None:
     """Run one closed-loop episode; write the record, OUT/metrics.json and OUT/episode.png."""
     from rich.progress import Progress
@@ -47,10 +54,25 @@ def sim_run(
         sc = load_scene(resolve_scene(scene))
         driver = make_agent(agent)
         cfg = SimConfig(max_steps=max_steps)
+        from mpa.sim.runner import SelectionConfig
+
+        try:
+            w = tuple(float(x) for x in weights.split(","))
+        except ValueError as exc:
+            raise MPAError(f"--weights must be 4 comma-separated numbers, got {weights!r}") from exc
+        if len(w) != 4:
+            raise MPAError(f"--weights must be 4 comma-separated numbers, got {weights!r}")
+        selection = SelectionConfig(mode=select, weights=w, candidates=candidates)
         with Progress(transient=True, disable=not sys.stderr.isatty()) as bar:
             task = bar.add_task(f"{sc.id} / {agent}", total=max_steps)
             rec = run_episode(
-                sc, driver, seed=seed, config=cfg, agent_name=agent, progress=lambda n: bar.advance(task, n)
+                sc,
+                driver,
+                seed=seed,
+                config=cfg,
+                agent_name=agent,
+                progress=lambda n: bar.advance(task, n),
+                selection=selection,
             )
         rec.meta["path"] = str(out)
         rec.save(out)

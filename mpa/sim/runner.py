@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
 from mpa.config import SimConfig
+from mpa.errors import InputError
 from mpa.metrics.hugsim import score_episode
 from mpa.records.episode import EpisodeRecord
 from mpa.scene.model import Scene
@@ -144,6 +146,122 @@ class EpisodeRecorder:
         return rec
 
 
+@dataclass(frozen=True)
+class SelectionConfig:
+    """How the executed plan is chosen each step.
+
+    mode "base": the agent's plan is executed. mode "oracle": the agent's plan is augmented
+    into the 21 counterfactual behaviours, each scored by the simulator's T-step discounted
+    per-principle returns from forked states, and the argmax of the weighted total is executed.
+    ``candidates`` computes and records the scored candidates in "base" mode too (the viewer)."""
+
+    mode: str = "base"
+    weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+    enabled: tuple[bool, bool, bool, bool] = (True, True, True, True)
+    horizon: int = 5
+    gamma: float = 0.9
+    candidates: bool = False
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("base", "oracle"):
+            raise InputError(f"selection mode must be 'base' or 'oracle', got {self.mode!r}")
+        if len(self.weights) != 4 or len(self.enabled) != 4 or not all(np.isfinite(self.weights)):
+            raise InputError("selection needs 4 finite weights and 4 enabled flags (route, dist, collision, speed)")
+        if self.horizon < 1 or not (0.0 < self.gamma <= 1.0):
+            raise InputError("selection horizon must be >= 1 and gamma in (0, 1]")
+
+
+@dataclass
+class StepView:
+    """What one driven step showed: the pre-step state, the base plan, the scored candidates
+    (K, H, 2) with their Q (K, 4) and weighted totals, the chosen index (-1: base plan)."""
+
+    state: WorldState
+    base_plan: np.ndarray
+    candidates: np.ndarray
+    q: np.ndarray
+    totals: np.ndarray
+    chosen: int
+    executed: np.ndarray
+    out: object
+
+
+class EpisodeDriver:
+    """Steps one episode: agent -> (candidates, oracle Q, selection) -> engine -> record.
+    ``mpa sim run`` and the viewer both drive episodes through this class."""
+
+    def __init__(
+        self,
+        scene: Scene,
+        agent,
+        seed: int = 0,
+        config: SimConfig = SimConfig(),
+        selection: SelectionConfig = SelectionConfig(),
+        agent_name: str = "agent",
+    ):
+        self.engine = Engine(scene, config)
+        self.agent, self.seed, self.selection, self.agent_name = agent, seed, selection, agent_name
+        self.state = self.engine.reset(1, seed=seed)
+        self.recorder = EpisodeRecorder(self.engine)
+        self.last: StepView | None = None
+
+    @property
+    def done(self) -> bool:
+        return bool(self.state.done[0])
+
+    def score(self, q: np.ndarray, weights=None, enabled=None) -> np.ndarray:
+        from mpa.counterfactual.oracle import rank
+
+        return rank(
+            q,
+            self.selection.weights if weights is None else weights,
+            self.selection.enabled if enabled is None else enabled,
+        )
+
+    def step(self) -> StepView:
+        from mpa.counterfactual.augment import augment
+        from mpa.counterfactual.oracle import oracle_q
+
+        if self.done:
+            raise InputError("episode is over")
+        sel = self.selection
+        base = self.agent.plan_batch(self.engine, self.state)[0]
+        cands = np.zeros((0, *base.shape))
+        q = np.zeros((0, 4))
+        totals = np.zeros(0)
+        chosen = -1
+        executed = base
+        if sel.mode == "oracle" or sel.candidates:
+            step = int(self.state.step[0])
+            cands = augment(base, rng=np.random.default_rng([self.seed, step])).plans
+            q = oracle_q(self.engine, self.state, cands, sel.horizon, sel.gamma)
+            totals = self.score(q)
+            if sel.mode == "oracle":
+                chosen = int(np.argmax(totals))
+                executed = cands[chosen]
+        pre = self.state
+        self.state, out = self.engine.step_plans(self.state, executed[None])
+        self.recorder.add(pre, executed, out, candidates=cands, q=q, q_true=q, chosen=chosen)
+        self.last = StepView(pre, base, cands, q, totals, chosen, executed, out)
+        return self.last
+
+    def finish(self) -> EpisodeRecord:
+        meta = {
+            "scene": self.engine.scene.id,
+            "agent": self.agent_name,
+            "seed": self.seed,
+            "steps": len(self.recorder.chosen),
+            "selection": {
+                "mode": self.selection.mode,
+                "weights": list(self.selection.weights),
+                "enabled": list(self.selection.enabled),
+                "horizon": self.selection.horizon,
+                "gamma": self.selection.gamma,
+            },
+        }
+        return self.recorder.finish(meta)
+
+
 def run_episode(
     scene: Scene,
     agent,
@@ -151,15 +269,11 @@ def run_episode(
     config: SimConfig = SimConfig(),
     agent_name: str = "agent",
     progress: Callable[[int], None] | None = None,
+    selection: SelectionConfig = SelectionConfig(),
 ) -> EpisodeRecord:
-    engine = Engine(scene, config)
-    state = engine.reset(1, seed=seed)
-    rec = EpisodeRecorder(engine)
-    while not state.done[0]:
-        plan = agent.plan_batch(engine, state)
-        new_state, out = engine.step_plans(state, plan)
-        rec.add(state, plan[0], out)
-        state = new_state
+    driver = EpisodeDriver(scene, agent, seed, config, selection, agent_name)
+    while not driver.done:
+        driver.step()
         if progress is not None:
             progress(1)
-    return rec.finish({"scene": scene.id, "agent": agent_name, "seed": seed, "steps": len(rec.chosen)})
+    return driver.finish()

@@ -1,0 +1,1 @@
+"""Counterfactual behaviours of a base plan and their simulator-scored values."""
