@@ -98,6 +98,48 @@ def sim_run(
     )
 
 
+@app.command("viz")
+def viz(
+    scene: str = typer.Option(None, help="scene folder or bundled id to drive live (default: straight_lead)"),
+    record: str = typer.Option(None, help="episode record folder to replay"),
+    splats: str = typer.Option(None, help="a 3DGS .ply to view"),
+    host: str = typer.Option("127.0.0.1", help="bind address (loopback unless asked otherwise)"),
+    port: int = typer.Option(8080, help="port"),
+    out: Path = typer.Option(Path("out/viz"), help="export folder"),
+    seed: int = typer.Option(0, help="random seed of live episodes"),
+) -> None:
+    """Open the browser viewer (viser)."""
+    from mpa_viz.app import main as viz_main
+
+    viz_main(scene=scene, record=record, splats=splats, host=host, port=port, out=str(out), seed=seed)
+
+
+@app.command("record")
+def record_export(
+    folder: Path = typer.Argument(..., help="episode record folder"),
+    rrd: Path = typer.Option(..., "--rrd", help="output .rrd file for the rerun viewer"),
+    cameras: bool = typer.Option(True, help="render the six cameras per step (scenes with splats)"),
+    seed: int = typer.Option(0, help="export is deterministic; accepted so every command takes --seed"),
+) -> None:
+    """Write an episode record for the rerun viewer."""
+    from mpa.records.episode import EpisodeRecord
+    from mpa.records.rerun_export import write_rrd
+    from mpa.scene.catalog import resolve_scene
+    from mpa.scene.io import load_scene
+
+    try:
+        rec = EpisodeRecord.load(folder)
+        scene = None
+        try:
+            scene = load_scene(resolve_scene(rec.meta.get("scene", "")))
+        except MPAError:
+            scene = None
+        write_rrd(rec, rrd, scene, (90, 160) if cameras else None)
+    except MPAError as exc:
+        _fail(exc)
+    typer.echo(json.dumps({"rrd": str(rrd), "steps": rec.num_steps}))
+
+
 @app.command("score")
 def score(
     folder: Path = typer.Argument(..., help="episode record folder (or HUGSIM folder with --hugsim)"),

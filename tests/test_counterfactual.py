@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from mpa.counterfactual.augment import AugmentConfig, augment
+from mpa.counterfactual.augment import augment
 from mpa.counterfactual.oracle import oracle_q, rank
 from mpa.errors import InputError
 from mpa.sim.engine import Engine
@@ -39,5 +39,8 @@ def test_oracle_prefers_progress_and_punishes_collision():
     # weights change the ranking
     w_progress = rank(q, [1, 0, 0, 0])
     w_safety = rank(q, [0, 0, 1, 0], enabled=[1, 1, 1, 1])
-    assert np.argmax(w_progress) != np.argmax(w_safety) or q[:, Principle.COLLISION].max() == q[np.argmax(w_progress), Principle.COLLISION]
+    assert (
+        np.argmax(w_progress) != np.argmax(w_safety)
+        or q[:, Principle.COLLISION].max() == q[np.argmax(w_progress), Principle.COLLISION]
+    )
     np.testing.assert_allclose(rank(q, [1, 1, 1, 1], enabled=[0, 0, 0, 0]), 0.0)

@@ -1,0 +1,112 @@
+"""What the viewer draws for one step, from a live driver or a recorded episode."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mpa.geometry import ego_to_world
+from mpa.records.episode import EpisodeRecord
+from mpa.sim.rewards import PRINCIPLE_NAMES
+
+
+@dataclass
+class Frame:
+    """One step. Boxes are [x, y, z, w, l, h, yaw]; plans in the world frame with the ego
+    position first: base (H+1, 2), candidates (K, H+1, 2); q (K, 4) per principle; totals (K,)
+    weighted; chosen: index of the executed candidate (-1 = the base plan)."""
+
+    step: int
+    time: float
+    ego_box: np.ndarray
+    agent_boxes: np.ndarray
+    agent_valid: np.ndarray
+    agent_names: list[str]
+    base_world: np.ndarray
+    candidates_world: np.ndarray
+    q: np.ndarray
+    totals: np.ndarray
+    chosen: int
+    trail: np.ndarray  # (T, 2) past ego positions
+    metrics: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def best(self) -> int:
+        """The candidate with the largest weighted total (-1 without candidates)."""
+        return int(np.argmax(self.totals)) if len(self.totals) else -1
+
+    def breakdown(self, index: int) -> dict[str, float]:
+        """Per-principle values of candidate ``index`` plus its weighted total."""
+        if index < 0 or index >= len(self.q):
+            return {}
+        out = {name: float(v) for name, v in zip(PRINCIPLE_NAMES, self.q[index])}
+        out["total"] = float(self.totals[index])
+        return out
+
+
+def world_plan(plan: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """(..., H, 2) ego-frame plans -> (..., H+1, 2) world polylines starting at the ego."""
+    plan = np.asarray(plan, float)
+    if plan.size == 0:
+        return np.zeros((*plan.shape[:-2], 0, 2))
+    flat = plan.reshape(-1, *plan.shape[-2:])
+    world = ego_to_world(flat, np.broadcast_to(pose[:3], (len(flat), 3)))
+    start = np.broadcast_to(pose[:2], (len(flat), 1, 2))
+    return np.concatenate([start, world], 1).reshape(*plan.shape[:-2], plan.shape[-2] + 1, 2)
+
+
+class ReplayIndex:
+    """Random access to the frames of a recorded episode (scrubbing is O(1) per frame)."""
+
+    def __init__(self, record: EpisodeRecord):
+        self.record = record
+        a = record.arrays
+        self.n = record.num_steps
+        self.pose = a["ego_state"][:, :3]
+        self.times = a["timestamps"]
+        fm = a["frame_metrics"]
+        # running means of the per-frame metrics and the best rc so far, computed once
+        counts = np.arange(1, self.n + 1)[:, None]
+        self.running = np.cumsum(fm, axis=0) / counts
+        self.rc = np.minimum(np.maximum.accumulate(a["rc"]), 1.0)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def frame_at_time(self, t: float) -> int:
+        return int(np.clip(np.searchsorted(self.times, t + 1e-9, side="right") - 1, 0, self.n - 1))
+
+    def frame(self, i: int, weights=None, enabled=None) -> Frame:
+        if not 0 <= i < self.n:
+            raise IndexError(f"frame {i} outside 0..{self.n - 1}")
+        a = self.record.arrays
+        q = a["candidate_q"][i]
+        valid_k = ~np.isnan(q).any(-1) & (np.abs(a["candidates"][i]).sum((-1, -2)) > 0)
+        q = q[valid_k]
+        w = np.ones(4) if weights is None else np.asarray(weights, float)
+        e = np.ones(4) if enabled is None else np.asarray(enabled, float)
+        run = self.running[i]
+        metrics = {
+            "rc": 100 * self.rc[i],
+            "nc": 100 * run[0],
+            "dac": 100 * run[1],
+            "ttc": 100 * run[2],
+            "com": 100 * run[3],
+            "hdscore": 100 * run[4] * self.rc[i],
+        }
+        return Frame(
+            step=i,
+            time=float(self.times[i]),
+            ego_box=a["ego_box"][i],
+            agent_boxes=a["agent_boxes"][i],
+            agent_valid=a["agent_valid"][i].astype(bool),
+            agent_names=self.record.agent_names,
+            base_world=world_plan(a["plan"][i], self.pose[i]),
+            candidates_world=world_plan(a["candidates"][i][valid_k], self.pose[i]),
+            q=q,
+            totals=q @ (w * e),
+            chosen=int(a["chosen"][i]),
+            trail=self.pose[: i + 1, :2],
+            metrics=metrics,
+        )

@@ -1,0 +1,140 @@
+"""Scene-building functions: each takes the viser server and (re)draws one layer under a
+hierarchical node name (``/world/...`` for the static scene, ``/episode/...`` per step)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mpa.render.splats import GaussianCloud, covariances
+from mpa.scene.model import Scene
+from mpa_viz.frames import Frame
+
+CLASS_COLORS = {
+    "car": (60, 110, 230),
+    "truck": (40, 80, 180),
+    "bus": (40, 80, 180),
+    "cyclist": (230, 160, 40),
+    "pedestrian": (220, 60, 160),
+}
+EGO_COLOR = (240, 120, 20)
+ROUTE_COLOR = (220, 30, 30)
+LANE_COLOR = (150, 150, 160)
+BASE_COLOR = (255, 255, 255)
+CHOSEN_COLOR = (0, 230, 120)
+MAX_SPLATS = 400_000
+
+
+def score_colors(totals: np.ndarray) -> np.ndarray:
+    """(K, 3) uint8 colours from low (red) through yellow to high (green) weighted scores."""
+    if len(totals) == 0:
+        return np.zeros((0, 3), np.uint8)
+    t = np.asarray(totals, float)
+    span = t.max() - t.min()
+    x = (t - t.min()) / span if span > 1e-12 else np.full(len(t), 0.5)
+    r = np.where(x < 0.5, 1.0, 2.0 * (1.0 - x))
+    g = np.where(x < 0.5, 2.0 * x, 1.0)
+    return (np.stack([r, g, np.full_like(x, 0.15)], -1) * 255).astype(np.uint8)
+
+
+def yaw_wxyz(yaw: float) -> tuple[float, float, float, float]:
+    return (float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2)))
+
+
+def polyline_segments(line: np.ndarray, z: float) -> np.ndarray:
+    """(N, 2) polyline -> (N-1, 2, 3) segments at height z (viser line segments)."""
+    p = np.concatenate([line, np.full((len(line), 1), z)], 1)
+    return np.stack([p[:-1], p[1:]], 1)
+
+
+def add_splats(server, cloud: GaussianCloud, name: str = "/world/splats") -> None:
+    if len(cloud) > MAX_SPLATS:  # keep the browser responsive: a deterministic subsample
+        cloud = cloud.select(np.linspace(0, len(cloud) - 1, MAX_SPLATS).astype(np.int64))
+    server.scene.add_gaussian_splats(
+        name,
+        centers=cloud.means.astype(np.float32),
+        covariances=covariances(cloud).astype(np.float32),
+        rgbs=cloud.colors.astype(np.float32),
+        opacities=cloud.opacity[:, None].astype(np.float32),
+    )
+
+
+def add_static_scene(server, scene: Scene, show_splats: bool = True) -> None:
+    """Splats (or ground points), lanes and the route of a scene."""
+    if show_splats and scene.splats is not None:
+        add_splats(server, scene.splats)
+    elif len(scene.ground_points):
+        server.scene.add_point_cloud(
+            "/world/ground", scene.ground_points[::4].astype(np.float32), (190, 190, 190), point_size=0.15
+        )
+    segs = [polyline_segments(lane.centerline, 0.05) for lane in scene.lanes]
+    if segs:
+        server.scene.add_line_segments(
+            "/world/lanes", np.concatenate(segs).astype(np.float32), LANE_COLOR, thickness=0.08
+        )
+    server.scene.add_line_segments(
+        "/world/route", polyline_segments(scene.route, 0.08).astype(np.float32), ROUTE_COLOR, thickness=0.25
+    )
+
+
+def update_boxes(server, frame: Frame) -> None:
+    e = frame.ego_box
+    server.scene.add_box(
+        "/episode/ego",
+        color=EGO_COLOR,
+        dimensions=(e[4], e[3], e[5]),
+        position=(e[0], e[1], e[5] / 2),
+        wxyz=yaw_wxyz(e[6]),
+    )
+    for i, (box, ok) in enumerate(zip(frame.agent_boxes, frame.agent_valid)):
+        name = f"/episode/agents/{i:03d}"
+        if not ok:
+            server.scene.add_box(name, dimensions=(0.01, 0.01, 0.01), visible=False)
+            continue
+        color = CLASS_COLORS.get(frame.agent_names[i], (120, 120, 120))
+        server.scene.add_box(
+            name,
+            color=color,
+            dimensions=(box[4], box[3], box[5]),
+            position=(box[0], box[1], box[5] / 2),
+            wxyz=yaw_wxyz(box[6]),
+        )
+
+
+def update_plans(server, frame: Frame, shown: int | None = None) -> None:
+    """Base plan (white), candidates coloured by weighted score, the executed / best one
+    highlighted, and the ego's trail."""
+    z = 0.3
+    server.scene.add_line_segments(
+        "/episode/plans/base", polyline_segments(frame.base_world, z).astype(np.float32), BASE_COLOR, thickness=0.12
+    )
+    if len(frame.candidates_world):
+        colors = score_colors(frame.totals)
+        segs = np.concatenate([polyline_segments(c, z - 0.05) for c in frame.candidates_world])
+        seg_colors = np.repeat(colors, frame.candidates_world.shape[1] - 1, axis=0)[:, None].repeat(2, 1)
+        server.scene.add_line_segments("/episode/plans/candidates", segs.astype(np.float32), seg_colors, thickness=0.07)
+        best = frame.chosen if frame.chosen >= 0 else frame.best
+        if shown is not None and 0 <= shown < len(frame.candidates_world):
+            best = shown
+        server.scene.add_line_segments(
+            "/episode/plans/chosen",
+            polyline_segments(frame.candidates_world[best], z + 0.05).astype(np.float32),
+            CHOSEN_COLOR,
+            thickness=0.2,
+        )
+    if len(frame.trail) > 1:
+        server.scene.add_line_segments(
+            "/episode/trail", polyline_segments(frame.trail, 0.1).astype(np.float32), EGO_COLOR, thickness=0.1
+        )
+
+
+def draw_frame(server, frame: Frame, shown: int | None = None) -> None:
+    """All per-step layers in one atomic update (no half-drawn frames in the browser)."""
+    with server.atomic():
+        update_boxes(server, frame)
+        update_plans(server, frame, shown)
+
+
+def colorbar_image(height: int = 16, width: int = 256) -> np.ndarray:
+    """The candidates' colour scale (low -> high) as an image for the GUI."""
+    row = score_colors(np.linspace(0, 1, width))
+    return np.repeat(row[None], height, axis=0)

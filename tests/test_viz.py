@@ -1,0 +1,255 @@
+"""Viewer: scene-layer builders, replay index, live/CLI equivalence, rerun export, and a
+headless-Chromium test of the running app."""
+
+import json
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mpa.agents import make_agent
+from mpa.config import SimConfig
+from mpa.metrics.hugsim import score_episode
+from mpa.scene.catalog import resolve_scene
+from mpa.scene.io import load_scene
+from mpa.sim.runner import SelectionConfig, run_episode
+from mpa_viz import layers
+from mpa_viz.frames import ReplayIndex
+from mpa_viz.live import LiveSession
+
+
+class FakeScene:
+    """Records what the layer builders add (name -> kwargs)."""
+
+    def __init__(self):
+        self.nodes = {}
+
+    def __getattr__(self, method):
+        if not method.startswith("add_"):
+            raise AttributeError(method)
+
+        def add(name, *args, **kwargs):
+            self.nodes[name] = (method, args, kwargs)
+
+        return add
+
+
+class FakeServer:
+    def __init__(self):
+        self.scene = FakeScene()
+
+    def atomic(self):
+        import contextlib
+
+        return contextlib.nullcontext()
+
+
+@pytest.fixture(scope="module")
+def demo():
+    return load_scene(resolve_scene("straight_lead"))
+
+
+def test_score_colors_run_red_to_green():
+    c = layers.score_colors(np.array([0.0, 0.5, 1.0]))
+    assert tuple(c[0]) == (255, 0, 38) and c[2][1] == 255 and c[2][0] == 0
+    assert layers.score_colors(np.array([2.0, 2.0])).shape == (2, 3)
+
+
+def test_layer_builders_name_their_nodes(demo):
+    srv = FakeServer()
+    layers.add_static_scene(srv, demo)
+    assert {"/world/splats", "/world/lanes", "/world/route"} <= set(srv.scene.nodes)
+    method, _, kw = srv.scene.nodes["/world/splats"]
+    assert method == "add_gaussian_splats" and kw["covariances"].shape == (len(demo.splats), 3, 3)
+    live = LiveSession(demo)
+    frame = live.step()
+    layers.draw_frame(srv, frame)
+    names = set(srv.scene.nodes)
+    assert {"/episode/ego", "/episode/plans/base", "/episode/plans/candidates", "/episode/plans/chosen"} <= names
+    assert len([n for n in names if n.startswith("/episode/agents/")]) == demo.num_agents
+    segs = srv.scene.nodes["/episode/plans/candidates"][1][0]
+    assert segs.shape == (21 * 6, 2, 3)
+
+
+def test_replay_index_scrubs_and_keeps_running_metrics(tmp_path, demo):
+    rec = run_episode(
+        demo,
+        make_agent("route-follower"),
+        seed=0,
+        config=SimConfig(max_steps=40),
+        selection=SelectionConfig(candidates=True),
+    )
+    idx = ReplayIndex(rec)
+    assert len(idx) == rec.num_steps == 40
+    assert idx.frame_at_time(2.6) == 10 and idx.frame_at_time(-1) == 0 and idx.frame_at_time(1e3) == 39
+    f = idx.frame(39)
+    assert f.candidates_world.shape == (21, 7, 2) and f.trail.shape == (40, 2)
+    assert f.metrics["hdscore"] == pytest.approx(rec.meta["metrics"]["hdscore"], abs=1e-9)
+    assert f.metrics["nc"] == pytest.approx(rec.meta["metrics"]["nc"], abs=1e-9)
+    w = idx.frame(5, weights=[0, 0, 1, 0])
+    np.testing.assert_allclose(w.totals, w.q[:, 2])
+    with pytest.raises(IndexError):
+        idx.frame(40)
+
+
+def test_viewer_driven_episode_equals_the_cli_episode(tmp_path, demo):
+    live = LiveSession(demo, seed=3, mode="oracle", max_steps=50)
+    while not live.done:
+        live.step()
+    viewer = live.record()
+    out = tmp_path / "cli"
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "mpa.cli",
+            "sim",
+            "run",
+            "--scene",
+            "straight_lead",
+            "--seed",
+            "3",
+            "--select",
+            "oracle",
+            "--candidates",
+            "--max-steps",
+            "50",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert res.returncode == 0, res.stderr
+    from mpa.records.episode import EpisodeRecord
+
+    cli = EpisodeRecord.load(out)
+    assert cli.num_steps == viewer.num_steps
+    for key in viewer.arrays:
+        np.testing.assert_array_equal(cli.arrays[key], viewer.arrays[key], err_msg=key)
+
+
+def test_changing_weights_reranks_the_current_candidates(demo):
+    live = LiveSession(demo)
+    f = live.step()
+    before = f.best
+    live.set_weights([0.0, 0.0, 1.0, 5.0], [True, True, True, True])
+    np.testing.assert_allclose(f.totals, f.q @ np.array([0.0, 0.0, 1.0, 5.0]))
+    live.set_weights([1.0, 1.0, 1.0, 1.0], [False, True, True, True])
+    np.testing.assert_allclose(f.totals, f.q @ np.array([0.0, 1.0, 1.0, 1.0]))
+    assert live.driver.selection.enabled == (False, True, True, True)
+    del before
+
+
+def test_rerun_export_verifies(tmp_path, demo):
+    from mpa.records.rerun_export import write_rrd
+
+    rec = run_episode(
+        demo,
+        make_agent("route-follower"),
+        seed=0,
+        config=SimConfig(max_steps=8),
+        selection=SelectionConfig(candidates=True),
+    )
+    path = write_rrd(rec, tmp_path / "e.rrd", demo, (24, 40))
+    rerun = shutil.which("rerun", path=str(Path(sys.executable).parent)) or shutil.which("rerun")
+    res = subprocess.run([rerun, "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    printed = subprocess.run([rerun, "rrd", "print", str(path)], capture_output=True, text=True, timeout=120).stdout
+    for entity in ("/world/ego", "/world/candidates", "/cameras/CAM_FRONT", "/metrics/nc"):
+        assert entity in printed
+
+
+def test_export_stays_in_the_output_folder_and_scores_like_hugsim(tmp_path, demo):
+    import viser
+
+    from mpa.records.hugsim_format import episode_from_hugsim
+    from mpa_viz.app import ViewerApp
+
+    server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
+    try:
+        app = ViewerApp(server, tmp_path / "exports")
+        app.load_live("straight_lead")
+        for _ in range(5):
+            app.step()
+        paths = app.export()
+        assert all((tmp_path / "exports") in p.resolve().parents for p in paths.values())
+        metrics = json.loads(paths["json"].read_text())["metrics"]
+        theirs = score_episode(episode_from_hugsim(paths["pkl"].parent)).as_dict()
+        assert theirs == pytest.approx(metrics)
+        assert paths["csv"].read_text().count("\n") == 1 + 6  # header + the first step and 5 more
+        app.guarded(lambda: app.open_record(str(tmp_path / "missing")))
+        assert "Error" in app.status.content  # a message, not a dead server
+    finally:
+        server.stop()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+
+
+@pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="Debian chromium is installed by .ci/run")
+def test_browser_step_and_slider_rerank(tmp_path):
+    import viser
+    from playwright.sync_api import sync_playwright
+
+    from mpa_viz.app import ViewerApp
+
+    port = _free_port()
+    server = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
+    try:
+        app = ViewerApp(server, tmp_path / "exports")
+        app.load_live("straight_lead")
+        first_step = app.frame.step
+        with sync_playwright() as p:
+            browser = p.chromium.launch(
+                executable_path=CHROMIUM,
+                headless=True,
+                args=[
+                    "--no-sandbox",
+                    "--no-first-run",
+                    "--disable-background-networking",
+                    "--disable-component-update",
+                    "--disable-sync",
+                ],
+            )
+            page = browser.new_page(viewport={"width": 1280, "height": 800})
+            page.goto(f"http://127.0.0.1:{port}")
+            page.wait_for_selector("canvas", timeout=60_000)
+            page.get_by_role("button", name="Step").click()
+            deadline = time.time() + 30
+            while app.frame.step == first_step and time.time() < deadline:
+                time.sleep(0.1)
+            assert app.frame.step == first_step + 1
+            frame = app.frame
+            old_totals = frame.totals.copy()
+            slider = page.get_by_role("slider").first  # "w route"
+            slider.focus()
+            slider.press("Home")  # route weight -> 0
+            deadline = time.time() + 30
+            while app.weights[0] != 0.0 and time.time() < deadline:
+                time.sleep(0.1)
+            assert app.weights[0] == 0.0
+            np.testing.assert_allclose(frame.totals, frame.q @ (app.weights * app.enabled))
+            assert not np.allclose(frame.totals, old_totals)  # the ranking was recomputed
+            page.wait_for_timeout(4000)
+            shot = tmp_path / "viewer.png"
+            page.screenshot(path=str(shot))
+            browser.close()
+        import cv2
+
+        img = cv2.imread(str(shot))
+        assert img is not None and img.std() > 20  # not blank
+    finally:
+        server.stop()
