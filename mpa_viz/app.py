@@ -41,6 +41,7 @@ class ViewerApp:
         self.seed = seed
         self.lock = threading.RLock()
         self.live: LiveSession | None = None
+        self._quiet = False  # set while the app itself changes a dropdown
         self.replay: ReplayIndex | None = None
         self.frame: Frame | None = None
         self.playing = False
@@ -88,8 +89,8 @@ class ViewerApp:
                 self.cam_images[spec.name] = gui.add_image(blank, label=spec.name)
         with gui.add_folder("Export"):
             self.export_btn = gui.add_button("Export JSON / CSV / HUGSIM")
-        self.split.on_update(lambda _: self._on_split())
-        self.scene_dd.on_update(lambda _: self.guarded(self.load_live))
+        self.split.on_update(lambda _: None if self._quiet else self._on_split())
+        self.scene_dd.on_update(lambda _: None if self._quiet else self.guarded(self.load_live))
         self.mode_dd.on_update(lambda _: self.guarded(self.load_live))
         self.play_btn.on_click(lambda _: self._toggle_play())
         self.step_btn.on_click(lambda _: self.guarded(self.step))
@@ -151,6 +152,15 @@ class ViewerApp:
 
     def load_live(self, scene_ref: str | None = None) -> None:
         scene = load_scene(resolve_scene(scene_ref or self.scene_dd.value))
+        self._quiet = True
+        try:  # show what is loaded in the dropdowns
+            entry = next((e for e in list_scenes() if e["id"] == scene.id), None)
+            if entry is not None and entry["split"] in self.split.options:
+                self.split.value = entry["split"]
+                self.scene_dd.options = self._scene_ids(entry["split"])
+                self.scene_dd.value = scene.id
+        finally:
+            self._quiet = False
         self.replay = None
         self.playing = False
         self.set_scene(scene)

@@ -2,6 +2,7 @@
 headless-Chromium test of the running app."""
 
 import json
+import os
 import shutil
 import socket
 import subprocess
@@ -199,7 +200,10 @@ def _free_port() -> int:
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 
 
-@pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="Debian chromium is installed by .ci/run")
+@pytest.mark.skipif(
+    not Path(CHROMIUM).exists() and not os.environ.get("CI"),
+    reason="needs Debian chromium (.ci/run installs it; never skipped in CI)",
+)
 def test_browser_step_and_slider_rerank(tmp_path):
     import viser
     from playwright.sync_api import sync_playwright
