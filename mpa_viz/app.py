@@ -77,6 +77,9 @@ class ViewerApp:
             self.enable_cb = [gui.add_checkbox(f"use {n}", True) for n in PRINCIPLE_NAMES]
             self.weight_sl = [gui.add_slider(f"w {n}", 0.0, 5.0, 0.1, 1.0) for n in PRINCIPLE_NAMES]
             gui.add_image(layers.colorbar_image(), label="candidate score: low -> high")
+            self.inspect = gui.add_slider(
+                "Inspect candidate", -1, 20, 1, -1, hint="-1: none; its breakdown joins the chart, drawn in yellow"
+            )
         with gui.add_folder("Scores"):
             self.metrics_md = gui.add_markdown("")
             self.chart = None
@@ -97,6 +100,7 @@ class ViewerApp:
         self.reset_btn.on_click(lambda _: self.guarded(self.load_live))
         self.open_btn.on_click(lambda _: self.guarded(lambda: self.open_record(self.record_path.value)))
         self.timeline.on_update(lambda _: self.guarded(lambda: self.show_replay(int(self.timeline.value))))
+        self.inspect.on_update(lambda _: self.guarded(self.draw))
         for h in self.enable_cb + self.weight_sl:
             h.on_update(lambda _: self.guarded(self.on_weights))
         self.export_btn.on_click(lambda event: self.guarded(lambda: self.export(event.client)))
@@ -224,7 +228,7 @@ class ViewerApp:
         f = self.frame
         if f is None:
             return
-        layers.draw_frame(self.server, f)
+        layers.draw_frame(self.server, f, inspected=int(self.inspect.value))
         m = f.metrics
         line = " | ".join(f"{k.upper()} {m[k]:.1f}" for k in ("rc", "nc", "dac", "ttc", "com", "hdscore") if k in m)
         best = f.chosen if f.chosen >= 0 else f.best
@@ -243,7 +247,10 @@ class ViewerApp:
         base_k = self._base_candidate(f)
         names = [*PRINCIPLE_NAMES, "total"]
         fig = go.Figure()
-        for label, k in (("best", best), ("base plan", base_k)):
+        picks = [("chosen" if f.chosen >= 0 else "best", best), ("base plan", base_k)]
+        if 0 <= int(self.inspect.value) < len(f.q):
+            picks.append((f"candidate {int(self.inspect.value)}", int(self.inspect.value)))
+        for label, k in picks:
             b = f.breakdown(k)
             if b:
                 fig.add_bar(name=label, x=names, y=[b[n] for n in names])
@@ -324,7 +331,7 @@ class ViewerApp:
         write_hugsim(folder / "hugsim", record.hugsim_frames(), a["ground_points"], a["obstacle_points"])
         paths = {"json": folder / "metrics.json", "csv": folder / "frames.csv", "pkl": folder / "hugsim" / "data.pkl"}
         if client is not None:
-            for key in ("json", "csv"):
+            for key in ("json", "csv", "pkl"):
                 client.send_file_download(paths[key].name, paths[key].read_bytes())
         self.status.content = f"**Exported** to {folder}"
         return paths

@@ -100,7 +100,10 @@ def update_boxes(server, frame: Frame) -> None:
         )
 
 
-def update_plans(server, frame: Frame, shown: int | None = None) -> None:
+INSPECT_COLOR = (255, 220, 0)
+
+
+def update_plans(server, frame: Frame, shown: int | None = None, inspected: int = -1) -> None:
     """Base plan (white), candidates coloured by weighted score, the executed / best one
     highlighted, and the ego's trail."""
     z = 0.3
@@ -121,17 +124,28 @@ def update_plans(server, frame: Frame, shown: int | None = None) -> None:
             CHOSEN_COLOR,
             thickness=0.2,
         )
+    if 0 <= inspected < len(frame.candidates_world):
+        server.scene.add_line_segments(
+            "/episode/plans/inspected",
+            polyline_segments(frame.candidates_world[inspected], z + 0.1).astype(np.float32),
+            INSPECT_COLOR,
+            thickness=0.18,
+        )
+    else:
+        server.scene.add_line_segments(
+            "/episode/plans/inspected", np.zeros((1, 2, 3), np.float32), INSPECT_COLOR, thickness=0.01, visible=False
+        )
     if len(frame.trail) > 1:
         server.scene.add_line_segments(
             "/episode/trail", polyline_segments(frame.trail, 0.1).astype(np.float32), EGO_COLOR, thickness=0.1
         )
 
 
-def draw_frame(server, frame: Frame, shown: int | None = None) -> None:
+def draw_frame(server, frame: Frame, shown: int | None = None, inspected: int = -1) -> None:
     """All per-step layers in one atomic update (no half-drawn frames in the browser)."""
     with server.atomic():
         update_boxes(server, frame)
-        update_plans(server, frame, shown)
+        update_plans(server, frame, shown, inspected)
 
 
 def colorbar_image(height: int = 16, width: int = 256) -> np.ndarray:
