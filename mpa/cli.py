@@ -16,6 +16,30 @@ sim_app = typer.Typer(no_args_is_help=True, help="Closed-loop simulation.")
 scenes_app = typer.Typer(no_args_is_help=True, help="Benchmark scenes.")
 app.add_typer(sim_app, name="sim")
 app.add_typer(scenes_app, name="scenes")
+agent_app = typer.Typer(no_args_is_help=True, help="Agents and the HUGSIM bridge.")
+app.add_typer(agent_app, name="agent")
+
+
+@agent_app.command("serve-hugsim")
+def agent_serve_hugsim(
+    agent: str = typer.Option("info-cruise", help="observation-level policy (info-cruise; learned policies later)"),
+    output: Path = typer.Option(..., help="HUGSIM output folder holding obs_pipe / plan_pipe"),
+    timeout: float = typer.Option(120.0, help="seconds to wait for each message before giving up"),
+    seed: int = typer.Option(0, help="policy seed"),
+) -> None:
+    """Act as a HUGSIM AD client: read (obs, info) pickles, answer with plans, stop on 'Done'.
+
+    Reads pickles from the local pipes (HUGSIM's protocol; the one documented exception)."""
+    from mpa.bridge.hugsim_client import InfoCruisePolicy, serve_hugsim
+
+    policies = {"info-cruise": InfoCruisePolicy}
+    if agent not in policies:
+        _fail(MPAError(f"unknown observation-level agent {agent!r}; known: {', '.join(policies)}"))
+    try:
+        n = serve_hugsim(policies[agent](), output, timeout=timeout)
+    except MPAError as exc:
+        _fail(exc)
+    typer.echo(json.dumps({"plans": n}))
 
 
 def _fail(exc: Exception) -> None:

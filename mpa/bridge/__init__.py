@@ -1,0 +1,1 @@
+"""HUGSIM's AD-client protocol over named pipes, both directions."""
