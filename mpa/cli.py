@@ -20,6 +20,90 @@ agent_app = typer.Typer(no_args_is_help=True, help="Agents and the HUGSIM bridge
 app.add_typer(agent_app, name="agent")
 
 
+dataset_app = typer.Typer(no_args_is_help=True, help="Expert datasets (zarr).")
+app.add_typer(dataset_app, name="dataset")
+
+
+@dataset_app.command("build")
+def dataset_build(
+    out: Path = typer.Option(Path("data"), help="folder for train.zarr and val.zarr"),
+    split: str = typer.Option("train", help="scene split to read"),
+    holdout: int = typer.Option(6, help="scenes of the split kept for open-loop validation (val.zarr)"),
+    image_hw: str = typer.Option("48,84", help="camera image height,width"),
+    stride: int = typer.Option(2, help="take every n-th expert frame"),
+    seed: int = typer.Option(0, help="random seed (recorded; the build is deterministic)"),
+) -> None:
+    """Render the expert dataset of a split: cameras, ego features, waypoints, auxiliary GT."""
+    from rich.progress import Progress
+
+    from mpa.policies.dataset import build_dataset
+    from mpa.scene.catalog import list_scenes
+
+    try:
+        hw = tuple(int(v) for v in image_hw.split(","))
+        folders = [Path(e["path"]) for e in list_scenes() if e["split"] == split]
+        missing = [f for f in folders if not (f / "scene.json").is_file()]
+        if missing:
+            raise MPAError(f"{len(missing)} scenes of split {split!r} are not built; run `mpa scenes build --seed 0`")
+        train, val = folders[: len(folders) - holdout], folders[len(folders) - holdout :]
+        with Progress(disable=not sys.stderr.isatty()) as bar:
+            task = bar.add_task("rendering expert frames", total=len(folders))
+            build_dataset(train, out / "train.zarr", hw, stride, seed, split, progress=lambda: bar.advance(task))
+            if val:
+                build_dataset(val, out / "val.zarr", hw, stride, seed, split, progress=lambda: bar.advance(task))
+    except (MPAError, ValueError) as exc:
+        _fail(exc)
+    typer.echo(json.dumps({"train": str(out / "train.zarr"), "val": str(out / "val.zarr"), "scenes": len(folders)}))
+
+
+train_app = typer.Typer(no_args_is_help=True, help="Training.")
+app.add_typer(train_app, name="train")
+
+
+@train_app.command("base")
+def train_base(
+    name: str = typer.Argument(..., help="ad-mlp, ltf or vad"),
+    data: Path = typer.Option(Path("data"), help="folder with train.zarr (and val.zarr) from `mpa dataset build`"),
+    out: Path = typer.Option(None, help="checkpoint folder (default: assets/policies/NAME)"),
+    epochs: int = typer.Option(20, help="epochs"),
+    batch_size: int = typer.Option(32, help="batch size"),
+    lr: float = typer.Option(1e-3, help="learning rate"),
+    seed: int = typer.Option(0, help="random seed"),
+) -> None:
+    """Train a base policy open loop (imitation of the expert waypoints)."""
+    from rich.progress import Progress
+
+    from mpa.policies.models import POLICY_NAMES
+    from mpa.policies.train import TrainConfig, train_policy
+
+    if name not in POLICY_NAMES:
+        _fail(MPAError(f"unknown policy {name!r}; known: {', '.join(POLICY_NAMES)}"))
+    target = out or Path(__file__).resolve().parents[1] / "assets" / "policies" / name
+    try:
+        with Progress(disable=not sys.stderr.isatty()) as bar:
+            task = bar.add_task(f"training {name}", total=epochs)
+            info = train_policy(
+                name,
+                data / "train.zarr",
+                target,
+                TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed),
+                data / "val.zarr",
+                progress=lambda row: bar.advance(task),
+            )
+    except MPAError as exc:
+        _fail(exc)
+    typer.echo(
+        json.dumps(
+            {
+                "checkpoint": str(target),
+                "epochs": info["epochs_run"],
+                "minutes": round(info["minutes"], 2),
+                "last": info["history"][-1],
+            }
+        )
+    )
+
+
 @agent_app.command("serve-hugsim")
 def agent_serve_hugsim(
     agent: str = typer.Option("info-cruise", help="observation-level policy (info-cruise; learned policies later)"),

@@ -8,7 +8,15 @@ from mpa.agents.route_follower import RouteFollower
 AGENTS = {"route-follower": RouteFollower}
 
 
+LEARNED = ("ltf", "vad", "ad-mlp")
+
+
 def make_agent(name: str, **kwargs):
-    if name not in AGENTS:
-        raise KeyError(f"unknown agent {name!r}; known: {', '.join(sorted(AGENTS))}")
-    return AGENTS[name](**kwargs)
+    """A driver by CLI name: privileged ones, or a trained base policy from assets/policies."""
+    if name in AGENTS:
+        return AGENTS[name](**kwargs)
+    if name in LEARNED:
+        from mpa.policies.agent import PolicyAgent
+
+        return PolicyAgent.from_name(name)
+    raise KeyError(f"unknown agent {name!r}; known: {', '.join(sorted(AGENTS) + list(LEARNED))}")

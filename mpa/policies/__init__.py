@@ -1,0 +1,1 @@
+"""Open-loop base driving policies (trained by imitation) behind one interface."""

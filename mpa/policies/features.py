@@ -1,0 +1,93 @@
+"""Policy inputs: ego status / history / route features, targets and auxiliary ground truth.
+
+Shared by the dataset builder (from expert logs) and the closed-loop agent (from the engine),
+so training and deployment compute the same features.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mpa.geometry import polyline_interp, polyline_project, world_to_ego
+
+HISTORY = 4  # past poses at 0.5 s (2 log steps) spacing
+LANDMARKS = 5  # route points ahead every 8 m
+EGO_DIM = 4 + 3 + 3 * HISTORY + 2 * LANDMARKS  # v, a, yaw rate, speed limit | command | history | landmarks
+HORIZON = 6
+MAX_AGENTS = 8
+MAX_LANES = 8
+LANE_POINTS = 4
+
+
+def command_of(route: np.ndarray, route_cum: np.ndarray, pose: np.ndarray) -> int:
+    """UniAD command: 0 right, 1 left, 2 straight, from the route 20 m ahead."""
+    s, _, _ = polyline_project(pose[None, :2], route, route_cum)
+    p, _ = polyline_interp(route, route_cum, s + 20.0)
+    lat = world_to_ego(p[None], pose[None, :3])[0, 0, 1]
+    return 1 if lat > 2.0 else (0 if lat < -2.0 else 2)
+
+
+def ego_features(
+    history_poses: np.ndarray,
+    v: float,
+    a: float,
+    yaw_rate: float,
+    speed_limit: float,
+    route: np.ndarray,
+    route_cum: np.ndarray,
+) -> np.ndarray:
+    """history_poses (HISTORY + 1, 3): oldest first, the current pose last."""
+    pose = history_poses[-1]
+    cmd = np.zeros(3)
+    cmd[command_of(route, route_cum, pose)] = 1.0
+    past = world_to_ego(history_poses[:-1, None, :2], np.broadcast_to(pose, (HISTORY, 3)))[:, 0]
+    past_yaw = np.angle(np.exp(1j * (history_poses[:-1, 2] - pose[2])))
+    s, _, _ = polyline_project(pose[None, :2], route, route_cum)
+    marks, _ = polyline_interp(route, route_cum, s + 8.0 * np.arange(1, LANDMARKS + 1))
+    marks = world_to_ego(marks[None], pose[None])[0]
+    return np.concatenate([[v, a, yaw_rate, speed_limit], cmd, np.c_[past, past_yaw].ravel(), marks.ravel()]).astype(
+        np.float32
+    )
+
+
+def agent_targets(pose: np.ndarray, boxes: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """(MAX_AGENTS, 6): nearest valid agents in the ego frame (x, y, cos, sin, l, w) + padding;
+    column 6 is the existence flag."""
+    out = np.zeros((MAX_AGENTS, 7), np.float32)
+    if len(boxes) == 0:
+        return out
+    local = world_to_ego(boxes[None, :, :2], pose[None])[0]
+    d = np.where(valid, np.hypot(local[:, 0], local[:, 1]), np.inf)
+    order = np.argsort(d)[:MAX_AGENTS]
+    order = order[np.isfinite(d[order]) & (d[order] < 40.0)]
+    yaw = boxes[order, 2] - pose[2]
+    out[: len(order)] = np.c_[
+        local[order], np.cos(yaw), np.sin(yaw), boxes[order, 3], boxes[order, 4], np.ones(len(order))
+    ]
+    return out
+
+
+def lane_targets(pose: np.ndarray, lane_points: np.ndarray) -> np.ndarray:
+    """(MAX_LANES, LANE_POINTS, 2): the nearest lane pieces (LANE_POINTS points 2 m apart)
+    in the ego frame; lane_points (L, LANE_POINTS, 2) precomputed per scene."""
+    out = np.zeros((MAX_LANES, LANE_POINTS, 2), np.float32)
+    if len(lane_points) == 0:
+        return out
+    local = world_to_ego(lane_points.reshape(1, -1, 2), pose[None])[0].reshape(lane_points.shape)
+    d = np.hypot(local[:, 1, 0], local[:, 1, 1])
+    order = np.argsort(d)[:MAX_LANES]
+    out[: len(order)] = local[order]
+    return out
+
+
+def lane_pieces(lanes, spacing: float = 2.0, step: float = 4.0) -> np.ndarray:
+    """Every lane cut into pieces of LANE_POINTS points (``spacing`` apart), one every ``step`` m."""
+    from mpa.geometry import cumulative_length
+
+    pieces = []
+    for lane in lanes:
+        cum = cumulative_length(lane.centerline)
+        for s0 in np.arange(0.0, max(cum[-1] - spacing * (LANE_POINTS - 1), 0.0) + 1e-9, step):
+            p, _ = polyline_interp(lane.centerline, cum, s0 + spacing * np.arange(LANE_POINTS))
+            pieces.append(p)
+    return np.asarray(pieces, np.float32).reshape(-1, LANE_POINTS, 2)
