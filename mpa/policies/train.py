@@ -76,7 +76,7 @@ def train_policy(
             torch.nn.utils.clip_grad_norm_(policy.parameters(), 5.0)
             opt.step()
             for k, v in losses.items():
-                sums[k] = sums.get(k, 0.0) + float(v) * len(batch["ego"])
+                sums[k] = sums.get(k, 0.0) + float(v.detach()) * len(batch["ego"])
         sched.step()
         row = {"epoch": epoch + 1, **{k: v / n for k, v in sums.items()}}
         if val is not None:

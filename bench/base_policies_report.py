@@ -1,0 +1,186 @@
+"""Base-policy report (issue 5): open-loop L2 on held-out frames, L2 along the policies' own
+closed-loop rollouts (the paper's Figure 2) and closed-loop HUGSIM metrics per split.
+
+    python -m bench.base_policies_report --seed 0
+
+Writes docs/base_policies.md, docs/figures/base_policies_*.png and bench/results_base_policies.json.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import typer
+
+REPO = Path(__file__).resolve().parents[1]
+SPLITS = ("in_domain", "unseen", "safety_critical")
+
+
+def _episode(args):
+    name, scene_path, seed = args
+    from mpa.agents import make_agent
+    from mpa.geometry import world_to_ego
+    from mpa.scene.io import load_scene
+    from mpa.sim.runner import run_episode
+
+    scene = load_scene(scene_path)
+    rec = run_episode(scene, make_agent(name), seed=seed, agent_name=name)
+    a = rec.arrays
+    # L2 of the 3 s waypoint against the expert drive's position 3 s after the same time,
+    # expressed in the current ego frame, as the rollout goes on
+    log = scene.ego_log
+    errs = []
+    for t in range(rec.num_steps):
+        k = min(t + 12, len(log) - 1)
+        expert = world_to_ego(log[None, k : k + 1, :2], a["ego_state"][t, :3][None])[0, 0]
+        errs.append(float(np.linalg.norm(a["plan"][t, -1] - expert)))
+    return name, scene.id, rec.meta["metrics"], errs, rec.meta["termination"]
+
+
+def main(
+    seed: int = typer.Option(0, help="seed of the closed-loop episodes"),
+    workers: int = typer.Option(2, help="processes"),
+    data: Path = Path("data"),
+) -> None:
+    import multiprocessing
+
+    from mpa.policies.dataset import load_dataset
+    from mpa.policies.models import load_policy
+    from mpa.policies.train import open_loop_l2
+    from mpa.scene.catalog import list_scenes
+
+    names = ("ad-mlp", "ltf", "vad")
+    val = load_dataset(data / "val.zarr")
+    results: dict = {"open_loop_l2": {}, "closed_loop": {}, "rollout_l2": {}}
+    for n in names:
+        pol = load_policy(REPO / "assets" / "policies" / n)
+        l2 = open_loop_l2(pol, val)
+        results["open_loop_l2"][n] = {"1s": float(l2[1]), "2s": float(l2[3]), "3s": float(l2[5])}
+        t0 = time.perf_counter()
+        for _ in range(20):
+            pol.predict(val["images"][:1], val["ego"][:1])
+        results.setdefault("latency_ms", {})[n] = 1e3 * (time.perf_counter() - t0) / 20
+    entries = [e for e in list_scenes() if e["split"] in SPLITS]
+    jobs = [(n, e["path"], seed) for n in names for e in entries]
+    split_of = {}
+    for e in entries:
+        split_of.setdefault(Path(e["path"]).name, []).append(e["split"])
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        outs = list(pool.map(_episode, jobs))
+    for n in names:
+        per_split = {}
+        curves = []
+        for name, sid, m, errs, term in outs:
+            if name != n:
+                continue
+            curves.append(errs)
+            for sp in split_of.get(sid, []):
+                per_split.setdefault(sp, []).append(m)
+        results["closed_loop"][n] = {
+            sp: {k: float(np.mean([m[k] for m in ms])) for k in ms[0]} for sp, ms in per_split.items()
+        }
+        length = max(len(c) for c in curves)
+        mat = np.full((len(curves), length), np.nan)
+        for i, c in enumerate(curves):
+            mat[i, : len(c)] = c
+        results["rollout_l2"][n] = np.nanmean(mat[:, :80], axis=0).tolist()
+    (REPO / "bench" / "results_base_policies.json").write_text(json.dumps(results, indent=1))
+    _figures(results)
+    _report(results)
+    print(json.dumps({k: results[k] for k in ("open_loop_l2", "latency_ms")}, indent=1))
+
+
+def _plot(series: dict[str, list[float]], path: Path, title: str, xlabel: str, xs=None) -> None:
+    import cv2
+
+    w, h, m = 640, 360, 50
+    img = np.full((h, w, 3), 255, np.uint8)
+    colors = {"ad-mlp": (200, 60, 40), "ltf": (40, 120, 200), "vad": (40, 160, 60)}
+    vmax = max(max(np.nan_to_num(v)) for v in series.values()) * 1.1 + 1e-9
+    for j, (k, v) in enumerate(series.items()):
+        v = np.asarray(v, float)
+        x = np.arange(len(v)) if xs is None else np.asarray(xs)
+        pts = [
+            (int(m + (w - 2 * m) * (x[i] - x[0]) / max(x[-1] - x[0], 1e-9)), int(h - m - (h - 2 * m) * v[i] / vmax))
+            for i in range(len(v))
+            if np.isfinite(v[i])
+        ]
+        if len(pts) > 1:
+            cv2.polylines(img, [np.array(pts, np.int32)], False, colors.get(k, (0, 0, 0))[::-1], 2, cv2.LINE_AA)
+        cv2.putText(
+            img, k, (m + 100 * j, 25), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colors.get(k, (0, 0, 0))[::-1], 1, cv2.LINE_AA
+        )
+    cv2.rectangle(img, (m, m), (w - m, h - m), (0, 0, 0), 1)
+    cv2.putText(
+        img, f"{title}  (y max {vmax:.1f} m)", (m, h - 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA
+    )
+    cv2.putText(img, xlabel, (w - m - 160, h - 32), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    ok, buf = cv2.imencode(".png", img)
+    path.write_bytes(buf.tobytes())
+
+
+def _figures(r: dict) -> None:
+    fig = REPO / "docs" / "figures"
+    _plot(
+        {n: [v["1s"], v["2s"], v["3s"]] for n, v in r["open_loop_l2"].items()},
+        fig / "base_policies_open_loop_l2.png",
+        "open-loop L2 at 1/2/3 s (held-out frames)",
+        "horizon 1, 2, 3 s",
+        xs=[1, 2, 3],
+    )
+    _plot(
+        {n: v for n, v in r["rollout_l2"].items()},
+        fig / "base_policies_closed_loop_l2.png",
+        "L2 of the 3 s waypoint vs the expert, along the own rollout",
+        "rollout step (0.25 s)",
+    )
+
+
+def _report(r: dict) -> None:
+    lines = [
+        "# Base policies: the open-loop / closed-loop gap",
+        "",
+        "Command: `python -m bench.base_policies_report --seed 0` (after `mpa dataset build --seed 0` and `mpa train base NAME` for each policy).",
+        "",
+        "## Open loop (held-out frames of the train town)",
+        "",
+        "| policy | L2 1 s | L2 2 s | L2 3 s | latency, batch 1 |",
+        "|---|---|---|---|---|",
+    ]
+    for n, v in r["open_loop_l2"].items():
+        lines.append(f"| {n} | {v['1s']:.2f} m | {v['2s']:.2f} m | {v['3s']:.2f} m | {r['latency_ms'][n]:.1f} ms |")
+    lines += [
+        "",
+        "![open-loop L2](figures/base_policies_open_loop_l2.png)",
+        "",
+        "## Closed loop (HUGSIM metrics x100, mean over the split's scenes)",
+        "",
+        "| policy | split | RC | NC | DAC | TTC | COM | HDScore |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for n, per in r["closed_loop"].items():
+        for sp in SPLITS:
+            if sp in per:
+                m = per[sp]
+                lines.append(
+                    f"| {n} | {sp} | {m['rc']:.1f} | {m['nc']:.1f} | {m['dac']:.1f} | {m['ttc']:.1f} | {m['com']:.1f} | {m['hdscore']:.1f} |"
+                )
+    lines += [
+        "",
+        "## Error along the policies' own rollouts (the paper's Figure 2)",
+        "",
+        "At every closed-loop step the 3 s waypoint of the plan is compared with where the expert drive is 3 s later, in the current ego frame; "
+        "open-loop frames start on the expert's states, closed-loop ones on the policy's own, so the error grows as the rollout drifts.",
+        "",
+        "![closed-loop L2](figures/base_policies_closed_loop_l2.png)",
+        "",
+    ]
+    (REPO / "docs" / "base_policies.md").write_text("\n".join(lines))
+
+
+if __name__ == "__main__":
+    typer.run(main)
