@@ -106,7 +106,7 @@ def train_base(
 
 @agent_app.command("serve-hugsim")
 def agent_serve_hugsim(
-    agent: str = typer.Option("info-cruise", help="observation-level policy (info-cruise; learned policies later)"),
+    agent: str = typer.Option("info-cruise", help="info-cruise, or a trained base policy: ad-mlp, ltf, vad"),
     output: Path = typer.Option(..., help="HUGSIM output folder holding obs_pipe / plan_pipe"),
     timeout: float = typer.Option(120.0, help="seconds to wait for each message before giving up"),
     seed: int = typer.Option(0, help="policy seed"),
@@ -116,11 +116,18 @@ def agent_serve_hugsim(
     Reads pickles from the local pipes (HUGSIM's protocol; the one documented exception)."""
     from mpa.bridge.hugsim_client import InfoCruisePolicy, serve_hugsim
 
-    policies = {"info-cruise": InfoCruisePolicy}
-    if agent not in policies:
-        _fail(MPAError(f"unknown observation-level agent {agent!r}; known: {', '.join(policies)}"))
+    learned = ("ad-mlp", "ltf", "vad")
+    if agent not in ("info-cruise", *learned):
+        _fail(MPAError(f"unknown observation-level agent {agent!r}; known: info-cruise, {', '.join(learned)}"))
     try:
-        n = serve_hugsim(policies[agent](), output, timeout=timeout)
+        if agent == "info-cruise":
+            policy = InfoCruisePolicy()
+        else:
+            from mpa.policies.agent import ASSETS, HugsimObsPolicy
+            from mpa.policies.models import load_policy
+
+            policy = HugsimObsPolicy(load_policy(ASSETS / agent))
+        n = serve_hugsim(policy, output, timeout=timeout)
     except MPAError as exc:
         _fail(exc)
     typer.echo(json.dumps({"plans": n}))

@@ -133,3 +133,28 @@ def test_cli_serve_hugsim_times_out_with_a_message(tmp_path):
         timeout=120,
     )
     assert res.returncode == 2 and "obs_pipe" in res.stderr
+
+
+def test_learned_policy_answers_hugsim_observations(tmp_path):
+    from mpa.policies.agent import HugsimObsPolicy
+    from mpa.policies.models import make_policy
+    from mpa.render.cameras import NUSCENES_RIG
+
+    pol = HugsimObsPolicy(make_policy("ltf", image_hw=(24, 42)).eval())
+    obs = {"rgb": {c.name: np.full((90, 160, 3), 120, np.uint8) for c in NUSCENES_RIG}}
+    info = {**_info(), "command": 2, "accelerate": 0.0}
+    obs_pipe, plan_pipe = make_pipes(tmp_path)
+    t = threading.Thread(target=lambda: serve_hugsim(pol, tmp_path, timeout=10))
+    t.start()
+    for k in range(3):
+        send(obs_pipe, (obs, {**info, "timestamp": 0.25 * k, "ego_pos": [2.0 * k, 0.0, 0.0]}), timeout=10)
+        plan = np.asarray(receive(plan_pipe, timeout=10))
+        assert plan.shape == (6, 2) and np.all(np.isfinite(plan))
+    send(obs_pipe, DONE, timeout=10)
+    t.join(10)
+    from mpa.errors import InputError
+
+    with pytest.raises(InputError, match="missing cameras"):
+        pol.plan({"rgb": {}}, {**info, "timestamp": 9.0})
+    with pytest.raises(InputError, match="command"):
+        pol.plan(obs, {k: v for k, v in info.items() if k != "command"})

@@ -61,3 +61,69 @@ class PolicyAgent:
             raise InputError("PolicyAgent drives one world at a time (its pose history is per episode)")
         images, feats = self._features(engine, state)
         return self.policy.predict(images, feats)
+
+
+class HugsimObsPolicy:
+    """A trained policy on HUGSIM's (obs, info): the six ``obs['rgb']`` images resized to the
+    policy's resolution, ego features from ``info`` and a pose history kept across calls.
+
+    HUGSIM gives a route *command*, not the route: the route landmarks are synthesised from it
+    (straight ahead, or a 15 m-radius arc to the commanded side) - an approximation of what the
+    policy saw in training, stated here rather than hidden."""
+
+    def __init__(self, policy: BasePolicy, speed_limit: float = 13.9):
+        self.policy, self.speed_limit = policy, speed_limit
+        self._history: list[np.ndarray] = []
+        self._last_time = None
+
+    def _route(self, pose: np.ndarray, command: int) -> tuple[np.ndarray, np.ndarray]:
+        from mpa.geometry import cumulative_length, ego_to_world
+
+        s = np.linspace(-20.0, 60.0, 81)
+        if command == 2:
+            local = np.c_[s, np.zeros_like(s)]
+        else:
+            sign = 1.0 if command == 1 else -1.0
+            r = 15.0
+            ang = np.clip(s / r, -np.pi / 2, np.pi / 2)
+            local = np.c_[np.where(s < 0, s, r * np.sin(ang)), np.where(s < 0, 0.0, sign * r * (1 - np.cos(ang)))]
+        route = ego_to_world(local[None], pose[None])[0]
+        return route, cumulative_length(route)
+
+    def plan(self, obs: dict, info: dict) -> np.ndarray:
+        import cv2
+
+        for key in ("ego_pos", "ego_rot", "ego_velo", "timestamp", "command"):
+            if key not in info:
+                raise InputError(f"HUGSIM info is missing key {key!r}")
+        t = float(info["timestamp"])
+        if self._last_time is None or t <= self._last_time:
+            self._history = []
+        self._last_time = t
+        pose = np.array([info["ego_pos"][0], info["ego_pos"][1], info["ego_rot"][2]], float)
+        v = float(info["ego_velo"])
+        self._history.append(np.r_[pose, v])
+        hist = self._history
+        past = np.stack([hist[max(len(hist) - 1 - 2 * k, 0)][:3] for k in range(F.HISTORY, 0, -1)] + [pose])
+        prev = hist[-2] if len(hist) > 1 else hist[-1]
+        yr = np.angle(np.exp(1j * (pose[2] - prev[2]))) / 0.25
+        route, cum = self._route(pose, int(info["command"]))
+        feats = F.ego_features(past, v, float(info.get("accelerate", 0.0)), yr, self.speed_limit, route, cum)[None]
+        h, w = self.policy.cfg.image_hw
+        if self.policy.uses_images:
+            rgb = obs.get("rgb") if isinstance(obs, dict) else None
+            if not isinstance(rgb, dict):
+                raise InputError("HUGSIM obs needs an 'rgb' dict of camera images")
+            missing = [c.name for c in NUSCENES_RIG if c.name not in rgb]
+            if missing:
+                raise InputError(f"HUGSIM obs['rgb'] is missing cameras {missing}")
+            imgs = []
+            for c in NUSCENES_RIG:
+                im = np.asarray(rgb[c.name])
+                if im.ndim != 3 or im.shape[2] != 3:
+                    raise InputError(f"obs['rgb'][{c.name!r}] must be (H, W, 3), got {im.shape}")
+                imgs.append(cv2.resize(im.astype(np.uint8), (w, h), interpolation=cv2.INTER_AREA))
+            images = np.stack(imgs)[None]
+        else:
+            images = np.zeros((1, 6, h, w, 3), np.uint8)
+        return self.policy.predict(images, feats)[0]
