@@ -33,12 +33,22 @@ def _episode(args):
     # L2 of the 3 s waypoint against the expert drive's position 3 s after the same time,
     # expressed in the current ego frame, as the rollout goes on
     log = scene.ego_log
-    errs = []
+    from mpa.policies.dataset import drive_length
+
+    n_drive = drive_length(log)
+    errs, by_h = [], []
+    t_star = 0
     for t in range(rec.num_steps):
-        k = min(t + 12, len(log) - 1)
-        expert = world_to_ego(log[None, k : k + 1, :2], a["ego_state"][t, :3][None])[0, 0]
-        errs.append(float(np.linalg.norm(a["plan"][t, -1] - expert)))
-    return name, scene.id, rec.meta["metrics"], errs, rec.meta["termination"]
+        # the expert's time at the point of its drive nearest to where the policy is now (kept
+        # monotonic), so that the comparison is about the plan, not about being late or early
+        d = np.linalg.norm(log[t_star:n_drive, :2] - a["ego_state"][t, :2], axis=1)
+        t_star = t_star + int(np.argmin(d)) if len(d) else t_star
+        ks = np.minimum(t_star + 2 * np.arange(1, 7), len(log) - 1)
+        expert = world_to_ego(log[None, ks, :2], a["ego_state"][t, :3][None])[0]
+        e = np.linalg.norm(a["plan"][t] - expert, axis=-1)
+        errs.append(float(e[-1]))
+        by_h.append(e[[1, 3, 5]])
+    return name, scene.id, rec.meta["metrics"], errs, np.mean(by_h, axis=0).tolist()
 
 
 def main(
@@ -74,10 +84,12 @@ def main(
     for n in names:
         per_split = {}
         curves = []
-        for name, sid, m, errs, term in outs:
+        horizon = []
+        for name, sid, m, errs, hz in outs:
             if name != n:
                 continue
             curves.append(errs)
+            horizon.append(hz)
             for sp in split_of.get(sid, []):
                 per_split.setdefault(sp, []).append(m)
         results["closed_loop"][n] = {
@@ -88,6 +100,8 @@ def main(
         for i, c in enumerate(curves):
             mat[i, : len(c)] = c
         results["rollout_l2"][n] = np.nanmean(mat[:, :80], axis=0).tolist()
+        h = np.mean(horizon, axis=0)
+        results.setdefault("closed_loop_l2", {})[n] = {"1s": float(h[0]), "2s": float(h[1]), "3s": float(h[2])}
     (REPO / "bench" / "results_base_policies.json").write_text(json.dumps(results, indent=1))
     _figures(results)
     _report(results)
@@ -99,7 +113,14 @@ def _plot(series: dict[str, list[float]], path: Path, title: str, xlabel: str, x
 
     w, h, m = 640, 360, 50
     img = np.full((h, w, 3), 255, np.uint8)
-    colors = {"ad-mlp": (200, 60, 40), "ltf": (40, 120, 200), "vad": (40, 160, 60)}
+    colors = {
+        "ad-mlp": (200, 60, 40),
+        "ltf": (40, 120, 200),
+        "vad": (40, 160, 60),
+        "ad-mlp closed": (240, 150, 130),
+        "ltf closed": (140, 180, 240),
+        "vad closed": (140, 210, 150),
+    }
     vmax = max(max(np.nan_to_num(v)) for v in series.values()) * 1.1 + 1e-9
     for j, (k, v) in enumerate(series.items()):
         v = np.asarray(v, float)

@@ -94,3 +94,15 @@ def test_policy_agent_drives_closed_loop(tiny_data, tmp_path):
     rec = run_episode(load_scene(resolve_scene("straight_lead")), agent, seed=0, config=SimConfig(max_steps=20))
     assert rec.num_steps == 20 or rec.meta["termination"] != "running"
     assert rec.arrays["ego_state"][-1, 0] > rec.arrays["ego_state"][0, 0] + 5.0  # it drives forward
+
+
+def test_constant_training_features_do_not_explode_at_deployment():
+    pol = make_policy("ad-mlp")
+    ego = np.random.default_rng(0).normal(size=(100, F.EGO_DIM)).astype(np.float32)
+    ego[:, 3] = 11.1  # the train town's speed limit never varies
+    pol.set_normalizer(ego, np.ones((100, 6, 2)))
+    assert float(pol.ego_std[3]) == 1.0
+    other_town = ego[:1].copy()
+    other_town[0, 3] = 13.9
+    z = pol._ego(torch.as_tensor(other_town))
+    assert float(z.abs().max()) < 10.0

@@ -64,7 +64,10 @@ class BasePolicy(nn.Module):
 
     def set_normalizer(self, ego: np.ndarray, target: np.ndarray) -> None:
         self.ego_mean.copy_(torch.as_tensor(ego.mean(0)))
-        self.ego_std.copy_(torch.as_tensor(np.maximum(ego.std(0), 1e-3)))
+        std = ego.std(0)
+        # a feature that never varied in training (e.g. the train town's speed limit) keeps its
+        # scale: dividing by ~0 would blow up any other value at deployment
+        self.ego_std.copy_(torch.as_tensor(np.where(std < 1e-2, 1.0, std)))
         self.wp_scale.copy_(torch.as_tensor(np.maximum(np.abs(target).mean(0), 0.5)))
 
     def _ego(self, ego: torch.Tensor) -> torch.Tensor:
