@@ -60,10 +60,14 @@ def main(
 
     from mpa.policies.dataset import load_dataset
     from mpa.policies.models import load_policy
-    from mpa.policies.train import open_loop_l2
+    from mpa.policies.train import _loss_png, open_loop_l2
     from mpa.scene.catalog import list_scenes
 
     names = ("ad-mlp", "ltf", "vad")
+    for n in names:  # loss curves, also copied next to the report
+        hist = json.loads((REPO / "assets" / "policies" / n / "history.json").read_text())
+        _loss_png(hist, REPO / "assets" / "policies" / n / "loss.png", n)
+        _loss_png(hist, REPO / "docs" / "figures" / f"base_policies_loss_{n}.png", n)
     val = load_dataset(data / "val.zarr")
     results: dict = {"open_loop_l2": {}, "closed_loop": {}, "rollout_l2": {}}
     for n in names:

@@ -106,8 +106,10 @@ def _loss_png(history: list[dict], path: Path, title: str) -> None:
     img = np.full((h, w, 3), 255, np.uint8)
     keys = [k for k in history[0] if k != "epoch"] if history else []
     colors = [(200, 60, 40), (40, 120, 200), (40, 160, 60), (160, 60, 160), (120, 120, 0)]
-    vals = np.array([[r.get(k, np.nan) for k in keys] for r in history], float)
+    vals = np.log10(np.maximum(np.array([[r.get(k, np.nan) for k in keys] for r in history], float), 1e-4))
     if len(vals):
+        vmin = np.nanmin(vals) - 0.05
+        vals = vals - vmin
         vmax = np.nanmax(vals) * 1.05 + 1e-9
         for j, k in enumerate(keys):
             pts = [
@@ -121,6 +123,20 @@ def _loss_png(history: list[dict], path: Path, title: str) -> None:
                 img, k, (m + 90 * j, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.45, colors[j % len(colors)], 1, cv2.LINE_AA
             )
     cv2.rectangle(img, (m, m), (w - m, h - m), (0, 0, 0), 1)
-    cv2.putText(img, f"{title}: loss per epoch", (m, h - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    if len(vals):
+        cv2.putText(
+            img, f"{10 ** (vmin + vmax):.3g}", (2, m + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1, cv2.LINE_AA
+        )
+        cv2.putText(img, f"{10**vmin:.3g}", (2, h - m), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(
+        img,
+        f"{title}: loss per epoch (log scale)",
+        (m, h - 10),
+        cv2.FONT_HERSHEY_SIMPLEX,
+        0.45,
+        (0, 0, 0),
+        1,
+        cv2.LINE_AA,
+    )
     ok, buf = cv2.imencode(".png", img[..., ::-1])
     path.write_bytes(buf.tobytes())
