@@ -60,7 +60,11 @@ class ViewerApp:
             splits = sorted({e["split"] for e in entries}) or ["demo"]
             self.split = gui.add_dropdown("Split", splits, initial_value="demo" if "demo" in splits else splits[0])
             self.scene_dd = gui.add_dropdown("Scene", self._scene_ids(self.split.value) or ["-"])
-            self.agent_dd = gui.add_dropdown("Agent", ["route-follower"])
+            from mpa.agents import LEARNED
+            from mpa.policies.agent import ASSETS
+
+            agents = ["route-follower"] + [n for n in LEARNED if (ASSETS / n / "config.json").is_file()]
+            self.agent_dd = gui.add_dropdown("Agent", agents)
             self.mode_dd = gui.add_dropdown(
                 "Execute", ["base", "oracle"], hint="base: the agent's plan; oracle: the best weighted candidate"
             )
@@ -95,6 +99,7 @@ class ViewerApp:
         self.split.on_update(lambda _: None if self._quiet else self._on_split())
         self.scene_dd.on_update(lambda _: None if self._quiet else self.guarded(self.load_live))
         self.mode_dd.on_update(lambda _: self.guarded(self.load_live))
+        self.agent_dd.on_update(lambda _: self.guarded(self.load_live))
         self.play_btn.on_click(lambda _: self._toggle_play())
         self.step_btn.on_click(lambda _: self.guarded(self.step))
         self.reset_btn.on_click(lambda _: self.guarded(self.load_live))
