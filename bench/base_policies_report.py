@@ -22,6 +22,9 @@ SPLITS = ("in_domain", "unseen", "safety_critical")
 
 def _episode(args):
     name, scene_path, seed = args
+    import torch
+
+    torch.set_num_threads(1)  # one process per core: no thread oversubscription
     from mpa.agents import make_agent
     from mpa.geometry import world_to_ego
     from mpa.scene.io import load_scene
@@ -83,6 +86,9 @@ def main(
     split_of = {}
     for e in entries:
         split_of.setdefault(Path(e["path"]).name, []).append(e["split"])
+    import os
+
+    os.environ["NUMBA_NUM_THREADS"] = "1"  # inherited by the spawned workers
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         outs = list(pool.map(_episode, jobs))
     for n in names:
