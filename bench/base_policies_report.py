@@ -163,6 +163,17 @@ def _figures(r: dict) -> None:
         "horizon 1, 2, 3 s",
         xs=[1, 2, 3],
     )
+    series = {}
+    for n in r["open_loop_l2"]:
+        series[n] = [r["open_loop_l2"][n][k] for k in ("1s", "2s", "3s")]
+        series[f"{n} closed"] = [r["closed_loop_l2"][n][k] for k in ("1s", "2s", "3s")]
+    _plot(
+        series,
+        fig / "base_policies_l2_by_horizon.png",
+        "L2 by horizon: open loop vs along own rollouts",
+        "horizon 1, 2, 3 s",
+        xs=[1, 2, 3],
+    )
     _plot(
         {n: v for n, v in r["rollout_l2"].items()},
         fig / "base_policies_closed_loop_l2.png",
@@ -171,15 +182,36 @@ def _figures(r: dict) -> None:
     )
 
 
+DESIGN = """Three policies trained by imitation of the expert drives (open loop, L2 on the 6 waypoints,
+no closed-loop data), behind one interface (`mpa.policies.models.BasePolicy`: `predict` for
+batches, `encode` for the adapter, normalizers inside the policy):
+
+- `ad-mlp`: ego status, 2 s of pose history, the route command and 5 route landmarks -> MLP.
+- `ltf`: a small CNN per camera (six 48 x 84 views) -> image tokens; 8 x 8 learned BEV queries
+  cross-attend them (a BEV latent) with an auxiliary BEV-semantics head (drivable, lanes, route,
+  vehicles, pedestrians, ego; BCE against the ground-truth raster); pooled BEV + ego -> waypoints.
+- `vad`: the same backbone; 8 agent and 8 map queries decode the tokens (auxiliary box and
+  lane-piece losses with Hungarian matching); a planning query attends to them -> waypoints.
+
+Data: `mpa dataset build --seed 0` renders the train split (town A; 54 scenes for training,
+6 held out for open-loop validation), every second expert frame. Training: `mpa train base NAME
+--seed 0` (AdamW, cosine schedule; ad-mlp 60 epochs in about 1 minute, ltf / vad 30 epochs in
+about 7 minutes each on this CPU). Checkpoints: `assets/policies/NAME/{model.safetensors,
+config.json, loss.png}`. Closed loop: every scene of the in-domain, unseen and safety-critical
+splits, seed 0, the policy's plan executed through the iLQR tracker.
+"""
+
+
 def _report(r: dict) -> None:
     lines = [
         "# Base policies: the open-loop / closed-loop gap",
         "",
-        "Command: `python -m bench.base_policies_report --seed 0` (after `mpa dataset build --seed 0` and `mpa train base NAME` for each policy).",
+        DESIGN,
+        "Command: `python -m bench.base_policies_report --seed 0` (after building the dataset and training the three).",
         "",
         "## Open loop (held-out frames of the train town)",
         "",
-        "| policy | L2 1 s | L2 2 s | L2 3 s | latency, batch 1 |",
+        "| policy | L2 1 s | L2 2 s | L2 3 s | inference, batch 1 |",
         "|---|---|---|---|---|",
     ]
     for n, v in r["open_loop_l2"].items():
@@ -202,15 +234,46 @@ def _report(r: dict) -> None:
                 )
     lines += [
         "",
-        "## Error along the policies' own rollouts (the paper's Figure 2)",
+        "## L2 by horizon: open loop vs along the policies' own rollouts (the paper's Figure 2)",
         "",
-        "At every closed-loop step the 3 s waypoint of the plan is compared with where the expert drive is 3 s later, in the current ego frame; "
-        "open-loop frames start on the expert's states, closed-loop ones on the policy's own, so the error grows as the rollout drifts.",
+        "Closed loop, at every step the plan is compared with the expert drive from the expert state nearest to the "
+        "ego (so that being late or early does not count), in the current ego frame. Open-loop frames start on the "
+        "expert's own states; in closed loop the policy meets the states its own errors led to.",
         "",
-        "![closed-loop L2](figures/base_policies_closed_loop_l2.png)",
+        "| policy | open 1 s | open 2 s | open 3 s | closed 1 s | closed 2 s | closed 3 s |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for n in r["open_loop_l2"]:
+        o, c = r["open_loop_l2"][n], r["closed_loop_l2"][n]
+        lines.append(
+            f"| {n} | {o['1s']:.2f} | {o['2s']:.2f} | {o['3s']:.2f} | {c['1s']:.2f} | {c['2s']:.2f} | {c['3s']:.2f} |"
+        )
+    lines += [
+        "",
+        "![L2 by horizon](figures/base_policies_l2_by_horizon.png)",
+        "",
+        "![closed-loop L2 along the rollout](figures/base_policies_closed_loop_l2.png)",
+        "",
+        "## Training curves",
+        "",
+        "| ad-mlp | ltf | vad |",
+        "|---|---|---|",
+        "| ![](figures/base_policies_loss_ad-mlp.png) | ![](figures/base_policies_loss_ltf.png) | ![](figures/base_policies_loss_vad.png) |",
         "",
     ]
     (REPO / "docs" / "base_policies.md").write_text("\n".join(lines))
+
+
+def render_only() -> None:
+    """Rebuild the figures and the page from bench/results_base_policies.json."""
+    from mpa.policies.train import _loss_png
+
+    r = json.loads((REPO / "bench" / "results_base_policies.json").read_text())
+    for n in r["open_loop_l2"]:
+        hist = json.loads((REPO / "assets" / "policies" / n / "history.json").read_text())
+        _loss_png(hist, REPO / "docs" / "figures" / f"base_policies_loss_{n}.png", n)
+    _figures(r)
+    _report(r)
 
 
 if __name__ == "__main__":
