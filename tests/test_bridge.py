@@ -31,15 +31,15 @@ def test_serve_hugsim_against_a_mock_simulator(tmp_path):
     obs_pipe, plan_pipe = make_pipes(tmp_path)
     result = {}
     server = threading.Thread(
-        target=lambda: result.setdefault("sent", serve_hugsim(InfoCruisePolicy(), tmp_path, timeout=10))
+        target=lambda: result.setdefault("sent", serve_hugsim(InfoCruisePolicy(), tmp_path, timeout=120))
     )
     server.start()
     plans = []
     for boxes in ((), ([12.0, 0.0, 0.0, 1.8, 4.5, 1.6, 0.0],)):
-        send(obs_pipe, ({"rgb": {}}, _info(boxes=boxes)), timeout=10)  # what HUGSIM's closed_loop.py writes
-        plans.append(receive(plan_pipe, timeout=10))
-    send(obs_pipe, DONE, timeout=10)
-    server.join(10)
+        send(obs_pipe, ({"rgb": {}}, _info(boxes=boxes)), timeout=120)  # what HUGSIM's closed_loop.py writes
+        plans.append(receive(plan_pipe, timeout=120))
+    send(obs_pipe, DONE, timeout=120)
+    server.join(120)
     assert result["sent"] == 2
     free, blocked = (np.asarray(p) for p in plans)
     assert free.shape == (6, 2) and np.allclose(free[:, 0], 0.0) and np.all(np.diff(free[:, 1]) > 0)  # forward = +y
@@ -57,22 +57,23 @@ def test_external_policy_drives_our_env_through_a_mock_client(tmp_path):
 
     def client():  # an AD client in HUGSIM's protocol: constant 4 m / 0.5 s forward plan
         while not stop.is_set():
-            msg = receive(obs_pipe, timeout=10)
+            msg = receive(obs_pipe, timeout=120)
             if msg == DONE:
                 return
             seen.append(sorted(msg[1]))
-            send(plan_pipe, np.stack([np.zeros(6), np.arange(1, 7) * 4.0], -1), timeout=10)
+            send(plan_pipe, np.stack([np.zeros(6), np.arange(1, 7) * 4.0], -1), timeout=120)
 
+    env = ClosedLoopEnv(load_scene(resolve_scene("straight_lead")))
+    obs, info = env.reset(seed=0)
+    # generous upper bounds: a cold CI run compiles the numba kernels during the first steps
+    policy = ExternalHugsimPolicy(tmp_path, timeout=120)
     t = threading.Thread(target=client)
     t.start()
-    env = ClosedLoopEnv(load_scene(resolve_scene("straight_lead")))
-    policy = ExternalHugsimPolicy(tmp_path, timeout=10)
-    obs, info = env.reset(seed=0)
     x0 = info["ego_pos"][0]
     for _ in range(4):
         obs, _, term, trunc, info = env.step(policy.plan(obs, info))
     policy.close()
-    t.join(10)
+    t.join(120)
     assert info["ego_pos"][0] > x0 + 6.0 and abs(info["ego_pos"][1] - (-1.75)) < 0.3
     assert {"ego_pos", "ego_rot", "ego_velo", "obj_boxes", "command"} <= set(seen[0])
 
@@ -144,14 +145,14 @@ def test_learned_policy_answers_hugsim_observations(tmp_path):
     obs = {"rgb": {c.name: np.full((90, 160, 3), 120, np.uint8) for c in NUSCENES_RIG}}
     info = {**_info(), "command": 2, "accelerate": 0.0}
     obs_pipe, plan_pipe = make_pipes(tmp_path)
-    t = threading.Thread(target=lambda: serve_hugsim(pol, tmp_path, timeout=10))
+    t = threading.Thread(target=lambda: serve_hugsim(pol, tmp_path, timeout=120))
     t.start()
     for k in range(3):
-        send(obs_pipe, (obs, {**info, "timestamp": 0.25 * k, "ego_pos": [2.0 * k, 0.0, 0.0]}), timeout=10)
-        plan = np.asarray(receive(plan_pipe, timeout=10))
+        send(obs_pipe, (obs, {**info, "timestamp": 0.25 * k, "ego_pos": [2.0 * k, 0.0, 0.0]}), timeout=120)
+        plan = np.asarray(receive(plan_pipe, timeout=120))
         assert plan.shape == (6, 2) and np.all(np.isfinite(plan))
-    send(obs_pipe, DONE, timeout=10)
-    t.join(10)
+    send(obs_pipe, DONE, timeout=120)
+    t.join(120)
     from mpa.errors import InputError
 
     with pytest.raises(InputError, match="missing cameras"):
