@@ -25,7 +25,7 @@ from mpa.records.atomic import write_bytes, write_text
 
 RECORD_JSON = "record.json"
 RECORD_ARRAYS = "record.safetensors"
-ARRAY_KEYS = (
+STEP_KEYS = (
     "timestamps",
     "ego_state",
     "ego_box",
@@ -36,6 +36,9 @@ ARRAY_KEYS = (
     "rewards",
     "collision",
     "rc",
+)
+ARRAY_KEYS = (
+    *STEP_KEYS,
     "candidates",
     "candidate_q",
     "candidate_q_true",

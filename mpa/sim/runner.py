@@ -10,7 +10,7 @@ import numpy as np
 from mpa.config import SimConfig
 from mpa.errors import InputError
 from mpa.metrics.hugsim import score_episode
-from mpa.records.episode import EpisodeRecord
+from mpa.records.episode import STEP_KEYS, EpisodeRecord
 from mpa.scene.model import Scene
 from mpa.sim.engine import Engine
 from mpa.sim.state import WorldState
@@ -55,21 +55,7 @@ class EpisodeRecorder:
 
     def __init__(self, engine: Engine):
         self.engine = engine
-        self.rows: dict[str, list] = {
-            k: []
-            for k in (
-                "timestamps",
-                "ego_state",
-                "ego_box",
-                "agent_boxes",
-                "agent_valid",
-                "plan",
-                "control",
-                "rewards",
-                "collision",
-                "rc",
-            )
-        }
+        self.rows: dict[str, list] = {k: [] for k in STEP_KEYS}
         self.candidates: list[np.ndarray] = []
         self.candidate_q: list[np.ndarray] = []
         self.candidate_q_true: list[np.ndarray] = []
