@@ -20,6 +20,51 @@ agent_app = typer.Typer(no_args_is_help=True, help="Agents and the HUGSIM bridge
 app.add_typer(agent_app, name="agent")
 
 
+cf_app = typer.Typer(no_args_is_help=True, help="Counterfactual data (the paper's Algorithm 1).")
+app.add_typer(cf_app, name="counterfactual")
+
+
+@cf_app.command("generate")
+def counterfactual_generate(
+    base: str = typer.Option("route-follower", help="base agent (route-follower, ad-mlp, ltf, vad)"),
+    split: str = typer.Option(None, help="scene split (e.g. train)"),
+    scenes: Path = typer.Option(None, help="a folder of scene folders instead of a split"),
+    horizon: int = typer.Option(5, help="T: beam depth and Q horizon (steps)"),
+    beams: int = typer.Option(4, help="K: branches kept per step"),
+    out: Path = typer.Option(..., help="output folder (shards + manifest)"),
+    workers: int = typer.Option(1, help="local worker processes"),
+    ray: str = typer.Option(None, "--ray", help="'auto', an address, or 'local' (a local Ray with --workers CPUs)"),
+    frame_stride: int = typer.Option(8, help="a reference start every n expert steps"),
+    seed: int = typer.Option(0, help="random seed (augmentation noise)"),
+) -> None:
+    """Beam-search counterfactual branches of the base agent and store transitions (zarr)."""
+    from rich.progress import Progress
+
+    from mpa.counterfactual.generate import GenerateConfig, generate
+    from mpa.scene.catalog import list_scenes
+
+    try:
+        if (split is None) == (scenes is None):
+            raise MPAError("give exactly one of --split or --scenes")
+        if split is not None:
+            folders = [Path(e["path"]) for e in list_scenes() if e["split"] == split]
+        else:
+            folders = sorted(p for p in scenes.iterdir() if (p / "scene.json").is_file()) if scenes.is_dir() else []
+        folders = [f for f in folders if (f / "scene.json").is_file()]
+        if not folders:
+            raise MPAError(f"no built scenes in {'split ' + split if split else scenes}")
+        from mpa.agents import make_agent
+
+        make_agent(base)  # fail early on a checkpoint that does not load
+        cfg = GenerateConfig(base=base, horizon=horizon, beams=beams, frame_stride=frame_stride, seed=seed)
+        with Progress(disable=not sys.stderr.isatty()) as bar:
+            task = bar.add_task("counterfactual shards", total=len(folders))
+            manifest = generate(folders, out, cfg, workers=workers, ray_address=ray, progress=lambda: bar.advance(task))
+    except (MPAError, KeyError) as exc:
+        _fail(exc)
+    typer.echo(json.dumps({"out": str(out), "shards": len(manifest["shards"]), "transitions": manifest["transitions"]}))
+
+
 dataset_app = typer.Typer(no_args_is_help=True, help="Expert datasets (zarr).")
 app.add_typer(dataset_app, name="dataset")
 

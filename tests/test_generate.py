@@ -1,0 +1,63 @@
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from mpa.counterfactual.generate import SHARDS, GenerateConfig, generate, load_shards
+from mpa.errors import FormatError, InputError
+from mpa.scene.catalog import resolve_scene
+
+SCENES = [resolve_scene("straight_lead"), resolve_scene("intersection_left")]
+CFG = GenerateConfig(horizon=3, beams=2, frame_stride=40, cameras=True, image_hw=(24, 42))
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cf")
+    generate(SCENES, out, CFG)
+    return out
+
+
+def test_returns_are_discounted_sums_of_stored_rewards(dataset):
+    d = load_shards(dataset)
+    disc = CFG.gamma ** np.arange(CFG.horizon)
+    np.testing.assert_allclose(d["returns"], np.einsum("t,ntp->np", disc, d["rewards"]), rtol=1e-5, atol=1e-5)
+    assert d["state"].max() < len(d["state_ego"]) and d["state_images"].shape[1:] == (6, 24, 42, 3)
+    assert set(map(tuple, d["mode"])) <= {(r, s) for r in range(3) for s in range(7)}
+    # a* is the best candidate of its state by weighted return
+    for i in range(0, len(d["state"]), 37):
+        same = d["state"] == d["state"][i]
+        totals = d["returns"][same].sum(1)
+        np.testing.assert_allclose(d["best"][i], d["plan"][same][np.argmax(totals)])
+    m = json.loads((dataset / "manifest.json").read_text())
+    assert m["transitions"] == len(d["state"]) > 0
+
+
+def test_resume_equals_one_uninterrupted_run(dataset, tmp_path):
+    out = tmp_path / "cf"
+    generate(SCENES[:1], out, CFG)
+    (out / SHARDS / ".tmp-intersection_left-123").mkdir()  # a crashed run's leftovers
+    generate(SCENES, out, CFG)  # skips the finished scene, builds the other
+    a, b = load_shards(dataset), load_shards(out)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_pool_and_ray_give_the_same_dataset(dataset, tmp_path):
+    generate(SCENES, tmp_path / "pool", CFG, workers=2)
+    generate(SCENES, tmp_path / "ray", CFG, workers=2, ray_address="local")
+    a, b, c = load_shards(dataset), load_shards(tmp_path / "pool"), load_shards(tmp_path / "ray")
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+        np.testing.assert_array_equal(a[k], c[k], err_msg=k)
+
+
+def test_bad_input(tmp_path):
+    with pytest.raises(InputError):
+        generate([], tmp_path, CFG)
+    with pytest.raises(FormatError, match="manifest"):
+        load_shards(tmp_path / "nothing")
+    with pytest.raises(KeyError):
+        generate(SCENES[:1], tmp_path / "x", GenerateConfig(base="teleporter"))
+    shutil.rmtree(tmp_path / "x", ignore_errors=True)
