@@ -65,6 +65,28 @@ def counterfactual_generate(
     typer.echo(json.dumps({"out": str(out), "shards": len(manifest["shards"]), "transitions": manifest["transitions"]}))
 
 
+@cf_app.command("stats")
+def counterfactual_stats(
+    data: Path = typer.Argument(..., help="a generated counterfactual folder"),
+    out: Path = typer.Option(Path("out/counterfactual"), help="where the PNGs go"),
+    fans: int = typer.Option(3, help="fans to draw (one per shard)"),
+    seed: int = typer.Option(0, help="deterministic; accepted so every command takes --seed"),
+) -> None:
+    """Dataset statistics and counterfactual fans as PNGs."""
+    from mpa.counterfactual.figures import fan, statistics
+    from mpa.scene.catalog import resolve_scene
+    from mpa.scene.io import load_scene
+
+    try:
+        stats = statistics(data, out / "stats.png")
+        manifest = json.loads((data / "manifest.json").read_text())
+        for sid in list(manifest["shards"])[:fans]:
+            fan(data, load_scene(resolve_scene(sid)), out / f"fan_{sid}.png")
+    except (MPAError, OSError, KeyError) as exc:
+        _fail(exc)
+    typer.echo(json.dumps({k: stats[k] for k in ("transitions", "rejected_lateral", "rejected_reward", "collided")}))
+
+
 dataset_app = typer.Typer(no_args_is_help=True, help="Expert datasets (zarr).")
 app.add_typer(dataset_app, name="dataset")
 

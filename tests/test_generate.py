@@ -61,3 +61,17 @@ def test_bad_input(tmp_path):
     with pytest.raises(KeyError):
         generate(SCENES[:1], tmp_path / "x", GenerateConfig(base="teleporter"))
     shutil.rmtree(tmp_path / "x", ignore_errors=True)
+
+
+def test_fans_and_statistics(dataset, tmp_path):
+    import cv2
+
+    from mpa.counterfactual.figures import fan, statistics
+    from mpa.scene.io import load_scene
+
+    stats = statistics(dataset, tmp_path / "stats.png")
+    d = load_shards(dataset)
+    assert sum(map(sum, stats["per_mode"])) == len(d["mode"]) == stats["transitions"]
+    assert sum(stats["return_hist"]) == len(d["mode"])
+    img = cv2.imread(str(fan(dataset, load_scene(SCENES[1]), tmp_path / "fan.png")))
+    assert img is not None and img.std() > 10
