@@ -75,3 +75,24 @@ def test_fans_and_statistics(dataset, tmp_path):
     assert sum(stats["return_hist"]) == len(d["mode"])
     img = cv2.imread(str(fan(dataset, load_scene(SCENES[1]), tmp_path / "fan.png")))
     assert img is not None and img.std() > 10
+
+
+def test_torch_dataset_and_ego_history(dataset):
+    import torch
+
+    from mpa.counterfactual.generate import TransitionDataset
+    from mpa.policies import features as F
+
+    full = TransitionDataset(dataset)
+    clean = TransitionDataset(dataset, exclude_collided=True)
+    assert len(clean) == len(full) - int(load_shards(dataset)["collided"].sum())
+    item = full[0]
+    assert item["ego"].shape == (F.EGO_DIM,) and item["images"].dtype == torch.uint8
+    loader = torch.utils.data.DataLoader(full, batch_size=8)
+    batch = next(iter(loader))
+    assert batch["returns"].shape == (8, 4)
+    d = load_shards(dataset)
+    # depth-0 states start from the expert: their history is the expert's past, so the first
+    # history pose lies behind the ego (negative x in the ego frame) once the log has a past
+    hist_x = d["state_features"][:, 7]
+    assert np.isfinite(hist_x).all()

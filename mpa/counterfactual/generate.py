@@ -8,7 +8,7 @@ to them.
 
     DATA/
       manifest.json                       config, per-shard counts
-      shards/SCENE_ID/ (zarr)             states/{images, bev, ego}; transitions/{state, plan,
+      shards/SCENE_ID/ (zarr)             states/{images, bev, ego, features (history)}; transitions/{state, plan,
                                           base_plan, mode, rewards (T, 4), returns (4,), best,
                                           collided, done, depth, frame}
 A shard appears atomically (built in a temp folder, renamed), so a rerun skips finished
@@ -29,6 +29,7 @@ import numpy as np
 from mpa.counterfactual.augment import AugmentConfig
 from mpa.counterfactual.beam import BeamConfig, beam_search
 from mpa.errors import FormatError, InputError
+from mpa.policies import features as F
 
 SHARDS = "shards"
 
@@ -94,7 +95,7 @@ def generate_shard(scene_dir: str, out: str, cfg: GenerateConfig) -> dict:
 
     bev_obs = BEVRasterObserver(32, 1.5)
     rng = np.random.default_rng([cfg.seed, zlib.crc32(scene.id.encode())])  # stable across processes
-    states = {"images": [], "bev": [], "ego": []}
+    states = {"images": [], "bev": [], "ego": [], "features": []}
     trans = {
         k: []
         for k in (
@@ -118,6 +119,8 @@ def generate_shard(scene_dir: str, out: str, cfg: GenerateConfig) -> dict:
         start = _state_at(engine, scene, t0)
         steps = beam_search(engine, start, agent, cfg.beam(), rng)
         beam_states = start
+        # pose history per beam: the expert's past (teacher forcing), then the beam's own path
+        hists = [[scene.ego_log[max(t0 - k, 0), :4] for k in range(2 * F.HISTORY, -1, -1)]]
         for depth, s in enumerate(steps):
             # store the K beam states of this depth once
             first = len(states["ego"])
@@ -125,6 +128,13 @@ def generate_shard(scene_dir: str, out: str, cfg: GenerateConfig) -> dict:
                 sub = beam_states.take([i])
                 states["bev"].append(bev_obs.observe(engine, sub))
                 states["ego"].append(sub.ego[0].astype(np.float32))
+                h = np.asarray(hists[i])
+                past = np.stack([h[max(len(h) - 1 - 2 * k, 0), :3] for k in range(F.HISTORY, 0, -1)] + [h[-1, :3]])
+                acc = (h[-1, 3] - h[-2, 3]) / scene.dt if len(h) > 1 else 0.0
+                yr = float(np.angle(np.exp(1j * (h[-1, 2] - h[-2, 2])))) / scene.dt if len(h) > 1 else 0.0
+                states["features"].append(
+                    F.ego_features(past, h[-1, 3], acc, yr, scene.speed_limit, engine.ctx.route, engine.ctx.route_cum)
+                )
                 if renderer is not None:
                     outs = renderer.render(sub.ego[0], sub.agents[0], sub.agent_valid[0], *cfg.image_hw)
                     states["images"].append(np.stack([o.rgb for o in outs.values()]))
@@ -164,6 +174,7 @@ def generate_shard(scene_dir: str, out: str, cfg: GenerateConfig) -> dict:
             from mpa.sim.state import WorldState
 
             nxt, _ = engine.step_plans(beam_states.take(s.parent[s.kept]), s.plans[s.kept])
+            hists = [hists[p] + [nxt.ego[j, :4]] for j, p in enumerate(s.parent[s.kept])]
             beam_states = WorldState.concat([nxt])
     counts["transitions"] = int(sum(len(x) for x in trans["state"]))
     counts["states"] = len(states["ego"])
@@ -275,10 +286,44 @@ def load_shards(out: str | Path) -> dict[str, np.ndarray]:
     for sid in m["shards"]:
         root = zarr.open_group(str(out / SHARDS / sid), mode="r")
         n_states = root["states/ego"].shape[0]
-        for k in ("images", "bev", "ego"):
+        for k in ("images", "bev", "ego", "features"):
             data.setdefault(f"state_{k}", []).append(np.asarray(root[f"states/{k}"][:]))
         for k in root["transitions"].array_keys():
             arr = np.asarray(root[f"transitions/{k}"][:])
             data.setdefault(k, []).append(arr + offset if k == "state" else arr)
         offset += n_states
     return {k: np.concatenate(v) for k, v in data.items()}
+
+
+class TransitionDataset:
+    """A torch ``Dataset`` of transitions: state images / BEV / ego features with the
+    candidate, its mode, per-principle returns, the best candidate a* and flags."""
+
+    def __init__(self, out: str | Path, exclude_collided: bool = False):
+        self.data = load_shards(out)
+        idx = np.arange(len(self.data["state"]))
+        if exclude_collided:  # the adapter's data (paper appendix)
+            idx = idx[~self.data["collided"]]
+        self.index = idx
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getitem__(self, i: int) -> dict:
+        import torch
+
+        k = int(self.index[i])
+        s = int(self.data["state"][k])
+        d = self.data
+        return {
+            "images": torch.as_tensor(d["state_images"][s]),
+            "bev": torch.as_tensor(d["state_bev"][s]),
+            "ego": torch.as_tensor(d["state_features"][s]),
+            "plan": torch.as_tensor(d["plan"][k]),
+            "base_plan": torch.as_tensor(d["base_plan"][k]),
+            "best": torch.as_tensor(d["best"][k]),
+            "mode": torch.as_tensor(d["mode"][k].astype(np.int64)),
+            "returns": torch.as_tensor(d["returns"][k]),
+            "collided": bool(d["collided"][k]),
+            "done": bool(d["done"][k]),
+        }
