@@ -11,15 +11,7 @@ import numpy as np
 
 from mpa.counterfactual.generate import SHARDS
 from mpa.geometry import box_corners, ego_to_world
-
-
-def _png(path: Path, img_rgb: np.ndarray) -> Path:
-    from mpa.records.atomic import atomic_path
-
-    ok, buf = cv2.imencode(".png", img_rgb[..., ::-1])
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(buf.tobytes())
-    return path
+from mpa.records.canvas import canvas, write_png
 
 
 def fan(data_dir: str | Path, scene, out: str | Path, frame: int | None = None, px_per_m: float = 6.0) -> Path:
@@ -34,13 +26,7 @@ def fan(data_dir: str | Path, scene, out: str | Path, frame: int | None = None, 
     poses = ego[tr["state"][sel], :3]
     worlds = ego_to_world(tr["plan"][sel], poses)
     pts = np.concatenate([worlds.reshape(-1, 2), scene.ego_log[f0 : f0 + 16, :2]])
-    lo, hi = pts.min(0) - 12.0, pts.max(0) + 12.0
-    size = np.ceil((hi - lo) * px_per_m).astype(int)
-    img = np.full((size[1], size[0], 3), 245, np.uint8)
-
-    def px(xy):
-        xy = np.asarray(xy, float)
-        return np.stack([(xy[..., 0] - lo[0]) * px_per_m, (hi[1] - xy[..., 1]) * px_per_m], -1).round().astype(np.int32)
+    img, px = canvas(pts.min(0) - 12.0, pts.max(0) + 12.0, px_per_m)
 
     for poly in scene.drivable_area:
         cv2.fillPoly(img, [px(poly)], (210, 210, 214), cv2.LINE_AA)
@@ -65,7 +51,7 @@ def fan(data_dir: str | Path, scene, out: str | Path, frame: int | None = None, 
         1,
         cv2.LINE_AA,
     )
-    return _png(Path(out), img)
+    return write_png(Path(out), img)
 
 
 def statistics(data_dir: str | Path, out: str | Path) -> dict:
@@ -128,7 +114,7 @@ def statistics(data_dir: str | Path, out: str | Path) -> dict:
         1,
         cv2.LINE_AA,
     )
-    _png(Path(out), img)
+    write_png(Path(out), img)
     return {
         "per_mode": counts.tolist(),
         "return_hist": hist.tolist(),

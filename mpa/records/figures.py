@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 
 from mpa.geometry import box_corners, ego_to_world
-from mpa.records.atomic import atomic_path
+from mpa.records.canvas import canvas, write_png
 from mpa.records.episode import EpisodeRecord
 from mpa.scene.model import Scene
 
@@ -36,14 +36,8 @@ def render_episode_png(
     pts = [scene.route, ego[:, :2]]
     lo = np.min([p.min(0) for p in pts], 0) - margin
     hi = np.max([p.max(0) for p in pts], 0) + margin
-    size = np.ceil((hi - lo) * px_per_m).astype(int)
-    scale = px_per_m * (2 if size.max() < 600 else 1)
-    size = np.ceil((hi - lo) * scale).astype(int)
-    img = np.full((size[1], size[0], 3), BG, np.uint8)
-
-    def px(xy):
-        xy = np.asarray(xy, float)
-        return np.stack([(xy[..., 0] - lo[0]) * scale, (hi[1] - xy[..., 1]) * scale], -1).round().astype(np.int32)
+    scale = px_per_m * (2 if ((hi - lo) * px_per_m).max() < 600 else 1)
+    img, px = canvas(lo, hi, scale, BG)
 
     for poly in scene.drivable_area:
         cv2.fillPoly(img, [px(poly)], ROAD, cv2.LINE_AA)
@@ -81,10 +75,4 @@ def render_episode_png(
     ]
     for i, text in enumerate(lines):
         cv2.putText(img, text, (10, 22 + 20 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (40, 40, 40), 1, cv2.LINE_AA)
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        ok, buf = cv2.imencode(".png", img)
-        if not ok:
-            raise RuntimeError("PNG encoding failed")
-        tmp.write_bytes(buf.tobytes())
-    return path
+    return write_png(path, img, rgb=False)

@@ -9,28 +9,13 @@ import cv2
 import numpy as np
 
 from mpa.geometry import box_corners
-from mpa.records.atomic import atomic_path
+from mpa.records.canvas import canvas, write_png
 from mpa.scene.model import Scene
 
 
-def _write_png(path: Path, img_rgb: np.ndarray) -> Path:
-    ok, buf = cv2.imencode(".png", img_rgb[..., ::-1])
-    if not ok:
-        raise RuntimeError("PNG encoding failed")
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(buf.tobytes())
-    return path
-
-
 def top_view(scene: Scene, path: str | Path, px_per_m: float = 3.0, margin: float = 25.0) -> Path:
-    lo = scene.route.min(0) - margin
-    hi = scene.route.max(0) + margin
-    size = np.ceil((hi - lo) * px_per_m).astype(int)
-    img = np.full((size[1], size[0], 3), 245, np.uint8)
-
-    def px(xy):
-        xy = np.asarray(xy, float)
-        return np.stack([(xy[..., 0] - lo[0]) * px_per_m, (hi[1] - xy[..., 1]) * px_per_m], -1).round().astype(np.int32)
+    img, px = canvas(scene.route.min(0) - margin, scene.route.max(0) + margin, px_per_m)
+    size = np.array([img.shape[1], img.shape[0]])
 
     for poly in scene.drivable_area:
         cv2.fillPoly(img, [px(poly)], (205, 205, 210), cv2.LINE_AA)
@@ -55,7 +40,7 @@ def top_view(scene: Scene, path: str | Path, px_per_m: float = 3.0, margin: floa
     cv2.putText(
         img, f"{scene.id}: {scene.description}", (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (30, 30, 30), 1, cv2.LINE_AA
     )
-    return _write_png(Path(path), img)
+    return write_png(Path(path), img)
 
 
 def camera_sheet(scene: Scene, path: str | Path, height: int = 225, width: int = 400, step: int = 0) -> Path:
@@ -74,4 +59,4 @@ def camera_sheet(scene: Scene, path: str | Path, height: int = 225, width: int =
             cv2.putText(tile, name, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
             tiles.append(tile)
         rows.append(np.concatenate(tiles, 1))
-    return _write_png(Path(path), np.concatenate(rows, 0))
+    return write_png(Path(path), np.concatenate(rows, 0))
