@@ -257,3 +257,37 @@ def test_browser_step_and_slider_rerank(tmp_path):
         assert img is not None and img.std() > 20  # not blank
     finally:
         server.stop()
+
+
+def test_viewer_shows_a_message_for_a_checkpoint_of_the_wrong_kind(tmp_path, monkeypatch):
+    import viser
+
+    import mpa.policies.agent as policy_agent
+    from mpa.policies.models import make_policy, save_policy
+    from mpa_viz.app import ViewerApp
+
+    save_policy(make_policy("ad-mlp"), tmp_path / "policies" / "ltf")  # an ad-mlp under the ltf name
+    cfg = json.loads((tmp_path / "policies" / "ltf" / "config.json").read_text())
+    cfg["name"] = "ltf"
+    (tmp_path / "policies" / "ltf" / "config.json").write_text(json.dumps(cfg))
+    monkeypatch.setattr(policy_agent, "ASSETS", tmp_path / "policies")
+    server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
+    try:
+        app = ViewerApp(server, tmp_path / "exports")
+        app.agent_dd.options = ["route-follower", "ltf"]
+        app._quiet = True
+        app.agent_dd.value = "ltf"
+        app._quiet = False
+        app.guarded(lambda: app.load_live("straight_lead"))
+        assert "Error" in app.status.content and "ltf" not in str(type(app.live))
+    finally:
+        server.stop()
+
+
+def test_scene_top_view_png(tmp_path):
+    import cv2
+
+    from mpa.scene.figures import top_view
+
+    img = cv2.imread(str(top_view(load_scene(resolve_scene("intersection_left")), tmp_path / "t.png")))
+    assert img is not None and img.std() > 10
