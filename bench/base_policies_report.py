@@ -63,8 +63,9 @@ def main(
 
     from mpa.policies.dataset import load_dataset
     from mpa.policies.models import load_policy
-    from mpa.policies.train import _loss_png, open_loop_l2
+    from mpa.policies.train import open_loop_l2
     from mpa.scene.catalog import list_scenes
+    from mpa.training import loss_curve_png as _loss_png
 
     names = ("ad-mlp", "ltf", "vad")
     for n in names:  # loss curves, also copied next to the report
@@ -266,7 +267,7 @@ def _report(r: dict) -> None:
 
 def render_only() -> None:
     """Rebuild the figures and the page from bench/results_base_policies.json."""
-    from mpa.policies.train import _loss_png
+    from mpa.training import loss_curve_png as _loss_png
 
     r = json.loads((REPO / "bench" / "results_base_policies.json").read_text())
     for n in r["open_loop_l2"]:

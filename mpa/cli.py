@@ -127,6 +127,107 @@ train_app = typer.Typer(no_args_is_help=True, help="Training.")
 app.add_typer(train_app, name="train")
 
 
+def _train_run(label: str, epochs: int, fn) -> dict:
+    """Run a training function under a progress bar (one tick per epoch); MPA errors exit 2."""
+    from rich.progress import Progress
+
+    try:
+        with Progress(disable=not sys.stderr.isatty()) as bar:
+            task = bar.add_task(label, total=epochs)
+            return fn(lambda row: bar.advance(task))
+    except MPAError as exc:
+        _fail(exc)
+
+
+def _method_assets() -> Path:
+    return Path(__file__).resolve().parents[1] / "assets" / "mpa"
+
+
+DATA_HELP = "counterfactual dataset folder(s) from `mpa counterfactual generate` (repeat the option)"
+
+
+@train_app.command("adapter")
+def train_adapter_cmd(
+    base: str = typer.Argument(..., help="base policy: ad-mlp, ltf or vad (or a checkpoint folder)"),
+    data: list[Path] = typer.Option(..., help=DATA_HELP),
+    out: Path = typer.Option(None, help="checkpoint folder (default: assets/mpa/adapter-BASE)"),
+    epochs: int = typer.Option(60, help="epochs"),
+    batch_size: int = typer.Option(64, help="batch size"),
+    lr: float = typer.Option(1e-3, help="learning rate"),
+    modes: int = typer.Option(4, help="N: residual modes of the adapter"),
+    scheduler: str = typer.Option("ddim", help="sampling scheduler: ddim or ddpm"),
+    inference_steps: int = typer.Option(10, help="denoising steps at sampling"),
+    device: str = typer.Option("auto", help="auto (CUDA when present), cpu or cuda; torchrun for several GPUs"),
+    seed: int = typer.Option(0, help="random seed"),
+) -> None:
+    """Train the diffusion residual adapter of a base policy (min-over-modes DDPM loss)."""
+    from mpa.method.adapter import AdapterConfig
+    from mpa.method.diffusion import DiffusionConfig
+    from mpa.method.train import train_adapter
+    from mpa.training import TrainConfig
+
+    name = Path(base).name
+    target = out or _method_assets() / f"adapter-{name}"
+    cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed)
+    try:
+        acfg = AdapterConfig(
+            base=name, diffusion=DiffusionConfig(modes=modes, scheduler=scheduler, inference_steps=inference_steps)
+        )
+    except MPAError as exc:
+        _fail(exc)
+    info = _train_run(
+        f"adapter ({name})", epochs, lambda p: train_adapter(base, data, target, cfg, acfg, progress=p, device=device)
+    )
+    typer.echo(json.dumps({"checkpoint": str(target), "epochs": info["epochs_run"], "last": info["history"][-1]}))
+
+
+@train_app.command("value")
+def train_value_cmd(
+    data: list[Path] = typer.Option(..., help=DATA_HELP),
+    out: Path = typer.Option(None, help="checkpoint folder (default: assets/mpa/value)"),
+    encoder: str = typer.Option("ltf", help="ltf checkpoint whose camera backbone is frozen into the Q model"),
+    epochs: int = typer.Option(12, help="epochs"),
+    batch_size: int = typer.Option(256, help="batch size"),
+    lr: float = typer.Option(1e-3, help="learning rate"),
+    device: str = typer.Option("auto", help="auto (CUDA when present), cpu or cuda; torchrun for several GPUs"),
+    seed: int = typer.Option(0, help="random seed"),
+) -> None:
+    """Train the four-principle Q model on the counterfactual transitions."""
+    from mpa.method.train import train_value
+    from mpa.training import TrainConfig
+
+    target = out or _method_assets() / "value"
+    cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed)
+    info = _train_run(
+        "Q model", epochs, lambda p: train_value(data, target, cfg, encoder=encoder, progress=p, device=device)
+    )
+    typer.echo(json.dumps({"checkpoint": str(target), "epochs": info["epochs_run"], "last": info["history"][-1]}))
+
+
+@train_app.command("baseline")
+def train_baseline_cmd(
+    name: str = typer.Argument(..., help="ad-mlp-cf, bc-safe or diffusion"),
+    data: list[Path] = typer.Option(..., help=DATA_HELP),
+    out: Path = typer.Option(None, help="checkpoint folder (default: assets/policies/NAME)"),
+    epochs: int = typer.Option(20, help="epochs"),
+    batch_size: int = typer.Option(32, help="batch size"),
+    lr: float = typer.Option(1e-3, help="learning rate"),
+    device: str = typer.Option("auto", help="auto (CUDA when present), cpu or cuda; torchrun for several GPUs"),
+    seed: int = typer.Option(0, help="random seed"),
+) -> None:
+    """Train a baseline on the counterfactual data."""
+    from mpa.method.baselines import BASELINES
+    from mpa.method.train import train_baseline
+    from mpa.training import TrainConfig
+
+    if name not in BASELINES:
+        _fail(MPAError(f"unknown baseline {name!r}; known: {', '.join(BASELINES)}"))
+    target = out or Path(__file__).resolve().parents[1] / "assets" / "policies" / name
+    cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed)
+    info = _train_run(name, epochs, lambda p: train_baseline(name, data, target, cfg, progress=p, device=device))
+    typer.echo(json.dumps({"checkpoint": str(target), "epochs": info["epochs_run"]}))
+
+
 @train_app.command("base")
 def train_base(
     name: str = typer.Argument(..., help="ad-mlp, ltf or vad"),
@@ -208,7 +309,9 @@ def _fail(exc: Exception) -> None:
 @sim_app.command("run")
 def sim_run(
     scene: str = typer.Option("straight_lead", help="scene folder or bundled scene id"),
-    agent: str = typer.Option("route-follower", help="agent name"),
+    agent: str = typer.Option(
+        "route-follower", help="route-follower, ad-mlp, ltf, vad, ad-mlp-cf, bc-safe, diffusion or mpa:BASE[+OPTION...]"
+    ),
     seed: int = typer.Option(0, help="random seed (traffic jitter)"),
     out: Path = typer.Option(Path("out/episode"), help="output folder for the record"),
     export_hugsim: bool = typer.Option(False, "--export-hugsim", help="also write OUT/hugsim/ in HUGSIM's format"),
@@ -234,7 +337,7 @@ def sim_run(
 
     try:
         sc = load_scene(resolve_scene(scene))
-        driver = make_agent(agent)
+        driver = make_agent(agent, seed=seed)
         cfg = SimConfig(max_steps=max_steps)
         from mpa.sim.runner import SelectionConfig
 
@@ -476,3 +579,58 @@ def scenes_build_demo(
 
 if __name__ == "__main__":
     app()
+
+
+@app.command("eval")
+def eval_cmd(
+    agents: list[str] = typer.Option(..., "--agents", help="agent names (repeat the option)"),
+    splits: list[str] = typer.Option(None, "--splits", help="scene splits: in_domain, unseen, safety_critical"),
+    scenes: Path = typer.Option(None, help="a folder of scene folders instead of splits"),
+    seeds: list[int] = typer.Option([0, 1, 2], "--seeds", help="episode seeds (repeat the option)"),
+    out: Path = typer.Option(Path("out/results"), help="results folder (resumable)"),
+    limit: int = typer.Option(0, help="at most this many scenes per split (0: all), taken evenly over the split"),
+    max_steps: int = typer.Option(200, help="episode step limit"),
+    workers: int = typer.Option(1, help="local worker processes"),
+    ray: str = typer.Option(None, help="'auto', an address, or 'local' (a local Ray with --workers CPUs)"),
+) -> None:
+    """Closed-loop evaluation of agents on scene splits over seeds: records, tables, summary.json."""
+    from rich.progress import Progress
+
+    from mpa.evaluation.run import evaluate
+    from mpa.evaluation.tables import write_tables
+    from mpa.scene.catalog import list_scenes
+
+    try:
+        if (not splits) == (scenes is None):
+            raise MPAError("give --splits or --scenes (one of them)")
+        chosen: list[tuple[str, str, str]] = []
+        if splits:
+            entries = list_scenes()
+            known = sorted({e["split"] for e in entries})
+            for s in splits:
+                if s not in known:
+                    raise MPAError(f"unknown split {s!r}; known: {', '.join(known)}")
+                rows = [e for e in entries if e["split"] == s]
+                if limit and len(rows) > limit:
+                    rows = [rows[(i * len(rows)) // limit] for i in range(limit)]  # evenly spaced
+                missing = [e["id"] for e in rows if not (Path(e["path"]) / "scene.json").is_file()]
+                if missing:
+                    raise MPAError(
+                        f"{len(missing)} scenes of split {s!r} are not built; run `mpa scenes build --seed 0`"
+                    )
+                chosen += [(e["id"], e["path"], s) for e in rows]
+        else:
+            folders = sorted(p for p in scenes.iterdir() if (p / "scene.json").is_file())
+            if not folders:
+                raise MPAError(f"no scene folders in {scenes}")
+            chosen = [(p.name, str(p), scenes.name) for p in folders]
+        total = len(agents) * len(chosen) * len(seeds)
+        with Progress(disable=not sys.stderr.isatty()) as bar:
+            task = bar.add_task("episodes", total=total)
+            rows = evaluate(
+                list(agents), chosen, list(seeds), out, workers, ray, max_steps, progress=lambda r: bar.advance(task)
+            )
+        summary = write_tables(out, rows, list(agents))
+    except MPAError as exc:
+        _fail(exc)
+    typer.echo(json.dumps({"out": str(out), "episodes": len(rows), "agents": list(summary)}))

@@ -1,5 +1,5 @@
-"""Driving agents by CLI name. Privileged drivers see the world state; learned policies
-(later issues) see observations."""
+"""Driving agents by CLI name. Privileged drivers see the world state; learned policies see
+observations (cameras, ego history)."""
 
 from __future__ import annotations
 
@@ -9,14 +9,37 @@ AGENTS = {"route-follower": RouteFollower}
 
 
 LEARNED = ("ltf", "vad", "ad-mlp")
+BASELINES = ("ad-mlp-cf", "bc-safe", "diffusion")
 
 
-def make_agent(name: str, **kwargs):
-    """A driver by CLI name: privileged ones, or a trained base policy from assets/policies."""
+def known_agents() -> list[str]:
+    return sorted(AGENTS) + list(LEARNED) + list(BASELINES) + ["mpa:BASE[+OPTION...]"]
+
+
+def make_agent(name: str, seed: int = 0, **kwargs):
+    """A driver by CLI name: privileged ones, a trained base policy or baseline from
+    assets/policies, or the MPA agent ``mpa:BASE[+OPTION...]`` (assets/mpa)."""
     if name in AGENTS:
         return AGENTS[name](**kwargs)
-    if name in LEARNED:
+    if name in LEARNED or name in ("ad-mlp-cf", "bc-safe"):
         from mpa.policies.agent import PolicyAgent
 
         return PolicyAgent.from_name(name)
-    raise KeyError(f"unknown agent {name!r}; known: {', '.join(sorted(AGENTS) + list(LEARNED))}")
+    if name == "diffusion":
+        import dataclasses
+
+        from mpa.errors import InputError
+        from mpa.method.checkpoint import load_model
+        from mpa.policies.agent import ASSETS, PolicyAgent
+
+        folder = ASSETS / name
+        if not (folder / "config.json").is_file():
+            raise InputError(f"no checkpoint for {name!r} in {folder}; train it with `mpa train baseline {name}`")
+        model = load_model(folder, "diffusion-planner", device="cpu")
+        model.cfg = dataclasses.replace(model.cfg, seed=seed)
+        return PolicyAgent(model)
+    if name.startswith("mpa:"):
+        from mpa.method.agent import MPAAgent
+
+        return MPAAgent.from_name(name, seed=seed)
+    raise KeyError(f"unknown agent {name!r}; known: {', '.join(known_agents())}")

@@ -24,6 +24,7 @@ class PolicyAgent:
         self._renderer = None
         self._engine_id = None
         self._history: list[np.ndarray] = []
+        self.render_images = False  # render the cameras even when the policy does not use them
 
     @staticmethod
     def from_name(name: str) -> PolicyAgent:
@@ -44,7 +45,7 @@ class PolicyAgent:
         a = (ego[3] - prev[3]) / dt
         yr = np.angle(np.exp(1j * (ego[2] - prev[2]))) / dt
         feats = F.ego_features(past, ego[3], a, yr, engine.scene.speed_limit, engine.ctx.route, engine.ctx.route_cum)
-        if self.policy.uses_images:
+        if self.policy.uses_images or self.render_images:
             if self._engine_id != id(engine) or self._renderer is None:
                 from mpa.render.observer import SceneRenderer
 

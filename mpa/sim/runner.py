@@ -160,7 +160,8 @@ class SelectionConfig:
 @dataclass
 class StepView:
     """What one driven step showed: the pre-step state, the base plan, the scored candidates
-    (K, H, 2) with their Q (K, 4) and weighted totals, the chosen index (-1: base plan)."""
+    (K, H, 2) with their Q (K, 4: learned for an MPA agent, else the oracle's) and weighted totals,
+    the chosen index (-1: base plan)."""
 
     state: WorldState
     base_plan: np.ndarray
@@ -170,6 +171,7 @@ class StepView:
     chosen: int
     executed: np.ndarray
     out: object
+    q_true: np.ndarray | None = None  # the simulator's Q of the candidates, when computed
 
 
 class EpisodeDriver:
@@ -196,13 +198,13 @@ class EpisodeDriver:
         return bool(self.state.done[0])
 
     def score(self, q: np.ndarray, weights=None, enabled=None) -> np.ndarray:
+        """Weighted totals of per-principle values; an agent's own disabled principles (the
+        MPA ablations) stay disabled."""
         from mpa.counterfactual.oracle import rank
 
-        return rank(
-            q,
-            self.selection.weights if weights is None else weights,
-            self.selection.enabled if enabled is None else enabled,
-        )
+        on = np.asarray(self.selection.enabled if enabled is None else enabled, bool)
+        on = on & np.asarray(getattr(self.agent, "enabled", np.ones(4, bool)), bool)
+        return rank(q, self.selection.weights if weights is None else weights, on)
 
     def step(self) -> StepView:
         from mpa.counterfactual.augment import augment
@@ -211,24 +213,36 @@ class EpisodeDriver:
         if self.done:
             raise InputError("episode is over")
         sel = self.selection
-        base = self.agent.plan_batch(self.engine, self.state)[0]
-        cands = np.zeros((0, *base.shape))
-        q = np.zeros((0, 4))
-        totals = np.zeros(0)
-        chosen = -1
-        executed = base
-        if sel.mode == "oracle" or sel.candidates:
-            step = int(self.state.step[0])
-            cands = augment(base, rng=np.random.default_rng([self.seed, step])).plans
-            q = oracle_q(self.engine, self.state, cands, sel.horizon, sel.gamma)
-            totals = self.score(q)
-            if sel.mode == "oracle":
+        q_true = np.zeros((0, 4))
+        oracle = sel.mode == "oracle" or sel.candidates
+        if hasattr(self.agent, "decide"):  # a learned selector (MPA): its candidates and learned Q
+            d = self.agent.decide(self.engine, self.state, weights=sel.weights, enabled=sel.enabled)
+            base, cands, q, totals, chosen = d.base_plan, d.candidates, d.q, d.totals, d.chosen
+            if oracle:
+                q_true = oracle_q(self.engine, self.state, cands, sel.horizon, sel.gamma)
+            if sel.mode == "oracle":  # the privileged upper bound: the simulator scores them
+                totals = self.score(q_true)
                 chosen = int(np.argmax(totals))
-                executed = cands[chosen]
+            executed = cands[chosen]
+        else:
+            base = self.agent.plan_batch(self.engine, self.state)[0]
+            cands = np.zeros((0, *base.shape))
+            q = np.zeros((0, 4))
+            totals = np.zeros(0)
+            chosen = -1
+            executed = base
+            if oracle:
+                step = int(self.state.step[0])
+                cands = augment(base, rng=np.random.default_rng([self.seed, step])).plans
+                q = q_true = oracle_q(self.engine, self.state, cands, sel.horizon, sel.gamma)
+                totals = self.score(q)
+                if sel.mode == "oracle":
+                    chosen = int(np.argmax(totals))
+                    executed = cands[chosen]
         pre = self.state
         self.state, out = self.engine.step_plans(self.state, executed[None])
-        self.recorder.add(pre, executed, out, candidates=cands, q=q, q_true=q, chosen=chosen)
-        self.last = StepView(pre, base, cands, q, totals, chosen, executed, out)
+        self.recorder.add(pre, executed, out, candidates=cands, q=q, q_true=q_true, chosen=chosen)
+        self.last = StepView(pre, base, cands, q, totals, chosen, executed, out, q_true)
         return self.last
 
     def finish(self) -> EpisodeRecord:

@@ -1,0 +1,1 @@
+"""Closed-loop evaluation: every (agent, scene, seed) episode, resumable, and its tables."""

@@ -1,0 +1,146 @@
+"""Run every (agent, scene, seed) episode of an evaluation, resumably.
+
+    RESULTS/
+      eval.json                               format, agents, scenes, seeds (checked on resume)
+      episodes/AGENT/SCENE/seedS/             record (ours), hugsim/ (HUGSIM's format), metrics.json
+      summary.json, tables.md, tables.csv     (``mpa.evaluation.tables``)
+
+An episode's metrics.json is written last and atomically, so an interrupted run resumes by
+skipping the episodes that have one."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from mpa.errors import FormatError, InputError
+
+FORMAT = "mpa-eval/1"
+METRICS = ("rc", "nc", "dac", "ttc", "com", "hdscore")
+
+
+@dataclass(frozen=True)
+class EvalJob:
+    agent: str
+    scene: str
+    path: str
+    split: str
+    seed: int
+    max_steps: int = 200
+
+
+def safe_agent_dir(agent: str) -> str:
+    return agent.replace(":", "_").replace("+", "_").replace("=", "")
+
+
+def episode_dir(out: Path, job: EvalJob) -> Path:
+    return Path(out) / "episodes" / safe_agent_dir(job.agent) / job.scene / f"seed{job.seed}"
+
+
+def run_job(job: EvalJob, out: str) -> dict:
+    """One episode (or its stored metrics when already done)."""
+    import torch
+
+    from mpa.agents import make_agent
+    from mpa.config import SimConfig
+    from mpa.records.atomic import write_text
+    from mpa.records.hugsim_format import write_hugsim
+    from mpa.scene.io import load_scene
+    from mpa.sim.runner import run_episode
+
+    folder = episode_dir(Path(out), job)
+    done = folder / "metrics.json"
+    if done.is_file():
+        return json.loads(done.read_text())
+    torch.set_num_threads(1)
+    scene = load_scene(job.path)
+    rec = run_episode(
+        scene, make_agent(job.agent, seed=job.seed), job.seed, SimConfig(max_steps=job.max_steps), job.agent
+    )
+    rec.save(folder / "record")
+    write_hugsim(folder / "hugsim", rec.hugsim_frames(), rec.arrays["ground_points"], rec.arrays["obstacle_points"])
+    row = {**asdict(job), **rec.meta["metrics"], "termination": rec.meta["termination"], "steps": rec.num_steps}
+    write_text(done, json.dumps(row))
+    return row
+
+
+def check_agents(agents: list[str]) -> None:
+    """Every agent name resolves and its checkpoints load, before any episode runs."""
+    from mpa.agents import make_agent
+
+    for a in agents:
+        try:
+            make_agent(a)
+        except KeyError as exc:
+            raise InputError(str(exc).strip("'\"")) from exc
+
+
+def plan_jobs(agents: list[str], scenes: list[tuple[str, str, str]], seeds: list[int], max_steps: int) -> list[EvalJob]:
+    return [EvalJob(a, sid, path, split, s, max_steps) for a in agents for sid, path, split in scenes for s in seeds]
+
+
+def evaluate(
+    agents: list[str],
+    scenes: list[tuple[str, str, str]],
+    seeds: list[int],
+    out: Path,
+    workers: int = 1,
+    ray_address: str | None = None,
+    max_steps: int = 200,
+    progress: Callable[[dict], None] | None = None,
+) -> list[dict]:
+    """All episodes; returns their metric rows in job order."""
+    from mpa.records.atomic import write_text
+
+    if not agents or not scenes or not seeds:
+        raise InputError("an evaluation needs at least one agent, one scene and one seed")
+    check_agents(agents)
+    out = Path(out)
+    spec = {"format": FORMAT, "max_steps": max_steps}
+    meta_path = out / "eval.json"
+    if meta_path.is_file():
+        try:
+            old = json.loads(meta_path.read_text())
+        except json.JSONDecodeError as exc:
+            raise FormatError(meta_path, None, f"not JSON ({exc})") from exc
+        if old.get("format") != FORMAT:
+            raise FormatError(
+                meta_path, "format", f"results of another version ({old.get('format')!r}, want {FORMAT!r})"
+            )
+        if old.get("max_steps") != max_steps:
+            raise FormatError(meta_path, "max_steps", f"{old.get('max_steps')} in the folder, {max_steps} asked")
+    out.mkdir(parents=True, exist_ok=True)
+    write_text(meta_path, json.dumps({**spec, "agents": agents, "seeds": seeds, "scenes": [s[0] for s in scenes]}))
+    jobs = plan_jobs(agents, scenes, seeds, max_steps)
+    rows: list[dict] = []
+    if ray_address is not None:
+        import ray
+
+        ray.init(
+            address=None if ray_address == "local" else ray_address,
+            num_cpus=workers if ray_address == "local" else None,
+            ignore_reinit_error=True,
+            log_to_driver=False,
+        )
+        task = ray.remote(run_job)
+        refs = [task.remote(j, str(out)) for j in jobs]
+        for r in refs:
+            rows.append(ray.get(r))
+            if progress:
+                progress(rows[-1])
+    elif workers > 1:
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            for r in pool.map(run_job, jobs, [str(out)] * len(jobs)):
+                rows.append(r)
+                if progress:
+                    progress(r)
+    else:
+        for j in jobs:
+            rows.append(run_job(j, str(out)))
+            if progress:
+                progress(rows[-1])
+    return rows

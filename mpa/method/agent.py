@@ -1,0 +1,166 @@
+"""The MPA agent: base plan -> K adapter samples -> per-principle Q -> argmax of the weighted Q.
+
+Agent names: ``mpa:BASE[+OPTION...]``, e.g. ``mpa:ltf``, ``mpa:vad+no-adapter``,
+``mpa:ltf+no-collision+k=10``. Options: ``no-adapter`` (candidates are the 21 augmentations of
+the base plan), ``no-q`` (no value model: the adapter sample nearest the samples' mean is
+driven), ``no-route|no-dist|no-collision|no-speed`` (drop a principle from the sum),
+``k=N`` (samples), ``steps=N`` (DDIM steps), ``ddpm`` (DDPM sampling).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mpa.errors import InputError
+from mpa.sim.rewards import PRINCIPLE_NAMES
+
+ASSETS = Path(__file__).resolve().parents[2] / "assets" / "mpa"
+BASES = ("ad-mlp", "ltf", "vad")
+
+
+@dataclass(frozen=True)
+class MPAConfig:
+    base: str = "ltf"
+    samples: int = 20
+    adapter: bool = True
+    value: bool = True
+    enabled: tuple[bool, bool, bool, bool] = (True, True, True, True)
+    weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+    inference_steps: int | None = None
+    scheduler: str | None = None
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.base not in BASES:
+            raise InputError(f"unknown MPA base policy {self.base!r}; known: {', '.join(BASES)}")
+        if self.samples < 1:
+            raise InputError("MPA needs k >= 1 samples")
+        if not self.adapter and not self.value:
+            raise InputError("an MPA agent without adapter and without Q is the base policy: use its name")
+
+    @staticmethod
+    def parse(name: str, seed: int = 0) -> MPAConfig:
+        if not name.startswith("mpa:"):
+            raise InputError(f"not an MPA agent name: {name!r} (expected mpa:BASE[+OPTION...])")
+        base, *opts = name[4:].split("+")
+        kw: dict = {"base": base, "seed": seed}
+        enabled = [True] * 4
+        for o in opts:
+            if o == "no-adapter":
+                kw["adapter"] = False
+            elif o == "no-q":
+                kw["value"] = False
+            elif o.startswith("no-") and o[3:] in PRINCIPLE_NAMES:
+                enabled[PRINCIPLE_NAMES.index(o[3:])] = False
+            elif o.startswith("k=") and o[2:].isdigit():
+                kw["samples"] = int(o[2:])
+            elif o.startswith("steps=") and o[6:].isdigit():
+                kw["inference_steps"] = int(o[6:])
+            elif o in ("ddpm", "ddim"):
+                kw["scheduler"] = o
+            else:
+                raise InputError(
+                    f"unknown MPA option {o!r} in {name!r}; known: no-adapter, no-q, "
+                    + ", ".join(f"no-{p}" for p in PRINCIPLE_NAMES)
+                    + ", k=N, steps=N, ddpm, ddim"
+                )
+        if not any(enabled):
+            raise InputError(f"{name!r} disables every principle")
+        return MPAConfig(**kw, enabled=tuple(enabled))
+
+
+@dataclass
+class Decision:
+    """One MPA decision: base plan (H, 2), candidates (K, H, 2), learned Q (K, 4), weighted
+    totals (K,), the chosen index."""
+
+    base_plan: np.ndarray
+    candidates: np.ndarray
+    q: np.ndarray
+    totals: np.ndarray
+    chosen: int
+
+    @property
+    def plan(self) -> np.ndarray:
+        return self.candidates[self.chosen]
+
+
+class MPAAgent:
+    def __init__(self, base_agent, adapter, value, cfg: MPAConfig):
+        self.base, self.adapter, self.value, self.cfg = base_agent, adapter, value, cfg
+        if adapter is not None and (cfg.inference_steps or cfg.scheduler):
+            d = adapter.cfg.diffusion
+            d = dataclasses.replace(
+                d, inference_steps=cfg.inference_steps or d.inference_steps, scheduler=cfg.scheduler or d.scheduler
+            )
+            adapter.denoiser.cfg = d
+        if value is not None:
+            self.base.render_images = True  # the Q model sees the cameras even for an ego-only base
+
+    @property
+    def enabled(self) -> np.ndarray:
+        return np.asarray(self.cfg.enabled, bool)
+
+    @staticmethod
+    def from_name(name: str, seed: int = 0, assets: Path = ASSETS) -> MPAAgent:
+        from mpa.method.checkpoint import load_model
+        from mpa.policies.agent import PolicyAgent
+
+        cfg = MPAConfig.parse(name, seed)
+        base = PolicyAgent.from_name(cfg.base)
+        adapter = value = None
+        if cfg.adapter:
+            folder = assets / f"adapter-{cfg.base}"
+            if not (folder / "config.json").is_file():
+                raise InputError(
+                    f"no adapter checkpoint for {cfg.base!r} in {folder}; train it with `mpa train adapter`"
+                )
+            adapter = load_model(folder, "adapter", device="cpu")
+        if cfg.value:
+            folder = assets / "value"
+            if not (folder / "config.json").is_file():
+                raise InputError(f"no Q-model checkpoint in {folder}; train it with `mpa train value`")
+            value = load_model(folder, "value", device="cpu")
+        return MPAAgent(base, adapter, value, cfg)
+
+    @torch.no_grad()
+    def decide(self, engine, state, weights=None, enabled=None) -> Decision:
+        """weights / enabled (4,) from the caller multiply / restrict the agent's own."""
+        from mpa.counterfactual.augment import augment
+        from mpa.counterfactual.oracle import rank
+
+        if state.batch_size != 1:
+            raise InputError("the MPA agent decides for one world at a time")
+        images, feats = self.base._features(engine, state)
+        step = int(state.step[0])
+        seed = [self.cfg.seed, step, zlib.crc32(engine.scene.id.encode())]
+        pol = self.base.policy
+        out = pol.forward(torch.as_tensor(images), torch.as_tensor(feats))
+        base_plan = out["waypoints"][0].double().numpy()
+        if self.adapter is not None:
+            gen = torch.Generator().manual_seed(int(np.random.SeedSequence(seed).generate_state(1)[0]))
+            cands = self.adapter.sample(out["latent"], torch.as_tensor(feats), out["waypoints"], self.cfg.samples, gen)
+            cands = cands[0].double().numpy()
+        else:
+            cands = augment(base_plan, rng=np.random.default_rng(seed)).plans
+        w = np.asarray(self.cfg.weights, float) * (1.0 if weights is None else np.asarray(weights, float))
+        on = self.enabled & (True if enabled is None else np.asarray(enabled, bool))
+        if self.value is not None:
+            tokens = self.value.scene_tokens(torch.as_tensor(images))
+            q = self.value(tokens, torch.as_tensor(feats), torch.as_tensor(cands[None]))[0].double().numpy()
+            totals = rank(q, w, on)
+            chosen = int(np.argmax(totals))
+        else:  # no value model: the sample nearest the mean of the samples
+            q = np.zeros((len(cands), 4))
+            totals = -np.abs(cands - cands.mean(0)).sum((1, 2))
+            chosen = int(np.argmax(totals))
+        return Decision(base_plan, cands, q, totals, chosen)
+
+    def plan_batch(self, engine, state) -> np.ndarray:
+        return self.decide(engine, state).plan[None]

@@ -1,0 +1,57 @@
+"""Training tables for the method's models, built from counterfactual datasets.
+
+``load_counterfactual`` joins one or more datasets (state indices made global). Per state:
+its images / ego features, the base plan and the best candidate a* (and whether a* collided).
+Per transition: the state, the candidate plan and its per-principle returns."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mpa.counterfactual.generate import load_shards
+from mpa.errors import InputError
+
+
+def load_counterfactual(dirs: list[Path]) -> dict[str, np.ndarray]:
+    if not dirs:
+        raise InputError("no counterfactual dataset given")
+    parts = [load_shards(d) for d in dirs]
+    out: dict[str, list] = {}
+    offset = 0
+    for p in parts:
+        for k, v in p.items():
+            out.setdefault(k, []).append(v + offset if k == "state" else v)
+        offset += len(p["state_ego"])
+    data = {k: np.concatenate(v) for k, v in out.items()}
+    if not len(data["state"]):
+        raise InputError(f"counterfactual data in {', '.join(map(str, dirs))} holds no transitions")
+    return data
+
+
+def per_state(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """(S, ...) per-state table: base_plan, best, best_safe (a* stored and not colliding),
+    has_transitions."""
+    s = data["state"]
+    n = len(data["state_ego"])
+    horizon = data["plan"].shape[1]
+    base = np.zeros((n, horizon, 2), np.float32)
+    best = np.zeros((n, horizon, 2), np.float32)
+    base[s], best[s] = data["base_plan"], data["best"]
+    is_best = np.abs(data["plan"] - data["best"]).sum((1, 2)) < 1e-4
+    safe = np.zeros(n, bool)
+    np.logical_or.at(safe, s[is_best & ~data["collided"]], True)
+    has = np.zeros(n, bool)
+    has[s] = True
+    return {"base_plan": base, "best": best, "best_safe": safe & has, "has_transitions": has}
+
+
+@torch.no_grad()
+def batched(fn, arrays: list[np.ndarray], batch_size: int = 64) -> np.ndarray:
+    """fn over aligned numpy arrays in batches (torch in, numpy out)."""
+    outs = []
+    for s in range(0, len(arrays[0]), batch_size):
+        outs.append(fn(*[torch.as_tensor(a[s : s + batch_size]) for a in arrays]).cpu().numpy())
+    return np.concatenate(outs)

@@ -1,0 +1,98 @@
+"""A multi-mode diffusion head over waypoint sequences.
+
+The U-Net predicts N noise fields at once, one per mode; training uses the min-over-modes
+denoising loss (only the mode closest to the sample learns it - winner takes all, with an
+optional small relaxation so no mode starves); sampling follows each mode's own prediction from
+its own noise. Schedulers come from diffusers and are used only through ``set_timesteps`` /
+``step`` / ``add_noise``, so DDPM and DDIM swap by configuration.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from mpa.errors import InputError
+from mpa.method.unet import ConditionalUnet1D
+
+SCHEDULERS = ("ddpm", "ddim")
+
+
+@dataclass(frozen=True)
+class DiffusionConfig:
+    modes: int = 4
+    horizon: int = 6
+    train_steps: int = 100
+    inference_steps: int = 10
+    scheduler: str = "ddim"  # used for sampling; training noise comes from the same beta schedule
+    beta_schedule: str = "squaredcos_cap_v2"
+    widths: tuple[int, int] = (48, 96)
+    relax: float = 0.02  # weight of the mean-over-modes term added to the min (0: pure winner-takes-all)
+
+    def __post_init__(self) -> None:
+        if self.scheduler not in SCHEDULERS:
+            raise InputError(f"unknown scheduler {self.scheduler!r}; known: {', '.join(SCHEDULERS)}")
+        if self.modes < 1 or not (1 <= self.inference_steps <= self.train_steps):
+            raise InputError("diffusion needs modes >= 1 and 1 <= inference_steps <= train_steps")
+
+
+def make_scheduler(kind: str, cfg: DiffusionConfig):
+    from diffusers import DDIMScheduler, DDPMScheduler
+
+    common = dict(num_train_timesteps=cfg.train_steps, beta_schedule=cfg.beta_schedule, clip_sample=False)
+    if kind == "ddpm":
+        return DDPMScheduler(**common, variance_type="fixed_small")
+    if kind == "ddim":
+        return DDIMScheduler(**common, set_alpha_to_one=True)
+    raise InputError(f"unknown scheduler {kind!r}; known: {', '.join(SCHEDULERS)}")
+
+
+def min_over_modes_loss(pred: torch.Tensor, target: torch.Tensor, relax: float = 0.0):
+    """pred (B, N, L, 2), target (B, L, 2) -> (scalar loss, (B,) index of the closest mode)."""
+    err = ((pred - target[:, None]) ** 2).mean((2, 3))  # (B, N)
+    best, idx = err.min(1)
+    loss = best.mean()
+    if relax > 0 and pred.shape[1] > 1:
+        loss = loss + relax * err.mean()
+    return loss, idx
+
+
+class MultiModeDenoiser(nn.Module):
+    def __init__(self, cfg: DiffusionConfig, cond_dim: int):
+        super().__init__()
+        self.cfg = cfg
+        self.net = ConditionalUnet1D(2, 2 * cfg.modes, cond_dim, widths=tuple(cfg.widths))
+        self.train_scheduler = make_scheduler("ddpm", cfg)
+
+    def predict_noise(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """x (B, L, 2), t (B,), cond (B, D) -> (B, N, L, 2)."""
+        out = self.net(x.transpose(1, 2), t, cond)  # (B, 2N, L)
+        b, _, length = out.shape
+        return out.view(b, self.cfg.modes, 2, length).transpose(2, 3)
+
+    def loss(self, x0: torch.Tensor, cond: torch.Tensor, generator: torch.Generator | None = None):
+        noise = torch.randn(x0.shape, generator=generator, device=x0.device)
+        t = torch.randint(0, self.cfg.train_steps, (len(x0),), generator=generator, device=x0.device)
+        xt = self.train_scheduler.add_noise(x0, noise, t)
+        return min_over_modes_loss(self.predict_noise(xt, t, cond), noise, self.cfg.relax)
+
+    @torch.no_grad()
+    def sample(self, cond: torch.Tensor, draws: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """cond (B, D) -> (B, draws * N, L, 2): every mode denoised from ``draws`` noises.
+
+        All B * draws * N chains run as one batch; chain j of mode n follows output n."""
+        n = self.cfg.modes
+        b = len(cond)
+        chains = b * draws * n
+        sched = make_scheduler(self.cfg.scheduler, self.cfg)
+        sched.set_timesteps(self.cfg.inference_steps)
+        x = torch.randn((chains, self.cfg.horizon, 2), generator=generator, device=cond.device)
+        c = cond.repeat_interleave(draws * n, 0)
+        mode = torch.arange(n, device=cond.device).repeat(b * draws)
+        rows = torch.arange(chains, device=cond.device)
+        for t in sched.timesteps:
+            eps = self.predict_noise(x, t.expand(chains).to(cond.device), c)[rows, mode]
+            x = sched.step(eps, t, x, generator=generator).prev_sample
+        return x.view(b, draws * n, self.cfg.horizon, 2)

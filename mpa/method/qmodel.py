@@ -1,0 +1,115 @@
+"""The multi-principle Q model: Q_i(s, a) regresses the per-principle T-step discounted returns
+(route, dist, collision, speed) of executing plan a in state s; Q = sum_i w_i Q_i.
+
+State: a frozen image encoder (the camera backbone and BEV lift of the trained LTF base
+policy, copied into this model and never updated) gives BEV tokens; the ego history is encoded
+by an MLP. Action: the candidate plan, encoded by an MLP, queries the BEV tokens by attention.
+Four heads read [action query, attended scene, history]."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from mpa.method.adapter import _mlp
+from mpa.policies import features as F
+from mpa.policies.models import ImageBackbone, PolicyConfig
+from mpa.sim.rewards import PRINCIPLE_NAMES
+
+
+@dataclass(frozen=True)
+class QConfig:
+    encoder: str = "ltf"  # the base policy whose backbone is frozen in
+    image_hw: tuple[int, int] = (48, 84)
+    token_dim: int = 64
+    bev_grid: int = 8
+    hidden: int = 128
+    ego_dim: int = F.EGO_DIM
+    horizon: int = F.HORIZON
+
+
+class BEVEncoder(nn.Module):
+    """LTF's camera backbone + learned BEV queries + lift: images -> (B, G*G, C) tokens."""
+
+    def __init__(self, cfg: QConfig):
+        super().__init__()
+        pc = PolicyConfig(name="ltf", image_hw=tuple(cfg.image_hw), width=cfg.token_dim, bev_grid=cfg.bev_grid)
+        c = cfg.token_dim
+        self.backbone = ImageBackbone(pc)
+        self.bev_queries = nn.Parameter(torch.zeros(cfg.bev_grid**2, c))
+        self.lift = nn.TransformerDecoder(nn.TransformerDecoderLayer(c, 4, 2 * c, dropout=0.0, batch_first=True), 2)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        x = images.permute(0, 1, 4, 2, 3).float() / 255.0 - 0.5
+        tokens = self.backbone(x)
+        return self.lift(self.bev_queries[None].expand(len(tokens), -1, -1), tokens)
+
+    def load_from_policy(self, policy) -> None:
+        own = {k: v for k, v in policy.state_dict().items() if k.split(".")[0] in ("backbone", "bev_queries", "lift")}
+        self.load_state_dict(own)
+
+
+class QModel(nn.Module):
+    kind = "value"
+
+    def __init__(self, cfg: QConfig):
+        super().__init__()
+        self.cfg = cfg
+        h = cfg.hidden
+        self.encoder = BEVEncoder(cfg)
+        self.encoder.requires_grad_(False)
+        self.token_proj = nn.Linear(cfg.token_dim, h)
+        self.token_pos = nn.Parameter(torch.randn(cfg.bev_grid**2, h) * 0.02)
+        self.history = _mlp([cfg.ego_dim, h, h])
+        self.action = _mlp([2 * cfg.horizon + 2 * (cfg.horizon - 1), h, h])
+        self.attn = nn.MultiheadAttention(h, 4, batch_first=True)
+        self.heads = nn.ModuleList([_mlp([3 * h, h, 1]) for _ in PRINCIPLE_NAMES])
+        self.register_buffer("ego_mean", torch.zeros(cfg.ego_dim))
+        self.register_buffer("ego_std", torch.ones(cfg.ego_dim))
+        self.register_buffer("plan_scale", torch.ones(cfg.horizon, 2))
+        self.register_buffer("ret_mean", torch.zeros(len(PRINCIPLE_NAMES)))
+        self.register_buffer("ret_std", torch.ones(len(PRINCIPLE_NAMES)))
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        self.encoder.eval()  # frozen: never in training mode
+        return self
+
+    def set_normalizer(self, ego: np.ndarray, plans: np.ndarray, returns: np.ndarray) -> None:
+        std = ego.std(0)
+        self.ego_mean.copy_(torch.as_tensor(ego.mean(0)))
+        self.ego_std.copy_(torch.as_tensor(np.where(std < 1e-2, 1.0, std)))
+        self.plan_scale.copy_(torch.as_tensor(np.maximum(np.abs(plans).mean(0), 0.5)))
+        self.ret_mean.copy_(torch.as_tensor(returns.mean(0)))
+        self.ret_std.copy_(torch.as_tensor(np.maximum(returns.std(0), 1e-3)))
+
+    @torch.no_grad()
+    def scene_tokens(self, images: torch.Tensor) -> torch.Tensor:
+        return self.encoder(images)
+
+    def _normalized(self, tokens: torch.Tensor, ego: torch.Tensor, plans: torch.Tensor) -> torch.Tensor:
+        """tokens (B, T, C), ego (B, D), plans (B, K, H, 2) -> normalized Q (B, K, 4)."""
+        b, k = plans.shape[:2]
+        p = plans.float() / self.plan_scale
+        steps = torch.diff(torch.cat([torch.zeros_like(p[:, :, :1]), p], 2), dim=2)[:, :, 1:]
+        q = self.action(torch.cat([p.flatten(2), steps.flatten(2)], -1))  # (B, K, h)
+        hist = self.history((ego.float() - self.ego_mean) / self.ego_std)[:, None].expand(-1, k, -1)
+        mem = self.token_proj(tokens) + self.token_pos
+        att, _ = self.attn(q + hist, mem, mem)
+        z = torch.cat([q, att, hist], -1)
+        return torch.cat([head(z) for head in self.heads], -1)
+
+    def forward(self, tokens: torch.Tensor, ego: torch.Tensor, plans: torch.Tensor) -> torch.Tensor:
+        """Per-principle Q in return units, (B, K, 4)."""
+        return self._normalized(tokens, ego, plans) * self.ret_std + self.ret_mean
+
+    def losses(self, batch: dict) -> dict[str, torch.Tensor]:
+        pred = self._normalized(batch["tokens"], batch["ego"], batch["plan"][:, None])[:, 0]
+        target = (batch["returns"] - self.ret_mean) / self.ret_std
+        per = ((pred - target) ** 2).mean(0)
+        out = {"loss": per.sum()}
+        out.update({f"q_{name}": per[i].detach() for i, name in enumerate(PRINCIPLE_NAMES)})
+        return out

@@ -1,0 +1,194 @@
+"""Training of the adapter, the Q model and the baselines on counterfactual data, all through
+the generic trainer (`mpa.training.fit`)."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mpa.errors import InputError
+from mpa.method.adapter import AdapterConfig, ResidualAdapter
+from mpa.method.baselines import BASELINES, DiffusionPlanner, DiffusionPlannerConfig
+from mpa.method.checkpoint import save_model
+from mpa.method.data import batched, load_counterfactual, per_state
+from mpa.method.qmodel import QConfig, QModel
+from mpa.training import TrainConfig, fit, is_main_process, loss_curve_png
+
+
+def _finish(model, out: Path, history: list[dict], title: str, extra: dict, start: float) -> dict:
+    info = {**extra, "epochs_run": len(history), "minutes": (time.time() - start) / 60.0, "history": history}
+    if not is_main_process():
+        return info
+    save_model(model, out, info)
+    loss_curve_png(history, out / "loss.png", title)
+    (out / "history.json").write_text(json.dumps(history, indent=1))
+    return info
+
+
+def _base_policy(base: str | Path):
+    from mpa.policies.agent import ASSETS
+    from mpa.policies.models import load_policy
+
+    folder = Path(base) if Path(base).is_dir() else ASSETS / str(base)
+    if not (folder / "config.json").is_file():
+        raise InputError(f"no base policy checkpoint {base!r} (looked in {folder})")
+    return load_policy(folder, device="cpu"), folder
+
+
+def train_adapter(
+    base: str | Path,
+    data_dirs: list[Path],
+    out: Path,
+    cfg: TrainConfig = TrainConfig(epochs=60, batch_size=64, lr=1e-3),
+    adapter_cfg: AdapterConfig | None = None,
+    progress=None,
+    device: str = "auto",
+) -> dict:
+    """The residual adapter of one base policy, on the states whose best candidate a* is safe.
+    The frozen base policy gives the scene encoding and the base plan (recomputed from the
+    stored features, exactly as at deployment)."""
+    start = time.time()
+    torch.manual_seed(cfg.seed)
+    data = load_counterfactual(data_dirs)
+    table = per_state(data)
+    keep = np.flatnonzero(table["best_safe"])
+    if len(keep) < 2:
+        raise InputError(f"{', '.join(map(str, data_dirs))}: fewer than 2 states with a safe best candidate")
+    policy, folder = _base_policy(base)
+    images, ego = data["state_images"][keep], data["state_features"][keep]
+
+    def encode(i, e):
+        out = policy.forward(i, e)
+        return torch.cat([out["latent"], out["waypoints"].flatten(1)], -1)
+
+    out_base = batched(encode, [images, ego])
+    latent_dim = policy.cfg.latent_dim
+    latent = out_base[:, :latent_dim].astype(np.float32)
+    base_plan = out_base[:, latent_dim:].reshape(-1, policy.cfg.horizon, 2).astype(np.float32)
+    best = table["best"][keep]
+    acfg = adapter_cfg or AdapterConfig(base=policy.cfg.name, latent_dim=latent_dim)
+    model = ResidualAdapter(acfg)
+    model.set_normalizer(ego, base_plan, best - base_plan)
+    arrays = {"latent": latent, "ego": ego, "base_plan": base_plan, "best": best}
+    history = fit(
+        model,
+        len(keep),
+        lambda idx: {k: torch.as_tensor(v[idx]) for k, v in arrays.items()},
+        cfg,
+        progress=progress,
+        device=device,
+    )
+    extra = {"base": str(folder), "data": [str(d) for d in data_dirs], "states": int(len(keep)), "config": cfg.__dict__}
+    return _finish(model, out, history, f"adapter ({policy.cfg.name})", extra, start)
+
+
+def train_value(
+    data_dirs: list[Path],
+    out: Path,
+    cfg: TrainConfig = TrainConfig(epochs=12, batch_size=256, lr=1e-3),
+    encoder: str | Path = "ltf",
+    q_cfg: QConfig | None = None,
+    progress=None,
+    device: str = "auto",
+) -> dict:
+    """The Q model on every stored transition (colliding ones included: they teach the
+    collision head). The frozen encoder's tokens are computed once per state."""
+    start = time.time()
+    torch.manual_seed(cfg.seed)
+    data = load_counterfactual(data_dirs)
+    policy, folder = _base_policy(encoder)
+    if policy.cfg.name != "ltf":
+        raise InputError(f"the Q model's frozen encoder comes from an ltf checkpoint, {folder} is {policy.cfg.name}")
+    qc = q_cfg or QConfig(image_hw=tuple(policy.cfg.image_hw), token_dim=policy.cfg.width, bev_grid=policy.cfg.bev_grid)
+    model = QModel(qc)
+    model.encoder.load_from_policy(policy)
+    model.eval()
+    tokens = batched(model.scene_tokens, [data["state_images"]]).astype(np.float32)
+    model.set_normalizer(data["state_features"], data["plan"], data["returns"])
+    st = data["state"]
+    feats, plans, returns = data["state_features"], data["plan"], data["returns"]
+
+    def make_batch(idx):
+        s = st[idx]
+        return {
+            "tokens": torch.as_tensor(tokens[s]),
+            "ego": torch.as_tensor(feats[s]),
+            "plan": torch.as_tensor(plans[idx]),
+            "returns": torch.as_tensor(returns[idx]),
+        }
+
+    history = fit(model, len(st), make_batch, cfg, progress=progress, device=device)
+    extra = {
+        "encoder": str(folder),
+        "data": [str(d) for d in data_dirs],
+        "transitions": int(len(st)),
+        "config": cfg.__dict__,
+    }
+    return _finish(model, out, history, "Q model", extra, start)
+
+
+def train_baseline(
+    name: str,
+    data_dirs: list[Path],
+    out: Path,
+    cfg: TrainConfig = TrainConfig(epochs=20, batch_size=32, lr=1e-3),
+    progress=None,
+    device: str = "auto",
+) -> dict:
+    """ad-mlp-cf / bc-safe (policy checkpoints) or diffusion (a DDIM planner)."""
+    from mpa.policies.models import make_policy, save_policy
+
+    if name not in BASELINES:
+        raise InputError(f"unknown baseline {name!r}; known: {', '.join(BASELINES)}")
+    start = time.time()
+    torch.manual_seed(cfg.seed)
+    data = load_counterfactual(data_dirs)
+    table = per_state(data)
+    keep = np.flatnonzero(table["best_safe"] if name != "ad-mlp-cf" else table["has_transitions"])
+    images, ego, best = data["state_images"][keep], data["state_features"][keep], table["best"][keep]
+    hw = tuple(images.shape[2:4])
+    extra = {"data": [str(d) for d in data_dirs], "states": int(len(keep)), "config": cfg.__dict__, "baseline": name}
+    if name == "diffusion":
+        model = DiffusionPlanner(DiffusionPlannerConfig(image_hw=hw, seed=cfg.seed))
+        model.set_normalizer(ego, best)
+        arrays = {"images": images, "ego": ego, "best": best}
+        history = fit(
+            model,
+            len(keep),
+            lambda idx: {k: torch.as_tensor(v[idx]) for k, v in arrays.items()},
+            cfg,
+            progress=progress,
+            device=device,
+        )
+        return _finish(model, out, history, name, extra, start)
+    policy = make_policy("ad-mlp" if name == "ad-mlp-cf" else "ltf", image_hw=hw)
+    policy.set_normalizer(ego, best)
+    arrays = {"images": images, "ego": ego, "target": best}
+
+    history = fit(
+        policy,
+        len(keep),
+        lambda idx: {k: torch.as_tensor(v[idx]) for k, v in arrays.items()},
+        cfg,
+        loss_fn=_l2_only,  # imitation of a*; counterfactual data has no auxiliary targets
+        progress=progress,
+        device=device,
+    )
+    if not is_main_process():
+        return extra
+    history = [{k: v for k, v in r.items() if k != "loss"} for r in history]
+    info = {**extra, "epochs_run": len(history), "history": history, "minutes": (time.time() - start) / 60}
+    save_policy(policy, out, info)
+    loss_curve_png(history, out / "loss.png", name)
+    (out / "history.json").write_text(json.dumps(history, indent=1))
+    return info
+
+
+def _l2_only(policy, batch: dict) -> dict:
+    out = policy.forward(batch["images"], batch["ego"])
+    l2 = ((out["waypoints"] - batch["target"]) ** 2).sum(-1).mean()
+    return {"loss": l2, "l2": l2.detach()}

@@ -1,0 +1,172 @@
+"""One generic trainer for every model in the project (base policies, adapter, Q model,
+baselines): the model (or a ``loss_fn``) returns a dict with the total under ``"loss"`` plus
+components to log; AdamW + cosine schedule, gradient clipping, a seeded permutation per epoch,
+optional per-epoch validation, a wall-clock budget checked between epochs.
+
+Devices: CPU by default, CUDA when present (``device="auto"``). Under ``torchrun`` (WORLD_SIZE >
+1) every rank takes its share of each epoch's permutation and gradients are averaged across
+ranks by all-reduce after each backward pass (synchronous data parallelism, as DDP does; done
+by hand because the models train through ``losses()``, not ``forward()``, which DDP's hooks
+need). Rank 0 alone should write checkpoints (``is_main_process``)."""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    epochs: int = 20
+    batch_size: int = 32
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    aux_weight: float = 0.5  # base policies: weight of the auxiliary losses
+    seed: int = 0
+    grad_clip: float = 5.0
+    max_minutes: float = 60.0  # a budget check only: stops between epochs
+
+
+def resolve_device(device: str = "auto") -> torch.device:
+    if device == "auto":
+        if torch.cuda.is_available():
+            return torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        return torch.device("cpu")
+    return torch.device(device)
+
+
+def _world() -> tuple[int, int]:
+    """(rank, world size); initializes the process group under torchrun."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return dist.get_rank(), dist.get_world_size()
+
+
+def is_main_process() -> bool:
+    return int(os.environ.get("RANK", "0")) == 0
+
+
+def device_of(model: torch.nn.Module) -> torch.device:
+    for t in list(model.parameters()) + list(model.buffers()):
+        return t.device
+    return torch.device("cpu")
+
+
+def fit(
+    model: torch.nn.Module,
+    n: int,
+    make_batch: Callable[[np.ndarray], dict],
+    cfg: TrainConfig = TrainConfig(),
+    loss_fn: Callable[[torch.nn.Module, dict], dict] | None = None,
+    validate: Callable[[torch.nn.Module], dict] | None = None,
+    progress: Callable[[dict], None] | None = None,
+    device: str | None = None,
+) -> list[dict]:
+    """Train ``model`` on ``n`` examples; ``make_batch(indices)`` returns a dict of tensors.
+    Returns the per-epoch history (mean of every logged component, plus validation)."""
+    torch.manual_seed(cfg.seed)
+    rank, world = _world()
+    if device is not None:
+        model.to(resolve_device(device))
+    loss_fn = loss_fn or (lambda m, b: m.losses(b))
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.epochs, 1))
+    rng = np.random.default_rng(cfg.seed)
+    dev = device_of(model)
+    if world > 1:
+        import torch.distributed as dist
+
+        for t in model.state_dict().values():  # every rank starts from rank 0's weights
+            dist.broadcast(t, 0)
+    history: list[dict] = []
+    start = time.time()
+    for epoch in range(cfg.epochs):
+        model.train()
+        order = rng.permutation(n)
+        if world > 1:  # the same permutation on every rank, dealt out in equal shares
+            order = order[: n - n % world][rank::world]
+        sums: dict[str, float] = {}
+        for s in range(0, len(order), cfg.batch_size):
+            idx = order[s : s + cfg.batch_size]
+            batch = {k: v.to(dev) if torch.is_tensor(v) else v for k, v in make_batch(idx).items()}
+            losses = loss_fn(model, batch)
+            opt.zero_grad()
+            losses["loss"].backward()
+            if world > 1:
+                for p in params:
+                    if p.grad is None:
+                        p.grad = torch.zeros_like(p)
+                    dist.all_reduce(p.grad)
+                    p.grad /= world
+            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+            opt.step()
+            for k, v in losses.items():
+                sums[k] = sums.get(k, 0.0) + float(v.detach()) * len(idx)
+        sched.step()
+        seen = len(order)
+        if world > 1:  # epoch means over all ranks
+            packed = torch.tensor([seen, *sums.values()], dtype=torch.float64, device=dev)
+            dist.all_reduce(packed)
+            seen, sums = float(packed[0]), dict(zip(sums, packed[1:].tolist()))
+        row = {"epoch": epoch + 1, **{k: v / max(seen, 1) for k, v in sums.items()}}
+        if validate is not None:
+            model.eval()
+            row.update(validate(model))
+        history.append(row)
+        if progress:
+            progress(row)
+        over = torch.tensor(float((time.time() - start) / 60.0 > cfg.max_minutes), device=dev)
+        if world > 1:  # rank 0 decides, so every rank stops after the same epoch
+            dist.broadcast(over, 0)
+        if over:
+            break
+    model.eval()
+    return history
+
+
+def loss_curve_png(history: list[dict], path: Path, title: str) -> None:
+    """Every logged component per epoch on a log scale, as a PNG."""
+    import cv2
+
+    from mpa.records.atomic import atomic_path
+
+    w, h, m = 520, 300, 40
+    img = np.full((h, w, 3), 255, np.uint8)
+    keys = [k for k in history[0] if k != "epoch"] if history else []
+    colors = [(200, 60, 40), (40, 120, 200), (40, 160, 60), (160, 60, 160), (120, 120, 0), (0, 140, 140)]
+    vals = np.log10(np.maximum(np.array([[r.get(k, np.nan) for k in keys] for r in history], float), 1e-4))
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    if len(vals):
+        vmin = np.nanmin(vals) - 0.05
+        vals = vals - vmin
+        vmax = np.nanmax(vals) * 1.05 + 1e-9
+        for j, k in enumerate(keys):
+            pts = [
+                (int(m + (w - 2 * m) * i / max(len(vals) - 1, 1)), int(h - m - (h - 2 * m) * vals[i, j] / vmax))
+                for i in range(len(vals))
+                if np.isfinite(vals[i, j])
+            ]
+            color = colors[j % len(colors)]
+            if len(pts) > 1:
+                cv2.polylines(img, [np.array(pts, np.int32)], False, color, 2, cv2.LINE_AA)
+            cv2.putText(img, k, (m + 75 * (j % 6), 14 + 12 * (j // 6)), font, 0.4, color, 1, cv2.LINE_AA)
+    cv2.rectangle(img, (m, m), (w - m, h - m), (0, 0, 0), 1)
+    if len(vals):
+        cv2.putText(img, f"{10 ** (vmin + vmax):.3g}", (2, m + 4), font, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, f"{10**vmin:.3g}", (2, h - m), font, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, f"{title}: loss per epoch (log scale)", (m, h - 10), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    ok, buf = cv2.imencode(".png", img[..., ::-1])
+    with atomic_path(Path(path)) as tmp:
+        Path(tmp).write_bytes(buf.tobytes())

@@ -1,0 +1,216 @@
+"""The MPA method: multi-mode diffusion, Q model, agent selection, checkpoints, training CLIs."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from mpa.errors import FormatError, InputError
+from mpa.method.adapter import AdapterConfig, ResidualAdapter
+from mpa.method.agent import MPAAgent, MPAConfig
+from mpa.method.checkpoint import load_model, save_model
+from mpa.method.diffusion import DiffusionConfig, MultiModeDenoiser, min_over_modes_loss
+from mpa.method.qmodel import QConfig, QModel
+from mpa.training import TrainConfig, fit
+
+TINY = DiffusionConfig(modes=2, widths=(16, 32), train_steps=50, inference_steps=10, relax=0.0)
+
+
+def test_min_over_modes_loss_trains_only_the_closest_mode():
+    target = torch.zeros(3, 6, 2)
+    pred = torch.stack([torch.full((6, 2), 0.1), torch.full((6, 2), 2.0), torch.full((6, 2), -1.0)])  # 3 modes
+    pred = pred[None].repeat(3, 1, 1, 1).requires_grad_(True)
+    loss, idx = min_over_modes_loss(pred, target)
+    loss.backward()
+    assert idx.tolist() == [0, 0, 0]
+    assert np.isclose(float(loss.detach()), 0.01)  # the closest mode's mean squared error
+    g = pred.grad.abs().sum((2, 3))
+    assert (g[:, 0] > 0).all() and (g[:, 1:] == 0).all()
+    loss_r, _ = min_over_modes_loss(pred, target, relax=0.1)
+    assert float(loss_r.detach()) > float(loss.detach())  # relaxation adds the (small) mean term
+
+
+def _toy_fit(cfg: DiffusionConfig, steps_epochs=150):
+    """Plans that are all +1 or all -1 (two modes), no condition."""
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    sign = np.where(rng.random(512) < 0.5, 1.0, -1.0)
+    x0 = torch.as_tensor((sign[:, None, None] * np.ones((512, 6, 2))).astype(np.float32))
+    model = MultiModeDenoiser(cfg, 4)
+
+    class Wrap(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.m = model
+
+        def losses(self, b):
+            loss, _ = self.m.loss(b["x0"], torch.zeros(len(b["x0"]), 4))
+            return {"loss": loss}
+
+    fit(Wrap(), 512, lambda idx: {"x0": x0[idx]}, TrainConfig(epochs=steps_epochs, batch_size=64, lr=3e-3))
+    return model
+
+
+def test_ddim_recovers_both_modes_of_a_toy_distribution():
+    model = _toy_fit(DiffusionConfig(modes=1, widths=(16, 32), train_steps=50, inference_steps=10, relax=0.0))
+    s = model.sample(torch.zeros(1, 4), 64, torch.Generator().manual_seed(1))[0].mean((1, 2)).numpy()
+    assert np.all(np.minimum(np.abs(s - 1), np.abs(s + 1)) < 0.35)  # every sample lands on a mode
+    assert 0.2 < (s > 0).mean() < 0.8  # both modes are drawn
+
+
+def test_two_mode_heads_split_the_two_modes():
+    model = _toy_fit(TINY)
+    s = model.sample(torch.zeros(1, 4), 16, torch.Generator().manual_seed(2))[0].mean((1, 2)).numpy()
+    heads = s.reshape(16, 2)  # draws x modes
+    majority = np.sign(np.median(heads, 0))
+    assert sorted(majority.tolist()) == [-1.0, 1.0], heads  # each head took one mode
+    assert np.all((np.sign(heads) == majority).mean(0) >= 0.75), heads  # ... and mostly keeps to it
+    assert (np.abs(np.abs(heads) - 1) < 0.5).mean() >= 0.8, heads
+
+
+def test_ddpm_and_ddim_swap_by_config():
+    model = MultiModeDenoiser(TINY, 4)
+    g = torch.Generator().manual_seed(0)
+    a = model.sample(torch.zeros(2, 4), 3, g)
+    model.cfg = DiffusionConfig(**{**TINY.__dict__, "scheduler": "ddpm"})
+    b = model.sample(torch.zeros(2, 4), 3, g)
+    assert a.shape == b.shape == (2, 6, 6, 2)
+    with pytest.raises(InputError):
+        DiffusionConfig(scheduler="euler")
+
+
+def test_q_model_fits_synthetic_returns():
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    cfg = QConfig(token_dim=16, bev_grid=2, hidden=32)
+    model = QModel(cfg)
+    n = 1024
+    plans = rng.normal(0, 1, (n, 6, 2)).astype(np.float32) * [4.0, 1.0]
+    plans[..., 0] += np.arange(1, 7) * 3.0
+    ego = rng.normal(0, 1, (n, cfg.ego_dim)).astype(np.float32)
+    tokens = rng.normal(0, 1, (n, 4, 16)).astype(np.float32)
+    returns = np.stack(
+        [
+            plans[:, -1, 0],
+            -np.abs(plans[:, :, 1]).mean(1),
+            -(np.abs(plans[:, -1, 1]) > 1.5).astype(np.float32),
+            ego[:, 0],
+        ],
+        -1,
+    ).astype(np.float32)
+    model.set_normalizer(ego, plans, returns)
+    arrays = {"tokens": tokens, "ego": ego, "plan": plans, "returns": returns}
+    fit(
+        model,
+        n,
+        lambda i: {k: torch.as_tensor(v[i]) for k, v in arrays.items()},
+        TrainConfig(epochs=100, batch_size=128, lr=2e-3),
+    )
+    with torch.no_grad():
+        pred = model(torch.as_tensor(tokens), torch.as_tensor(ego), torch.as_tensor(plans)[:, None])[:, 0].numpy()
+    r2 = 1 - ((pred - returns) ** 2).mean(0) / returns.var(0)
+    assert np.all(r2[[0, 1, 3]] > 0.9), r2
+    assert r2[2] > 0.5, r2  # the step-like collision-style target
+
+
+class _FixedQ(QModel):
+    """A real Q model whose heads are replaced by a fixed table for the selection test."""
+
+    def __init__(self, table):
+        super().__init__(QConfig(token_dim=16, bev_grid=2, hidden=16))
+        self.table = torch.as_tensor(table)
+
+    def forward(self, tokens, ego, plans):
+        return self.table[None, : plans.shape[1]]
+
+
+def test_parse_agent_names():
+    c = MPAConfig.parse("mpa:vad+no-adapter+no-collision+k=8+steps=5+ddpm", seed=3)
+    assert (c.base, c.adapter, c.samples, c.inference_steps, c.scheduler, c.seed) == ("vad", False, 8, 5, "ddpm", 3)
+    assert c.enabled == (True, True, False, True)
+    for bad in ("mpa:uniad", "mpa:ltf+fast", "ltf", "mpa:ltf+no-adapter+no-q"):
+        with pytest.raises(InputError):
+            MPAConfig.parse(bad)
+
+
+@pytest.fixture(scope="module")
+def engine_state():
+    from mpa.scene.catalog import resolve_scene
+    from mpa.scene.io import load_scene
+    from mpa.sim.engine import Engine
+
+    eng = Engine(load_scene(resolve_scene("straight_lead")))
+    return eng, eng.reset(1, seed=0)
+
+
+def _agent(q_table=None, enabled=(True, True, True, True), seed=0, adapter=True):
+    from mpa.policies.agent import PolicyAgent
+
+    torch.manual_seed(0)
+    ad = ResidualAdapter(AdapterConfig(base="ad-mlp", diffusion=TINY)) if adapter else None
+    if ad is not None:
+        ad.eval()
+    q = _FixedQ(q_table) if q_table is not None else QModel(QConfig()).eval()
+    cfg = MPAConfig(base="ad-mlp", samples=6, adapter=adapter, enabled=enabled, seed=seed)
+    return MPAAgent(PolicyAgent.from_name("ad-mlp"), ad, q, cfg)
+
+
+def test_selection_honours_weights_and_disabled_principles(engine_state):
+    eng, st = engine_state
+    table = np.array([[5, 0, 0, 0], [0, 5, 0, 0], [0, 0, 5, 0], [0, 0, 0, 5], [1, 1, 1, 1], [2, 2, -9, 2]], float)
+    agent = _agent(table)
+    d = agent.decide(eng, st)
+    np.testing.assert_allclose(d.totals, table.sum(1))
+    assert d.chosen == 0 and np.allclose(d.plan, d.candidates[0])  # first of the tied best
+    for p in range(4):
+        w = np.zeros(4)
+        w[p] = 1.0
+        assert agent.decide(eng, st, weights=w).chosen == p
+    off = _agent(table, enabled=(True, True, False, True))  # no collision principle: row 5 wins (6)
+    assert off.decide(eng, st).chosen == 5
+    assert agent.decide(eng, st, enabled=(True, True, False, True)).chosen == 5  # the caller's switches too
+    assert off.decide(eng, st, enabled=(True, True, True, True)).chosen == 5  # the agent's own stay off
+
+
+def test_decisions_are_deterministic_for_a_seed(engine_state):
+    eng, st = engine_state
+    a, b, c = _agent(seed=0), _agent(seed=0), _agent(seed=1)
+    da, db, dc = a.decide(eng, st), b.decide(eng, st), c.decide(eng, st)
+    np.testing.assert_array_equal(da.candidates, db.candidates)
+    np.testing.assert_array_equal(da.q, db.q)
+    assert da.candidates.shape == (6, 6, 2) and da.q.shape == (6, 4)
+    assert not np.allclose(da.candidates, dc.candidates)
+    no_ad = _agent(adapter=False).decide(eng, st)  # ablation: the 21 augmentations of the base plan
+    assert no_ad.candidates.shape == (21, 6, 2)
+    np.testing.assert_allclose(np.median(no_ad.candidates, 0), no_ad.base_plan, atol=1.5)
+
+
+def test_checkpoints_round_trip_and_refuse_the_wrong_kind(tmp_path):
+    torch.manual_seed(0)
+    ad = ResidualAdapter(AdapterConfig(base="ltf", diffusion=TINY)).eval()
+    ad.res_std.fill_(0.3)
+    save_model(ad, tmp_path / "ad", {"note": "test"})
+    back = load_model(tmp_path / "ad", "adapter", device="cpu")
+    assert back.cfg == ad.cfg
+    lat, ego, base = torch.randn(2, 128), torch.randn(2, 29), torch.randn(2, 6, 2)
+    g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    torch.testing.assert_close(ad.sample(lat, ego, base, 4, g1), back.sample(lat, ego, base, 4, g2))
+    q = QModel(QConfig(token_dim=16, bev_grid=2, hidden=16)).eval()
+    save_model(q, tmp_path / "q")
+    q2 = load_model(tmp_path / "q", "value", device="cpu")
+    for k, v in q.state_dict().items():
+        torch.testing.assert_close(v, q2.state_dict()[k])
+    with pytest.raises(FormatError, match="expected 'value'"):
+        load_model(tmp_path / "ad", "value")
+    meta = json.loads((tmp_path / "q" / "config.json").read_text())
+    meta["config"]["hidden"] = 32
+    (tmp_path / "q" / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(FormatError, match="does not match the config"):
+        load_model(tmp_path / "q", "value")
+    meta["config"]["bogus"] = 1
+    (tmp_path / "q" / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(FormatError, match="bogus"):
+        load_model(tmp_path / "q", "value")
+    with pytest.raises(FormatError, match="missing"):
+        load_model(tmp_path / "nothing", "value")

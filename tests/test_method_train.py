@@ -1,0 +1,126 @@
+"""Training CLIs and functions on a tiny counterfactual dataset; the MPA agent in closed loop;
+data-parallel training equals one process with the summed batch."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from mpa.cli import app
+from mpa.counterfactual.generate import GenerateConfig, generate
+from mpa.errors import InputError
+from mpa.scene.catalog import resolve_scene
+from mpa.training import TrainConfig
+
+CFG = GenerateConfig(base="ad-mlp", horizon=2, beams=1, frame_stride=30, cameras=True, image_hw=(48, 84))
+
+
+@pytest.fixture(scope="module")
+def cf_data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cf")
+    generate([resolve_scene("straight_lead")], out, CFG)
+    return out
+
+
+@pytest.fixture(scope="module")
+def trained(cf_data, tmp_path_factory):
+    from mpa.method.train import train_adapter, train_baseline, train_value
+
+    root = tmp_path_factory.mktemp("assets")
+    quick = TrainConfig(epochs=2, batch_size=16)
+    train_adapter("ad-mlp", [cf_data], root / "mpa" / "adapter-ad-mlp", quick, device="cpu")
+    train_value([cf_data], root / "mpa" / "value", quick, device="cpu")
+    for name in ("ad-mlp-cf", "bc-safe", "diffusion"):
+        train_baseline(name, [cf_data], root / "policies" / name, TrainConfig(epochs=1, batch_size=16), device="cpu")
+    return root
+
+
+def test_training_writes_checkpoints_and_loss_curves(trained):
+    for sub in ("mpa/adapter-ad-mlp", "mpa/value", "policies/ad-mlp-cf", "policies/bc-safe", "policies/diffusion"):
+        folder = trained / sub
+        assert (folder / "model.safetensors").is_file() and (folder / "loss.png").read_bytes()[:4] == b"\x89PNG"
+        hist = json.loads((folder / "history.json").read_text())
+        assert len(hist) >= 1 and all(np.isfinite(v) for v in hist[-1].values())
+
+
+def test_mpa_agent_drives_and_records_learned_and_oracle_q(trained):
+    from mpa.config import SimConfig
+    from mpa.method.agent import MPAAgent
+    from mpa.scene.io import load_scene
+    from mpa.sim.runner import EpisodeDriver, SelectionConfig
+
+    agent = MPAAgent.from_name("mpa:ad-mlp+k=8", seed=0, assets=trained / "mpa")
+    scene = load_scene(resolve_scene("straight_lead"))
+    d = EpisodeDriver(scene, agent, 0, SimConfig(max_steps=4), SelectionConfig(candidates=True), "mpa:ad-mlp")
+    while not d.done:
+        view = d.step()
+        np.testing.assert_allclose(view.executed, view.candidates[view.chosen])
+        assert view.chosen == int(np.argmax(view.totals))
+    rec = d.finish()
+    assert rec.arrays["candidate_q"].shape == (4, 8, 4)
+    assert np.isfinite(rec.arrays["candidate_q_true"]).all()  # the oracle's Q beside the learned one
+    assert not np.allclose(rec.arrays["candidate_q"], rec.arrays["candidate_q_true"])
+    with pytest.raises(InputError, match="adapter checkpoint"):
+        MPAAgent.from_name("mpa:ltf", assets=trained / "mpa")
+
+
+def test_diffusion_baseline_is_reproducible(trained):
+    from mpa.method.checkpoint import load_model
+
+    m1 = load_model(trained / "policies" / "diffusion", "diffusion-planner", device="cpu")
+    m2 = load_model(trained / "policies" / "diffusion", "diffusion-planner", device="cpu")
+    images = np.zeros((1, 6, 48, 84, 3), np.uint8)
+    ego = np.zeros((1, 29), np.float32)
+    np.testing.assert_array_equal(m1.predict(images, ego), m2.predict(images, ego))
+    assert m1.predict(images, ego).shape == (1, 6, 2)
+
+
+def test_training_cli_errors_name_the_problem(tmp_path):
+    r = CliRunner().invoke(
+        app, ["train", "adapter", "ad-mlp", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "a")]
+    )
+    assert r.exit_code == 2 and "manifest.json" in r.output
+    r = CliRunner().invoke(app, ["train", "baseline", "gail", "--data", str(tmp_path)])
+    assert r.exit_code == 2 and "unknown baseline" in r.output
+    r = CliRunner().invoke(app, ["train", "adapter", "ad-mlp", "--data", str(tmp_path), "--scheduler", "euler"])
+    assert r.exit_code == 2 and "euler" in r.output
+
+
+DDP_SCRIPT = """
+import sys, torch, numpy as np
+from safetensors.torch import save_file
+from mpa.training import TrainConfig, fit
+torch.manual_seed(0)
+model = torch.nn.Linear(5, 3)
+class M(torch.nn.Module):
+    def __init__(self):
+        super().__init__(); self.lin = model
+    def losses(self, b):
+        return {"loss": ((self.lin(b["x"]) - b["y"]) ** 2).mean()}
+rng = np.random.default_rng(0)
+x = torch.as_tensor(rng.normal(size=(256, 5)), dtype=torch.float32)
+y = torch.as_tensor(rng.normal(size=(256, 3)), dtype=torch.float32)
+m = M()
+fit(m, 256, lambda i: {"x": x[i], "y": y[i]}, TrainConfig(epochs=3, batch_size=int(sys.argv[2]), lr=1e-2), device="cpu")
+import os
+rank = os.environ.get("RANK", "s")
+save_file({k: v.contiguous() for k, v in m.state_dict().items()}, sys.argv[1] + f"/rank{rank}.st")
+"""
+
+
+def test_data_parallel_equals_one_process_with_the_summed_batch(tmp_path):
+    from safetensors.torch import load_file
+
+    script = tmp_path / "ddp.py"
+    script.write_text(DDP_SCRIPT)
+    env_run = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2"]
+    subprocess.run([*env_run, str(script), str(tmp_path), "16"], check=True, timeout=300)
+    subprocess.run([sys.executable, str(script), str(tmp_path), "32"], check=True, timeout=300)
+    r0, r1, single = (load_file(str(tmp_path / f"rank{k}.st")) for k in ("0", "1", "s"))
+    for k in single:
+        torch.testing.assert_close(r0[k], r1[k], rtol=0, atol=0)  # ranks stay in lockstep
+        torch.testing.assert_close(r0[k], single[k], rtol=1e-5, atol=1e-6)
