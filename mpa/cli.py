@@ -319,7 +319,7 @@ def sim_run(
     select: str = typer.Option(
         "base", help="base: execute the agent's plan; oracle: argmax of weighted oracle Q over 21 candidates"
     ),
-    weights: str = typer.Option("1,1,1,1", help="principle weights route,dist,collision,speed (oracle selection)"),
+    weights: str = typer.Option("1,1,20,1", help="principle weights route,dist,collision,speed (selection)"),
     candidates: bool = typer.Option(
         False, "--candidates", help="score and record the 21 candidates also with --select base"
     ),

@@ -34,6 +34,19 @@ def _safe_name(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]", "_", text)[:80] or "episode"
 
 
+def available_agents() -> list[str]:
+    """The agents whose checkpoints are installed: base policies, baselines, MPA per base."""
+    from mpa.agents import BASELINES, LEARNED
+    from mpa.method.agent import ASSETS as MPA_ASSETS
+    from mpa.method.agent import BASES
+    from mpa.policies.agent import ASSETS
+
+    names = ["route-follower"] + [n for n in (*LEARNED, *BASELINES) if (ASSETS / n / "config.json").is_file()]
+    if (MPA_ASSETS / "value" / "config.json").is_file():
+        names += [f"mpa:{b}" for b in BASES if (MPA_ASSETS / f"adapter-{b}" / "config.json").is_file()]
+    return names
+
+
 class ViewerApp:
     def __init__(self, server: viser.ViserServer, out_dir: Path = Path("out/viz"), seed: int = 0):
         self.server = server
@@ -60,11 +73,7 @@ class ViewerApp:
             splits = sorted({e["split"] for e in entries}) or ["demo"]
             self.split = gui.add_dropdown("Split", splits, initial_value="demo" if "demo" in splits else splits[0])
             self.scene_dd = gui.add_dropdown("Scene", self._scene_ids(self.split.value) or ["-"])
-            from mpa.agents import LEARNED
-            from mpa.policies.agent import ASSETS
-
-            agents = ["route-follower"] + [n for n in LEARNED if (ASSETS / n / "config.json").is_file()]
-            self.agent_dd = gui.add_dropdown("Agent", agents)
+            self.agent_dd = gui.add_dropdown("Agent", available_agents())
             self.mode_dd = gui.add_dropdown(
                 "Execute", ["base", "oracle"], hint="base: the agent's plan; oracle: the best weighted candidate"
             )
@@ -79,10 +88,20 @@ class ViewerApp:
             self.speed = gui.add_slider("Speed", 0.25, 4.0, 0.25, 1.0)
         with gui.add_folder("Principles"):
             self.enable_cb = [gui.add_checkbox(f"use {n}", True) for n in PRINCIPLE_NAMES]
-            self.weight_sl = [gui.add_slider(f"w {n}", 0.0, 5.0, 0.1, 1.0) for n in PRINCIPLE_NAMES]
+            from mpa.sim.rewards import PrincipleWeights
+
+            defaults = PrincipleWeights().as_array()
+            self.weight_sl = [
+                gui.add_slider(f"w {n}", 0.0, 50.0, 0.5, float(w)) for n, w in zip(PRINCIPLE_NAMES, defaults)
+            ]
             gui.add_image(layers.colorbar_image(), label="candidate score: low -> high")
             self.inspect = gui.add_slider(
                 "Inspect candidate", -1, 20, 1, -1, hint="-1: none; its breakdown joins the chart, drawn in yellow"
+            )
+        with gui.add_folder("Learned vs oracle"):
+            self.disagree_md = gui.add_markdown("MPA agents: learned Q beside the simulator's")
+            self.jump_dd = gui.add_dropdown(
+                "Jump to step", ["-"], hint="steps where the learned choice differs from the oracle's choice"
             )
         with gui.add_folder("Scores"):
             self.metrics_md = gui.add_markdown("")
@@ -106,6 +125,7 @@ class ViewerApp:
         self.open_btn.on_click(lambda _: self.guarded(lambda: self.open_record(self.record_path.value)))
         self.timeline.on_update(lambda _: self.guarded(lambda: self.show_replay(int(self.timeline.value))))
         self.inspect.on_update(lambda _: self.guarded(self.draw))
+        self.jump_dd.on_update(lambda _: None if self._quiet else self.guarded(self.jump_to_disagreement))
         for h in self.enable_cb + self.weight_sl:
             h.on_update(lambda _: self.guarded(self.on_weights))
         self.export_btn.on_click(lambda event: self.guarded(lambda: self.export(event.client)))
@@ -188,6 +208,8 @@ class ViewerApp:
             return self.frame
         self.frame = self.live.step()
         self.draw()
+        if self.live.learned:
+            self._update_disagreements()
         return self.frame
 
     def open_record(self, path: str) -> None:
@@ -208,6 +230,7 @@ class ViewerApp:
         self.timeline.value = 0
         self.status.content = f"**Replay:** {folder.name} ({len(self.replay)} frames, {record.meta.get('termination')})"
         self.show_replay(0)
+        self._update_disagreements()
 
     def show_replay(self, i: int) -> None:
         if self.replay is None:
@@ -225,6 +248,38 @@ class ViewerApp:
         if self.frame is not None:
             self.draw()
 
+    def disagreements(self) -> list[int]:
+        if self.live is not None:
+            return self.live.disagreements()
+        if self.replay is not None:
+            return self.replay.disagreements(self.weights, self.enabled)
+        return []
+
+    def _update_disagreements(self) -> None:
+        steps = self.disagreements()
+        self._quiet = True
+        try:
+            self.jump_dd.options = ["-"] + [str(i) for i in steps]
+            self.jump_dd.value = "-"
+        finally:
+            self._quiet = False
+        f = self.frame
+        learned = f is not None and f.q_true is not None
+        self.disagree_md.content = (
+            f"learned choice != oracle choice at **{len(steps)}** steps" if learned or steps else "no learned Q here"
+        )
+
+    def jump_to_disagreement(self) -> None:
+        if self.jump_dd.value == "-":
+            return
+        i = int(self.jump_dd.value)
+        if self.replay is not None:
+            self.timeline.value = i  # moves the replay (its handler draws)
+            self.show_replay(i)
+        elif self.live is not None and i < len(self.live.frames):
+            self.frame = self.live.frames[i]
+            self.draw()
+
     def _toggle_play(self) -> None:
         self.playing = not self.playing
 
@@ -237,7 +292,10 @@ class ViewerApp:
         m = f.metrics
         line = " | ".join(f"{k.upper()} {m[k]:.1f}" for k in ("rc", "nc", "dac", "ttc", "com", "hdscore") if k in m)
         best = f.chosen if f.chosen >= 0 else f.best
-        self.metrics_md.content = f"step {f.step} t={f.time:.2f} s  \n{line}  \nbest candidate: {best}"
+        text = f"step {f.step} t={f.time:.2f} s  \n{line}  \nbest candidate: {best}"
+        if f.q_true is not None:
+            text += f" (oracle's choice: {f.oracle_best})"
+        self.metrics_md.content = text
         self._draw_chart(f)
         if self.cameras_cb.value and self.renderer is not None and self.live is not None:
             st = self.live.driver.state
@@ -255,10 +313,15 @@ class ViewerApp:
         picks = [("chosen" if f.chosen >= 0 else "best", best), ("base plan", base_k)]
         if 0 <= int(self.inspect.value) < len(f.q):
             picks.append((f"candidate {int(self.inspect.value)}", int(self.inspect.value)))
+        learned = f.q_true is not None
         for label, k in picks:
             b = f.breakdown(k)
             if b:
-                fig.add_bar(name=label, x=names, y=[b[n] for n in names])
+                fig.add_bar(name=f"{label} (learned Q)" if learned else label, x=names, y=[b[n] for n in names])
+            if learned and label != "base plan":  # the simulator's Q of the same candidate beside it
+                o = f.oracle_breakdown(k)
+                if o:
+                    fig.add_bar(name=f"{label} (oracle Q)", x=names, y=[o[n] for n in names])
         fig.update_layout(
             barmode="group", height=220, margin=dict(l=10, r=10, t=10, b=10), legend=dict(orientation="h")
         )

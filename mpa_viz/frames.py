@@ -8,14 +8,16 @@ import numpy as np
 
 from mpa.geometry import ego_to_world
 from mpa.records.episode import EpisodeRecord
-from mpa.sim.rewards import PRINCIPLE_NAMES
+from mpa.sim.rewards import PRINCIPLE_NAMES, PrincipleWeights
 
 
 @dataclass
 class Frame:
     """One step. Boxes are [x, y, z, w, l, h, yaw]; plans in the world frame with the ego
     position first: base (H+1, 2), candidates (K, H+1, 2); q (K, 4) per principle; totals (K,)
-    weighted; chosen: index of the executed candidate (-1 = the base plan)."""
+    weighted; chosen: index of the executed candidate (-1 = the base plan). For a learned selector
+    (MPA) q is the learned Q and q_true (K, 4) the simulator's (oracle) Q of the same candidates,
+    when computed; oracle_totals weighs q_true like totals."""
 
     step: int
     time: float
@@ -30,11 +32,30 @@ class Frame:
     chosen: int
     trail: np.ndarray  # (T, 2) past ego positions
     metrics: dict[str, float] = field(default_factory=dict)
+    q_true: np.ndarray | None = None
+    oracle_totals: np.ndarray | None = None
 
     @property
     def best(self) -> int:
         """The candidate with the largest weighted total (-1 without candidates)."""
         return int(np.argmax(self.totals)) if len(self.totals) else -1
+
+    @property
+    def oracle_best(self) -> int:
+        """The candidate the simulator's Q would choose (-1 when not computed)."""
+        return int(np.argmax(self.oracle_totals)) if self.oracle_totals is not None and len(self.oracle_totals) else -1
+
+    @property
+    def disagrees(self) -> bool:
+        """The learned choice differs from the oracle's (only for learned selectors)."""
+        return self.q_true is not None and self.chosen >= 0 and 0 <= self.oracle_best != self.chosen
+
+    def oracle_breakdown(self, index: int) -> dict[str, float]:
+        if self.q_true is None or not 0 <= index < len(self.q_true):
+            return {}
+        out = {name: float(v) for name, v in zip(PRINCIPLE_NAMES, self.q_true[index])}
+        out["total"] = float(self.oracle_totals[index])
+        return out
 
     def breakdown(self, index: int) -> dict[str, float]:
         """Per-principle values of candidate ``index`` plus its weighted total."""
@@ -84,8 +105,11 @@ class ReplayIndex:
         q = a["candidate_q"][i]
         valid_k = ~np.isnan(q).any(-1) & (np.abs(a["candidates"][i]).sum((-1, -2)) > 0)
         q = q[valid_k]
-        w = np.ones(4) if weights is None else np.asarray(weights, float)
+        w = PrincipleWeights().as_array() if weights is None else np.asarray(weights, float)
         e = np.ones(4) if enabled is None else np.asarray(enabled, float)
+        q_true = a["candidate_q_true"][i][valid_k] if "candidate_q_true" in a else np.zeros((0, 4))
+        learned = len(q_true) and not np.isnan(q_true).any() and not np.allclose(q_true, q)
+        q_true = q_true if learned else None
         run = self.running[i]
         metrics = {
             "rc": 100 * self.rc[i],
@@ -109,4 +133,10 @@ class ReplayIndex:
             chosen=int(a["chosen"][i]),
             trail=self.pose[: i + 1, :2],
             metrics=metrics,
+            q_true=q_true,
+            oracle_totals=None if q_true is None else q_true @ (w * e),
         )
+
+    def disagreements(self, weights=None, enabled=None) -> list[int]:
+        """Steps where a learned selector's choice differs from the oracle's choice."""
+        return [i for i in range(self.n) if self.frame(i, weights, enabled).disagrees]

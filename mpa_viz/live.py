@@ -21,7 +21,9 @@ class LiveSession:
         self, scene: Scene, agent: str = "route-follower", seed: int = 0, mode: str = "base", max_steps: int = 200
     ):
         self.scene, self.agent_name, self.seed, self.mode, self.max_steps = scene, agent, seed, mode, max_steps
-        self.weights = np.ones(4)
+        from mpa.sim.rewards import PrincipleWeights
+
+        self.weights = PrincipleWeights().as_array()
         self.enabled = np.ones(4, bool)
         self.lock = threading.RLock()
         self.reset()
@@ -36,13 +38,21 @@ class LiveSession:
             )
             self.driver = EpisodeDriver(
                 self.scene,
-                make_agent(self.agent_name),
+                make_agent(self.agent_name, seed=self.seed),
                 self.seed,
                 SimConfig(max_steps=self.max_steps),
                 sel,
                 self.agent_name,
             )
             self.frames: list[Frame] = []
+
+    @property
+    def learned(self) -> bool:
+        """The agent selects with a learned Q (MPA): the oracle's Q is shown beside it."""
+        return hasattr(self.driver.agent, "decide")
+
+    def disagreements(self) -> list[int]:
+        return [i for i, f in enumerate(self.frames) if f.disagrees]
 
     @property
     def done(self) -> bool:
@@ -63,9 +73,10 @@ class LiveSession:
                 gamma=d.selection.gamma,
                 candidates=True,
             )
-            if self.frames:
-                f = self.frames[-1]
+            for f in self.frames:  # re-rank what was shown (and the disagreement list)
                 f.totals = d.score(f.q)
+                if f.q_true is not None:
+                    f.oracle_totals = d.score(f.q_true)
 
     def step(self) -> Frame:
         with self.lock:
@@ -89,6 +100,9 @@ class LiveSession:
                 trail=trail,
                 metrics=self.running_metrics(),
             )
+            if self.learned and view.q_true is not None and len(view.q_true):
+                frame.q_true = view.q_true
+                frame.oracle_totals = self.driver.score(view.q_true)
             self.frames.append(frame)
             return frame
 

@@ -100,7 +100,8 @@ def test_q_model_fits_synthetic_returns():
         -1,
     ).astype(np.float32)
     model.set_normalizer(ego, plans, returns)
-    arrays = {"tokens": tokens, "ego": ego, "plan": plans, "returns": returns}
+    bev = np.zeros((n, 6, 32, 32), np.float32)
+    arrays = {"tokens": tokens, "bev": bev, "ego": ego, "plan": plans, "returns": returns}
     fit(
         model,
         n,
@@ -108,10 +109,35 @@ def test_q_model_fits_synthetic_returns():
         TrainConfig(epochs=100, batch_size=128, lr=2e-3),
     )
     with torch.no_grad():
-        pred = model(torch.as_tensor(tokens), torch.as_tensor(ego), torch.as_tensor(plans)[:, None])[:, 0].numpy()
+        t, b, e, p = (torch.as_tensor(x) for x in (tokens, bev, ego, plans))
+        pred = model(t, b, e, p[:, None])[:, 0].numpy()
     r2 = 1 - ((pred - returns) ** 2).mean(0) / returns.var(0)
     assert np.all(r2[[0, 1, 3]] > 0.9), r2
     assert r2[2] > 0.5, r2  # the step-like collision-style target
+
+
+def test_q_lookup_reads_the_raster_where_the_plan_goes(engine_state):
+    """The cost-map read-out against the BEV observer's own pixel geometry: a car 12 m ahead
+    lights the vehicles channel for a plan through it, not for one 6 m to the side."""
+    from mpa.sim.observers import BEVRasterObserver
+
+    eng, st = engine_state
+    ego = st.ego[0]
+    ahead = ego[:2] + 12.0 * np.array([np.cos(ego[2]), np.sin(ego[2])])
+    agents = st.agents.copy()
+    agents[0, 0, :3] = [ahead[0], ahead[1], ego[2]]
+    valid = st.agent_valid.copy()
+    valid[0, 0] = True
+    raster = BEVRasterObserver(32, 1.5).observe(eng, st.replace(agents=agents, agent_valid=valid))
+    bev = torch.as_tensor(raster[None].astype(np.float32))
+    q = QModel(QConfig())
+    through = np.stack([np.arange(1, 7) * 2.0, np.zeros(6)], -1)  # reaches 12 m at waypoint 6
+    beside = through + [0.0, 6.0]
+    look = q.lookup(bev, torch.as_tensor(np.stack([through, beside])[None])).view(1, 2, 12, 3, 6)
+    vehicles = look[0, :, :, 1, 3]  # centre offset, vehicles channel, per point along the path
+    assert vehicles[0, -1] > 0.9 and vehicles[0, 0] == 0  # the last waypoint is in the car
+    assert vehicles[1].max() == 0
+    assert look[0, 0, :, 1, 5][0] > 0.5  # the first midpoint (1 m ahead) lies on the ego itself
 
 
 class _FixedQ(QModel):
@@ -121,7 +147,7 @@ class _FixedQ(QModel):
         super().__init__(QConfig(token_dim=16, bev_grid=2, hidden=16))
         self.table = torch.as_tensor(table)
 
-    def forward(self, tokens, ego, plans):
+    def forward(self, tokens, bev, ego, plans):
         return self.table[None, : plans.shape[1]]
 
 
@@ -214,3 +240,23 @@ def test_checkpoints_round_trip_and_refuse_the_wrong_kind(tmp_path):
         load_model(tmp_path / "q", "value")
     with pytest.raises(FormatError, match="missing"):
         load_model(tmp_path / "nothing", "value")
+
+
+def test_best_candidate_follows_the_weights_and_skips_collisions():
+    from mpa.method.data import per_state
+
+    plans = np.arange(5)[:, None, None] * np.ones((5, 6, 2), np.float32)
+    data = {
+        "state": np.array([0, 0, 0, 1, 1]),
+        "state_ego": np.zeros((3, 5)),
+        "plan": plans,
+        "base_plan": np.zeros((5, 6, 2), np.float32),
+        "best": plans[[0, 0, 0, 3, 3]],
+        "returns": np.array([[10, 0, -1, 0], [5, 0, 0, 0], [1, 0, 0, 0], [3, 0, 0, 0], [9, 0, 0, 0]], float),
+        "collided": np.array([False, False, False, False, True]),
+    }
+    t = per_state(data, weights=[1, 1, 20, 1])
+    assert t["best"][0, 0, 0] == 1 and t["best"][1, 0, 0] == 3  # 10 - 20 < 5; state 1's 9 collided
+    assert t["best_safe"].tolist() == [True, True, False] and t["has_transitions"].tolist() == [True, True, False]
+    t = per_state(data, weights=[1, 1, 1, 1])
+    assert t["best"][0, 0, 0] == 0

@@ -291,3 +291,29 @@ def test_scene_top_view_png(tmp_path):
 
     img = cv2.imread(str(top_view(load_scene(resolve_scene("intersection_left")), tmp_path / "t.png")))
     assert img is not None and img.std() > 10
+
+
+def test_mpa_agent_in_the_viewer_shows_learned_and_oracle_q(tmp_path, demo):
+    """The shipped MPA checkpoints drive a live session; the frames carry the learned Q and the
+    oracle's Q of the same candidates, and the disagreement list matches the record's."""
+    live = LiveSession(demo, "mpa:ad-mlp", seed=0, max_steps=6)
+    assert live.learned
+    while not live.done:
+        f = live.step()
+        assert f.q_true is not None and f.q.shape == f.q_true.shape == (20, 4)
+        assert f.chosen == int(np.argmax(f.totals))
+    rec = live.record()
+    a = rec.arrays
+    from mpa.sim.rewards import PrincipleWeights
+
+    oracle_choice = np.argmax(a["candidate_q_true"] @ PrincipleWeights().as_array(), -1)
+    expected = [i for i in range(rec.num_steps) if oracle_choice[i] != a["chosen"][i]]
+    assert live.disagreements() == expected
+    rec.save(tmp_path / "rec")
+    from mpa.records.episode import EpisodeRecord
+
+    replay = ReplayIndex(EpisodeRecord.load(tmp_path / "rec"))
+    assert replay.disagreements() == expected
+    f0 = replay.frame(0)
+    w = PrincipleWeights().as_array()
+    assert f0.oracle_breakdown(f0.chosen)["total"] == pytest.approx(a["candidate_q_true"][0, a["chosen"][0]] @ w)

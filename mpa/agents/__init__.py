@@ -13,12 +13,13 @@ BASELINES = ("ad-mlp-cf", "bc-safe", "diffusion")
 
 
 def known_agents() -> list[str]:
-    return sorted(AGENTS) + list(LEARNED) + list(BASELINES) + ["mpa:BASE[+OPTION...]"]
+    return sorted(AGENTS) + list(LEARNED) + list(BASELINES) + ["mpa:BASE[+OPTION...]", "oracle:BASE"]
 
 
 def make_agent(name: str, seed: int = 0, **kwargs):
     """A driver by CLI name: privileged ones, a trained base policy or baseline from
-    assets/policies, or the MPA agent ``mpa:BASE[+OPTION...]`` (assets/mpa)."""
+    assets/policies, the MPA agent ``mpa:BASE[+OPTION...]`` (assets/mpa), or the privileged
+    reference ``oracle:BASE``."""
     if name in AGENTS:
         return AGENTS[name](**kwargs)
     if name in LEARNED or name in ("ad-mlp-cf", "bc-safe"):
@@ -42,4 +43,8 @@ def make_agent(name: str, seed: int = 0, **kwargs):
         from mpa.method.agent import MPAAgent
 
         return MPAAgent.from_name(name, seed=seed)
+    if name.startswith("oracle:"):  # privileged reference: candidates scored by the simulator
+        from mpa.agents.oracle import OracleSelector
+
+        return OracleSelector(make_agent(name[len("oracle:") :], seed=seed), seed=seed)
     raise KeyError(f"unknown agent {name!r}; known: {', '.join(known_agents())}")

@@ -70,4 +70,7 @@ def write_tables(out: Path, rows: list[dict], agents: list[str]) -> dict:
     write_text(Path(out) / "summary.json", json.dumps({"format": FORMAT, "agents": summary}, indent=1))
     write_text(Path(out) / "tables.md", markdown(summary, agents))
     write_text(Path(out) / "tables.csv", csv_text(summary))
+    from mpa.evaluation.figures import metric_bars
+
+    metric_bars(summary, agents, Path(out) / "hdscore.png")
     return summary

@@ -152,8 +152,8 @@ class MPAAgent:
         w = np.asarray(self.cfg.weights, float) * (1.0 if weights is None else np.asarray(weights, float))
         on = self.enabled & (True if enabled is None else np.asarray(enabled, bool))
         if self.value is not None:
-            tokens = self.value.scene_tokens(torch.as_tensor(images))
-            q = self.value(tokens, torch.as_tensor(feats), torch.as_tensor(cands[None]))[0].double().numpy()
+            tokens, bev = self.value.scene(torch.as_tensor(images))
+            q = self.value(tokens, bev, torch.as_tensor(feats), torch.as_tensor(cands[None]))[0].double().numpy()
             totals = rank(q, w, on)
             chosen = int(np.argmax(totals))
         else:  # no value model: the sample nearest the mean of the samples

@@ -31,20 +31,31 @@ def load_counterfactual(dirs: list[Path]) -> dict[str, np.ndarray]:
     return data
 
 
-def per_state(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """(S, ...) per-state table: base_plan, best, best_safe (a* stored and not colliding),
-    has_transitions."""
+def per_state(data: dict[str, np.ndarray], weights=None) -> dict[str, np.ndarray]:
+    """(S, ...) per-state table: base_plan, best, best_safe, has_transitions.
+
+    ``best`` is a* of the state: with ``weights`` the stored, non-colliding transition with the
+    largest weighted return (so a* follows the selection weights, not those the beam search
+    ranked by); without, the a* stored at generation. ``best_safe``: that a* does not collide."""
     s = data["state"]
     n = len(data["state_ego"])
     horizon = data["plan"].shape[1]
     base = np.zeros((n, horizon, 2), np.float32)
     best = np.zeros((n, horizon, 2), np.float32)
-    base[s], best[s] = data["base_plan"], data["best"]
-    is_best = np.abs(data["plan"] - data["best"]).sum((1, 2)) < 1e-4
-    safe = np.zeros(n, bool)
-    np.logical_or.at(safe, s[is_best & ~data["collided"]], True)
+    base[s] = data["base_plan"]
     has = np.zeros(n, bool)
     has[s] = True
+    safe = np.zeros(n, bool)
+    if weights is None:
+        best[s] = data["best"]
+        is_best = np.abs(data["plan"] - data["best"]).sum((1, 2)) < 1e-4
+        np.logical_or.at(safe, s[is_best & ~data["collided"]], True)
+    else:
+        totals = np.where(data["collided"], -np.inf, data["returns"] @ np.asarray(weights, float))
+        order = np.lexsort((-totals, s))  # by state, best first
+        first = order[np.unique(s[order], return_index=True)[1]]
+        best[s[first]] = data["plan"][first]
+        safe[s[first]] = np.isfinite(totals[first])
     return {"base_plan": base, "best": best, "best_safe": safe & has, "has_transitions": has}
 
 

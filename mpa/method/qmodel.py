@@ -1,10 +1,13 @@
 """The multi-principle Q model: Q_i(s, a) regresses the per-principle T-step discounted returns
 (route, dist, collision, speed) of executing plan a in state s; Q = sum_i w_i Q_i.
 
-State: a frozen image encoder (the camera backbone and BEV lift of the trained LTF base
-policy, copied into this model and never updated) gives BEV tokens; the ego history is encoded
-by an MLP. Action: the candidate plan, encoded by an MLP, queries the BEV tokens by attention.
-Four heads read [action query, attended scene, history]."""
+State: a frozen image encoder (the camera backbone, BEV lift and BEV-semantics head of the
+trained LTF base policy, copied into this model and never updated) gives BEV tokens and a
+predicted BEV raster (drivable, lanes, route, vehicles, pedestrians, ego); the ego history is
+encoded by an MLP. Action: the candidate plan, plus the predicted raster looked up along it (at
+its waypoints and midpoints, on and 1 m beside the path: a cost-map read-out, as in planners
+that score trajectories on a learned BEV), encoded by an MLP, queries the BEV tokens by
+attention. Four heads read [action query, attended scene, history]."""
 
 from __future__ import annotations
 
@@ -29,26 +32,42 @@ class QConfig:
     hidden: int = 128
     ego_dim: int = F.EGO_DIM
     horizon: int = F.HORIZON
+    bev_size: int = 32  # the LTF raster: BEVRasterObserver(32, 1.5), ego at 3/4 height facing up
+    bev_res: float = 1.5
+    bev_channels: int = 6
+    lookup_offsets: tuple[float, ...] = (-1.0, 0.0, 1.0)  # [m] beside the path
 
 
 class BEVEncoder(nn.Module):
-    """LTF's camera backbone + learned BEV queries + lift: images -> (B, G*G, C) tokens."""
+    """LTF's camera backbone + learned BEV queries + lift + BEV head: images -> tokens
+    (B, G*G, C) and BEV logits (B, 6, S, S)."""
+
+    PARTS = ("backbone", "bev_queries", "lift", "bev_head")
 
     def __init__(self, cfg: QConfig):
         super().__init__()
         pc = PolicyConfig(name="ltf", image_hw=tuple(cfg.image_hw), width=cfg.token_dim, bev_grid=cfg.bev_grid)
         c = cfg.token_dim
+        self.grid = cfg.bev_grid
         self.backbone = ImageBackbone(pc)
         self.bev_queries = nn.Parameter(torch.zeros(cfg.bev_grid**2, c))
         self.lift = nn.TransformerDecoder(nn.TransformerDecoderLayer(c, 4, 2 * c, dropout=0.0, batch_first=True), 2)
+        self.bev_head = nn.Sequential(
+            nn.Conv2d(c, c, 3, 1, 1),
+            nn.GELU(),
+            nn.Upsample(scale_factor=cfg.bev_size // cfg.bev_grid, mode="bilinear"),
+            nn.Conv2d(c, cfg.bev_channels, 3, 1, 1),
+        )
 
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
+    def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = images.permute(0, 1, 4, 2, 3).float() / 255.0 - 0.5
         tokens = self.backbone(x)
-        return self.lift(self.bev_queries[None].expand(len(tokens), -1, -1), tokens)
+        bev = self.lift(self.bev_queries[None].expand(len(tokens), -1, -1), tokens)
+        bev_map = bev.transpose(1, 2).reshape(len(bev), -1, self.grid, self.grid)
+        return bev, self.bev_head(bev_map)
 
     def load_from_policy(self, policy) -> None:
-        own = {k: v for k, v in policy.state_dict().items() if k.split(".")[0] in ("backbone", "bev_queries", "lift")}
+        own = {k: v for k, v in policy.state_dict().items() if k.split(".")[0] in self.PARTS}
         self.load_state_dict(own)
 
 
@@ -64,7 +83,8 @@ class QModel(nn.Module):
         self.token_proj = nn.Linear(cfg.token_dim, h)
         self.token_pos = nn.Parameter(torch.randn(cfg.bev_grid**2, h) * 0.02)
         self.history = _mlp([cfg.ego_dim, h, h])
-        self.action = _mlp([2 * cfg.horizon + 2 * (cfg.horizon - 1), h, h])
+        lookups = 2 * cfg.horizon * len(cfg.lookup_offsets) * cfg.bev_channels
+        self.action = _mlp([2 * cfg.horizon + 2 * (cfg.horizon - 1) + lookups, h, h])
         self.attn = nn.MultiheadAttention(h, 4, batch_first=True)
         self.heads = nn.ModuleList([_mlp([3 * h, h, 1]) for _ in PRINCIPLE_NAMES])
         self.register_buffer("ego_mean", torch.zeros(cfg.ego_dim))
@@ -87,27 +107,47 @@ class QModel(nn.Module):
         self.ret_std.copy_(torch.as_tensor(np.maximum(returns.std(0), 1e-3)))
 
     @torch.no_grad()
-    def scene_tokens(self, images: torch.Tensor) -> torch.Tensor:
-        return self.encoder(images)
+    def scene(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Frozen encoding of (B, 6, H, W, 3) uint8 images: tokens (B, T, C) and the predicted
+        BEV raster as probabilities (B, 6, S, S)."""
+        tokens, logits = self.encoder(images)
+        return tokens, torch.sigmoid(logits)
 
-    def _normalized(self, tokens: torch.Tensor, ego: torch.Tensor, plans: torch.Tensor) -> torch.Tensor:
-        """tokens (B, T, C), ego (B, D), plans (B, K, H, 2) -> normalized Q (B, K, 4)."""
+    def lookup(self, bev: torch.Tensor, plans: torch.Tensor) -> torch.Tensor:
+        """The raster (B, C, S, S) read bilinearly along plans (B, K, H, 2) -> (B, K, 2H*O*C)."""
+        cfg = self.cfg
+        b, k, h = plans.shape[:3]
+        plans = plans.float()
+        pts = torch.cat([torch.zeros_like(plans[:, :, :1]), plans], 2)
+        pts = torch.stack([(pts[:, :, 1:] + pts[:, :, :-1]) / 2, pts[:, :, 1:]], 3).flatten(2, 3)  # (B, K, 2H, 2)
+        offs = torch.as_tensor(cfg.lookup_offsets, dtype=pts.dtype, device=pts.device)
+        pts = pts[:, :, :, None].repeat(1, 1, 1, len(offs), 1)
+        pts[..., 1] = pts[..., 1] + offs
+        n, res = cfg.bev_size, cfg.bev_res
+        col = n / 2 - pts[..., 1] / res  # pixel-edge coordinates: left is +y, the ego at 3/4 height
+        row = 0.75 * n - pts[..., 0] / res
+        grid = torch.stack([col / n * 2 - 1, row / n * 2 - 1], -1).view(b, -1, 1, 2)
+        val = torch.nn.functional.grid_sample(bev.float(), grid, align_corners=False, padding_mode="zeros")
+        return val.view(b, cfg.bev_channels, k, -1).permute(0, 2, 3, 1).flatten(2)
+
+    def _normalized(self, tokens, bev, ego, plans) -> torch.Tensor:
+        """tokens (B, T, C), bev (B, 6, S, S), ego (B, D), plans (B, K, H, 2) -> normalized Q (B, K, 4)."""
         b, k = plans.shape[:2]
         p = plans.float() / self.plan_scale
         steps = torch.diff(torch.cat([torch.zeros_like(p[:, :, :1]), p], 2), dim=2)[:, :, 1:]
-        q = self.action(torch.cat([p.flatten(2), steps.flatten(2)], -1))  # (B, K, h)
+        q = self.action(torch.cat([p.flatten(2), steps.flatten(2), self.lookup(bev, plans)], -1))  # (B, K, h)
         hist = self.history((ego.float() - self.ego_mean) / self.ego_std)[:, None].expand(-1, k, -1)
         mem = self.token_proj(tokens) + self.token_pos
         att, _ = self.attn(q + hist, mem, mem)
         z = torch.cat([q, att, hist], -1)
         return torch.cat([head(z) for head in self.heads], -1)
 
-    def forward(self, tokens: torch.Tensor, ego: torch.Tensor, plans: torch.Tensor) -> torch.Tensor:
+    def forward(self, tokens, bev, ego, plans) -> torch.Tensor:
         """Per-principle Q in return units, (B, K, 4)."""
-        return self._normalized(tokens, ego, plans) * self.ret_std + self.ret_mean
+        return self._normalized(tokens, bev, ego, plans) * self.ret_std + self.ret_mean
 
     def losses(self, batch: dict) -> dict[str, torch.Tensor]:
-        pred = self._normalized(batch["tokens"], batch["ego"], batch["plan"][:, None])[:, 0]
+        pred = self._normalized(batch["tokens"], batch["bev"], batch["ego"], batch["plan"][:, None])[:, 0]
         target = (batch["returns"] - self.ret_mean) / self.ret_std
         per = ((pred - target) ** 2).mean(0)
         out = {"loss": per.sum()}

@@ -16,6 +16,7 @@ from mpa.method.baselines import BASELINES, DiffusionPlanner, DiffusionPlannerCo
 from mpa.method.checkpoint import save_model
 from mpa.method.data import batched, load_counterfactual, per_state
 from mpa.method.qmodel import QConfig, QModel
+from mpa.sim.rewards import PrincipleWeights
 from mpa.training import TrainConfig, fit, is_main_process, loss_curve_png
 
 
@@ -46,15 +47,17 @@ def train_adapter(
     cfg: TrainConfig = TrainConfig(epochs=60, batch_size=64, lr=1e-3),
     adapter_cfg: AdapterConfig | None = None,
     progress=None,
+    weights=None,
     device: str = "auto",
 ) -> dict:
-    """The residual adapter of one base policy, on the states whose best candidate a* is safe.
+    """The residual adapter of one base policy, on the states whose best candidate a* (largest
+    weighted return among the non-colliding stored candidates; default weights) exists.
     The frozen base policy gives the scene encoding and the base plan (recomputed from the
     stored features, exactly as at deployment)."""
     start = time.time()
     torch.manual_seed(cfg.seed)
     data = load_counterfactual(data_dirs)
-    table = per_state(data)
+    table = per_state(data, PrincipleWeights().as_array() if weights is None else weights)
     keep = np.flatnonzero(table["best_safe"])
     if len(keep) < 2:
         raise InputError(f"{', '.join(map(str, data_dirs))}: fewer than 2 states with a safe best candidate")
@@ -107,7 +110,12 @@ def train_value(
     model = QModel(qc)
     model.encoder.load_from_policy(policy)
     model.eval()
-    tokens = batched(model.scene_tokens, [data["state_images"]]).astype(np.float32)
+    tokens, bev = [], []
+    for i in range(0, len(data["state_images"]), 64):  # the frozen encoder, once per state
+        t, b = model.scene(torch.as_tensor(data["state_images"][i : i + 64]))
+        tokens.append(t.numpy())
+        bev.append(b.numpy().astype(np.float16))
+    tokens, bev = np.concatenate(tokens), np.concatenate(bev)
     model.set_normalizer(data["state_features"], data["plan"], data["returns"])
     st = data["state"]
     feats, plans, returns = data["state_features"], data["plan"], data["returns"]
@@ -116,6 +124,7 @@ def train_value(
         s = st[idx]
         return {
             "tokens": torch.as_tensor(tokens[s]),
+            "bev": torch.as_tensor(bev[s].astype(np.float32)),
             "ego": torch.as_tensor(feats[s]),
             "plan": torch.as_tensor(plans[idx]),
             "returns": torch.as_tensor(returns[idx]),
@@ -137,6 +146,7 @@ def train_baseline(
     out: Path,
     cfg: TrainConfig = TrainConfig(epochs=20, batch_size=32, lr=1e-3),
     progress=None,
+    weights=None,
     device: str = "auto",
 ) -> dict:
     """ad-mlp-cf / bc-safe (policy checkpoints) or diffusion (a DDIM planner)."""
@@ -147,7 +157,7 @@ def train_baseline(
     start = time.time()
     torch.manual_seed(cfg.seed)
     data = load_counterfactual(data_dirs)
-    table = per_state(data)
+    table = per_state(data, PrincipleWeights().as_array() if weights is None else weights)
     keep = np.flatnonzero(table["best_safe"] if name != "ad-mlp-cf" else table["has_transitions"])
     images, ego, best = data["state_images"][keep], data["state_features"][keep], table["best"][keep]
     hw = tuple(images.shape[2:4])

@@ -21,10 +21,20 @@ PRINCIPLE_NAMES = tuple(p.name.lower() for p in Principle)
 
 @dataclass(frozen=True)
 class PrincipleWeights:
+    """Default weights of the principle sum. Collision weighs 20: a collision costs -1 per step
+    while progress earns ~v * dt (about 2.5 m per step in town), so with equal weights a plan that
+    gains 10 m and then collides outranks a safe one. Measured with oracle selection on
+    safety-critical scenes: with weight 1 the ltf-based oracle completed 0 of 4, with 20 it
+    completed 3 of 4 (docs/method.md)."""
+
     route: float = 1.0
     dist: float = 1.0
-    collision: float = 1.0
+    collision: float = 20.0
     speed: float = 1.0
+
+    @staticmethod
+    def default_tuple() -> tuple[float, float, float, float]:
+        return tuple(float(x) for x in PrincipleWeights().as_array())
 
     def as_array(self) -> np.ndarray:
         return np.array([self.route, self.dist, self.collision, self.speed])

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -13,6 +13,7 @@ from mpa.metrics.hugsim import score_episode
 from mpa.records.episode import STEP_KEYS, EpisodeRecord
 from mpa.scene.model import Scene
 from mpa.sim.engine import Engine
+from mpa.sim.rewards import PrincipleWeights
 from mpa.sim.state import WorldState
 
 
@@ -142,7 +143,7 @@ class SelectionConfig:
     ``candidates`` computes and records the scored candidates in "base" mode too (the viewer)."""
 
     mode: str = "base"
-    weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+    weights: tuple[float, float, float, float] = field(default_factory=PrincipleWeights.default_tuple)
     enabled: tuple[bool, bool, bool, bool] = (True, True, True, True)
     horizon: int = 5
     gamma: float = 0.9

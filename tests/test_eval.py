@@ -1,0 +1,78 @@
+"""mpa eval: episodes, resumable runs, tables that equal the mean of their episodes, bad input."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from mpa.cli import app
+from mpa.errors import FormatError, InputError
+from mpa.evaluation.run import METRICS, episode_dir, evaluate, plan_jobs
+from mpa.evaluation.tables import summarize, write_tables
+from mpa.scene.catalog import resolve_scene
+
+SCENES = [(s, str(resolve_scene(s)), "demo") for s in ("straight_lead", "intersection_left")]
+AGENTS = ["route-follower", "oracle:route-follower"]
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    out = tmp_path_factory.mktemp("results")
+    rows = evaluate(AGENTS, SCENES, [0, 1], out, max_steps=12)
+    return out, rows
+
+
+def test_tables_are_means_of_the_episodes(results):
+    out, rows = results
+    assert len(rows) == 2 * 2 * 2
+    summary = write_tables(out, rows, AGENTS)
+    for agent in AGENTS:
+        mine = [r for r in rows if r["agent"] == agent]
+        for m in METRICS:
+            per_seed = [np.mean([r[m] for r in mine if r["seed"] == s]) for s in (0, 1)]
+            e = summary[agent]["demo"][m]
+            assert e["mean"] == pytest.approx(np.mean(per_seed)) and e["std"] == pytest.approx(np.std(per_seed))
+    saved = json.loads((out / "summary.json").read_text())["agents"]
+    assert saved[AGENTS[0]]["demo"]["hdscore"]["mean"] == pytest.approx(summary[AGENTS[0]]["demo"]["hdscore"]["mean"])
+    md = (out / "tables.md").read_text()
+    assert "| route-follower |" in md and "HDScore" in md
+    # each episode folder has our record, HUGSIM's format and its metrics
+    job = plan_jobs(AGENTS, SCENES, [0], 12)[0]
+    folder = episode_dir(out, job)
+    assert (folder / "record" / "record.json").is_file() and (folder / "hugsim" / "data.pkl").is_file()
+
+
+def test_resume_after_an_interruption_gives_the_same_tables(results, tmp_path):
+    out, rows = results
+    copy = tmp_path / "r"
+    shutil.copytree(out, copy)
+    job = plan_jobs(AGENTS, SCENES, [1], 12)[-1]
+    shutil.rmtree(episode_dir(copy, job))  # an episode that never finished
+    again = evaluate(AGENTS, SCENES, [0, 1], copy, max_steps=12)
+    assert summarize(again) == summarize(rows)
+
+
+def test_pool_and_ray_give_the_same_tables(results, tmp_path):
+    _, rows = results
+    pooled = evaluate(AGENTS, SCENES, [0, 1], tmp_path / "p", workers=2, max_steps=12)
+    assert summarize(pooled) == summarize(rows)
+    on_ray = evaluate(AGENTS, SCENES, [0, 1], tmp_path / "r", workers=2, ray_address="local", max_steps=12)
+    assert summarize(on_ray) == summarize(rows)
+
+
+def test_bad_input_fails_before_any_episode(tmp_path):
+    with pytest.raises(InputError, match="unknown agent"):
+        evaluate(["nope"], SCENES, [0], tmp_path / "a")
+    assert not (tmp_path / "a").exists()
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "eval.json").write_text(json.dumps({"format": "mpa-eval/0"}))
+    with pytest.raises(FormatError, match="another version"):
+        evaluate(AGENTS[:1], SCENES, [0], tmp_path / "old")
+    r = CliRunner().invoke(
+        app, ["eval", "--agents", "route-follower", "--splits", "nosuch", "--out", str(tmp_path / "c")]
+    )
+    assert r.exit_code == 2 and "unknown split" in r.output
+    r = CliRunner().invoke(app, ["eval", "--agents", "mpa:uniad", "--splits", "demo", "--out", str(tmp_path / "c")])
+    assert r.exit_code == 2 and "uniad" in r.output
