@@ -186,6 +186,9 @@ def train_value_cmd(
     data: list[Path] = typer.Option(..., help=DATA_HELP),
     out: Path = typer.Option(None, help="checkpoint folder (default: assets/mpa/value)"),
     encoder: str = typer.Option("ltf", help="ltf checkpoint whose camera backbone is frozen into the Q model"),
+    collision_weight: float = typer.Option(
+        10.0, help="extra loss weight of colliding transitions on the collision head"
+    ),
     epochs: int = typer.Option(12, help="epochs"),
     batch_size: int = typer.Option(256, help="batch size"),
     lr: float = typer.Option(1e-3, help="learning rate"),
@@ -199,7 +202,11 @@ def train_value_cmd(
     target = out or _method_assets() / "value"
     cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed)
     info = _train_run(
-        "Q model", epochs, lambda p: train_value(data, target, cfg, encoder=encoder, progress=p, device=device)
+        "Q model",
+        epochs,
+        lambda p: train_value(
+            data, target, cfg, encoder=encoder, progress=p, device=device, collision_weight=collision_weight
+        ),
     )
     typer.echo(json.dumps({"checkpoint": str(target), "epochs": info["epochs_run"], "last": info["history"][-1]}))
 
@@ -581,9 +588,26 @@ if __name__ == "__main__":
     app()
 
 
+def _spread(rows: list[dict], limit: int) -> list[dict]:
+    """``limit`` scenes taken round-robin over the layouts (the id between town and number), so a
+    subset still covers every kind of road."""
+    groups: dict[str, list[dict]] = {}
+    for r in rows:
+        parts = r["id"].split("_")
+        groups.setdefault("_".join(parts[1:-1]) or r["id"], []).append(r)
+    out: list[dict] = []
+    while len(out) < limit:
+        for g in groups.values():
+            if g and len(out) < limit:
+                out.append(g.pop(0))
+    return out
+
+
 @app.command("eval")
 def eval_cmd(
-    agents: list[str] = typer.Option(..., "--agents", help="agent names (repeat the option)"),
+    agents: list[str] = typer.Option(None, "--agents", help="agent names (repeat the option)"),
+    preset: str = typer.Option(None, help="main, ablations, samples or guidance: the agents and splits of a table"),
+    quick: bool = typer.Option(False, "--quick", help="a small version: 2 scenes per split, seed 0 only"),
     splits: list[str] = typer.Option(None, "--splits", help="scene splits: in_domain, unseen, safety_critical"),
     scenes: Path = typer.Option(None, help="a folder of scene folders instead of splits"),
     seeds: list[int] = typer.Option([0, 1, 2], "--seeds", help="episode seeds (repeat the option)"),
@@ -601,6 +625,17 @@ def eval_cmd(
     from mpa.scene.catalog import list_scenes
 
     try:
+        if preset is not None:
+            from mpa.evaluation.presets import preset as load_preset
+
+            p_agents, p_splits = load_preset(preset)
+            agents = list(agents or []) + [a for a in p_agents if a not in (agents or [])]
+            splits = list(splits or []) or ([] if scenes is not None else p_splits)
+        if quick:
+            limit = min(limit, 2) if limit else 2
+            seeds = [0]
+        if not agents:
+            raise MPAError("give --agents or --preset")
         if (not splits) == (scenes is None):
             raise MPAError("give --splits or --scenes (one of them)")
         chosen: list[tuple[str, str, str]] = []
@@ -612,7 +647,7 @@ def eval_cmd(
                     raise MPAError(f"unknown split {s!r}; known: {', '.join(known)}")
                 rows = [e for e in entries if e["split"] == s]
                 if limit and len(rows) > limit:
-                    rows = [rows[(i * len(rows)) // limit] for i in range(limit)]  # evenly spaced
+                    rows = _spread(rows, limit)
                 missing = [e["id"] for e in rows if not (Path(e["path"]) / "scene.json").is_file()]
                 if missing:
                     raise MPAError(

@@ -86,6 +86,12 @@ class ViewerApp:
             self.open_btn = gui.add_button("Open record")
             self.timeline = gui.add_slider("Frame", 0, 1, 1, 0, disabled=True)
             self.speed = gui.add_slider("Speed", 0.25, 4.0, 0.25, 1.0)
+        with tabs.add_tab("Results"):
+            self.results_path = gui.add_text("Results folder", "out/results")
+            self.results_btn = gui.add_button("Open results")
+            self.results_sort = gui.add_dropdown("Sort by", ["hdscore", "agent", "scene"])
+            self.results_dd = gui.add_dropdown("Episode", ["-"], hint="HDScore | agent | scene | seed")
+            self.results_rows: list[dict] = []
         with gui.add_folder("Principles"):
             self.enable_cb = [gui.add_checkbox(f"use {n}", True) for n in PRINCIPLE_NAMES]
             from mpa.sim.rewards import PrincipleWeights
@@ -125,6 +131,9 @@ class ViewerApp:
         self.open_btn.on_click(lambda _: self.guarded(lambda: self.open_record(self.record_path.value)))
         self.timeline.on_update(lambda _: self.guarded(lambda: self.show_replay(int(self.timeline.value))))
         self.inspect.on_update(lambda _: self.guarded(self.draw))
+        self.results_btn.on_click(lambda _: self.guarded(lambda: self.open_results(self.results_path.value)))
+        self.results_sort.on_update(lambda _: self.guarded(self._list_results))
+        self.results_dd.on_update(lambda _: None if self._quiet else self.guarded(self.open_result_episode))
         self.jump_dd.on_update(lambda _: None if self._quiet else self.guarded(self.jump_to_disagreement))
         for h in self.enable_cb + self.weight_sl:
             h.on_update(lambda _: self.guarded(self.on_weights))
@@ -247,6 +256,33 @@ class ViewerApp:
             self.frame = self.replay.frame(self.frame.step, self.weights, self.enabled)
         if self.frame is not None:
             self.draw()
+
+    def open_results(self, path: str) -> None:
+        from mpa_viz.results import load_results
+
+        self.results_rows = load_results(path)
+        self._list_results()
+        self.status.content = f"**Results:** {len(self.results_rows)} episodes in {path}"
+
+    def _list_results(self) -> None:
+        from mpa_viz.results import label, sort_rows
+
+        self.results_rows = sort_rows(self.results_rows, self.results_sort.value)
+        self._quiet = True
+        try:
+            self.results_dd.options = ["-"] + [label(r) for r in self.results_rows]
+            self.results_dd.value = "-"
+        finally:
+            self._quiet = False
+
+    def open_result_episode(self) -> None:
+        from mpa_viz.results import label
+
+        chosen = self.results_dd.value
+        for r in self.results_rows:
+            if label(r) == chosen:
+                self.open_record(r["record"])
+                return
 
     def disagreements(self) -> list[int]:
         if self.live is not None:

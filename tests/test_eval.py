@@ -76,3 +76,21 @@ def test_bad_input_fails_before_any_episode(tmp_path):
     assert r.exit_code == 2 and "unknown split" in r.output
     r = CliRunner().invoke(app, ["eval", "--agents", "mpa:uniad", "--splits", "demo", "--out", str(tmp_path / "c")])
     assert r.exit_code == 2 and "uniad" in r.output
+
+
+def test_results_folder_lists_sortable_episodes_for_the_viewer(results, tmp_path):
+    from mpa.records.episode import EpisodeRecord
+    from mpa_viz.results import label, load_results, sort_rows
+
+    out, rows = results
+    listed = load_results(out)
+    assert len(listed) == len(rows)
+    by_score = sort_rows(listed, "hdscore")
+    assert [r["hdscore"] for r in by_score] == sorted((r["hdscore"] for r in rows), reverse=True)
+    by_agent = sort_rows(listed, "agent")
+    assert [r["agent"] for r in by_agent] == sorted(r["agent"] for r in rows)
+    rec = EpisodeRecord.load(by_score[0]["record"])  # what the viewer's replay opens
+    assert rec.meta["metrics"]["hdscore"] == pytest.approx(by_score[0]["hdscore"])
+    assert "seed" in label(by_score[0])
+    with pytest.raises(FormatError, match="eval.json"):
+        load_results(tmp_path)

@@ -260,3 +260,18 @@ def test_best_candidate_follows_the_weights_and_skips_collisions():
     assert t["best_safe"].tolist() == [True, True, False] and t["has_transitions"].tolist() == [True, True, False]
     t = per_state(data, weights=[1, 1, 1, 1])
     assert t["best"][0, 0, 0] == 0
+
+
+def test_gradient_guidance_moves_samples_up_the_score():
+    model = MultiModeDenoiser(TINY, 4).eval()
+    target = torch.full((6, 2), 2.0)
+
+    def score(x0):
+        return -((x0 - target) ** 2).sum((1, 2))
+
+    g = torch.Generator
+    plain = model.sample(torch.zeros(1, 4), 8, g().manual_seed(0))[0]
+    guided = model.sample(torch.zeros(1, 4), 8, g().manual_seed(0), guidance=score, guidance_scale=0.5)[0]
+    assert score(guided).mean() > score(plain).mean() + 1.0
+    c = MPAConfig.parse("mpa:ltf+guide=0.3")
+    assert c.guidance == 0.3

@@ -66,12 +66,29 @@ class ResidualAdapter(nn.Module):
 
     @torch.no_grad()
     def sample(
-        self, latent: torch.Tensor, ego: torch.Tensor, base_plan: torch.Tensor, k: int, generator=None
+        self,
+        latent: torch.Tensor,
+        ego: torch.Tensor,
+        base_plan: torch.Tensor,
+        k: int,
+        generator=None,
+        plan_score=None,
+        guidance_scale: float = 0.0,
     ) -> torch.Tensor:
         """(B, K, 6, 2) candidate plans = base plan + sampled residuals (ceil(K / N) noise draws
-        of every mode; the first K are kept)."""
+        of every mode; the first K are kept). ``plan_score`` (plans (C, 6, 2) -> (C,)) turns on
+        gradient guidance during sampling (batch size 1)."""
         n = self.cfg.diffusion.modes
         draws = -(-k // n)
         cond = self.condition(latent, ego.float(), base_plan.float())
-        res = self.denoiser.sample(cond, draws, generator)[:, :k]
-        return base_plan[:, None].float() + res * self.res_std + self.res_mean
+        base = base_plan[:, None].float()
+        guidance = None
+        if plan_score is not None:
+            if len(base_plan) != 1:
+                raise ValueError("gradient guidance samples for one state at a time")
+
+            def guidance(x0):
+                return plan_score(base[0] + x0 * self.res_std + self.res_mean)
+
+        res = self.denoiser.sample(cond, draws, generator, guidance, guidance_scale)[:, :k]
+        return base + res * self.res_std + self.res_mean

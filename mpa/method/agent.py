@@ -4,7 +4,8 @@ Agent names: ``mpa:BASE[+OPTION...]``, e.g. ``mpa:ltf``, ``mpa:vad+no-adapter``,
 ``mpa:ltf+no-collision+k=10``. Options: ``no-adapter`` (candidates are the 21 augmentations of
 the base plan), ``no-q`` (no value model: the adapter sample nearest the samples' mean is
 driven), ``no-route|no-dist|no-collision|no-speed`` (drop a principle from the sum),
-``k=N`` (samples), ``steps=N`` (DDIM steps), ``ddpm`` (DDPM sampling).
+``k=N`` (samples), ``steps=N`` (DDIM steps), ``ddpm`` (DDPM sampling), ``guide=S`` (gradient
+guidance on the weighted Q during sampling, scale S; selection stays argmax-Q).
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ class MPAConfig:
     weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
     inference_steps: int | None = None
     scheduler: str | None = None
+    guidance: float = 0.0  # gradient guidance on Q during sampling (0: off)
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -64,11 +66,16 @@ class MPAConfig:
                 kw["inference_steps"] = int(o[6:])
             elif o in ("ddpm", "ddim"):
                 kw["scheduler"] = o
+            elif o.startswith("guide="):
+                try:
+                    kw["guidance"] = float(o[6:])
+                except ValueError:
+                    raise InputError(f"guide= needs a number in {name!r}") from None
             else:
                 raise InputError(
                     f"unknown MPA option {o!r} in {name!r}; known: no-adapter, no-q, "
                     + ", ".join(f"no-{p}" for p in PRINCIPLE_NAMES)
-                    + ", k=N, steps=N, ddpm, ddim"
+                    + ", k=N, steps=N, ddpm, ddim, guide=S"
                 )
         if not any(enabled):
             raise InputError(f"{name!r} disables every principle")
@@ -143,17 +150,27 @@ class MPAAgent:
         pol = self.base.policy
         out = pol.forward(torch.as_tensor(images), torch.as_tensor(feats))
         base_plan = out["waypoints"][0].double().numpy()
+        w = np.asarray(self.cfg.weights, float) * (1.0 if weights is None else np.asarray(weights, float))
+        on = self.enabled & (True if enabled is None else np.asarray(enabled, bool))
+        scene = self.value.scene(torch.as_tensor(images)) if self.value is not None else None
         if self.adapter is not None:
             gen = torch.Generator().manual_seed(int(np.random.SeedSequence(seed).generate_state(1)[0]))
-            cands = self.adapter.sample(out["latent"], torch.as_tensor(feats), out["waypoints"], self.cfg.samples, gen)
+            score = None
+            if self.cfg.guidance and self.value is not None:
+                wt = torch.as_tensor(w * on, dtype=torch.float32)
+                f = torch.as_tensor(feats)
+
+                def score(plans):  # weighted Q of every chain's predicted plan
+                    return self.value(*scene, f, plans[None])[0] @ wt
+
+            cands = self.adapter.sample(
+                out["latent"], torch.as_tensor(feats), out["waypoints"], self.cfg.samples, gen, score, self.cfg.guidance
+            )
             cands = cands[0].double().numpy()
         else:
             cands = augment(base_plan, rng=np.random.default_rng(seed)).plans
-        w = np.asarray(self.cfg.weights, float) * (1.0 if weights is None else np.asarray(weights, float))
-        on = self.enabled & (True if enabled is None else np.asarray(enabled, bool))
         if self.value is not None:
-            tokens, bev = self.value.scene(torch.as_tensor(images))
-            q = self.value(tokens, bev, torch.as_tensor(feats), torch.as_tensor(cands[None]))[0].double().numpy()
+            q = self.value(*scene, torch.as_tensor(feats), torch.as_tensor(cands[None]))[0].double().numpy()
             totals = rank(q, w, on)
             chosen = int(np.argmax(totals))
         else:  # no value model: the sample nearest the mean of the samples

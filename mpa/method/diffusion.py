@@ -79,10 +79,21 @@ class MultiModeDenoiser(nn.Module):
         return min_over_modes_loss(self.predict_noise(xt, t, cond), noise, self.cfg.relax)
 
     @torch.no_grad()
-    def sample(self, cond: torch.Tensor, draws: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    def sample(
+        self,
+        cond: torch.Tensor,
+        draws: int,
+        generator: torch.Generator | None = None,
+        guidance=None,
+        guidance_scale: float = 0.0,
+    ) -> torch.Tensor:
         """cond (B, D) -> (B, draws * N, L, 2): every mode denoised from ``draws`` noises.
 
-        All B * draws * N chains run as one batch; chain j of mode n follows output n."""
+        All B * draws * N chains run as one batch; chain j of mode n follows output n.
+        ``guidance`` (chains' predicted clean samples (C, L, 2) -> (C,) scores, differentiable)
+        steers sampling up the score's gradient (classifier guidance: the predicted noise is
+        shifted by -scale * sqrt(1 - alpha_bar_t) * the score's gradient in x_t, normalized to unit
+        RMS per chain)."""
         n = self.cfg.modes
         b = len(cond)
         chains = b * draws * n
@@ -92,7 +103,21 @@ class MultiModeDenoiser(nn.Module):
         c = cond.repeat_interleave(draws * n, 0)
         mode = torch.arange(n, device=cond.device).repeat(b * draws)
         rows = torch.arange(chains, device=cond.device)
+        guided = guidance is not None and guidance_scale != 0.0
         for t in sched.timesteps:
-            eps = self.predict_noise(x, t.expand(chains).to(cond.device), c)[rows, mode]
+            tt = t.expand(chains).to(cond.device)
+            if guided:
+                with torch.enable_grad():
+                    xg = x.detach().requires_grad_(True)
+                    eps = self.predict_noise(xg, tt, c)[rows, mode]
+                    a_bar = sched.alphas_cumprod[int(t)].to(x.device)
+                    x0 = (xg - (1 - a_bar).sqrt() * eps) / a_bar.sqrt()
+                    grad = torch.autograd.grad(guidance(x0).sum(), xg)[0]
+                # normalized per chain (unit RMS): the raw gradient through x0 = (x - ...) / sqrt(alpha_bar)
+                # explodes at high noise, so the scale is in units of the noise itself
+                grad = grad / (grad.pow(2).mean((1, 2), keepdim=True).sqrt() + 1e-8)
+                eps = eps.detach() - guidance_scale * (1 - a_bar).sqrt() * grad
+            else:
+                eps = self.predict_noise(x, tt, c)[rows, mode]
             x = sched.step(eps, t, x, generator=generator).prev_sample
         return x.view(b, draws * n, self.cfg.horizon, 2)

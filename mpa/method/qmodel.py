@@ -20,7 +20,7 @@ from torch import nn
 from mpa.method.adapter import _mlp
 from mpa.policies import features as F
 from mpa.policies.models import ImageBackbone, PolicyConfig
-from mpa.sim.rewards import PRINCIPLE_NAMES
+from mpa.sim.rewards import PRINCIPLE_NAMES, Principle
 
 
 @dataclass(frozen=True)
@@ -149,7 +149,12 @@ class QModel(nn.Module):
     def losses(self, batch: dict) -> dict[str, torch.Tensor]:
         pred = self._normalized(batch["tokens"], batch["bev"], batch["ego"], batch["plan"][:, None])[:, 0]
         target = (batch["returns"] - self.ret_mean) / self.ret_std
-        per = ((pred - target) ** 2).mean(0)
+        err = (pred - target) ** 2
+        if "collision_weight" in batch:  # collisions are rare (a few % of transitions): weigh them up
+            c = int(Principle.COLLISION)
+            w = 1.0 + batch["collision_weight"] * (batch["returns"][:, c] < 0).float()
+            err = torch.cat([err[:, :c], err[:, c : c + 1] * w[:, None] / w.mean(), err[:, c + 1 :]], 1)
+        per = err.mean(0)
         out = {"loss": per.sum()}
         out.update({f"q_{name}": per[i].detach() for i, name in enumerate(PRINCIPLE_NAMES)})
         return out

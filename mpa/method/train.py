@@ -96,6 +96,7 @@ def train_value(
     encoder: str | Path = "ltf",
     q_cfg: QConfig | None = None,
     progress=None,
+    collision_weight: float = 0.0,
     device: str = "auto",
 ) -> dict:
     """The Q model on every stored transition (colliding ones included: they teach the
@@ -128,11 +129,13 @@ def train_value(
             "ego": torch.as_tensor(feats[s]),
             "plan": torch.as_tensor(plans[idx]),
             "returns": torch.as_tensor(returns[idx]),
+            **({"collision_weight": torch.tensor(collision_weight)} if collision_weight else {}),
         }
 
     history = fit(model, len(st), make_batch, cfg, progress=progress, device=device)
     extra = {
         "encoder": str(folder),
+        "collision_weight": collision_weight,
         "data": [str(d) for d in data_dirs],
         "transitions": int(len(st)),
         "config": cfg.__dict__,

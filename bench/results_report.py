@@ -1,0 +1,53 @@
+"""docs/results.md from `mpa eval` results folders: the tables (mean +- std over seeds), the
+HDScore figure, and the commands that produced them.
+
+    python -m bench.results_report --main out/results [--ablations out/ablations] [--seed 0]
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import typer
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _section(folder: Path, title: str, figure: str) -> list[str]:
+    from mpa.evaluation.tables import markdown
+
+    summary = json.loads((folder / "summary.json").read_text())["agents"]
+    meta = json.loads((folder / "eval.json").read_text())
+    agents = [a for a in meta["agents"] if a in summary]
+    shutil.copy(folder / "hdscore.png", REPO / "docs" / "figures" / figure)
+    episodes = sum(e["episodes"] for a in summary.values() for e in a.values())
+    return [
+        f"## {title}",
+        "",
+        f"{episodes} episodes: {len(agents)} agents x {len(meta['scenes'])} scenes x seeds {meta['seeds']}"
+        f" (step limit {meta['max_steps']}). Scenes: {', '.join(meta['scenes'])}.",
+        "",
+        markdown(summary, agents),
+        f"![HDScore]({'figures/' + figure})",
+        "",
+    ]
+
+
+def main(
+    main_results: Path = typer.Option(REPO / "out" / "results", "--main", help="results folder of the main tables"),
+    ablations: Path = typer.Option(None, help="results folder of the ablations"),
+    seed: int = typer.Option(0, help="unused: the numbers come from the results folders (kept for the CLI rule)"),
+    intro: Path = typer.Option(REPO / "docs" / "results_intro.md", help="hand-written text placed first"),
+) -> None:
+    lines = [intro.read_text().rstrip(), ""] if intro.is_file() else ["# Results", ""]
+    lines += _section(main_results, "Main tables (Tables 1 and 2, 3-seed mean ± std)", "results_hdscore.png")
+    if ablations is not None and (ablations / "summary.json").is_file():
+        lines += _section(ablations, "Ablations (Table 3)", "results_ablations_hdscore.png")
+    (REPO / "docs" / "results.md").write_text("\n".join(lines))
+    print("wrote docs/results.md")
+
+
+if __name__ == "__main__":
+    typer.run(main)

@@ -1,0 +1,39 @@
+"""Named evaluation sets: the agents and splits of each of the paper's tables and studies.
+``quick`` variants keep a few scenes per split and one seed so every table has a small version."""
+
+from __future__ import annotations
+
+from mpa.errors import InputError
+
+BASES = ("ad-mlp", "ltf", "vad")
+ABLATION_OPTIONS = ("", "+no-adapter", "+no-q", "+no-route", "+no-dist", "+no-collision", "+no-speed")
+
+
+def main_agents() -> list[str]:
+    return [*BASES, *(f"mpa:{b}" for b in BASES), "ad-mlp-cf", "bc-safe", "diffusion", "oracle:ltf"]
+
+
+def ablation_agents(bases=BASES) -> list[str]:
+    return [f"mpa:{b}{o}" for b in bases for o in ABLATION_OPTIONS]
+
+
+PRESETS = {
+    # Tables 1 and 2 (+ the privileged reference row)
+    "main": {"agents": main_agents, "splits": ("in_domain", "unseen", "safety_critical")},
+    # Table 3 and the appendix ablations: adapter and each principle, for every base policy
+    "ablations": {"agents": ablation_agents, "splits": ("unseen", "safety_critical")},
+    # inference samples K
+    "samples": {"agents": lambda: [f"mpa:ltf+k={k}" for k in (1, 5, 10, 20, 40)], "splits": ("safety_critical",)},
+    # guidance: none (adapter samples, no Q), Q-argmax, gradient guidance on Q during sampling + argmax
+    "guidance": {
+        "agents": lambda: ["mpa:ltf+no-q", "mpa:ltf", "mpa:ltf+guide=0.3"],
+        "splits": ("unseen", "safety_critical"),
+    },
+}
+
+
+def preset(name: str) -> tuple[list[str], list[str]]:
+    if name not in PRESETS:
+        raise InputError(f"unknown preset {name!r}; known: {', '.join(PRESETS)}")
+    p = PRESETS[name]
+    return list(p["agents"]()), list(p["splits"])
