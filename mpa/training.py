@@ -49,7 +49,12 @@ def _world() -> tuple[int, int]:
     import torch.distributed as dist
 
     if not dist.is_initialized():
+        import atexit
+
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+        # an undestroyed gloo group aborts the interpreter at exit ("terminate called without an
+        # active exception"): tear it down first
+        atexit.register(dist.destroy_process_group)
     return dist.get_rank(), dist.get_world_size()
 
 
@@ -132,6 +137,8 @@ def fit(
             dist.broadcast(over, 0)
         if over:
             break
+    if world > 1:
+        dist.barrier()  # every rank leaves training together (no rank exits mid-collective)
     model.eval()
     return history
 

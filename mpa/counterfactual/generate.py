@@ -230,36 +230,17 @@ def generate(
     out = Path(out)
     (out / SHARDS).mkdir(parents=True, exist_ok=True)
     jobs = [str(p) for p in scene_dirs]
-    results = []
-    if ray_address is not None:
-        import ray
+    from mpa.parallel import run_tasks
 
-        ray.init(
-            address=None if ray_address == "local" else ray_address,
-            num_cpus=workers if ray_address == "local" else None,
-            ignore_reinit_error=True,
-            log_to_driver=False,
-        )
-        task = ray.remote(generate_shard)
-        refs = [task.remote(j, str(out), cfg) for j in jobs]
-        for r in refs:
-            results.append(ray.get(r))
-            if progress:
-                progress()
-    elif workers > 1:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-
-        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-            for r in pool.map(generate_shard, jobs, [str(out)] * len(jobs), [cfg] * len(jobs)):
-                results.append(r)
-                if progress:
-                    progress()
-    else:
-        for j in jobs:
-            results.append(generate_shard(j, str(out), cfg))
-            if progress:
-                progress()
+    results = run_tasks(
+        generate_shard,
+        jobs,
+        str(out),
+        cfg,
+        workers=workers,
+        ray_address=ray_address,
+        progress=(lambda _: progress()) if progress else None,
+    )
     manifest = {
         "format": "mpa-counterfactual/1",
         "config": _jsonable(cfg),

@@ -11,9 +11,7 @@ skipping the episodes that have one."""
 from __future__ import annotations
 
 import json
-import multiprocessing
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -116,31 +114,7 @@ def evaluate(
     out.mkdir(parents=True, exist_ok=True)
     write_text(meta_path, json.dumps({**spec, "agents": agents, "seeds": seeds, "scenes": [s[0] for s in scenes]}))
     jobs = plan_jobs(agents, scenes, seeds, max_steps)
-    rows: list[dict] = []
-    if ray_address is not None:
-        import ray
+    from mpa.parallel import run_tasks
 
-        ray.init(
-            address=None if ray_address == "local" else ray_address,
-            num_cpus=workers if ray_address == "local" else None,
-            ignore_reinit_error=True,
-            log_to_driver=False,
-        )
-        task = ray.remote(run_job)
-        refs = [task.remote(j, str(out)) for j in jobs]
-        for r in refs:
-            rows.append(ray.get(r))
-            if progress:
-                progress(rows[-1])
-    elif workers > 1:
-        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-            for r in pool.map(run_job, jobs, [str(out)] * len(jobs)):
-                rows.append(r)
-                if progress:
-                    progress(r)
-    else:
-        for j in jobs:
-            rows.append(run_job(j, str(out)))
-            if progress:
-                progress(rows[-1])
+    rows = run_tasks(run_job, jobs, str(out), workers=workers, ray_address=ray_address, progress=progress)
     return rows

@@ -46,9 +46,7 @@ class ResidualAdapter(nn.Module):
         self.register_buffer("res_std", torch.ones(cfg.horizon, 2))
 
     def set_normalizer(self, ego: np.ndarray, base_plan: np.ndarray, residual: np.ndarray) -> None:
-        std = ego.std(0)
-        self.ego_mean.copy_(torch.as_tensor(ego.mean(0)))
-        self.ego_std.copy_(torch.as_tensor(np.where(std < 1e-2, 1.0, std)))
+        F.set_feature_normalizer(self.ego_mean, self.ego_std, ego)
         self.plan_scale.copy_(torch.as_tensor(np.maximum(np.abs(base_plan).mean(0), 0.5)))
         self.res_mean.copy_(torch.as_tensor(residual.mean(0)))
         self.res_std.copy_(torch.as_tensor(np.maximum(residual.std(0), 0.05)))

@@ -58,9 +58,7 @@ class DiffusionPlanner(nn.Module):
         self._calls = 0
 
     def set_normalizer(self, ego: np.ndarray, plans: np.ndarray) -> None:
-        std = ego.std(0)
-        self.ego_mean.copy_(torch.as_tensor(ego.mean(0)))
-        self.ego_std.copy_(torch.as_tensor(np.where(std < 1e-2, 1.0, std)))
+        F.set_feature_normalizer(self.ego_mean, self.ego_std, ego)
         self.plan_mean.copy_(torch.as_tensor(plans.mean(0)))
         self.plan_std.copy_(torch.as_tensor(np.maximum(plans.std(0), 0.1)))
 

@@ -7,10 +7,10 @@ import dataclasses
 import json
 from pathlib import Path
 
-import torch
 from torch import nn
 
 from mpa.errors import FormatError, InputError
+from mpa.weights import load_weights, save_weights
 
 
 def _kinds() -> dict:
@@ -45,14 +45,11 @@ def config_from_dict(cls, raw: dict):
 
 
 def save_model(model: nn.Module, folder: str | Path, training: dict | None = None) -> Path:
-    from safetensors.torch import save_file
-
-    from mpa.records.atomic import atomic_path, write_text
+    from mpa.records.atomic import write_text
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    with atomic_path(folder / "model.safetensors") as tmp:
-        save_file({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}, str(tmp))
+    save_weights(model, folder / "model.safetensors")
     meta = {"kind": model.kind, "config": dataclasses.asdict(model.cfg)}
     if training:
         meta["training"] = training
@@ -61,8 +58,6 @@ def save_model(model: nn.Module, folder: str | Path, training: dict | None = Non
 
 
 def load_model(folder: str | Path, kind: str, device: str | None = None) -> nn.Module:
-    from safetensors.torch import load_file
-
     folder = Path(folder)
     cfg_path, weights = folder / "config.json", folder / "model.safetensors"
     for p in (cfg_path, weights):
@@ -80,20 +75,4 @@ def load_model(folder: str | Path, kind: str, device: str | None = None) -> nn.M
         cfg = config_from_dict(cfg_cls, meta["config"])
     except (TypeError, KeyError, InputError) as exc:
         raise FormatError(cfg_path, "config", f"invalid {kind} config ({exc})") from exc
-    model = model_cls(cfg)
-    try:
-        state = load_file(str(weights))
-    except Exception as exc:
-        raise FormatError(weights, None, f"cannot read safetensors ({exc})") from exc
-    own = model.state_dict()
-    for k, v in own.items():
-        if k not in state:
-            raise FormatError(weights, k, f"missing tensor for a {kind} model")
-        if tuple(state[k].shape) != tuple(v.shape):
-            raise FormatError(weights, k, f"shape {tuple(state[k].shape)} does not match the config ({tuple(v.shape)})")
-    extra = set(state) - set(own)
-    if extra:
-        raise FormatError(weights, sorted(extra)[0], f"unexpected tensor: not a {kind} checkpoint")
-    model.load_state_dict(state)
-    dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
-    return model.to(dev).eval()
+    return load_weights(model_cls(cfg), weights, kind, device)

@@ -99,9 +99,7 @@ class QModel(nn.Module):
         return self
 
     def set_normalizer(self, ego: np.ndarray, plans: np.ndarray, returns: np.ndarray) -> None:
-        std = ego.std(0)
-        self.ego_mean.copy_(torch.as_tensor(ego.mean(0)))
-        self.ego_std.copy_(torch.as_tensor(np.where(std < 1e-2, 1.0, std)))
+        F.set_feature_normalizer(self.ego_mean, self.ego_std, ego)
         self.plan_scale.copy_(torch.as_tensor(np.maximum(np.abs(plans).mean(0), 0.5)))
         self.ret_mean.copy_(torch.as_tensor(returns.mean(0)))
         self.ret_std.copy_(torch.as_tensor(np.maximum(returns.std(0), 1e-3)))

@@ -80,7 +80,7 @@ def train_adapter(
     history = fit(
         model,
         len(keep),
-        lambda idx: {k: torch.as_tensor(v[idx]) for k, v in arrays.items()},
+        _rows(arrays),
         cfg,
         progress=progress,
         device=device,
@@ -172,7 +172,7 @@ def train_baseline(
         history = fit(
             model,
             len(keep),
-            lambda idx: {k: torch.as_tensor(v[idx]) for k, v in arrays.items()},
+            _rows(arrays),
             cfg,
             progress=progress,
             device=device,
@@ -185,7 +185,7 @@ def train_baseline(
     history = fit(
         policy,
         len(keep),
-        lambda idx: {k: torch.as_tensor(v[idx]) for k, v in arrays.items()},
+        _rows(arrays),
         cfg,
         loss_fn=_l2_only,  # imitation of a*; counterfactual data has no auxiliary targets
         progress=progress,
@@ -199,6 +199,11 @@ def train_baseline(
     loss_curve_png(history, out / "loss.png", name)
     (out / "history.json").write_text(json.dumps(history, indent=1))
     return info
+
+
+def _rows(arrays: dict[str, np.ndarray]):
+    """A batch maker over aligned arrays."""
+    return lambda idx: {k: torch.as_tensor(v[idx]) for k, v in arrays.items()}
 
 
 def _l2_only(policy, batch: dict) -> dict:

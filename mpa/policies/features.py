@@ -91,3 +91,14 @@ def lane_pieces(lanes, spacing: float = 2.0, step: float = 4.0) -> np.ndarray:
             p, _ = polyline_interp(lane.centerline, cum, s0 + spacing * np.arange(LANE_POINTS))
             pieces.append(p)
     return np.asarray(pieces, np.float32).reshape(-1, LANE_POINTS, 2)
+
+
+def set_feature_normalizer(mean_buf, std_buf, ego: np.ndarray) -> None:
+    """Copy the features' mean / std into a model's buffers. A feature that never varied in
+    training (e.g. the train town's speed limit) keeps scale 1: dividing by ~0 would blow up any
+    other value at deployment."""
+    import torch
+
+    std = ego.std(0)
+    mean_buf.copy_(torch.as_tensor(ego.mean(0)))
+    std_buf.copy_(torch.as_tensor(np.where(std < 1e-2, 1.0, std)))

@@ -63,11 +63,7 @@ class BasePolicy(nn.Module):
         self.register_buffer("wp_scale", torch.ones(cfg.horizon, 2))
 
     def set_normalizer(self, ego: np.ndarray, target: np.ndarray) -> None:
-        self.ego_mean.copy_(torch.as_tensor(ego.mean(0)))
-        std = ego.std(0)
-        # a feature that never varied in training (e.g. the train town's speed limit) keeps its
-        # scale: dividing by ~0 would blow up any other value at deployment
-        self.ego_std.copy_(torch.as_tensor(np.where(std < 1e-2, 1.0, std)))
+        F.set_feature_normalizer(self.ego_mean, self.ego_std, ego)
         self.wp_scale.copy_(torch.as_tensor(np.maximum(np.abs(target).mean(0), 0.5)))
 
     def _ego(self, ego: torch.Tensor) -> torch.Tensor:
@@ -259,14 +255,12 @@ def make_policy(name: str, **overrides) -> BasePolicy:
 
 
 def save_policy(policy: BasePolicy, folder: str | Path, extra: dict | None = None) -> Path:
-    from safetensors.torch import save_file
-
-    from mpa.records.atomic import atomic_path, write_text
+    from mpa.records.atomic import write_text
+    from mpa.weights import save_weights
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    with atomic_path(folder / "model.safetensors") as tmp:
-        save_file({k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}, str(tmp))
+    save_weights(policy, folder / "model.safetensors")
     write_text(
         folder / "config.json", json.dumps({**asdict(policy.cfg), **({"training": extra} if extra else {})}, indent=1)
     )
@@ -274,8 +268,6 @@ def save_policy(policy: BasePolicy, folder: str | Path, extra: dict | None = Non
 
 
 def load_policy(folder: str | Path, device: str | None = None) -> BasePolicy:
-    from safetensors.torch import load_file
-
     folder = Path(folder)
     cfg_path, weights = folder / "config.json", folder / "model.safetensors"
     for p in (cfg_path, weights):
@@ -288,20 +280,6 @@ def load_policy(folder: str | Path, device: str | None = None) -> BasePolicy:
         cfg = PolicyConfig(**raw)
     except (TypeError, KeyError, InputError) as exc:
         raise FormatError(cfg_path, None, f"invalid policy config ({exc})") from exc
-    policy = MODELS[cfg.name](cfg)
-    try:
-        state = load_file(str(weights))
-    except Exception as exc:
-        raise FormatError(weights, None, f"cannot read safetensors ({exc})") from exc
-    own = policy.state_dict()
-    for k, v in own.items():
-        if k not in state:
-            raise FormatError(weights, k, f"missing tensor for a {cfg.name} policy")
-        if tuple(state[k].shape) != tuple(v.shape):
-            raise FormatError(weights, k, f"shape {tuple(state[k].shape)} does not match the config ({tuple(v.shape)})")
-    extra = set(state) - set(own)
-    if extra:
-        raise FormatError(weights, sorted(extra)[0], f"unexpected tensor: not a {cfg.name} checkpoint")
-    policy.load_state_dict(state)
-    dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
-    return policy.to(dev).eval()
+    from mpa.weights import load_weights
+
+    return load_weights(MODELS[cfg.name](cfg), weights, f"{cfg.name} policy", device)

@@ -1,0 +1,42 @@
+"""Model weights in safetensors: atomic save, and a load that checks every tensor's name and
+shape against the model built from the config (a clear error naming the file and tensor)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from mpa.errors import FormatError
+
+
+def save_weights(model: torch.nn.Module, path: Path) -> None:
+    from safetensors.torch import save_file
+
+    from mpa.records.atomic import atomic_path
+
+    with atomic_path(path) as tmp:
+        save_file({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}, str(tmp))
+
+
+def load_weights(model: torch.nn.Module, path: Path, kind: str, device: str | None = None) -> torch.nn.Module:
+    """Load ``path`` into ``model`` after checking it is a ``kind`` checkpoint of this shape;
+    the model is moved to ``device`` (CUDA when present by default) in eval mode."""
+    from safetensors.torch import load_file
+
+    try:
+        state = load_file(str(path))
+    except Exception as exc:
+        raise FormatError(path, None, f"cannot read safetensors ({exc})") from exc
+    own = model.state_dict()
+    for k, v in own.items():
+        if k not in state:
+            raise FormatError(path, k, f"missing tensor for a {kind} model")
+        if tuple(state[k].shape) != tuple(v.shape):
+            raise FormatError(path, k, f"shape {tuple(state[k].shape)} does not match the config ({tuple(v.shape)})")
+    extra = set(state) - set(own)
+    if extra:
+        raise FormatError(path, sorted(extra)[0], f"unexpected tensor: not a {kind} checkpoint")
+    model.load_state_dict(state)
+    dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    return model.to(dev).eval()
