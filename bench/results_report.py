@@ -1,7 +1,8 @@
 """docs/results.md from `mpa eval` results folders: the tables (mean +- std over seeds), the
 HDScore figure, and the commands that produced them.
 
-    python -m bench.results_report --main out/results [--ablations out/ablations] [--seed 0]
+    python -m bench.results_report --main out/results_safety --main out/results_unseen \
+        [--ablations out/results_ablations] [--seed 0]
 """
 
 from __future__ import annotations
@@ -36,15 +37,16 @@ def _section(folder: Path, title: str, figure: str) -> list[str]:
 
 
 def main(
-    main_results: Path = typer.Option(REPO / "out" / "results", "--main", help="results folder of the main tables"),
+    main_results: list[Path] = typer.Option(..., "--main", help="results folder(s) of the main tables"),
     ablations: Path = typer.Option(None, help="results folder of the ablations"),
     seed: int = typer.Option(0, help="unused: the numbers come from the results folders (kept for the CLI rule)"),
     intro: Path = typer.Option(REPO / "docs" / "results_intro.md", help="hand-written text placed first"),
 ) -> None:
     lines = [intro.read_text().rstrip(), ""] if intro.is_file() else ["# Results", ""]
-    lines += _section(main_results, "Main tables (Tables 1 and 2, 3-seed mean ± std)", "results_hdscore.png")
+    for folder in main_results:
+        lines += _section(folder, f"Main table: {folder.name} (3-seed mean ± std)", f"results_{folder.name}.png")
     if ablations is not None and (ablations / "summary.json").is_file():
-        lines += _section(ablations, "Ablations (Table 3)", "results_ablations_hdscore.png")
+        lines += _section(ablations, "Ablations of mpa:ltf (Table 3), seed 0", "results_ablations.png")
     (REPO / "docs" / "results.md").write_text("\n".join(lines))
     print("wrote docs/results.md")
 

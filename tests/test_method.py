@@ -155,7 +155,8 @@ def test_parse_agent_names():
     c = MPAConfig.parse("mpa:vad+no-adapter+no-collision+k=8+steps=5+ddpm", seed=3)
     assert (c.base, c.adapter, c.samples, c.inference_steps, c.scheduler, c.seed) == ("vad", False, 8, 5, "ddpm", 3)
     assert c.enabled == (True, True, False, True)
-    for bad in ("mpa:uniad", "mpa:ltf+fast", "ltf", "mpa:ltf+no-adapter+no-q"):
+    assert MPAConfig.parse("mpa:ltf+value=value-sc").value_name == "value-sc"
+    for bad in ("mpa:uniad", "mpa:ltf+fast", "ltf", "mpa:ltf+no-adapter+no-q", "mpa:ltf+value=../q"):
         with pytest.raises(InputError):
             MPAConfig.parse(bad)
 

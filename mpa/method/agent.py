@@ -5,7 +5,8 @@ Agent names: ``mpa:BASE[+OPTION...]``, e.g. ``mpa:ltf``, ``mpa:vad+no-adapter``,
 the base plan), ``no-q`` (no value model: the adapter sample nearest the samples' mean is
 driven), ``no-route|no-dist|no-collision|no-speed`` (drop a principle from the sum),
 ``k=N`` (samples), ``steps=N`` (DDIM steps), ``ddpm`` (DDPM sampling), ``guide=S`` (gradient
-guidance on the weighted Q during sampling, scale S; selection stays argmax-Q).
+guidance on the weighted Q during sampling, scale S; selection stays argmax-Q), ``value=NAME``
+(another Q checkpoint folder under assets/mpa).
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ class MPAConfig:
     inference_steps: int | None = None
     scheduler: str | None = None
     guidance: float = 0.0  # gradient guidance on Q during sampling (0: off)
+    value_name: str = "value"  # the Q checkpoint folder under assets/mpa
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -66,6 +68,8 @@ class MPAConfig:
                 kw["inference_steps"] = int(o[6:])
             elif o in ("ddpm", "ddim"):
                 kw["scheduler"] = o
+            elif o.startswith("value=") and o[6:].replace("-", "").replace("_", "").isalnum():
+                kw["value_name"] = o[6:]
             elif o.startswith("guide="):
                 try:
                     kw["guidance"] = float(o[6:])
@@ -75,7 +79,7 @@ class MPAConfig:
                 raise InputError(
                     f"unknown MPA option {o!r} in {name!r}; known: no-adapter, no-q, "
                     + ", ".join(f"no-{p}" for p in PRINCIPLE_NAMES)
-                    + ", k=N, steps=N, ddpm, ddim, guide=S"
+                    + ", k=N, steps=N, ddpm, ddim, guide=S, value=NAME"
                 )
         if not any(enabled):
             raise InputError(f"{name!r} disables every principle")
@@ -130,7 +134,7 @@ class MPAAgent:
                 )
             adapter = load_model(folder, "adapter", device="cpu")
         if cfg.value:
-            folder = assets / "value"
+            folder = assets / cfg.value_name
             if not (folder / "config.json").is_file():
                 raise InputError(f"no Q-model checkpoint in {folder}; train it with `mpa train value`")
             value = load_model(folder, "value", device="cpu")
