@@ -44,7 +44,7 @@ def main(
 ) -> None:
     lines = [intro.read_text().rstrip(), ""] if intro.is_file() else ["# Results", ""]
     for folder in main_results:
-        lines += _section(folder, f"Main table: {folder.name} (3-seed mean ± std)", f"results_{folder.name}.png")
+        lines += _section(folder, f"Main table: {folder.name} (3-seed mean ± std)", f"{folder.name}.png")
     if ablations is not None and (ablations / "summary.json").is_file():
         lines += _section(ablations, "Ablations of mpa:ltf (Table 3), seed 0", "results_ablations.png")
     (REPO / "docs" / "results.md").write_text("\n".join(lines))

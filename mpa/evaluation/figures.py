@@ -9,7 +9,20 @@ import numpy as np
 
 from mpa.records.canvas import write_png
 
-COLORS = [(66, 133, 244), (219, 68, 55), (244, 180, 0), (15, 157, 88), (171, 71, 188), (0, 172, 193), (255, 112, 67)]
+COLORS = [
+    (66, 133, 244),
+    (219, 68, 55),
+    (244, 180, 0),
+    (15, 157, 88),
+    (171, 71, 188),
+    (0, 172, 193),
+    (255, 112, 67),
+    (121, 85, 72),
+    (96, 125, 139),
+    (233, 30, 99),
+    (139, 195, 74),
+    (63, 81, 181),
+]
 
 
 def metric_bars(summary: dict, agents: list[str], path: Path, metric: str = "hdscore", title: str = "") -> Path:
