@@ -14,6 +14,11 @@ from pathlib import Path
 import typer
 
 REPO = Path(__file__).resolve().parents[1]
+TITLES = {
+    "results_safety": "Safety-critical scenes (Table 2, right)",
+    "results_unseen": "Unseen town, nominal (Table 2, left)",
+    "results_value_sc": "A Q model trained with 10 extra adversarial train-town scenes",
+}
 
 
 def _section(folder: Path, title: str, figure: str) -> list[str]:
@@ -44,7 +49,8 @@ def main(
 ) -> None:
     lines = [intro.read_text().rstrip(), ""] if intro.is_file() else ["# Results", ""]
     for folder in main_results:
-        lines += _section(folder, f"Main table: {folder.name} (3-seed mean ± std)", f"{folder.name}.png")
+        title = TITLES.get(folder.name, folder.name)
+        lines += _section(folder, f"{title} (3-seed mean ± std)", f"{folder.name}.png")
     if ablations is not None and (ablations / "summary.json").is_file():
         lines += _section(ablations, "Ablations of mpa:ltf (Table 3), seed 0", "results_ablations.png")
     (REPO / "docs" / "results.md").write_text("\n".join(lines))
