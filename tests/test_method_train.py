@@ -124,3 +124,19 @@ def test_data_parallel_equals_one_process_with_the_summed_batch(tmp_path):
     for k in single:
         torch.testing.assert_close(r0[k], r1[k], rtol=0, atol=0)  # ranks stay in lockstep
         torch.testing.assert_close(r0[k], single[k], rtol=1e-5, atol=1e-6)
+
+
+def test_stored_base_plans_come_from_each_beams_own_state_and_history(cf_data):
+    """The base plan stored with every transition is what the base policy plans from the
+    stored state's cameras and ego features (up to the 0.05 m augmentation noise): the
+    parent-index -> stored-state mapping and the per-beam pose history are consistent."""
+    from mpa.counterfactual.generate import load_shards
+    from mpa.policies.agent import PolicyAgent
+
+    d = load_shards(cf_data)
+    policy = PolicyAgent.from_name("ad-mlp").policy
+    s = d["state"]
+    pred = policy.predict(d["state_images"][s], d["state_features"][s])
+    err = np.abs(pred - d["base_plan"]).max((1, 2))
+    assert len(err) > 20 and np.all(err < 0.3), np.sort(err)[-5:]
+    assert d["depth"].max() >= 1  # beams beyond the first step are covered

@@ -54,10 +54,20 @@ class BeamStep:
 
 
 def beam_search(
-    engine: Engine, state: WorldState, agent, cfg: BeamConfig = BeamConfig(), rng: np.random.Generator | None = None
+    engine: Engine,
+    state: WorldState,
+    agent,
+    cfg: BeamConfig = BeamConfig(),
+    rng: np.random.Generator | None = None,
+    history: np.ndarray | None = None,
 ) -> list[BeamStep]:
+    """``history`` (P, 4): the ego's past poses [x, y, yaw, v] before ``state``, oldest first.
+    Agents with a pose history (``set_history``) plan every beam from that beam's own past
+    (the given history, then the beam's path), never from another beam's."""
     if state.batch_size != 1:
         raise InputError("beam search starts from one world")
+    past = [] if history is None else [np.asarray(h, float) for h in history]
+    hists = [past + [state.ego[0, :4].copy()]]
     from mpa.geometry import polyline_project
 
     w = np.asarray(cfg.weights, float)
@@ -67,7 +77,7 @@ def beam_search(
     for _ in range(cfg.horizon):
         k = beams.batch_size
         # the base agent plans for every beam (one call per beam: policies keep per-episode history)
-        base = np.concatenate([agent.plan_batch(engine, beams.take([i])) for i in range(k)])
+        base = np.concatenate([_plan(agent, engine, beams.take([i]), hists[i]) for i in range(k)])
         cands = [augment(base[i], cfg.augment, rng) for i in range(k)]
         plans = np.concatenate([c.plans for c in cands])
         modes = np.concatenate([c.modes for c in cands])
@@ -83,11 +93,20 @@ def beam_search(
         collided = out.collision
         alive = ~rej_lat & ~rej_rew & ~collided & ~nxt.done
         order = np.argsort(-np.where(alive, total, -np.inf), kind="stable")[: cfg.beams]
-        order = order[alive[order]]
+        # kept beams in index order: the generator stores beam states in this order and
+        # transitions refer to them by parent index
+        order = np.sort(order[alive[order]])
         kept = np.zeros(len(plans), bool)
         kept[order] = True
         steps.append(BeamStep(parent, modes, plans, out.rewards, total, lat, rej_lat, rej_rew, collided, kept))
         if not len(order):
             break
         beams, cum = nxt.take(order), total[order]
+        hists = [hists[parent[j]] + [nxt.ego[j, :4].copy()] for j in order]
     return steps
+
+
+def _plan(agent, engine: Engine, state: WorldState, hist: list[np.ndarray]) -> np.ndarray:
+    if hasattr(agent, "set_history"):
+        agent.set_history(engine, hist[:-1])  # the agent appends the current pose itself
+    return agent.plan_batch(engine, state)

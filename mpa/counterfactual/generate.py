@@ -117,7 +117,8 @@ def generate_shard(scene_dir: str, out: str, cfg: GenerateConfig) -> dict:
     w = np.asarray(cfg.weights, float)
     for t0 in range(0, max(drive_length(scene.ego_log) - 2 * cfg.horizon, 1), cfg.frame_stride):
         start = _state_at(engine, scene, t0)
-        steps = beam_search(engine, start, agent, cfg.beam(), rng)
+        expert_past = np.array([scene.ego_log[max(t0 - k, 0), :4] for k in range(2 * F.HISTORY, 0, -1)])
+        steps = beam_search(engine, start, agent, cfg.beam(), rng, history=expert_past)
         beam_states = start
         # pose history per beam: the expert's past (teacher forcing), then the beam's own path
         hists = [[scene.ego_log[max(t0 - k, 0), :4] for k in range(2 * F.HISTORY, -1, -1)]]

@@ -33,9 +33,18 @@ class PolicyAgent:
             raise InputError(f"no checkpoint for {name!r} in {folder}; train it with `mpa train base {name}`")
         return PolicyAgent(load_policy(folder))
 
+    def set_history(self, engine, poses: list[np.ndarray]) -> None:
+        """Replace the pose history (past [x, y, yaw, v], oldest first, without the current
+        pose): for planning from states that are not this episode's (counterfactual beams)."""
+        self._history = [np.asarray(p, float)[:4].copy() for p in poses]
+        self._engine_id = id(engine)
+        self._history_given = True
+
     def _features(self, engine, state) -> tuple[np.ndarray, np.ndarray]:
         ego = state.ego[0]
-        if int(state.step[0]) == 0 or self._engine_id != id(engine):
+        given = getattr(self, "_history_given", False)
+        self._history_given = False
+        if not given and (int(state.step[0]) == 0 or self._engine_id != id(engine)):
             self._history = []
         self._history.append(ego[:4].copy())
         hist = self._history
