@@ -603,6 +603,35 @@ def _spread(rows: list[dict], limit: int) -> list[dict]:
     return out
 
 
+def _eval_scenes(splits, scenes: Path | None, limit: int) -> list[tuple[str, str, str]]:
+    """(id, path, split) of the named splits (at most ``limit`` per split, spread over its
+    layouts) or of a folder of scene folders."""
+    from mpa.scene.catalog import list_scenes
+
+    chosen: list[tuple[str, str, str]] = []
+    if splits:
+        entries = list_scenes()
+        known = sorted({e["split"] for e in entries})
+        for s in splits:
+            if s not in known:
+                raise MPAError(f"unknown split {s!r}; known: {', '.join(known)}")
+            rows = [e for e in entries if e["split"] == s]
+            if limit and len(rows) > limit:
+                rows = _spread(rows, limit)
+            missing = [e["id"] for e in rows if not (Path(e["path"]) / "scene.json").is_file()]
+            if missing:
+                raise MPAError(
+                    f"{len(missing)} scenes of split {s!r} are not built; run `mpa scenes build --seed 0`"
+                )
+            chosen += [(e["id"], e["path"], s) for e in rows]
+    else:
+        folders = sorted(p for p in scenes.iterdir() if (p / "scene.json").is_file())
+        if not folders:
+            raise MPAError(f"no scene folders in {scenes}")
+        chosen = [(p.name, str(p), scenes.name) for p in folders]
+    return chosen
+
+
 @app.command("eval")
 def eval_cmd(
     agents: list[str] = typer.Option(None, "--agents", help="agent names (repeat the option)"),
@@ -616,13 +645,13 @@ def eval_cmd(
     max_steps: int = typer.Option(200, help="episode step limit"),
     workers: int = typer.Option(1, help="local worker processes"),
     ray: str = typer.Option(None, help="'auto', an address, or 'local' (a local Ray with --workers CPUs)"),
+    models: list[Path] = typer.Option(None, "--models", help="checkpoint folders searched before assets/ (repeat)"),
 ) -> None:
     """Closed-loop evaluation of agents on scene splits over seeds: records, tables, summary.json."""
     from rich.progress import Progress
 
     from mpa.evaluation.run import evaluate
     from mpa.evaluation.tables import write_tables
-    from mpa.scene.catalog import list_scenes
 
     try:
         if preset is not None:
@@ -638,34 +667,80 @@ def eval_cmd(
             raise MPAError("give --agents or --preset")
         if (not splits) == (scenes is None):
             raise MPAError("give --splits or --scenes (one of them)")
-        chosen: list[tuple[str, str, str]] = []
-        if splits:
-            entries = list_scenes()
-            known = sorted({e["split"] for e in entries})
-            for s in splits:
-                if s not in known:
-                    raise MPAError(f"unknown split {s!r}; known: {', '.join(known)}")
-                rows = [e for e in entries if e["split"] == s]
-                if limit and len(rows) > limit:
-                    rows = _spread(rows, limit)
-                missing = [e["id"] for e in rows if not (Path(e["path"]) / "scene.json").is_file()]
-                if missing:
-                    raise MPAError(
-                        f"{len(missing)} scenes of split {s!r} are not built; run `mpa scenes build --seed 0`"
-                    )
-                chosen += [(e["id"], e["path"], s) for e in rows]
-        else:
-            folders = sorted(p for p in scenes.iterdir() if (p / "scene.json").is_file())
-            if not folders:
-                raise MPAError(f"no scene folders in {scenes}")
-            chosen = [(p.name, str(p), scenes.name) for p in folders]
+        chosen = _eval_scenes(splits, scenes, limit)
         total = len(agents) * len(chosen) * len(seeds)
         with Progress(disable=not sys.stderr.isatty()) as bar:
             task = bar.add_task("episodes", total=total)
             rows = evaluate(
-                list(agents), chosen, list(seeds), out, workers, ray, max_steps, progress=lambda r: bar.advance(task)
+                list(agents),
+                chosen,
+                list(seeds),
+                out,
+                workers,
+                ray,
+                max_steps,
+                progress=lambda r: bar.advance(task),
+                models=tuple(models or ()),
             )
         summary = write_tables(out, rows, list(agents))
     except MPAError as exc:
         _fail(exc)
     typer.echo(json.dumps({"out": str(out), "episodes": len(rows), "agents": list(summary)}))
+
+
+@app.command("study")
+def study_cmd(
+    name: str = typer.Argument(..., help="steps (T, Figure 7), modes (N, Figure 8), samples (K) or guidance"),
+    base: str = typer.Option("ltf", help="base policy of the MPA agent"),
+    values: list[str] = typer.Option(None, "--values", help="the study's points (repeat; default: the paper's)"),
+    splits: list[str] = typer.Option(["unseen", "safety_critical"], "--splits", help="scene splits to evaluate on"),
+    seeds: list[int] = typer.Option([0], "--seeds", help="episode seeds (repeat the option)"),
+    seed: int = typer.Option(0, help="seed of data generation and training"),
+    limit: int = typer.Option(0, help="at most this many scenes per split (0: all)"),
+    quick: bool = typer.Option(False, "--quick", help="small: 2 points, 2 scenes per split, 6 train scenes, short training"),
+    data: list[Path] = typer.Option(None, "--data", help="modes study: counterfactual data (default: generated, T=5)"),
+    train_scenes: int = typer.Option(0, help="steps / modes: at most this many train scenes for new data (0: all)"),
+    adapter_epochs: int = typer.Option(60, help="epochs of each adapter"),
+    value_epochs: int = typer.Option(4, help="epochs of each Q model (steps study)"),
+    out: Path = typer.Option(None, help="study folder (default out/studies/NAME; resumable)"),
+    max_steps: int = typer.Option(200, help="episode step limit"),
+    workers: int = typer.Option(1, help="local worker processes"),
+) -> None:
+    """A scaling study: prepares each point's data and checkpoints, evaluates, plots study.png."""
+    from rich.progress import Progress
+
+    from mpa.evaluation.studies import StudyConfig, markdown, run_study
+
+    try:
+        if quick:
+            limit = min(limit, 2) if limit else 2
+            seeds = [0]
+            train_scenes = min(train_scenes, 6) if train_scenes else 6
+            adapter_epochs, value_epochs = min(adapter_epochs, 10), 1
+        cfg = StudyConfig(
+            base=base,
+            seed=seed,
+            values=tuple(values) if values else None,
+            quick=quick,
+            data=tuple(str(d) for d in data or ()),
+            train_scenes=train_scenes,
+            adapter_epochs=adapter_epochs,
+            value_epochs=value_epochs,
+            workers=workers,
+        )
+        chosen = _eval_scenes(splits, None, limit)
+        with Progress(disable=not sys.stderr.isatty()) as bar:
+            task = bar.add_task(f"study {name}", total=None)
+            result = run_study(
+                name,
+                out or Path("out/studies") / name,
+                cfg,
+                chosen,
+                list(seeds),
+                max_steps,
+                progress=lambda r: bar.advance(task),
+                say=lambda msg: bar.update(task, description=f"study {name}: {msg}"),
+            )
+    except MPAError as exc:
+        _fail(exc)
+    typer.echo(markdown(result))

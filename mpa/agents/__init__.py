@@ -16,10 +16,10 @@ def known_agents() -> list[str]:
     return sorted(AGENTS) + list(LEARNED) + list(BASELINES) + ["mpa:BASE[+OPTION...]", "oracle:BASE"]
 
 
-def make_agent(name: str, seed: int = 0, **kwargs):
+def make_agent(name: str, seed: int = 0, models: tuple = (), **kwargs):
     """A driver by CLI name: privileged ones, a trained base policy or baseline from
-    assets/policies, the MPA agent ``mpa:BASE[+OPTION...]`` (assets/mpa), or the privileged
-    reference ``oracle:BASE``."""
+    assets/policies, the MPA agent ``mpa:BASE[+OPTION...]`` (checkpoints from the ``models``
+    folders, then assets/mpa), or the privileged reference ``oracle:BASE``."""
     if name in AGENTS:
         return AGENTS[name](**kwargs)
     if name in LEARNED or name in ("ad-mlp-cf", "bc-safe"):
@@ -42,9 +42,9 @@ def make_agent(name: str, seed: int = 0, **kwargs):
     if name.startswith("mpa:"):
         from mpa.method.agent import MPAAgent
 
-        return MPAAgent.from_name(name, seed=seed)
+        return MPAAgent.from_name(name, seed=seed, models=tuple(models))
     if name.startswith("oracle:"):  # privileged reference: candidates scored by the simulator
         from mpa.agents.oracle import OracleSelector
 
-        return OracleSelector(make_agent(name[len("oracle:") :], seed=seed), seed=seed)
+        return OracleSelector(make_agent(name[len("oracle:") :], seed=seed, models=models), seed=seed)
     raise KeyError(f"unknown agent {name!r}; known: {', '.join(known_agents())}")

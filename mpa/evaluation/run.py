@@ -29,6 +29,7 @@ class EvalJob:
     split: str
     seed: int
     max_steps: int = 200
+    models: tuple[str, ...] = ()  # checkpoint folders searched before assets/ (scaling studies)
 
 
 def safe_agent_dir(agent: str) -> str:
@@ -57,28 +58,33 @@ def run_job(job: EvalJob, out: str) -> dict:
     torch.set_num_threads(1)
     scene = load_scene(job.path)
     rec = run_episode(
-        scene, make_agent(job.agent, seed=job.seed), job.seed, SimConfig(max_steps=job.max_steps), job.agent
+        scene, make_agent(job.agent, seed=job.seed, models=job.models), job.seed, SimConfig(max_steps=job.max_steps), job.agent
     )
     rec.save(folder / "record")
     write_hugsim(folder / "hugsim", rec.hugsim_frames(), rec.arrays["ground_points"], rec.arrays["obstacle_points"])
-    row = {**asdict(job), **rec.meta["metrics"], "termination": rec.meta["termination"], "steps": rec.num_steps}
+    row = {**asdict(job), "models": list(job.models), **rec.meta["metrics"], "termination": rec.meta["termination"], "steps": rec.num_steps}
     write_text(done, json.dumps(row))
     return row
 
 
-def check_agents(agents: list[str]) -> None:
+def check_agents(agents: list[str], models: tuple[str, ...] = ()) -> None:
     """Every agent name resolves and its checkpoints load, before any episode runs."""
     from mpa.agents import make_agent
 
     for a in agents:
         try:
-            make_agent(a)
+            make_agent(a, models=models)
         except KeyError as exc:
             raise InputError(str(exc).strip("'\"")) from exc
 
 
-def plan_jobs(agents: list[str], scenes: list[tuple[str, str, str]], seeds: list[int], max_steps: int) -> list[EvalJob]:
-    return [EvalJob(a, sid, path, split, s, max_steps) for a in agents for sid, path, split in scenes for s in seeds]
+def plan_jobs(
+    agents: list[str], scenes: list[tuple[str, str, str]], seeds: list[int], max_steps: int, models: tuple = ()
+) -> list[EvalJob]:
+    models = tuple(str(m) for m in models)
+    return [
+        EvalJob(a, sid, path, split, s, max_steps, models) for a in agents for sid, path, split in scenes for s in seeds
+    ]
 
 
 def evaluate(
@@ -90,13 +96,15 @@ def evaluate(
     ray_address: str | None = None,
     max_steps: int = 200,
     progress: Callable[[dict], None] | None = None,
+    models: tuple = (),
 ) -> list[dict]:
-    """All episodes; returns their metric rows in job order."""
+    """All episodes; returns their metric rows in job order. ``models``: checkpoint folders
+    searched before assets/ (agent options ``adapter=NAME`` / ``value=NAME``)."""
     from mpa.records.atomic import write_text
 
     if not agents or not scenes or not seeds:
         raise InputError("an evaluation needs at least one agent, one scene and one seed")
-    check_agents(agents)
+    check_agents(agents, tuple(str(m) for m in models))
     out = Path(out)
     spec = {"format": FORMAT, "max_steps": max_steps}
     meta_path = out / "eval.json"
@@ -113,7 +121,7 @@ def evaluate(
             raise FormatError(meta_path, "max_steps", f"{old.get('max_steps')} in the folder, {max_steps} asked")
     out.mkdir(parents=True, exist_ok=True)
     write_text(meta_path, json.dumps({**spec, "agents": agents, "seeds": seeds, "scenes": [s[0] for s in scenes]}))
-    jobs = plan_jobs(agents, scenes, seeds, max_steps)
+    jobs = plan_jobs(agents, scenes, seeds, max_steps, models)
     from mpa.parallel import run_tasks
 
     rows = run_tasks(run_job, jobs, str(out), workers=workers, ray_address=ray_address, progress=progress)

@@ -5,8 +5,9 @@ Agent names: ``mpa:BASE[+OPTION...]``, e.g. ``mpa:ltf``, ``mpa:vad+no-adapter``,
 the base plan), ``no-q`` (no value model: the adapter sample nearest the samples' mean is
 driven), ``no-route|no-dist|no-collision|no-speed`` (drop a principle from the sum),
 ``k=N`` (samples), ``steps=N`` (DDIM steps), ``ddpm`` (DDPM sampling), ``guide=S`` (gradient
-guidance on the weighted Q during sampling, scale S; selection stays argmax-Q), ``value=NAME``
-(another Q checkpoint folder under assets/mpa).
+guidance on the weighted Q during sampling, scale S; selection stays argmax-Q), ``value=NAME`` /
+``adapter=NAME`` (another Q / adapter checkpoint folder: looked up in the caller's model
+folders first, then assets/mpa; the scaling studies use them).
 """
 
 from __future__ import annotations
@@ -37,7 +38,8 @@ class MPAConfig:
     inference_steps: int | None = None
     scheduler: str | None = None
     guidance: float = 0.0  # gradient guidance on Q during sampling (0: off)
-    value_name: str = "value"  # the Q checkpoint folder under assets/mpa
+    value_name: str = "value"  # the Q checkpoint folder (model folders, then assets/mpa)
+    adapter_name: str | None = None  # the adapter checkpoint folder; None: adapter-BASE
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -68,8 +70,10 @@ class MPAConfig:
                 kw["inference_steps"] = int(o[6:])
             elif o in ("ddpm", "ddim"):
                 kw["scheduler"] = o
-            elif o.startswith("value=") and o[6:].replace("-", "").replace("_", "").isalnum():
+            elif o.startswith("value=") and _is_folder_name(o[6:]):
                 kw["value_name"] = o[6:]
+            elif o.startswith("adapter=") and _is_folder_name(o[8:]):
+                kw["adapter_name"] = o[8:]
             elif o.startswith("guide="):
                 try:
                     kw["guidance"] = float(o[6:])
@@ -79,11 +83,24 @@ class MPAConfig:
                 raise InputError(
                     f"unknown MPA option {o!r} in {name!r}; known: no-adapter, no-q, "
                     + ", ".join(f"no-{p}" for p in PRINCIPLE_NAMES)
-                    + ", k=N, steps=N, ddpm, ddim, guide=S, value=NAME"
+                    + ", k=N, steps=N, ddpm, ddim, guide=S, value=NAME, adapter=NAME"
                 )
         if not any(enabled):
             raise InputError(f"{name!r} disables every principle")
         return MPAConfig(**kw, enabled=tuple(enabled))
+
+
+def _is_folder_name(name: str) -> bool:
+    """A plain folder name (no path separators, no dots): option values never address paths."""
+    return bool(name) and name.replace("-", "").replace("_", "").isalnum()
+
+
+def find_model(name: str, search: tuple[Path, ...]) -> Path | None:
+    """The first ``FOLDER/name`` holding a checkpoint, over the search folders in order."""
+    for root in search:
+        if (Path(root) / name / "config.json").is_file():
+            return Path(root) / name
+    return None
 
 
 @dataclass
@@ -119,24 +136,32 @@ class MPAAgent:
         return np.asarray(self.cfg.enabled, bool)
 
     @staticmethod
-    def from_name(name: str, seed: int = 0, assets: Path = ASSETS) -> MPAAgent:
+    def from_name(name: str, seed: int = 0, assets: Path = ASSETS, models: tuple[Path, ...] = ()) -> MPAAgent:
+        """``models``: folders searched for checkpoints before ``assets``."""
         from mpa.method.checkpoint import load_model
         from mpa.policies.agent import PolicyAgent
 
         cfg = MPAConfig.parse(name, seed)
+        search = (*map(Path, models), Path(assets))
+        where = " or ".join(str(p) for p in search)
         base = PolicyAgent.from_name(cfg.base)
         adapter = value = None
         if cfg.adapter:
-            folder = assets / f"adapter-{cfg.base}"
-            if not (folder / "config.json").is_file():
+            wanted = cfg.adapter_name or f"adapter-{cfg.base}"
+            folder = find_model(wanted, search)
+            if folder is None:
                 raise InputError(
-                    f"no adapter checkpoint for {cfg.base!r} in {folder}; train it with `mpa train adapter`"
+                    f"no adapter checkpoint {wanted!r} for {name!r} in {where}; train it with `mpa train adapter`"
                 )
             adapter = load_model(folder, "adapter", device="cpu")
+            if adapter.cfg.base != cfg.base:
+                raise InputError(f"{folder}: an adapter of {adapter.cfg.base!r}, {name!r} needs one of {cfg.base!r}")
         if cfg.value:
-            folder = assets / cfg.value_name
-            if not (folder / "config.json").is_file():
-                raise InputError(f"no Q-model checkpoint in {folder}; train it with `mpa train value`")
+            folder = find_model(cfg.value_name, search)
+            if folder is None:
+                raise InputError(
+                    f"no Q-model checkpoint {cfg.value_name!r} for {name!r} in {where}; train it with `mpa train value`"
+                )
             value = load_model(folder, "value", device="cpu")
         return MPAAgent(base, adapter, value, cfg)
 

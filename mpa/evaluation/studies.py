@@ -1,0 +1,255 @@
+"""Scaling studies of the paper: counterfactual rollout steps T (Figure 7), adapter modes N
+(Figure 8), inference samples K, and guidance variants. Each study prepares what its points
+need (data and checkpoints under ``STUDY/models``), evaluates one MPA agent per point through
+`mpa.evaluation.run.evaluate` (resumable), and writes ``study.json`` and ``study.png``.
+
+    STUDY/
+      data/T{T}/                  counterfactual data per rollout horizon (steps study)
+      models/adapter-BASE-T{T}, value-T{T}, adapter-BASE-N{N}
+      eval/                       an ordinary results folder (tables, summary.json, episodes)
+      study.json, study.png       HDScore (and RC / NC) per point and split, mean and std over seeds
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from mpa.errors import InputError
+
+
+@dataclass(frozen=True)
+class Study:
+    name: str
+    title: str
+    x_label: str
+    values: tuple
+    quick_values: tuple
+
+    def point_name(self, v) -> str:
+        return str(v)
+
+
+STUDIES = {
+    "steps": Study("steps", "Counterfactual rollout steps T (Figure 7)", "rollout steps T", (1, 2, 3, 5), (1, 3)),
+    "modes": Study("modes", "Adapter modes N (Figure 8)", "adapter modes N", (1, 2, 4, 8), (1, 4)),
+    "samples": Study("samples", "Inference samples K", "samples K", (1, 5, 10, 20, 40), (1, 20)),
+    "guidance": Study(
+        "guidance", "Guidance variants", "guidance", ("none", "Q-argmax", "gradient+argmax"), ("none", "Q-argmax")
+    ),
+}
+GUIDANCE_SCALE = 0.3
+
+
+def agent_for(study: str, base: str, v) -> str:
+    """The MPA agent name of one study point (checkpoints named as `prepare` writes them)."""
+    if study == "steps":
+        return f"mpa:{base}+adapter=adapter-{base}-T{v}+value=value-T{v}"
+    if study == "modes":
+        return f"mpa:{base}+adapter=adapter-{base}-N{v}"
+    if study == "samples":
+        return f"mpa:{base}+k={v}"
+    if study == "guidance":
+        return {"none": f"mpa:{base}+no-q", "Q-argmax": f"mpa:{base}", "gradient+argmax": f"mpa:{base}+guide={GUIDANCE_SCALE}"}[v]
+    raise InputError(f"unknown study {study!r}; known: {', '.join(STUDIES)}")
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    base: str = "ltf"
+    seed: int = 0
+    values: tuple | None = None  # None: the study's values (or its quick ones)
+    quick: bool = False
+    data: tuple[str, ...] = ()  # modes study: counterfactual data (default: generated, T=5)
+    train_scenes: int = 0  # steps / modes data: at most this many train scenes (0: all)
+    scene_dirs: tuple[str, ...] = ()  # scenes to generate data from instead of the train split
+    adapter_epochs: int = 60
+    value_epochs: int = 4
+    beams: int = 2
+    frame_stride: int = 16
+    workers: int = 1
+
+
+def study_values(study: Study, cfg: StudyConfig) -> tuple:
+    vals = cfg.values or (study.quick_values if cfg.quick else study.values)
+    if study.name in ("steps", "modes", "samples"):
+        bad = [v for v in vals if not str(v).isdigit() or int(v) < 1]
+        if bad:
+            raise InputError(f"study {study.name!r} takes positive integers, not {bad}")
+        return tuple(int(v) for v in vals)
+    unknown = [v for v in vals if v not in study.values]
+    if unknown:
+        raise InputError(f"study {study.name!r}: unknown points {unknown}; known: {', '.join(study.values)}")
+    return tuple(vals)
+
+
+def _train_scene_dirs(limit: int) -> list[Path]:
+    from mpa.scene.catalog import list_scenes
+
+    rows = [e for e in list_scenes() if e["split"] == "train"]
+    if not rows:
+        raise InputError("no train scenes: run `mpa scenes build --seed 0`")
+    if limit and len(rows) > limit:
+        rows = [rows[round(i * (len(rows) - 1) / max(limit - 1, 1))] for i in range(limit)]
+    return [Path(e["path"]) for e in rows]
+
+
+def _generate(out: Path, base: str, horizon: int, cfg: StudyConfig, progress) -> Path:
+    from mpa.counterfactual.generate import GenerateConfig, generate
+
+    gcfg = GenerateConfig(base=base, horizon=horizon, beams=cfg.beams, frame_stride=cfg.frame_stride, seed=cfg.seed)
+    if not (out / "manifest.json").is_file():
+        dirs = [Path(p) for p in cfg.scene_dirs] or _train_scene_dirs(cfg.train_scenes)
+        generate(dirs, out, gcfg, workers=cfg.workers, progress=progress)
+    return out
+
+
+def prepare(study: str, root: Path, cfg: StudyConfig, progress: Callable[[str], None] | None = None) -> tuple[Path, ...]:
+    """Data and checkpoints of the study's points (skipping finished ones); returns the model
+    folders to search."""
+    from mpa.method.adapter import AdapterConfig
+    from mpa.method.diffusion import DiffusionConfig
+    from mpa.method.train import train_adapter, train_value
+    from mpa.training import TrainConfig
+
+    s = STUDIES[study]
+    models = root / "models"
+    if study in ("samples", "guidance"):
+        return ()
+    say = progress or (lambda _msg: None)
+    acfg = TrainConfig(epochs=cfg.adapter_epochs, batch_size=64, lr=1e-3, seed=cfg.seed)
+    for v in study_values(s, cfg):
+        if study == "steps":
+            say(f"T={v}: counterfactual data")
+            data = [_generate(root / "data" / f"T{v}", cfg.base, v, cfg, None)]
+            adapter_dir, value_dir = models / f"adapter-{cfg.base}-T{v}", models / f"value-T{v}"
+            if not (value_dir / "config.json").is_file():
+                say(f"T={v}: Q model")
+                vcfg = TrainConfig(epochs=cfg.value_epochs, batch_size=256, lr=1e-3, seed=cfg.seed)
+                train_value(data, value_dir, vcfg, collision_weight=10.0, device="cpu")
+            modes = None
+        else:
+            data = [Path(d) for d in cfg.data] or [_generate(root / "data" / "T5", cfg.base, 5, cfg, None)]
+            adapter_dir, modes = models / f"adapter-{cfg.base}-N{v}", v
+        if not (adapter_dir / "config.json").is_file():
+            say(f"{s.x_label} {v}: adapter")
+            a = None
+            if modes is not None:
+                from mpa.policies.agent import ASSETS
+                from mpa.policies.models import load_policy
+
+                pol = load_policy(ASSETS / cfg.base, device="cpu")
+                a = AdapterConfig(base=pol.cfg.name, latent_dim=pol.cfg.latent_dim, diffusion=DiffusionConfig(modes=modes))
+            train_adapter(cfg.base, data, adapter_dir, acfg, adapter_cfg=a, device="cpu")
+    return (models,)
+
+
+def collect(study: str, base: str, values: tuple, summary: dict) -> dict:
+    """{split: {metric: {"mean": [...], "std": [...]}}} over the points, from an eval summary."""
+    out: dict = {}
+    for v in values:
+        for split, e in summary.get(agent_for(study, base, v), {}).items():
+            for m in ("hdscore", "rc", "nc"):
+                d = out.setdefault(split, {}).setdefault(m, {"mean": [], "std": []})
+                d["mean"].append(e[m]["mean"])
+                d["std"].append(e[m]["std"])
+    return out
+
+
+def plot(study: Study, values: tuple, table: dict, base: str, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mpa.records.atomic import atomic_path
+
+    splits = sorted(table)
+    fig, axes = plt.subplots(1, max(len(splits), 1), figsize=(4.6 * max(len(splits), 1), 3.6), squeeze=False)
+    numeric = all(isinstance(v, int) for v in values)
+    xs = np.asarray(values, float) if numeric else np.arange(len(values))
+    for ax, split in zip(axes[0], splits):
+        for m, style in (("hdscore", "o-"), ("rc", "s--"), ("nc", "^:")):
+            d = table[split][m]
+            if len(d["mean"]) != len(values):
+                continue
+            ax.errorbar(xs, d["mean"], yerr=d["std"], fmt=style, capsize=3, label=m.upper() if m != "hdscore" else "HDScore")
+        ax.set_title(f"mpa:{base}, {split.replace('_', ' ')}")
+        ax.set_xlabel(study.x_label)
+        ax.set_xticks(xs)
+        ax.set_xticklabels([str(v) for v in values])
+        if numeric and max(values) / max(min(values), 1) > 8:
+            ax.set_xscale("log")
+            ax.set_xticks(xs)
+            ax.set_xticklabels([str(v) for v in values])
+        ax.set_ylim(0, 100)
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("score (x100), mean ± std over seeds")
+    axes[0][0].legend(fontsize=8)
+    fig.suptitle(study.title)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+
+
+def run_study(
+    study: str,
+    root: Path,
+    cfg: StudyConfig,
+    scenes: list[tuple[str, str, str]],
+    seeds: list[int],
+    max_steps: int = 200,
+    progress=None,
+    say: Callable[[str], None] | None = None,
+) -> dict:
+    from mpa.evaluation.run import evaluate
+    from mpa.evaluation.tables import write_tables
+    from mpa.records.atomic import write_text
+
+    if study not in STUDIES:
+        raise InputError(f"unknown study {study!r}; known: {', '.join(STUDIES)}")
+    s = STUDIES[study]
+    values = study_values(s, cfg)
+    root = Path(root)
+    models = prepare(study, root, cfg, say)
+    agents = [agent_for(study, cfg.base, v) for v in values]
+    rows = evaluate(agents, scenes, seeds, root / "eval", cfg.workers, None, max_steps, progress, models)
+    summary = write_tables(root / "eval", rows, agents)
+    table = collect(study, cfg.base, values, summary)
+    result = {
+        "study": study,
+        "title": s.title,
+        "base": cfg.base,
+        "x_label": s.x_label,
+        "values": list(values),
+        "agents": agents,
+        "seeds": list(seeds),
+        "scenes": [sc[0] for sc in scenes],
+        "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.__dict__.items()},
+        "splits": table,
+    }
+    write_text(root / "study.json", json.dumps(result, indent=1))
+    plot(s, values, table, cfg.base, root / "study.png")
+    return result
+
+
+def markdown(result: dict) -> str:
+    """One table per split: the points as columns, HDScore mean ± std."""
+    lines = []
+    for split, t in sorted(result["splits"].items()):
+        lines += [f"**{split.replace('_', ' ')}** (HDScore, {len(result['seeds'])} seeds)", ""]
+        lines.append(f"| {result['x_label']} | " + " | ".join(str(v) for v in result["values"]) + " |")
+        lines.append("|---" * (len(result["values"]) + 1) + "|")
+        d = t["hdscore"]
+        lines.append("| HDScore | " + " | ".join(f"{m:.1f} ± {s:.1f}" for m, s in zip(d["mean"], d["std"])) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def with_values(cfg: StudyConfig, values) -> StudyConfig:
+    return replace(cfg, values=tuple(values) if values else None)

@@ -1,0 +1,90 @@
+"""Scaling studies: each point's checkpoints are prepared and used by its agent, and the study's
+numbers are those of the evaluation's summary (themselves the means of the episodes)."""
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from mpa.cli import app
+from mpa.errors import InputError
+from mpa.evaluation.studies import StudyConfig, agent_for, run_study
+from mpa.method.checkpoint import load_model
+from mpa.scene.catalog import resolve_scene
+
+SCENES = [("straight_lead", str(resolve_scene("straight_lead")), "demo")]
+
+
+def _check(result, root):
+    summary = json.loads((root / "eval" / "summary.json").read_text())["agents"]
+    for i, v in enumerate(result["values"]):
+        e = summary[agent_for(result["study"], result["base"], v)]["demo"]
+        assert result["splits"]["demo"]["hdscore"]["mean"][i] == pytest.approx(e["hdscore"]["mean"])
+        rows = [
+            json.loads(p.read_text())
+            for p in (root / "eval" / "episodes").glob("*/*/seed*/metrics.json")
+            if json.loads(p.read_text())["agent"] == agent_for(result["study"], result["base"], v)
+        ]
+        assert len(rows) == 1 and rows[0]["hdscore"] == pytest.approx(e["hdscore"]["mean"])
+    assert (root / "study.png").read_bytes()[:4] == b"\x89PNG"
+    assert json.loads((root / "study.json").read_text())["values"] == result["values"]
+
+
+def test_modes_study_trains_one_adapter_per_mode_count(tmp_path):
+    from tests.test_method_train import CFG
+    from mpa.counterfactual.generate import generate
+
+    data = tmp_path / "cf"
+    generate([resolve_scene("straight_lead")], data, CFG)
+    cfg = StudyConfig(base="ad-mlp", values=(1, 2), data=(str(data),), adapter_epochs=1)
+    result = run_study("modes", tmp_path / "s", cfg, SCENES, [0], max_steps=4)
+    for n in (1, 2):
+        adapter = load_model(tmp_path / "s" / "models" / f"adapter-ad-mlp-N{n}", "adapter", device="cpu")
+        assert adapter.cfg.diffusion.modes == n
+    _check(result, tmp_path / "s")
+    again = run_study("modes", tmp_path / "s", cfg, SCENES, [0], max_steps=4)  # resumes: nothing retrained
+    assert again["splits"] == result["splits"]
+
+
+def test_steps_study_generates_data_per_horizon(tmp_path):
+    cfg = StudyConfig(
+        base="ad-mlp",
+        values=(1, 2),
+        adapter_epochs=1,
+        value_epochs=1,
+        beams=1,
+        frame_stride=30,
+        scene_dirs=(str(resolve_scene("straight_lead")),),
+    )
+    result = run_study("steps", tmp_path / "s", cfg, SCENES, [0], max_steps=4)
+    for t in (1, 2):
+        manifest = json.loads((tmp_path / "s" / "data" / f"T{t}" / "manifest.json").read_text())
+        assert manifest["config"]["horizon"] == t
+        from mpa.counterfactual.generate import load_shards
+
+        assert load_shards(tmp_path / "s" / "data" / f"T{t}")["rewards"].shape[1] == t
+        assert (tmp_path / "s" / "models" / f"value-T{t}" / "config.json").is_file()
+    _check(result, tmp_path / "s")
+
+
+def test_samples_study_and_bad_points(tmp_path):
+    result = run_study("samples", tmp_path / "s", StudyConfig(base="ad-mlp", values=(1, 3)), SCENES, [0], max_steps=4)
+    _check(result, tmp_path / "s")
+    k = [json.loads(p.read_text()) for p in (tmp_path / "s" / "eval" / "episodes").glob("*k3/*/seed0/metrics.json")]
+    assert k and np.isfinite(k[0]["hdscore"])
+    with pytest.raises(InputError, match="positive integers"):
+        run_study("samples", tmp_path / "x", StudyConfig(values=("0",)), SCENES, [0])
+    with pytest.raises(InputError, match="unknown study"):
+        run_study("depth", tmp_path / "x", StudyConfig(), SCENES, [0])
+    r = CliRunner().invoke(app, ["study", "guidance", "--values", "beam", "--out", str(tmp_path / "g")])
+    assert r.exit_code == 2 and "unknown points" in r.output
+
+
+def test_missing_study_checkpoint_fails_before_any_episode(tmp_path):
+    r = CliRunner().invoke(
+        app,
+        ["eval", "--agents", "mpa:ltf+adapter=adapter-ltf-N3", "--scenes", str(resolve_scene("straight_lead").parent)]
+        + ["--out", str(tmp_path / "r"), "--models", str(tmp_path)],
+    )
+    assert r.exit_code == 2 and "adapter-ltf-N3" in r.output and not (tmp_path / "r" / "episodes").exists()
