@@ -620,9 +620,7 @@ def _eval_scenes(splits, scenes: Path | None, limit: int) -> list[tuple[str, str
                 rows = _spread(rows, limit)
             missing = [e["id"] for e in rows if not (Path(e["path"]) / "scene.json").is_file()]
             if missing:
-                raise MPAError(
-                    f"{len(missing)} scenes of split {s!r} are not built; run `mpa scenes build --seed 0`"
-                )
+                raise MPAError(f"{len(missing)} scenes of split {s!r} are not built; run `mpa scenes build --seed 0`")
             chosen += [(e["id"], e["path"], s) for e in rows]
     else:
         folders = sorted(p for p in scenes.iterdir() if (p / "scene.json").is_file())
@@ -697,7 +695,9 @@ def study_cmd(
     seeds: list[int] = typer.Option([0], "--seeds", help="episode seeds (repeat the option)"),
     seed: int = typer.Option(0, help="seed of data generation and training"),
     limit: int = typer.Option(0, help="at most this many scenes per split (0: all)"),
-    quick: bool = typer.Option(False, "--quick", help="small: 2 points, 2 scenes per split, 6 train scenes, short training"),
+    quick: bool = typer.Option(
+        False, "--quick", help="small: 2 points, 2 scenes per split, 6 train scenes, short runs"
+    ),
     data: list[Path] = typer.Option(None, "--data", help="modes study: counterfactual data (default: generated, T=5)"),
     train_scenes: int = typer.Option(0, help="steps / modes: at most this many train scenes for new data (0: all)"),
     adapter_epochs: int = typer.Option(60, help="epochs of each adapter"),

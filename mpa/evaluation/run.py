@@ -58,11 +58,21 @@ def run_job(job: EvalJob, out: str) -> dict:
     torch.set_num_threads(1)
     scene = load_scene(job.path)
     rec = run_episode(
-        scene, make_agent(job.agent, seed=job.seed, models=job.models), job.seed, SimConfig(max_steps=job.max_steps), job.agent
+        scene,
+        make_agent(job.agent, seed=job.seed, models=job.models),
+        job.seed,
+        SimConfig(max_steps=job.max_steps),
+        job.agent,
     )
     rec.save(folder / "record")
     write_hugsim(folder / "hugsim", rec.hugsim_frames(), rec.arrays["ground_points"], rec.arrays["obstacle_points"])
-    row = {**asdict(job), "models": list(job.models), **rec.meta["metrics"], "termination": rec.meta["termination"], "steps": rec.num_steps}
+    row = {
+        **asdict(job),
+        "models": list(job.models),
+        **rec.meta["metrics"],
+        "termination": rec.meta["termination"],
+        "steps": rec.num_steps,
+    }
     write_text(done, json.dumps(row))
     return row
 

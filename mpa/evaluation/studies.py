@@ -54,7 +54,8 @@ def agent_for(study: str, base: str, v) -> str:
     if study == "samples":
         return f"mpa:{base}+k={v}"
     if study == "guidance":
-        return {"none": f"mpa:{base}+no-q", "Q-argmax": f"mpa:{base}", "gradient+argmax": f"mpa:{base}+guide={GUIDANCE_SCALE}"}[v]
+        options = {"none": "+no-q", "Q-argmax": "", "gradient+argmax": f"+guide={GUIDANCE_SCALE}"}
+        return f"mpa:{base}{options[v]}"
     raise InputError(f"unknown study {study!r}; known: {', '.join(STUDIES)}")
 
 
@@ -108,7 +109,7 @@ def _generate(out: Path, base: str, horizon: int, cfg: StudyConfig, progress) ->
     return out
 
 
-def prepare(study: str, root: Path, cfg: StudyConfig, progress: Callable[[str], None] | None = None) -> tuple[Path, ...]:
+def prepare(study: str, root: Path, cfg: StudyConfig, progress: Callable[[str], None] | None = None) -> tuple:
     """Data and checkpoints of the study's points (skipping finished ones); returns the model
     folders to search."""
     from mpa.method.adapter import AdapterConfig
@@ -143,7 +144,8 @@ def prepare(study: str, root: Path, cfg: StudyConfig, progress: Callable[[str], 
                 from mpa.policies.models import load_policy
 
                 pol = load_policy(ASSETS / cfg.base, device="cpu")
-                a = AdapterConfig(base=pol.cfg.name, latent_dim=pol.cfg.latent_dim, diffusion=DiffusionConfig(modes=modes))
+                diffusion = DiffusionConfig(modes=modes)
+                a = AdapterConfig(base=pol.cfg.name, latent_dim=pol.cfg.latent_dim, diffusion=diffusion)
             train_adapter(cfg.base, data, adapter_dir, acfg, adapter_cfg=a, device="cpu")
     return (models,)
 
@@ -177,7 +179,8 @@ def plot(study: Study, values: tuple, table: dict, base: str, path: Path) -> Non
             d = table[split][m]
             if len(d["mean"]) != len(values):
                 continue
-            ax.errorbar(xs, d["mean"], yerr=d["std"], fmt=style, capsize=3, label=m.upper() if m != "hdscore" else "HDScore")
+            label = m.upper() if m != "hdscore" else "HDScore"
+            ax.errorbar(xs, d["mean"], yerr=d["std"], fmt=style, capsize=3, label=label)
         ax.set_title(f"mpa:{base}, {split.replace('_', ' ')}")
         ax.set_xlabel(study.x_label)
         ax.set_xticks(xs)
