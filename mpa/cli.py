@@ -686,6 +686,56 @@ def eval_cmd(
     typer.echo(json.dumps({"out": str(out), "episodes": len(rows), "agents": list(summary)}))
 
 
+@app.command("benchmark")
+def benchmark_cmd(
+    out: Path = typer.Option(Path("out/benchmark"), help="benchmark folder (resumable)"),
+    quick: bool = typer.Option(False, "--quick", help="small version of every table: 2 scenes per split, seed 0"),
+    parts: list[str] = typer.Option(None, "--parts", help="main, ablations, samples, guidance, modes, steps (repeat)"),
+    seeds: list[int] = typer.Option([0, 1, 2], "--seeds", help="episode seeds of the tables (repeat)"),
+    study_seeds: list[int] = typer.Option([0], "--study-seeds", help="episode seeds of the studies (repeat)"),
+    seed: int = typer.Option(0, help="seed of the studies' data generation and training"),
+    limit: int = typer.Option(0, help="at most this many scenes per split (0: all)"),
+    train_scenes: int = typer.Option(0, help="studies: at most this many train scenes for new data (0: all)"),
+    max_steps: int = typer.Option(200, help="episode step limit"),
+    workers: int = typer.Option(1, help="local worker processes"),
+    ray: str = typer.Option(None, help="'auto', an address, or 'local' (a local Ray with --workers CPUs)"),
+) -> None:
+    """The paper's tables, ablations and scaling studies in one resumable run; OUT/report.md."""
+    from rich.progress import Progress
+
+    from mpa.evaluation.benchmark import PARTS, BenchmarkConfig, run_benchmark
+
+    try:
+        if quick:
+            limit = min(limit, 2) if limit else 2
+            seeds, study_seeds = [0], [0]
+            train_scenes = min(train_scenes, 6) if train_scenes else 6
+        cfg = BenchmarkConfig(
+            seeds=tuple(seeds),
+            study_seeds=tuple(study_seeds),
+            parts=tuple(parts or PARTS),
+            quick=quick,
+            workers=workers,
+            ray_address=ray,
+            max_steps=max_steps,
+            train_scenes=train_scenes,
+            seed=seed,
+        )
+        chosen = _eval_scenes(["in_domain", "unseen", "safety_critical"], None, limit)
+        with Progress(disable=not sys.stderr.isatty()) as bar:
+            task = bar.add_task("benchmark", total=None)
+            run_benchmark(
+                out,
+                chosen,
+                cfg,
+                progress=lambda r: bar.advance(task),
+                say=lambda msg: bar.update(task, description=msg),
+            )
+    except MPAError as exc:
+        _fail(exc)
+    typer.echo(json.dumps({"out": str(out), "report": str(out / "report.md")}))
+
+
 @app.command("study")
 def study_cmd(
     name: str = typer.Argument(..., help="steps (T, Figure 7), modes (N, Figure 8), samples (K) or guidance"),

@@ -22,14 +22,17 @@ PRESETS = {
     "main": {"agents": main_agents, "splits": ("in_domain", "unseen", "safety_critical")},
     # Table 3 and the appendix ablations: adapter and each principle, for every base policy
     "ablations": {"agents": ablation_agents, "splits": ("unseen", "safety_critical")},
-    # inference samples K
-    "samples": {"agents": lambda: [f"mpa:ltf+k={k}" for k in (1, 5, 10, 20, 40)], "splits": ("safety_critical",)},
-    # guidance: none (adapter samples, no Q), Q-argmax, gradient guidance on Q during sampling + argmax
-    "guidance": {
-        "agents": lambda: ["mpa:ltf+no-q", "mpa:ltf", "mpa:ltf+guide=0.3"],
-        "splits": ("unseen", "safety_critical"),
-    },
+    # inference samples K, and guidance: none (adapter samples, no Q), Q-argmax, gradient
+    # guidance on Q during sampling + argmax (the agents of `mpa study samples|guidance`)
+    "samples": {"agents": lambda: _study_agents("samples"), "splits": ("unseen", "safety_critical")},
+    "guidance": {"agents": lambda: _study_agents("guidance"), "splits": ("unseen", "safety_critical")},
 }
+
+
+def _study_agents(name: str) -> list[str]:
+    from mpa.evaluation.studies import STUDIES, agent_for
+
+    return [agent_for(name, "ltf", v) for v in STUDIES[name].values]
 
 
 def preset(name: str) -> tuple[list[str], list[str]]:

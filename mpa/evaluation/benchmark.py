@@ -1,0 +1,132 @@
+"""Every table and study of the paper in one resumable run, and one report.
+
+    OUT/
+      main/          Tables 1 and 2 (+ the privileged reference row): results folder
+      ablations/     Table 3 and the appendix: adapter and each principle, every base policy
+      studies/steps|modes|samples|guidance/   study.json, study.png, eval/
+      report.md      all tables, the studies' tables and figures, the exact configuration
+
+``quick`` keeps 2 scenes per split, seed 0, the studies' quick points and short training: a
+small version of every table (docs/results.md gives its run time)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from mpa.errors import InputError
+
+PARTS = ("main", "ablations", "samples", "guidance", "modes", "steps")
+
+
+@dataclass(frozen=True)
+class BenchmarkConfig:
+    seeds: tuple[int, ...] = (0, 1, 2)
+    study_seeds: tuple[int, ...] = (0,)
+    parts: tuple[str, ...] = PARTS
+    quick: bool = False
+    workers: int = 1
+    ray_address: str | None = None
+    max_steps: int = 200
+    study_base: str = "ltf"
+    train_scene_dirs: tuple[str, ...] = ()  # studies' data from these scenes instead of the train split
+    train_scenes: int = 0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        unknown = [p for p in self.parts if p not in PARTS]
+        if unknown:
+            raise InputError(f"unknown benchmark parts {unknown}; known: {', '.join(PARTS)}")
+
+
+def _split_scenes(scenes: list[tuple[str, str, str]], splits) -> list[tuple[str, str, str]]:
+    return [s for s in scenes if s[2] in splits]
+
+
+def run_benchmark(out: Path, scenes: list[tuple[str, str, str]], cfg: BenchmarkConfig, progress=None, say=None) -> str:
+    """Runs the chosen parts over ``scenes`` ((id, path, split) of in_domain / unseen /
+    safety_critical) and writes OUT/report.md; returns its text."""
+    from mpa.evaluation.presets import PRESETS
+    from mpa.evaluation.run import evaluate
+    from mpa.evaluation.studies import StudyConfig, run_study
+    from mpa.evaluation.tables import write_tables
+    from mpa.records.atomic import write_text
+
+    out = Path(out)
+    say = say or (lambda _msg: None)
+    sections: list[str] = []
+    for part in ("main", "ablations"):
+        if part not in cfg.parts:
+            continue
+        p = PRESETS[part]
+        agents = list(p["agents"]())
+        chosen = _split_scenes(scenes, p["splits"])
+        if not chosen:
+            raise InputError(f"benchmark part {part!r}: no scenes of the splits {', '.join(p['splits'])}")
+        say(f"{part}: {len(agents)} agents x {len(chosen)} scenes x {len(cfg.seeds)} seeds")
+        rows = evaluate(
+            agents, chosen, list(cfg.seeds), out / part, cfg.workers, cfg.ray_address, cfg.max_steps, progress
+        )
+        write_tables(out / part, rows, agents)
+        sections.append(_table_section(out / part, part))
+    study_scenes = _split_scenes(scenes, ("unseen", "safety_critical"))
+    for name in ("samples", "guidance", "modes", "steps"):
+        if name not in cfg.parts:
+            continue
+        if not study_scenes:
+            raise InputError("the studies need unseen or safety_critical scenes")
+        say(f"study {name}")
+        scfg = StudyConfig(
+            base=cfg.study_base,
+            seed=cfg.seed,
+            quick=cfg.quick,
+            train_scenes=cfg.train_scenes,
+            scene_dirs=cfg.train_scene_dirs,
+            workers=cfg.workers,
+        )
+        if cfg.quick:
+            scfg = replace(scfg, adapter_epochs=10, value_epochs=1)
+        result = run_study(
+            name, out / "studies" / name, scfg, study_scenes, list(cfg.study_seeds), cfg.max_steps, progress, say
+        )
+        sections.append(_study_section(result, f"studies/{name}/study.png"))
+    head = [
+        "# MPA benchmark report",
+        "",
+        f"Configuration: {json.dumps({k: v for k, v in cfg.__dict__.items()})}",
+        "",
+        f"Scenes: {len(scenes)} ({', '.join(sorted({s[2] for s in scenes}))}).",
+        "",
+    ]
+    text = "\n".join(head + sections)
+    write_text(out / "report.md", text)
+    return text
+
+
+TITLES = {"main": "Main tables (Tables 1 and 2)", "ablations": "Ablations (Table 3 and appendix)"}
+
+
+def _table_section(folder: Path, part: str) -> str:
+    from mpa.evaluation.tables import markdown
+
+    summary = json.loads((folder / "summary.json").read_text())["agents"]
+    meta = json.loads((folder / "eval.json").read_text())
+    agents = [a for a in meta["agents"] if a in summary]
+    return "\n".join(
+        [
+            f"## {TITLES[part]}",
+            "",
+            f"{len(agents)} agents x {len(meta['scenes'])} scenes x seeds {meta['seeds']}, mean ± std over seeds.",
+            "",
+            markdown(summary, agents),
+            f"![HDScore]({part}/hdscore.png)",
+            "",
+        ]
+    )
+
+
+def _study_section(result: dict, figure: str) -> str:
+    from mpa.evaluation.studies import markdown
+
+    return "\n".join([f"## {result['title']}", "", markdown(result), f"![{result['study']}]({figure})", ""])

@@ -1,0 +1,49 @@
+"""The benchmark in its smallest form (CI's smoke version of `mpa benchmark --quick`): every
+table and study is produced, and the report's numbers are those of the results folders."""
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from mpa.cli import app
+from mpa.errors import InputError
+from mpa.evaluation.benchmark import BenchmarkConfig, run_benchmark
+from mpa.evaluation.presets import ablation_agents, main_agents
+from mpa.scene.catalog import resolve_scene
+
+STRAIGHT, TURN = str(resolve_scene("straight_lead")), str(resolve_scene("intersection_left"))
+SCENES = [
+    ("straight_lead", STRAIGHT, "in_domain"),
+    ("straight_lead", STRAIGHT, "unseen"),
+    ("intersection_left", TURN, "safety_critical"),
+]
+
+
+@pytest.mark.slow
+def test_quick_benchmark_writes_every_table_and_study(tmp_path):
+    cfg = BenchmarkConfig(
+        seeds=(0,), quick=True, max_steps=3, study_base="ad-mlp", train_scene_dirs=(STRAIGHT,), workers=2
+    )
+    report = run_benchmark(tmp_path, SCENES, cfg)
+    main = json.loads((tmp_path / "main" / "summary.json").read_text())["agents"]
+    assert set(main) == set(main_agents()) and set(main["mpa:ltf"]) == {"in_domain", "unseen", "safety_critical"}
+    abl = json.loads((tmp_path / "ablations" / "summary.json").read_text())["agents"]
+    assert set(abl) == set(ablation_agents()) and "in_domain" not in abl["mpa:vad+no-adapter"]
+    for name in ("samples", "guidance", "modes", "steps"):
+        study = json.loads((tmp_path / "studies" / name / "study.json").read_text())
+        assert len(study["values"]) == 2 and (tmp_path / "studies" / name / "study.png").is_file()
+        assert study["title"] in report
+    # the report quotes the tables' means
+    e = main["mpa:ltf"]["unseen"]["hdscore"]
+    assert "| mpa:ltf | " in report and f"{e['mean']:.1f} ± {e['std']:.1f}" in report
+    assert (tmp_path / "report.md").read_text() == report
+
+
+def test_benchmark_bad_parts_and_missing_splits(tmp_path):
+    with pytest.raises(InputError, match="unknown benchmark parts"):
+        BenchmarkConfig(parts=("tables",))
+    with pytest.raises(InputError, match="no scenes of the splits"):
+        run_benchmark(tmp_path, SCENES[:1], BenchmarkConfig(parts=("ablations",)))
+    r = CliRunner().invoke(app, ["benchmark", "--parts", "figure9", "--out", str(tmp_path / "b")])
+    assert r.exit_code == 2 and "unknown benchmark parts" in r.output
