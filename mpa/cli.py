@@ -29,7 +29,8 @@ def counterfactual_generate(
     base: str = typer.Option("route-follower", help="base agent (route-follower, ad-mlp, ltf, vad)"),
     split: str = typer.Option(None, help="scene split (e.g. train)"),
     scenes: Path = typer.Option(None, help="a folder of scene folders instead of a split"),
-    horizon: int = typer.Option(5, help="T: beam depth and Q horizon (steps)"),
+    horizon: int = typer.Option(5, help="T: rollout steps of each candidate's returns (Q horizon), 1..12"),
+    depth: int = typer.Option(0, help="beam search levels (0: T)"),
     beams: int = typer.Option(4, help="K: branches kept per step"),
     out: Path = typer.Option(..., help="output folder (shards + manifest)"),
     workers: int = typer.Option(1, help="local worker processes"),
@@ -56,7 +57,7 @@ def counterfactual_generate(
         from mpa.agents import make_agent
 
         make_agent(base)  # fail early on a checkpoint that does not load
-        cfg = GenerateConfig(base=base, horizon=horizon, beams=beams, frame_stride=frame_stride, seed=seed)
+        cfg = GenerateConfig(base=base, horizon=horizon, beams=beams, depth=depth, frame_stride=frame_stride, seed=seed)
         with Progress(disable=not sys.stderr.isatty()) as bar:
             task = bar.add_task("counterfactual shards", total=len(folders))
             manifest = generate(folders, out, cfg, workers=workers, ray_address=ray, progress=lambda: bar.advance(task))
@@ -686,15 +687,27 @@ def eval_cmd(
     typer.echo(json.dumps({"out": str(out), "episodes": len(rows), "agents": list(summary)}))
 
 
+def _split_limits(items) -> dict[str, int]:
+    out = {}
+    for item in items or ():
+        split, _, n = item.partition("=")
+        if not n.isdigit() or split not in ("in_domain", "unseen", "safety_critical"):
+            raise MPAError(f"--split-limit takes SPLIT=N with SPLIT in_domain, unseen or safety_critical, not {item!r}")
+        out[split] = int(n)
+    return out
+
+
 @app.command("benchmark")
 def benchmark_cmd(
     out: Path = typer.Option(Path("out/benchmark"), help="benchmark folder (resumable)"),
     quick: bool = typer.Option(False, "--quick", help="small version of every table: 2 scenes per split, seed 0"),
     parts: list[str] = typer.Option(None, "--parts", help="main, ablations, samples, guidance, modes, steps (repeat)"),
     seeds: list[int] = typer.Option([0, 1, 2], "--seeds", help="episode seeds of the tables (repeat)"),
+    ablation_seeds: list[int] = typer.Option([0], "--ablation-seeds", help="episode seeds of the ablations (repeat)"),
     study_seeds: list[int] = typer.Option([0], "--study-seeds", help="episode seeds of the studies (repeat)"),
     seed: int = typer.Option(0, help="seed of the studies' data generation and training"),
     limit: int = typer.Option(0, help="at most this many scenes per split (0: all)"),
+    split_limit: list[str] = typer.Option(None, "--split-limit", help="SPLIT=N: another limit for one split (repeat)"),
     train_scenes: int = typer.Option(0, help="studies: at most this many train scenes for new data (0: all)"),
     max_steps: int = typer.Option(200, help="episode step limit"),
     workers: int = typer.Option(1, help="local worker processes"),
@@ -706,12 +719,15 @@ def benchmark_cmd(
     from mpa.evaluation.benchmark import PARTS, BenchmarkConfig, run_benchmark
 
     try:
+        limits = _split_limits(split_limit)
         if quick:
             limit = min(limit, 2) if limit else 2
-            seeds, study_seeds = [0], [0]
+            limits = {k: min(v, 2) if v else 2 for k, v in limits.items()}
+            seeds, ablation_seeds, study_seeds = [0], [0], [0]
             train_scenes = min(train_scenes, 6) if train_scenes else 6
         cfg = BenchmarkConfig(
             seeds=tuple(seeds),
+            ablation_seeds=tuple(ablation_seeds),
             study_seeds=tuple(study_seeds),
             parts=tuple(parts or PARTS),
             quick=quick,
@@ -721,7 +737,9 @@ def benchmark_cmd(
             train_scenes=train_scenes,
             seed=seed,
         )
-        chosen = _eval_scenes(["in_domain", "unseen", "safety_critical"], None, limit)
+        chosen = []
+        for split in ("in_domain", "unseen", "safety_critical"):
+            chosen += _eval_scenes([split], None, limits.get(split, limit))
         with Progress(disable=not sys.stderr.isatty()) as bar:
             task = bar.add_task("benchmark", total=None)
             run_benchmark(

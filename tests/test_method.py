@@ -246,21 +246,25 @@ def test_checkpoints_round_trip_and_refuse_the_wrong_kind(tmp_path):
 def test_best_candidate_follows_the_weights_and_skips_collisions():
     from mpa.method.data import per_state
 
-    plans = np.arange(5)[:, None, None] * np.ones((5, 6, 2), np.float32)
+    plans = np.arange(6)[:, None, None] * np.ones((6, 6, 2), np.float32)
     data = {
-        "state": np.array([0, 0, 0, 1, 1]),
+        "state": np.array([0, 0, 0, 1, 1, 0]),
         "state_ego": np.zeros((3, 5)),
         "plan": plans,
-        "base_plan": np.zeros((5, 6, 2), np.float32),
-        "best": plans[[0, 0, 0, 3, 3]],
-        "returns": np.array([[10, 0, -1, 0], [5, 0, 0, 0], [1, 0, 0, 0], [3, 0, 0, 0], [9, 0, 0, 0]], float),
-        "collided": np.array([False, False, False, False, True]),
+        "base_plan": np.zeros((6, 6, 2), np.float32),
+        "best": plans[[0, 0, 0, 3, 3, 0]],
+        "returns": np.array(
+            [[10, -6, 0, 0], [5, 0, 0, 0], [1, 0, 0, 0], [3, 0, 0, 0], [9, 0, 0, 0], [50, 0, -0.5, 0]], float
+        ),
+        "collided": np.array([False, False, False, False, True, False]),
     }
     t = per_state(data, weights=[1, 1, 20, 1])
-    assert t["best"][0, 0, 0] == 1 and t["best"][1, 0, 0] == 3  # 10 - 20 < 5; state 1's 9 collided
+    # state 0: 10 - 6 < 5; plan 5 collides within the T steps of its return (never a*, whatever
+    # the weights); state 1: plan 4 collided in its first step
+    assert t["best"][0, 0, 0] == 1 and t["best"][1, 0, 0] == 3
     assert t["best_safe"].tolist() == [True, True, False] and t["has_transitions"].tolist() == [True, True, False]
-    t = per_state(data, weights=[1, 1, 1, 1])
-    assert t["best"][0, 0, 0] == 0
+    t = per_state(data, weights=[1, 0.1, 0, 1])
+    assert t["best"][0, 0, 0] == 0  # 10 - 0.6 > 5
 
 
 def test_gradient_guidance_moves_samples_up_the_score():

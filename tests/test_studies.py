@@ -53,7 +53,8 @@ def test_steps_study_generates_data_per_horizon(tmp_path):
         adapter_epochs=1,
         value_epochs=1,
         beams=1,
-        frame_stride=30,
+        steps_depth=1,
+        steps_frame_stride=30,
         scene_dirs=(str(resolve_scene("straight_lead")),),
     )
     result = run_study("steps", tmp_path / "s", cfg, SCENES, [0], max_steps=4)
@@ -62,7 +63,8 @@ def test_steps_study_generates_data_per_horizon(tmp_path):
         assert manifest["config"]["horizon"] == t
         from mpa.counterfactual.generate import load_shards
 
-        assert load_shards(tmp_path / "s" / "data" / f"T{t}")["rewards"].shape[1] == t
+        data = load_shards(tmp_path / "s" / "data" / f"T{t}")
+        assert data["rewards"].shape[1] == t and data["depth"].max() == 0  # T varies, the tree's depth not
         assert (tmp_path / "s" / "models" / f"value-T{t}" / "config.json").is_file()
     _check(result, tmp_path / "s")
 
@@ -87,3 +89,11 @@ def test_missing_study_checkpoint_fails_before_any_episode(tmp_path):
         + ["--out", str(tmp_path / "r"), "--models", str(tmp_path)],
     )
     assert r.exit_code == 2 and "adapter-ltf-N3" in r.output and not (tmp_path / "r" / "episodes").exists()
+
+
+def test_generation_horizon_is_bounded_by_the_plan():
+    from mpa.counterfactual.generate import GenerateConfig
+
+    assert GenerateConfig(horizon=12, depth=2).beam().horizon == 2 and GenerateConfig(horizon=3).beam().horizon == 3
+    with pytest.raises(InputError, match="1..12"):
+        GenerateConfig(horizon=13)

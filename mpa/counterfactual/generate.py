@@ -36,9 +36,14 @@ SHARDS = "shards"
 
 @dataclass(frozen=True)
 class GenerateConfig:
+    """``horizon``: T, the steps each candidate is rolled out for its returns (at most the
+    plan's 3 s = 12 steps); ``depth``: the beam search's levels (0: T, the paper's setting),
+    so that the return horizon can grow without the tree."""
+
     base: str = "route-follower"
     horizon: int = 5
     beams: int = 4
+    depth: int = 0
     gamma: float = 0.9
     lateral_limit: float = 0.6
     min_step_reward: float = -1e9
@@ -49,9 +54,21 @@ class GenerateConfig:
     weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
+    def __post_init__(self) -> None:
+        if not 1 <= self.horizon <= 2 * F.HORIZON:
+            raise InputError(
+                f"counterfactual horizon T must be 1..{2 * F.HORIZON} steps (the plan's 3 s), not {self.horizon}"
+            )
+        if self.depth < 0:
+            raise InputError(f"beam depth must be >= 0 (0: the horizon), not {self.depth}")
+
+    @property
+    def beam_depth(self) -> int:
+        return self.depth or self.horizon
+
     def beam(self) -> BeamConfig:
         return BeamConfig(
-            self.horizon, self.beams, self.lateral_limit, self.min_step_reward, self.weights, self.augment
+            self.beam_depth, self.beams, self.lateral_limit, self.min_step_reward, self.weights, self.augment
         )
 
 
@@ -115,7 +132,7 @@ def generate_shard(scene_dir: str, out: str, cfg: GenerateConfig) -> dict:
     counts = {"transitions": 0, "states": 0, "rejected_lateral": 0, "rejected_reward": 0, "collided": 0, "per_mode": {}}
     discount = cfg.gamma ** np.arange(cfg.horizon)
     w = np.asarray(cfg.weights, float)
-    for t0 in range(0, max(drive_length(scene.ego_log) - 2 * cfg.horizon, 1), cfg.frame_stride):
+    for t0 in range(0, max(drive_length(scene.ego_log) - 2 * max(cfg.horizon, cfg.beam_depth), 1), cfg.frame_stride):
         start = _state_at(engine, scene, t0)
         expert_past = np.array([scene.ego_log[max(t0 - k, 0), :4] for k in range(2 * F.HISTORY, 0, -1)])
         steps = beam_search(engine, start, agent, cfg.beam(), rng, history=expert_past)

@@ -22,7 +22,8 @@ PARTS = ("main", "ablations", "samples", "guidance", "modes", "steps")
 
 @dataclass(frozen=True)
 class BenchmarkConfig:
-    seeds: tuple[int, ...] = (0, 1, 2)
+    seeds: tuple[int, ...] = (0, 1, 2)  # the main tables
+    ablation_seeds: tuple[int, ...] = (0,)
     study_seeds: tuple[int, ...] = (0,)
     parts: tuple[str, ...] = PARTS
     quick: bool = False
@@ -64,10 +65,9 @@ def run_benchmark(out: Path, scenes: list[tuple[str, str, str]], cfg: BenchmarkC
         chosen = _split_scenes(scenes, p["splits"])
         if not chosen:
             raise InputError(f"benchmark part {part!r}: no scenes of the splits {', '.join(p['splits'])}")
-        say(f"{part}: {len(agents)} agents x {len(chosen)} scenes x {len(cfg.seeds)} seeds")
-        rows = evaluate(
-            agents, chosen, list(cfg.seeds), out / part, cfg.workers, cfg.ray_address, cfg.max_steps, progress
-        )
+        seeds = list(cfg.seeds if part == "main" else cfg.ablation_seeds)
+        say(f"{part}: {len(agents)} agents x {len(chosen)} scenes x {len(seeds)} seeds")
+        rows = evaluate(agents, chosen, seeds, out / part, cfg.workers, cfg.ray_address, cfg.max_steps, progress)
         write_tables(out / part, rows, agents)
         sections.append(_table_section(out / part, part))
     study_scenes = _split_scenes(scenes, ("unseen", "safety_critical"))

@@ -35,7 +35,7 @@ class Study:
 
 
 STUDIES = {
-    "steps": Study("steps", "Counterfactual rollout steps T (Figure 7)", "rollout steps T", (1, 2, 3, 5), (1, 3)),
+    "steps": Study("steps", "Counterfactual rollout steps T (Figure 7)", "rollout steps T", (1, 3, 5, 8, 12), (1, 5)),
     "modes": Study("modes", "Adapter modes N (Figure 8)", "adapter modes N", (1, 2, 4, 8), (1, 4)),
     "samples": Study("samples", "Inference samples K", "samples K", (1, 5, 10, 20, 40), (1, 20)),
     "guidance": Study(
@@ -72,6 +72,8 @@ class StudyConfig:
     value_epochs: int = 4
     beams: int = 2
     frame_stride: int = 16
+    steps_depth: int = 2  # steps study: beam levels, fixed so that only T varies (0: T)
+    steps_frame_stride: int = 8  # steps study: more start frames, as the shallow tree stores fewer states
     workers: int = 1
 
 
@@ -99,10 +101,17 @@ def _train_scene_dirs(limit: int) -> list[Path]:
     return [Path(e["path"]) for e in rows]
 
 
-def _generate(out: Path, base: str, horizon: int, cfg: StudyConfig, progress) -> Path:
+def _generate(out: Path, base: str, horizon: int, cfg: StudyConfig, progress, depth: int = 0, stride: int = 0) -> Path:
     from mpa.counterfactual.generate import GenerateConfig, generate
 
-    gcfg = GenerateConfig(base=base, horizon=horizon, beams=cfg.beams, frame_stride=cfg.frame_stride, seed=cfg.seed)
+    gcfg = GenerateConfig(
+        base=base,
+        horizon=horizon,
+        beams=cfg.beams,
+        depth=min(depth, horizon),
+        frame_stride=stride or cfg.frame_stride,
+        seed=cfg.seed,
+    )
     if not (out / "manifest.json").is_file():
         dirs = [Path(p) for p in cfg.scene_dirs] or _train_scene_dirs(cfg.train_scenes)
         generate(dirs, out, gcfg, workers=cfg.workers, progress=progress)
@@ -126,7 +135,7 @@ def prepare(study: str, root: Path, cfg: StudyConfig, progress: Callable[[str], 
     for v in study_values(s, cfg):
         if study == "steps":
             say(f"T={v}: counterfactual data")
-            data = [_generate(root / "data" / f"T{v}", cfg.base, v, cfg, None)]
+            data = [_generate(root / "data" / f"T{v}", cfg.base, v, cfg, None, cfg.steps_depth, cfg.steps_frame_stride)]
             adapter_dir, value_dir = models / f"adapter-{cfg.base}-T{v}", models / f"value-T{v}"
             if not (value_dir / "config.json").is_file():
                 say(f"T={v}: Q model")

@@ -13,6 +13,7 @@ import torch
 
 from mpa.counterfactual.generate import load_shards
 from mpa.errors import InputError
+from mpa.sim.rewards import Principle
 
 
 def load_counterfactual(dirs: list[Path]) -> dict[str, np.ndarray]:
@@ -34,9 +35,10 @@ def load_counterfactual(dirs: list[Path]) -> dict[str, np.ndarray]:
 def per_state(data: dict[str, np.ndarray], weights=None) -> dict[str, np.ndarray]:
     """(S, ...) per-state table: base_plan, best, best_safe, has_transitions.
 
-    ``best`` is a* of the state: with ``weights`` the stored, non-colliding transition with the
-    largest weighted return (so a* follows the selection weights, not those the beam search
-    ranked by); without, the a* stored at generation. ``best_safe``: that a* does not collide."""
+    ``best`` is a* of the state: with ``weights`` the stored transition with the largest
+    weighted return among those that neither collide nor leave the drivable area within the T
+    steps of their returns (so a* follows the selection weights, not those the beam search
+    ranked by); without, the a* stored at generation. ``best_safe``: that a* is safe."""
     s = data["state"]
     n = len(data["state_ego"])
     horizon = data["plan"].shape[1]
@@ -51,7 +53,8 @@ def per_state(data: dict[str, np.ndarray], weights=None) -> dict[str, np.ndarray
         is_best = np.abs(data["plan"] - data["best"]).sum((1, 2)) < 1e-4
         np.logical_or.at(safe, s[is_best & ~data["collided"]], True)
     else:
-        totals = np.where(data["collided"], -np.inf, data["returns"] @ np.asarray(weights, float))
+        unsafe = data["collided"] | (data["returns"][:, int(Principle.COLLISION)] < 0)
+        totals = np.where(unsafe, -np.inf, data["returns"] @ np.asarray(weights, float))
         order = np.lexsort((-totals, s))  # by state, best first
         first = order[np.unique(s[order], return_index=True)[1]]
         best[s[first]] = data["plan"][first]
