@@ -1,4 +1,5 @@
-"""A results folder of ``mpa eval`` as a sortable list of episodes for the viewer."""
+"""A results folder of ``mpa eval`` (or a ``mpa benchmark`` folder: every results folder in it)
+as a sortable list of episodes for the viewer."""
 
 from __future__ import annotations
 
@@ -11,11 +12,19 @@ SORT_KEYS = ("hdscore", "agent", "scene")
 
 
 def load_results(folder: str | Path) -> list[dict]:
-    """Every finished episode's metrics row, with the path of its record."""
+    """Every finished episode's metrics row, with the path of its record (and, in a benchmark
+    folder, the results folder it belongs to as ``part``)."""
     folder = Path(folder).expanduser()
     meta = folder / "eval.json"
-    if not meta.is_file():
-        raise FormatError(meta, None, "not an `mpa eval` results folder (eval.json missing)")
+    if meta.is_file():
+        return _episodes(folder, "")
+    nested = sorted(p.parent for pattern in ("*/eval.json", "studies/*/eval/eval.json") for p in folder.glob(pattern))
+    if not nested:
+        raise FormatError(meta, None, "not an `mpa eval` results folder or `mpa benchmark` folder (no eval.json)")
+    return [r for sub in nested for r in _episodes(sub, str(sub.relative_to(folder)))]
+
+
+def _episodes(folder: Path, part: str) -> list[dict]:
     rows = []
     for m in sorted((folder / "episodes").glob("*/*/seed*/metrics.json")):
         try:
@@ -23,6 +32,7 @@ def load_results(folder: str | Path) -> list[dict]:
         except json.JSONDecodeError as exc:
             raise FormatError(m, None, f"not JSON ({exc})") from exc
         row["record"] = str(m.parent / "record")
+        row["part"] = part
         rows.append(row)
     return rows
 
@@ -37,4 +47,5 @@ def sort_rows(rows: list[dict], key: str = "hdscore") -> list[dict]:
 
 
 def label(row: dict) -> str:
-    return f"{row['hdscore']:5.1f} | {row['agent']} | {row['scene']} | seed {row['seed']}"
+    part = f" | {row['part']}" if row.get("part") else ""
+    return f"{row['hdscore']:5.1f} | {row['agent']} | {row['scene']} | seed {row['seed']}{part}"

@@ -94,3 +94,15 @@ def test_results_folder_lists_sortable_episodes_for_the_viewer(results, tmp_path
     assert "seed" in label(by_score[0])
     with pytest.raises(FormatError, match="eval.json"):
         load_results(tmp_path)
+
+
+def test_benchmark_folder_lists_the_episodes_of_every_results_folder(results, tmp_path):
+    from mpa_viz.results import label, load_results
+
+    out, rows = results
+    shutil.copytree(out, tmp_path / "main")
+    shutil.copytree(out, tmp_path / "studies" / "samples" / "eval")
+    listed = load_results(tmp_path)
+    assert len(listed) == 2 * len(rows)
+    assert {r["part"] for r in listed} == {"main", "studies/samples/eval"}
+    assert label(listed[0]).endswith(listed[0]["part"])
