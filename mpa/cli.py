@@ -590,18 +590,9 @@ if __name__ == "__main__":
 
 
 def _spread(rows: list[dict], limit: int) -> list[dict]:
-    """``limit`` scenes taken round-robin over the layouts (the id between town and number), so a
-    subset still covers every kind of road."""
-    groups: dict[str, list[dict]] = {}
-    for r in rows:
-        parts = r["id"].split("_")
-        groups.setdefault("_".join(parts[1:-1]) or r["id"], []).append(r)
-    out: list[dict] = []
-    while len(out) < limit:
-        for g in groups.values():
-            if g and len(out) < limit:
-                out.append(g.pop(0))
-    return out
+    from mpa.scene.catalog import spread
+
+    return spread(rows, limit, key=lambda r: r["id"])
 
 
 def _eval_scenes(splits, scenes: Path | None, limit: int) -> list[tuple[str, str, str]]:
@@ -708,6 +699,8 @@ def benchmark_cmd(
     seed: int = typer.Option(0, help="seed of the studies' data generation and training"),
     limit: int = typer.Option(0, help="at most this many scenes per split (0: all)"),
     split_limit: list[str] = typer.Option(None, "--split-limit", help="SPLIT=N: another limit for one split (repeat)"),
+    ablation_limit: int = typer.Option(0, help="ablations: at most this many of those scenes per split (0: all)"),
+    study_limit: int = typer.Option(0, help="studies: at most this many of those scenes per split (0: all)"),
     train_scenes: int = typer.Option(0, help="studies: at most this many train scenes for new data (0: all)"),
     max_steps: int = typer.Option(200, help="episode step limit"),
     workers: int = typer.Option(1, help="local worker processes"),
@@ -736,6 +729,8 @@ def benchmark_cmd(
             max_steps=max_steps,
             train_scenes=train_scenes,
             seed=seed,
+            ablation_limit=ablation_limit,
+            study_limit=study_limit,
         )
         chosen = []
         for split in ("in_domain", "unseen", "safety_critical"):

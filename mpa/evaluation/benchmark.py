@@ -31,6 +31,8 @@ class BenchmarkConfig:
     ray_address: str | None = None
     max_steps: int = 200
     study_base: str = "ltf"
+    ablation_limit: int = 0  # at most this many scenes per split for the ablations (0: all given)
+    study_limit: int = 0  # and for the studies
     train_scene_dirs: tuple[str, ...] = ()  # studies' data from these scenes instead of the train split
     train_scenes: int = 0
     seed: int = 0
@@ -41,8 +43,16 @@ class BenchmarkConfig:
             raise InputError(f"unknown benchmark parts {unknown}; known: {', '.join(PARTS)}")
 
 
-def _split_scenes(scenes: list[tuple[str, str, str]], splits) -> list[tuple[str, str, str]]:
-    return [s for s in scenes if s[2] in splits]
+def _split_scenes(scenes: list[tuple[str, str, str]], splits, limit: int = 0) -> list[tuple[str, str, str]]:
+    """The scenes of the splits; with ``limit``, at most that many per split, spread over layouts."""
+    from mpa.scene.catalog import spread
+
+    out = []
+    for split in dict.fromkeys(s[2] for s in scenes):
+        if split in splits:
+            rows = [s for s in scenes if s[2] == split]
+            out += spread(rows, limit, key=lambda r: r[0]) if limit else rows
+    return out
 
 
 def run_benchmark(out: Path, scenes: list[tuple[str, str, str]], cfg: BenchmarkConfig, progress=None, say=None) -> str:
@@ -62,7 +72,7 @@ def run_benchmark(out: Path, scenes: list[tuple[str, str, str]], cfg: BenchmarkC
             continue
         p = PRESETS[part]
         agents = list(p["agents"]())
-        chosen = _split_scenes(scenes, p["splits"])
+        chosen = _split_scenes(scenes, p["splits"], cfg.ablation_limit if part == "ablations" else 0)
         if not chosen:
             raise InputError(f"benchmark part {part!r}: no scenes of the splits {', '.join(p['splits'])}")
         seeds = list(cfg.seeds if part == "main" else cfg.ablation_seeds)
@@ -70,7 +80,7 @@ def run_benchmark(out: Path, scenes: list[tuple[str, str, str]], cfg: BenchmarkC
         rows = evaluate(agents, chosen, seeds, out / part, cfg.workers, cfg.ray_address, cfg.max_steps, progress)
         write_tables(out / part, rows, agents)
         sections.append(_table_section(out / part, part))
-    study_scenes = _split_scenes(scenes, ("unseen", "safety_critical"))
+    study_scenes = _split_scenes(scenes, ("unseen", "safety_critical"), cfg.study_limit)
     for name in ("samples", "guidance", "modes", "steps"):
         if name not in cfg.parts:
             continue

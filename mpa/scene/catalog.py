@@ -41,3 +41,18 @@ def resolve_scene(name_or_path: str) -> Path:
         if e["id"] == name_or_path:
             return Path(e["path"])
     raise FormatError(name_or_path, None, "no such scene folder or bundled scene id")
+
+
+def spread(rows: list, limit: int, key=lambda r: r["id"]) -> list:
+    """``limit`` scenes taken round-robin over the layouts (the id between town and number), so a
+    subset still covers every kind of road."""
+    groups: dict[str, list] = {}
+    for r in rows:
+        parts = key(r).split("_")
+        groups.setdefault("_".join(parts[1:-1]) or key(r), []).append(r)
+    out: list = []
+    while len(out) < min(limit, len(rows)):
+        for g in groups.values():
+            if g and len(out) < limit:
+                out.append(g.pop(0))
+    return out
