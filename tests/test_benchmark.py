@@ -47,3 +47,13 @@ def test_benchmark_bad_parts_and_missing_splits(tmp_path):
         run_benchmark(tmp_path, SCENES[:1], BenchmarkConfig(parts=("ablations",)))
     r = CliRunner().invoke(app, ["benchmark", "--parts", "figure9", "--out", str(tmp_path / "b")])
     assert r.exit_code == 2 and "unknown benchmark parts" in r.output
+
+
+def test_scene_limits_spread_over_layouts():
+    from mpa.evaluation.benchmark import _split_scenes
+
+    scenes = [(f"B_{kind}_{i}", "p", "unseen") for i, kind in enumerate(["straight", "straight", "curve", "merge"])]
+    scenes += [("A_straight_sc_cut_in_9", "p", "safety_critical")]
+    picked = _split_scenes(scenes, ("unseen",), 3)
+    assert [s[0] for s in picked] == ["B_straight_0", "B_curve_2", "B_merge_3"]
+    assert len(_split_scenes(scenes, ("unseen", "safety_critical"), 0)) == 5
