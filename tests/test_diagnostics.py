@@ -1,0 +1,47 @@
+"""The offline selection check against hand-made returns: a Q that equals the true returns has
+no regret and never picks an unsafe candidate; its negation picks the worst."""
+
+import numpy as np
+import torch
+
+from mpa.method.diagnostics import selection_quality
+
+
+class ReturnsAsQ(torch.nn.Module):
+    """Q = the stored returns of the plan (looked up by its first waypoint's x), times ``sign``."""
+
+    def __init__(self, table, sign=1.0):
+        super().__init__()
+        self.table, self.sign = table, sign
+
+    def scene(self, images):
+        return torch.zeros(len(images), 1), torch.zeros(len(images), 1)
+
+    def forward(self, tokens, bev, ego, plans):
+        idx = plans[..., 0, 0].round().long().clamp(min=0)
+        return self.sign * torch.as_tensor(self.table)[idx]
+
+
+def test_selection_quality_of_a_perfect_and_an_inverted_q(monkeypatch):
+    n = 6
+    returns = np.array(
+        [[5, 0, 0, 0], [9, 0, -1, 0], [1, 0, 0, 0], [2, 0, 0, 0], [3, 0, 0, 0], [0, 0, 0, 0]], np.float32
+    )
+    plans = np.zeros((n, 6, 2), np.float32)
+    plans[:, 0, 0] = np.arange(n)
+    data = {
+        "state": np.array([0, 0, 0, 1, 1, 1]),
+        "plan": plans,
+        "returns": returns,
+        "collided": np.zeros(n, bool),
+        "state_images": np.zeros((2, 6, 4, 4, 3), np.uint8),
+        "state_features": np.zeros((2, 29), np.float32),
+    }
+    monkeypatch.setattr("mpa.method.diagnostics.load_counterfactual", lambda dirs: data)
+    good = selection_quality(ReturnsAsQ(returns), ["x"])
+    # weights 1/1/20/1: plan 1 (9 - 20) is worse than plan 0 (5); a perfect Q has no regret
+    assert good["mean_regret"] == 0 and good["unsafe_pick_rate"] == 0 and good["rank_correlation"] > 0.99
+    bad = selection_quality(ReturnsAsQ(returns, -1.0), ["x"])
+    # inverted: picks plan 1 (unsafe; regret 5 - (9 - 20) = 16) and plan 5 (regret 3)
+    assert bad["unsafe_pick_rate"] == 0.5 and bad["mean_regret"] == (16 + 3) / 2
+    assert bad["states_with_unsafe_candidates"] == 1
