@@ -44,4 +44,4 @@ def test_selection_quality_of_a_perfect_and_an_inverted_q(monkeypatch):
     bad = selection_quality(ReturnsAsQ(returns, -1.0), ["x"])
     # inverted: picks plan 1 (unsafe; regret 5 - (9 - 20) = 16) and plan 5 (regret 3)
     assert bad["unsafe_pick_rate"] == 0.5 and bad["mean_regret"] == (16 + 3) / 2
-    assert bad["states_with_unsafe_candidates"] == 1
+    assert bad["states_with_unsafe_candidates"] == 1 and bad["unsafe_pick_rate_where_both"] == 1.0

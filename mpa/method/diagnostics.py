@@ -2,7 +2,7 @@
 candidate its weighted Q picks against the one the stored (true) returns pick.
 
 Reported per dataset: the share of states where Q's pick collides or leaves the road within T
-although a safe candidate exists, the mean regret (true weighted return of the best candidate
+although a safe candidate exists (over all states, and over the states that have both), the mean regret (true weighted return of the best candidate
 minus that of Q's pick), and the rank correlation of Q and the true totals within states."""
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ def selection_quality(value, data_dirs, weights=None, batch_states: int = 32) ->
     groups = [g for g in np.split(order, bounds) if len(g) > 1]
     true_total = data["returns"] @ w
     unsafe = data["collided"] | (data["returns"][:, int(Principle.COLLISION)] < 0)
-    picks_unsafe, regrets, corr, with_safe = 0, [], [], 0
+    picks_unsafe, regrets, corr, with_safe, mixed, mixed_unsafe = 0, [], [], 0, 0, 0
     value.eval()
     for s in range(0, len(groups), batch_states):
         chunk = groups[s : s + batch_states]
@@ -42,6 +42,9 @@ def selection_quality(value, data_dirs, weights=None, batch_states: int = 32) ->
             if safe.any():
                 with_safe += 1
                 picks_unsafe += bool(unsafe[pick])
+                if not safe.all():  # the states where the choice decides safety
+                    mixed += 1
+                    mixed_unsafe += bool(unsafe[pick])
             regrets.append(float(true_total[g].max() - true_total[pick]))
             if np.std(pred) > 0 and np.std(true_total[g]) > 0:
                 a, b = np.argsort(np.argsort(pred)), np.argsort(np.argsort(true_total[g]))
@@ -53,4 +56,6 @@ def selection_quality(value, data_dirs, weights=None, batch_states: int = 32) ->
         "mean_regret": float(np.mean(regrets)) if regrets else float("nan"),
         "rank_correlation": float(np.mean(corr)) if corr else float("nan"),
         "states_with_unsafe_candidates": int(sum(unsafe[g].any() for g in groups)),
+        "states_with_safe_and_unsafe_candidates": mixed,
+        "unsafe_pick_rate_where_both": mixed_unsafe / max(mixed, 1),
     }
