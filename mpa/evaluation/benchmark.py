@@ -12,6 +12,7 @@ small version of every table (docs/results.md gives its run time)."""
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -129,7 +130,8 @@ def _table_section(folder: Path, part: str) -> str:
             "",
             f"{len(agents)} agents x {len(meta['scenes'])} scenes x seeds {meta['seeds']}, mean ± std over seeds.",
             "",
-            markdown(summary, agents),
+            # the split titles name the main tables; elsewhere the split alone
+            markdown(summary, agents) if part == "main" else re.sub(r" \(Table [^)]*\)", "", markdown(summary, agents)),
             f"![HDScore]({part}/hdscore.png)",
             "",
         ]

@@ -2,8 +2,9 @@
 candidate its weighted Q picks against the one the stored (true) returns pick.
 
 Reported per dataset: the share of states where Q's pick collides or leaves the road within T
-although a safe candidate exists (over all states, and over the states that have both), the mean regret (true weighted return of the best candidate
-minus that of Q's pick), and the rank correlation of Q and the true totals within states."""
+although a safe candidate exists (over all states, and over the states that have both), the
+mean regret (true weighted return of the best candidate minus that of Q's pick), and the rank
+correlation of Q and the true totals within states."""
 
 from __future__ import annotations
 
