@@ -772,7 +772,7 @@ def study_cmd(
     """A scaling study: prepares each point's data and checkpoints, evaluates, plots study.png."""
     from rich.progress import Progress
 
-    from mpa.evaluation.studies import StudyConfig, markdown, run_study
+    from mpa.evaluation.studies import STUDIES, StudyConfig, markdown, run_study, study_values
 
     try:
         if quick:
@@ -791,6 +791,9 @@ def study_cmd(
             value_epochs=value_epochs,
             workers=workers,
         )
+        if name not in STUDIES:
+            raise MPAError(f"unknown study {name!r}; known: {', '.join(STUDIES)}")
+        study_values(STUDIES[name], cfg)  # bad points fail before the scenes are looked up
         chosen = _eval_scenes(splits, None, limit)
         with Progress(disable=not sys.stderr.isatty()) as bar:
             task = bar.add_task(f"study {name}", total=None)

@@ -80,6 +80,8 @@ def test_samples_study_and_bad_points(tmp_path):
         run_study("depth", tmp_path / "x", StudyConfig(), SCENES, [0])
     r = CliRunner().invoke(app, ["study", "guidance", "--values", "beam", "--out", str(tmp_path / "g")])
     assert r.exit_code == 2 and "unknown points" in r.output
+    r = CliRunner().invoke(app, ["study", "depth", "--out", str(tmp_path / "g")])
+    assert r.exit_code == 2 and "unknown study" in r.output
 
 
 def test_missing_study_checkpoint_fails_before_any_episode(tmp_path):
