@@ -589,16 +589,10 @@ if __name__ == "__main__":
     app()
 
 
-def _spread(rows: list[dict], limit: int) -> list[dict]:
-    from mpa.scene.catalog import spread
-
-    return spread(rows, limit, key=lambda r: r["id"])
-
-
 def _eval_scenes(splits, scenes: Path | None, limit: int) -> list[tuple[str, str, str]]:
     """(id, path, split) of the named splits (at most ``limit`` per split, spread over its
     layouts) or of a folder of scene folders."""
-    from mpa.scene.catalog import list_scenes
+    from mpa.scene.catalog import list_scenes, spread
 
     chosen: list[tuple[str, str, str]] = []
     if splits:
@@ -609,7 +603,7 @@ def _eval_scenes(splits, scenes: Path | None, limit: int) -> list[tuple[str, str
                 raise MPAError(f"unknown split {s!r}; known: {', '.join(known)}")
             rows = [e for e in entries if e["split"] == s]
             if limit and len(rows) > limit:
-                rows = _spread(rows, limit)
+                rows = spread(rows, limit)
             missing = [e["id"] for e in rows if not (Path(e["path"]) / "scene.json").is_file()]
             if missing:
                 raise MPAError(f"{len(missing)} scenes of split {s!r} are not built; run `mpa scenes build --seed 0`")
@@ -772,14 +766,13 @@ def study_cmd(
     """A scaling study: prepares each point's data and checkpoints, evaluates, plots study.png."""
     from rich.progress import Progress
 
-    from mpa.evaluation.studies import STUDIES, StudyConfig, markdown, run_study, study_values
+    from mpa.evaluation.studies import STUDIES, StudyConfig, markdown, quick_training, run_study, study_values
 
     try:
         if quick:
             limit = min(limit, 2) if limit else 2
             seeds = [0]
             train_scenes = min(train_scenes, 6) if train_scenes else 6
-            adapter_epochs, value_epochs = min(adapter_epochs, 10), 1
         cfg = StudyConfig(
             base=base,
             seed=seed,
@@ -791,6 +784,7 @@ def study_cmd(
             value_epochs=value_epochs,
             workers=workers,
         )
+        cfg = quick_training(cfg) if quick else cfg
         if name not in STUDIES:
             raise MPAError(f"unknown study {name!r}; known: {', '.join(STUDIES)}")
         study_values(STUDIES[name], cfg)  # bad points fail before the scenes are looked up

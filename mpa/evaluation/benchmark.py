@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import json
 import re
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 from mpa.errors import InputError
@@ -61,7 +61,7 @@ def run_benchmark(out: Path, scenes: list[tuple[str, str, str]], cfg: BenchmarkC
     safety_critical) and writes OUT/report.md; returns its text."""
     from mpa.evaluation.presets import PRESETS
     from mpa.evaluation.run import evaluate
-    from mpa.evaluation.studies import StudyConfig, run_study
+    from mpa.evaluation.studies import StudyConfig, quick_training, run_study
     from mpa.evaluation.tables import write_tables
     from mpa.records.atomic import write_text
 
@@ -97,7 +97,7 @@ def run_benchmark(out: Path, scenes: list[tuple[str, str, str]], cfg: BenchmarkC
             workers=cfg.workers,
         )
         if cfg.quick:
-            scfg = replace(scfg, adapter_epochs=10, value_epochs=1)
+            scfg = quick_training(scfg)
         result = run_study(
             name, out / "studies" / name, scfg, study_scenes, list(cfg.study_seeds), cfg.max_steps, progress, say
         )

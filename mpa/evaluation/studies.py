@@ -30,9 +30,6 @@ class Study:
     values: tuple
     quick_values: tuple
 
-    def point_name(self, v) -> str:
-        return str(v)
-
 
 STUDIES = {
     "steps": Study("steps", "Counterfactual rollout steps T (Figure 7)", "rollout steps T", (1, 3, 5, 8, 12), (1, 5)),
@@ -75,6 +72,11 @@ class StudyConfig:
     steps_depth: int = 2  # steps study: beam levels, fixed so that only T varies (0: T)
     steps_frame_stride: int = 8  # steps study: more start frames, as the shallow tree stores fewer states
     workers: int = 1
+
+
+def quick_training(cfg: StudyConfig) -> StudyConfig:
+    """The short training of ``--quick`` runs (one place for `mpa study` and `mpa benchmark`)."""
+    return replace(cfg, adapter_epochs=min(cfg.adapter_epochs, 10), value_epochs=1)
 
 
 def study_values(study: Study, cfg: StudyConfig) -> tuple:
@@ -261,7 +263,3 @@ def markdown(result: dict) -> str:
         lines.append("| HDScore | " + " | ".join(f"{m:.1f} ± {s:.1f}" for m, s in zip(d["mean"], d["std"])) + " |")
         lines.append("")
     return "\n".join(lines)
-
-
-def with_values(cfg: StudyConfig, values) -> StudyConfig:
-    return replace(cfg, values=tuple(values) if values else None)
