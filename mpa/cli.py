@@ -585,10 +585,6 @@ def scenes_build_demo(
         typer.echo(f"wrote {root / 'demo' / name}")
 
 
-if __name__ == "__main__":
-    app()
-
-
 def _eval_scenes(splits, scenes: Path | None, limit: int) -> list[tuple[str, str, str]]:
     """(id, path, split) of the named splits (at most ``limit`` per split, spread over its
     layouts) or of a folder of scene folders."""
@@ -804,3 +800,7 @@ def study_cmd(
     except MPAError as exc:
         _fail(exc)
     typer.echo(markdown(result))
+
+
+if __name__ == "__main__":
+    app()

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mpa.errors import InputError
 from mpa.geometry import ego_to_world
 from mpa.records.episode import EpisodeRecord
 from mpa.sim.rewards import PRINCIPLE_NAMES, PrincipleWeights
@@ -91,6 +92,11 @@ class ReplayIndex:
         counts = np.arange(1, self.n + 1)[:, None]
         self.running = np.cumsum(fm, axis=0) / counts
         self.rc = np.minimum(np.maximum.accumulate(a["rc"]), 1.0)
+        # the recorded agent's own weight multipliers: totals re-ranked as the agent ranked them
+        scale = record.meta.get("selection", {}).get("agent_weight_scale", [1.0] * 4)
+        if len(scale) != 4 or not np.all(np.isfinite(scale)):
+            raise InputError(f"{record.meta.get('path', 'record')}: selection.agent_weight_scale must be 4 numbers")
+        self.weight_scale = np.asarray(scale, float)
 
     def __len__(self) -> int:
         return self.n
@@ -106,6 +112,7 @@ class ReplayIndex:
         valid_k = ~np.isnan(q).any(-1) & (np.abs(a["candidates"][i]).sum((-1, -2)) > 0)
         q = q[valid_k]
         w = PrincipleWeights().as_array() if weights is None else np.asarray(weights, float)
+        w = w * self.weight_scale
         e = np.ones(4) if enabled is None else np.asarray(enabled, float)
         q_true = a["candidate_q_true"][i][valid_k] if "candidate_q_true" in a else np.zeros((0, 4))
         learned = len(q_true) and not np.isnan(q_true).any() and not np.allclose(q_true, q)

@@ -171,7 +171,7 @@ def engine_state():
     return eng, eng.reset(1, seed=0)
 
 
-def _agent(q_table=None, enabled=(True, True, True, True), seed=0, adapter=True):
+def _agent(q_table=None, enabled=(True, True, True, True), seed=0, adapter=True, **cfg_kw):
     from mpa.policies.agent import PolicyAgent
 
     torch.manual_seed(0)
@@ -179,7 +179,8 @@ def _agent(q_table=None, enabled=(True, True, True, True), seed=0, adapter=True)
     if ad is not None:
         ad.eval()
     q = _FixedQ(q_table) if q_table is not None else QModel(QConfig()).eval()
-    cfg = MPAConfig(base="ad-mlp", samples=6, adapter=adapter, enabled=enabled, seed=seed)
+    cfg_kw = {"weights": (1.0, 1.0, 1.0, 1.0), "margin": None, **cfg_kw}  # plain argmax unless asked
+    cfg = MPAConfig(base="ad-mlp", samples=6, adapter=adapter, enabled=enabled, seed=seed, **cfg_kw)
     return MPAAgent(PolicyAgent.from_name("ad-mlp"), ad, q, cfg)
 
 
@@ -198,6 +199,42 @@ def test_selection_honours_weights_and_disabled_principles(engine_state):
     assert off.decide(eng, st).chosen == 5
     assert agent.decide(eng, st, enabled=(True, True, False, True)).chosen == 5  # the caller's switches too
     assert off.decide(eng, st, enabled=(True, True, True, True)).chosen == 5  # the agent's own stay off
+
+
+def test_margin_keeps_the_base_plan_unless_a_sample_beats_it(engine_state):
+    eng, st = engine_state
+    # candidate 0 is the base plan (total 4); the best sample (row 5) totals 6, others less
+    table = np.array([[1, 1, 1, 1], [0, 0, 0, 0], [1, 0, 0, 0], [0, 0, 0, 3], [0, 2, 0, 0], [1, 2, 1, 2], [0, 0, 1, 0]])
+    table = table.astype(float)
+    for margin, chosen in ((0.0, 5), (1.9, 5), (2.0, 0), (5.0, 0)):  # 6 > 4 + margin?
+        d = _agent(table, margin=margin).decide(eng, st)
+        assert d.candidates.shape == (7, 6, 2) and d.chosen == chosen, margin
+        np.testing.assert_array_equal(d.candidates[0], d.base_plan)
+    d = _agent(table, margin=1.0, weights=(1.0, 0.0, 1.0, 1.0)).decide(eng, st)  # route=W options scale weights
+    np.testing.assert_allclose(d.totals, table @ [1, 0, 1, 1])
+    assert d.chosen == 0  # 4 vs base 3: not better by more than the margin of 1
+    c = MPAConfig.parse("mpa:ltf+no-route+margin=1.5+collision=2")
+    assert (c.margin, c.weights, c.enabled[0]) == (1.5, (0.0, 1.0, 2.0, 1.0), False)
+    default = MPAConfig.parse("mpa:ltf")  # the validated selection: no progress term, margin 1
+    assert (default.weights, default.margin) == ((0.0, 1.0, 1.0, 1.0), 1.0)
+    assert MPAConfig.parse("mpa:ltf+no-base+route=1").margin is None
+    assert MPAConfig.parse("mpa:ltf+no-base+route=1").weights == (1.0, 1.0, 1.0, 1.0)
+    for bad in ("mpa:ltf+margin=-1", "mpa:ltf+margin=x", "mpa:ltf+route=-2", "mpa:ltf+speed=nan", "mpa:ltf+route="):
+        with pytest.raises(InputError):
+            MPAConfig.parse(bad)
+
+
+def test_driver_scores_with_the_agents_own_weight_multipliers(engine_state):
+    from mpa.sim.runner import EpisodeDriver, SelectionConfig
+
+    eng, _ = engine_state
+    table = np.array([[9, 0, 0, 0], [0, 1, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0]], float)
+    agent = _agent(table, weights=(0.0, 1.0, 1.0, 1.0))  # no progress term: row 1 wins, not row 0
+    driver = EpisodeDriver(eng.scene, agent, seed=0, selection=SelectionConfig(candidates=False))
+    view = driver.step()
+    assert view.chosen == 1
+    np.testing.assert_allclose(driver.score(table), table @ (np.array([1, 1, 20, 1]) * [0, 1, 1, 1]))
+    np.testing.assert_allclose(view.totals, driver.score(table))  # the viewer re-ranks as the agent ranked
 
 
 def test_decisions_are_deterministic_for_a_seed(engine_state):

@@ -300,13 +300,17 @@ def test_mpa_agent_in_the_viewer_shows_learned_and_oracle_q(tmp_path, demo):
     assert live.learned
     while not live.done:
         f = live.step()
-        assert f.q_true is not None and f.q.shape == f.q_true.shape == (20, 4)
-        assert f.chosen == int(np.argmax(f.totals))
+        # the base plan (candidate 0) and 20 samples; a sample is driven only if it beats the base by 1
+        assert f.q_true is not None and f.q.shape == f.q_true.shape == (21, 4)
+        best = 1 + int(np.argmax(f.totals[1:]))
+        assert f.chosen == (best if f.totals[best] > f.totals[0] + 1.0 else 0)
     rec = live.record()
     a = rec.arrays
     from mpa.sim.rewards import PrincipleWeights
 
-    oracle_choice = np.argmax(a["candidate_q_true"] @ PrincipleWeights().as_array(), -1)
+    # ranked as the agent ranks: without the progress term (its default multiplier 0)
+    w_agent = PrincipleWeights().as_array() * [0, 1, 1, 1]
+    oracle_choice = np.argmax(a["candidate_q_true"] @ w_agent, -1)
     expected = [i for i in range(rec.num_steps) if oracle_choice[i] != a["chosen"][i]]
     assert live.disagreements() == expected
     rec.save(tmp_path / "rec")
@@ -315,5 +319,5 @@ def test_mpa_agent_in_the_viewer_shows_learned_and_oracle_q(tmp_path, demo):
     replay = ReplayIndex(EpisodeRecord.load(tmp_path / "rec"))
     assert replay.disagreements() == expected
     f0 = replay.frame(0)
-    w = PrincipleWeights().as_array()
+    w = w_agent
     assert f0.oracle_breakdown(f0.chosen)["total"] == pytest.approx(a["candidate_q_true"][0, a["chosen"][0]] @ w)

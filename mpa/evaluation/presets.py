@@ -6,7 +6,9 @@ from __future__ import annotations
 from mpa.errors import InputError
 
 BASES = ("ad-mlp", "ltf", "vad")
-ABLATION_OPTIONS = ("", "+no-adapter", "+no-q", "+no-route", "+no-dist", "+no-collision", "+no-speed")
+# the default selection has no progress term (route multiplier 0): its row is "+route=1", which
+# adds it back; "+no-base" drops the base plan from the candidates (plain argmax over samples)
+ABLATION_OPTIONS = ("", "+no-adapter", "+no-q", "+no-base", "+route=1", "+no-dist", "+no-collision", "+no-speed")
 
 
 def main_agents() -> list[str]:

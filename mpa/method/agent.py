@@ -7,7 +7,16 @@ driven), ``no-route|no-dist|no-collision|no-speed`` (drop a principle from the s
 ``k=N`` (samples), ``steps=N`` (DDIM steps), ``ddpm`` (DDPM sampling), ``guide=S`` (gradient
 guidance on the weighted Q during sampling, scale S; selection stays argmax-Q), ``value=NAME`` /
 ``adapter=NAME`` (another Q / adapter checkpoint folder: looked up in the caller's model
-folders first, then assets/mpa; the scaling studies use them).
+folders first, then assets/mpa; the scaling studies use them), ``margin=M`` (the base plan
+competes with the samples and is kept unless the best sample's weighted Q beats it by M),
+``no-base`` (samples only, plain argmax), ``PRINCIPLE=W`` (e.g. ``route=1``: that principle's
+weight multiplier).
+
+Default selection (chosen on train-town validation scenes that are in no evaluation split,
+docs/results.md): route multiplier 0 and margin 1. The learned route head rewards the adapter's
+faster samples, which then collide; and the learned Q is least reliable far from the base plan,
+so a sample must beat the base plan clearly (a conservative improvement step) to be driven.
+The caller's weights (the selection config: 1 / 1 / 20 / 1) are multiplied by the agent's.
 """
 
 from __future__ import annotations
@@ -34,12 +43,13 @@ class MPAConfig:
     adapter: bool = True
     value: bool = True
     enabled: tuple[bool, bool, bool, bool] = (True, True, True, True)
-    weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+    weights: tuple[float, float, float, float] = (0.0, 1.0, 1.0, 1.0)  # multipliers: no progress term
     inference_steps: int | None = None
     scheduler: str | None = None
     guidance: float = 0.0  # gradient guidance on Q during sampling (0: off)
     value_name: str = "value"  # the Q checkpoint folder (model folders, then assets/mpa)
     adapter_name: str | None = None  # the adapter checkpoint folder; None: adapter-BASE
+    margin: float | None = 1.0  # None: samples only; else the base plan competes, samples need +margin
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -47,6 +57,10 @@ class MPAConfig:
             raise InputError(f"unknown MPA base policy {self.base!r}; known: {', '.join(BASES)}")
         if self.samples < 1:
             raise InputError("MPA needs k >= 1 samples")
+        if len(self.weights) != 4 or not all(np.isfinite(self.weights)) or min(self.weights) < 0:
+            raise InputError(f"MPA weights must be 4 finite non-negative numbers, got {self.weights}")
+        if self.margin is not None and not (np.isfinite(self.margin) and self.margin >= 0):
+            raise InputError(f"MPA margin must be a finite number >= 0, got {self.margin}")
         if not self.adapter and not self.value:
             raise InputError("an MPA agent without adapter and without Q is the base policy: use its name")
 
@@ -57,11 +71,15 @@ class MPAConfig:
         base, *opts = name[4:].split("+")
         kw: dict = {"base": base, "seed": seed}
         enabled = [True] * 4
+        weights = list(MPAConfig.__dataclass_fields__["weights"].default)
         for o in opts:
+            key, _, val = o.partition("=")
             if o == "no-adapter":
                 kw["adapter"] = False
             elif o == "no-q":
                 kw["value"] = False
+            elif o == "no-base":
+                kw["margin"] = None
             elif o.startswith("no-") and o[3:] in PRINCIPLE_NAMES:
                 enabled[PRINCIPLE_NAMES.index(o[3:])] = False
             elif o.startswith("k=") and o[2:].isdigit():
@@ -74,20 +92,27 @@ class MPAConfig:
                 kw["value_name"] = o[6:]
             elif o.startswith("adapter=") and _is_folder_name(o[8:]):
                 kw["adapter_name"] = o[8:]
-            elif o.startswith("guide="):
+            elif key in ("guide", "margin") or (key in PRINCIPLE_NAMES and val):
                 try:
-                    kw["guidance"] = float(o[6:])
+                    number = float(val)
                 except ValueError:
-                    raise InputError(f"guide= needs a number in {name!r}") from None
+                    raise InputError(f"{key}= needs a number in {name!r}") from None
+                if key == "guide":
+                    kw["guidance"] = number
+                elif key == "margin":
+                    kw["margin"] = number
+                else:
+                    weights[PRINCIPLE_NAMES.index(key)] = number
             else:
                 raise InputError(
-                    f"unknown MPA option {o!r} in {name!r}; known: no-adapter, no-q, "
+                    f"unknown MPA option {o!r} in {name!r}; known: no-adapter, no-q, no-base, "
                     + ", ".join(f"no-{p}" for p in PRINCIPLE_NAMES)
-                    + ", k=N, steps=N, ddpm, ddim, guide=S, value=NAME, adapter=NAME"
+                    + ", k=N, steps=N, ddpm, ddim, guide=S, value=NAME, adapter=NAME, margin=M, "
+                    + ", ".join(f"{p}=W" for p in PRINCIPLE_NAMES)
                 )
         if not any(enabled):
             raise InputError(f"{name!r} disables every principle")
-        return MPAConfig(**kw, enabled=tuple(enabled))
+        return MPAConfig(**kw, enabled=tuple(enabled), weights=tuple(weights))
 
 
 def _is_folder_name(name: str) -> bool:
@@ -135,6 +160,11 @@ class MPAAgent:
     def enabled(self) -> np.ndarray:
         return np.asarray(self.cfg.enabled, bool)
 
+    @property
+    def weight_scale(self) -> np.ndarray:
+        """(4,) the agent's own multipliers of the caller's principle weights."""
+        return np.asarray(self.cfg.weights, float)
+
     @staticmethod
     def from_name(name: str, seed: int = 0, assets: Path = ASSETS, models: tuple[Path, ...] = ()) -> MPAAgent:
         """``models``: folders searched for checkpoints before ``assets``."""
@@ -179,7 +209,7 @@ class MPAAgent:
         pol = self.base.policy
         out = pol.forward(torch.as_tensor(images), torch.as_tensor(feats))
         base_plan = out["waypoints"][0].double().numpy()
-        w = np.asarray(self.cfg.weights, float) * (1.0 if weights is None else np.asarray(weights, float))
+        w = self.weight_scale * (1.0 if weights is None else np.asarray(weights, float))
         on = self.enabled & (True if enabled is None else np.asarray(enabled, bool))
         scene = self.value.scene(torch.as_tensor(images)) if self.value is not None else None
         if self.adapter is not None:
@@ -198,10 +228,16 @@ class MPAAgent:
             cands = cands[0].double().numpy()
         else:
             cands = augment(base_plan, rng=np.random.default_rng(seed)).plans
+        keep_base = self.value is not None and self.cfg.margin is not None
+        if keep_base:
+            cands = np.concatenate([base_plan[None], cands])
         if self.value is not None:
             q = self.value(*scene, torch.as_tensor(feats), torch.as_tensor(cands[None]))[0].double().numpy()
             totals = rank(q, w, on)
             chosen = int(np.argmax(totals))
+            if keep_base:  # candidate 0 is the base plan: a sample must beat it by the margin
+                best = 1 + int(np.argmax(totals[1:]))
+                chosen = best if totals[best] > totals[0] + self.cfg.margin else 0
         else:  # no value model: the sample nearest the mean of the samples
             q = np.zeros((len(cands), 4))
             totals = -np.abs(cands - cands.mean(0)).sum((1, 2))

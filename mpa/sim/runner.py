@@ -200,12 +200,13 @@ class EpisodeDriver:
 
     def score(self, q: np.ndarray, weights=None, enabled=None) -> np.ndarray:
         """Weighted totals of per-principle values; an agent's own disabled principles (the
-        MPA ablations) stay disabled."""
+        MPA ablations) stay disabled and its own weight multipliers apply."""
         from mpa.counterfactual.oracle import rank
 
         on = np.asarray(self.selection.enabled if enabled is None else enabled, bool)
         on = on & np.asarray(getattr(self.agent, "enabled", np.ones(4, bool)), bool)
-        return rank(q, self.selection.weights if weights is None else weights, on)
+        w = np.asarray(self.selection.weights if weights is None else weights, float)
+        return rank(q, w * getattr(self.agent, "weight_scale", 1.0), on)
 
     def step(self) -> StepView:
         from mpa.counterfactual.augment import augment
@@ -258,6 +259,8 @@ class EpisodeDriver:
                 "enabled": list(self.selection.enabled),
                 "horizon": self.selection.horizon,
                 "gamma": self.selection.gamma,
+                # an MPA agent's own multipliers of these weights (its default drops progress)
+                "agent_weight_scale": [float(x) for x in np.broadcast_to(getattr(self.agent, "weight_scale", 1.0), 4)],
             },
         }
         return self.recorder.finish(meta)
