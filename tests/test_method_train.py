@@ -59,9 +59,11 @@ def test_mpa_agent_drives_and_records_learned_and_oracle_q(trained):
     while not d.done:
         view = d.step()
         np.testing.assert_allclose(view.executed, view.candidates[view.chosen])
-        assert view.chosen == int(np.argmax(view.totals))
+        best = 1 + int(np.argmax(view.totals[1:]))  # candidate 0 is the base plan; samples need +1
+        assert view.chosen == (best if view.totals[best] > view.totals[0] + 1.0 else 0)
+        np.testing.assert_allclose(view.candidates[0], view.base_plan)
     rec = d.finish()
-    assert rec.arrays["candidate_q"].shape == (4, 8, 4)
+    assert rec.arrays["candidate_q"].shape == (4, 9, 4)
     assert np.isfinite(rec.arrays["candidate_q_true"]).all()  # the oracle's Q beside the learned one
     assert not np.allclose(rec.arrays["candidate_q"], rec.arrays["candidate_q_true"])
     with pytest.raises(InputError, match="adapter checkpoint"):
