@@ -205,7 +205,8 @@ class ViewerApp:
         self.live = LiveSession(scene, self.agent_dd.value, seed=self.seed, mode=self.mode_dd.value)
         self.live.set_weights(self.weights, self.enabled)
         self.frame = None
-        self.status.content = f"**Live:** {scene.id} - {scene.description}"
+        note = self.live.weight_note
+        self.status.content = f"**Live:** {scene.id} - {scene.description}" + (f" ({note})" if note else "")
         self.step()
 
     def step(self) -> Frame | None:

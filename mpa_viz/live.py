@@ -51,6 +51,18 @@ class LiveSession:
         """The agent selects with a learned Q (MPA): the oracle's Q is shown beside it."""
         return hasattr(self.driver.agent, "decide")
 
+    @property
+    def weight_note(self) -> str:
+        """The agent's own multipliers of the sliders' weights, in words ("" when it has none):
+        the default MPA selection drops progress, so its route slider does nothing."""
+        scale = getattr(self.driver.agent, "weight_scale", None)
+        if scale is None or np.allclose(scale, 1.0):
+            return ""
+        from mpa.sim.rewards import PRINCIPLE_NAMES
+
+        parts = [f"{n} x{float(v):g}" for n, v in zip(PRINCIPLE_NAMES, scale) if not np.isclose(v, 1.0)]
+        return f"{self.agent_name} multiplies the weights: {', '.join(parts)}"
+
     def disagreements(self) -> list[int]:
         return [i for i, f in enumerate(self.frames) if f.disagrees]
 

@@ -298,6 +298,8 @@ def test_mpa_agent_in_the_viewer_shows_learned_and_oracle_q(tmp_path, demo):
     oracle's Q of the same candidates, and the disagreement list matches the record's."""
     live = LiveSession(demo, "mpa:ad-mlp", seed=0, max_steps=6)
     assert live.learned
+    assert live.weight_note == "mpa:ad-mlp multiplies the weights: route x0"  # shown in the status line
+    assert LiveSession(demo, "route-follower", seed=0, max_steps=2).weight_note == ""
     while not live.done:
         f = live.step()
         # the base plan (candidate 0) and 20 samples; a sample is driven only if it beats the base by 1
