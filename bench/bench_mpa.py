@@ -1,6 +1,6 @@
 """MPA decision latency (issue 7): one decision = base policy forward, K = 20 adapter samples
-(10 DDIM steps), Q scoring of the 21 candidates (the samples and the base plan), selection; cameras are rendered before (they are the
-observation, timed separately). Also the training times stored in the shipped checkpoints.
+(10 DDIM steps), Q scoring of the 21 candidates (the samples and the base plan), selection;
+cameras are rendered before (they are the observation, timed separately). Also the training times stored in the shipped checkpoints.
 
     python -m bench.bench_mpa --seed 0
 """

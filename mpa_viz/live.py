@@ -55,8 +55,8 @@ class LiveSession:
     def weight_note(self) -> str:
         """The agent's own multipliers of the sliders' weights, in words ("" when it has none):
         the default MPA selection drops progress, so its route slider does nothing."""
-        scale = getattr(self.driver.agent, "weight_scale", None)
-        if scale is None or np.allclose(scale, 1.0):
+        scale = self.driver.agent_weight_scale
+        if np.allclose(scale, 1.0):
             return ""
         from mpa.sim.rewards import PRINCIPLE_NAMES
 

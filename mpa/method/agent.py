@@ -34,6 +34,7 @@ from mpa.sim.rewards import PRINCIPLE_NAMES
 
 ASSETS = Path(__file__).resolve().parents[2] / "assets" / "mpa"
 BASES = ("ad-mlp", "ltf", "vad")
+WEIGHT_SCALE = (0.0, 1.0, 1.0, 1.0)  # the agent's multipliers of the caller's weights: no progress term
 
 
 @dataclass(frozen=True)
@@ -43,7 +44,7 @@ class MPAConfig:
     adapter: bool = True
     value: bool = True
     enabled: tuple[bool, bool, bool, bool] = (True, True, True, True)
-    weights: tuple[float, float, float, float] = (0.0, 1.0, 1.0, 1.0)  # multipliers: no progress term
+    weights: tuple[float, float, float, float] = WEIGHT_SCALE
     inference_steps: int | None = None
     scheduler: str | None = None
     guidance: float = 0.0  # gradient guidance on Q during sampling (0: off)
@@ -71,7 +72,7 @@ class MPAConfig:
         base, *opts = name[4:].split("+")
         kw: dict = {"base": base, "seed": seed}
         enabled = [True] * 4
-        weights = list(MPAConfig.__dataclass_fields__["weights"].default)
+        weights = list(WEIGHT_SCALE)
         for o in opts:
             key, _, val = o.partition("=")
             if o == "no-adapter":
@@ -234,10 +235,11 @@ class MPAAgent:
         if self.value is not None:
             q = self.value(*scene, torch.as_tensor(feats), torch.as_tensor(cands[None]))[0].double().numpy()
             totals = rank(q, w, on)
-            chosen = int(np.argmax(totals))
             if keep_base:  # candidate 0 is the base plan: a sample must beat it by the margin
                 best = 1 + int(np.argmax(totals[1:]))
                 chosen = best if totals[best] > totals[0] + self.cfg.margin else 0
+            else:
+                chosen = int(np.argmax(totals))
         else:  # no value model: the sample nearest the mean of the samples
             q = np.zeros((len(cands), 4))
             totals = -np.abs(cands - cands.mean(0)).sum((1, 2))

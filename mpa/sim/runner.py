@@ -206,7 +206,12 @@ class EpisodeDriver:
         on = np.asarray(self.selection.enabled if enabled is None else enabled, bool)
         on = on & np.asarray(getattr(self.agent, "enabled", np.ones(4, bool)), bool)
         w = np.asarray(self.selection.weights if weights is None else weights, float)
-        return rank(q, w * getattr(self.agent, "weight_scale", 1.0), on)
+        return rank(q, w * self.agent_weight_scale, on)
+
+    @property
+    def agent_weight_scale(self) -> np.ndarray:
+        """(4,) the agent's own multipliers of the selection weights (an MPA agent's; else ones)."""
+        return np.broadcast_to(np.asarray(getattr(self.agent, "weight_scale", 1.0), float), 4)
 
     def step(self) -> StepView:
         from mpa.counterfactual.augment import augment
@@ -260,7 +265,7 @@ class EpisodeDriver:
                 "horizon": self.selection.horizon,
                 "gamma": self.selection.gamma,
                 # an MPA agent's own multipliers of these weights (its default drops progress)
-                "agent_weight_scale": [float(x) for x in np.broadcast_to(getattr(self.agent, "weight_scale", 1.0), 4)],
+                "agent_weight_scale": self.agent_weight_scale.tolist(),
             },
         }
         return self.recorder.finish(meta)
