@@ -23,7 +23,7 @@ def main(
 ) -> None:
     from mpa.method.checkpoint import load_model
     from mpa.method.diagnostics import selection_quality
-    from mpa.records.atomic import write_text
+    from mpa.storage.atomic import write_text
 
     torch.manual_seed(seed)
     results = {}

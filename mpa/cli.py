@@ -3,15 +3,35 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 from pathlib import Path
 
 import typer
+from typer.core import TyperGroup
 
 from mpa.errors import MPAError
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help="MPA: closed-loop simulation, scoring and scenes.")
+MAX_SEED = 2**32 - 1  # numpy's SeedSequence takes any non-negative int; torch's manual_seed 64 bits
+
+
+class _Group(TyperGroup):
+    """The CLI's top group: any MPAError that reaches it (from this process or a worker) is one
+    line ``error: ...`` on stderr and exit 2, never a traceback; other exceptions are bugs and keep
+    their traceback."""
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except MPAError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2) from None
+
+
+app = typer.Typer(
+    cls=_Group, add_completion=False, no_args_is_help=True, help="MPA: closed-loop simulation, scoring and scenes."
+)
 sim_app = typer.Typer(no_args_is_help=True, help="Closed-loop simulation.")
 scenes_app = typer.Typer(no_args_is_help=True, help="Benchmark scenes.")
 app.add_typer(sim_app, name="sim")
@@ -33,10 +53,10 @@ def counterfactual_generate(
     depth: int = typer.Option(0, help="beam search levels (0: T)"),
     beams: int = typer.Option(4, help="K: branches kept per step"),
     out: Path = typer.Option(..., help="output folder (shards + manifest)"),
-    workers: int = typer.Option(1, help="local worker processes"),
+    workers: int = typer.Option(1, min=1, max=256, help="local worker processes"),
     ray: str = typer.Option(None, "--ray", help="'auto', an address, or 'local' (a local Ray with --workers CPUs)"),
     frame_stride: int = typer.Option(8, help="a reference start every n expert steps"),
-    seed: int = typer.Option(0, help="random seed (augmentation noise)"),
+    seed: int = typer.Option(0, min=0, max=MAX_SEED, help="random seed (augmentation noise)"),
 ) -> None:
     """Beam-search counterfactual branches of the base agent and store transitions (zarr)."""
     from rich.progress import Progress
@@ -70,8 +90,8 @@ def counterfactual_generate(
 def counterfactual_stats(
     data: Path = typer.Argument(..., help="a generated counterfactual folder"),
     out: Path = typer.Option(Path("out/counterfactual"), help="where the PNGs go"),
-    fans: int = typer.Option(3, help="fans to draw (one per shard)"),
-    seed: int = typer.Option(0, help="deterministic; accepted so every command takes --seed"),
+    fans: int = typer.Option(3, min=0, max=1000, help="fans to draw (one per shard)"),
+    seed: int = typer.Option(0, min=0, max=MAX_SEED, help="deterministic; accepted so every command takes --seed"),
 ) -> None:
     """Dataset statistics and counterfactual fans as PNGs."""
     from mpa.counterfactual.figures import fan, statistics
@@ -96,10 +116,10 @@ app.add_typer(dataset_app, name="dataset")
 def dataset_build(
     out: Path = typer.Option(Path("data"), help="folder for train.zarr and val.zarr"),
     split: str = typer.Option("train", help="scene split to read"),
-    holdout: int = typer.Option(6, help="scenes of the split kept for open-loop validation (val.zarr)"),
+    holdout: int = typer.Option(6, min=0, help="scenes of the split kept for open-loop validation (val.zarr)"),
     image_hw: str = typer.Option("48,84", help="camera image height,width"),
     stride: int = typer.Option(2, help="take every n-th expert frame"),
-    seed: int = typer.Option(0, help="random seed (recorded; the build is deterministic)"),
+    seed: int = typer.Option(0, min=0, max=MAX_SEED, help="random seed (recorded; the build is deterministic)"),
 ) -> None:
     """Render the expert dataset of a split: cameras, ego features, waypoints, auxiliary GT."""
     from rich.progress import Progress
@@ -140,6 +160,22 @@ def _train_run(label: str, epochs: int, fn) -> dict:
         _fail(exc)
 
 
+def _checkpoint_out(target: Path) -> Path:
+    """A training's --out: absent, empty, or a checkpoint folder (config.json) it may overwrite."""
+    from mpa.storage.outputs import check_replaceable
+
+    check_replaceable(
+        target, lambda f: (f / "config.json").is_file(), lambda rel: True, "a checkpoint folder (no config.json)"
+    )
+    return target
+
+
+def _positive(value: float, option: str) -> float:
+    if not (math.isfinite(value) and value > 0):
+        raise MPAError(f"{option} must be a positive finite number, got {value!r}")
+    return value
+
+
 def _method_assets() -> Path:
     return Path(__file__).resolve().parents[1] / "assets" / "mpa"
 
@@ -152,25 +188,27 @@ def train_adapter_cmd(
     base: str = typer.Argument(..., help="base policy: ad-mlp, ltf or vad (or a checkpoint folder)"),
     data: list[Path] = typer.Option(..., help=DATA_HELP),
     out: Path = typer.Option(None, help="checkpoint folder (default: assets/mpa/adapter-BASE)"),
-    epochs: int = typer.Option(60, help="epochs"),
-    batch_size: int = typer.Option(64, help="batch size"),
+    epochs: int = typer.Option(60, min=1, max=100_000, help="epochs"),
+    batch_size: int = typer.Option(64, min=1, max=65_536, help="batch size"),
     lr: float = typer.Option(1e-3, help="learning rate"),
-    modes: int = typer.Option(4, help="N: residual modes of the adapter"),
+    modes: int = typer.Option(4, min=1, max=64, help="N: residual modes of the adapter"),
     scheduler: str = typer.Option("ddim", help="sampling scheduler: ddim or ddpm"),
-    inference_steps: int = typer.Option(10, help="denoising steps at sampling"),
+    inference_steps: int = typer.Option(10, min=1, max=1000, help="denoising steps at sampling"),
     device: str = typer.Option("auto", help="auto (CUDA when present), cpu or cuda; torchrun for several GPUs"),
-    seed: int = typer.Option(0, help="random seed"),
+    seed: int = typer.Option(0, min=0, max=MAX_SEED, help="random seed"),
 ) -> None:
     """Train the diffusion residual adapter of a base policy (min-over-modes DDPM loss)."""
     from mpa.method.adapter import AdapterConfig
     from mpa.method.diffusion import DiffusionConfig
     from mpa.method.train import train_adapter
+    from mpa.storage.names import check_name
     from mpa.training import TrainConfig
 
     name = Path(base).name
-    target = out or _method_assets() / f"adapter-{name}"
-    cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed)
     try:
+        check_name(name, "base policy name")
+        target = _checkpoint_out(out or _method_assets() / f"adapter-{name}")
+        cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=_positive(lr, "--lr"), seed=seed)
         acfg = AdapterConfig(
             base=name, diffusion=DiffusionConfig(modes=modes, scheduler=scheduler, inference_steps=inference_steps)
         )
@@ -190,18 +228,23 @@ def train_value_cmd(
     collision_weight: float = typer.Option(
         10.0, help="extra loss weight of colliding transitions on the collision head"
     ),
-    epochs: int = typer.Option(12, help="epochs"),
-    batch_size: int = typer.Option(256, help="batch size"),
+    epochs: int = typer.Option(12, min=1, max=100_000, help="epochs"),
+    batch_size: int = typer.Option(256, min=1, max=65_536, help="batch size"),
     lr: float = typer.Option(1e-3, help="learning rate"),
     device: str = typer.Option("auto", help="auto (CUDA when present), cpu or cuda; torchrun for several GPUs"),
-    seed: int = typer.Option(0, help="random seed"),
+    seed: int = typer.Option(0, min=0, max=MAX_SEED, help="random seed"),
 ) -> None:
     """Train the four-principle Q model on the counterfactual transitions."""
     from mpa.method.train import train_value
     from mpa.training import TrainConfig
 
-    target = out or _method_assets() / "value"
-    cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed)
+    try:
+        target = _checkpoint_out(out or _method_assets() / "value")
+        cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=_positive(lr, "--lr"), seed=seed)
+        if not (math.isfinite(collision_weight) and collision_weight >= 0):
+            raise MPAError(f"--collision-weight must be a finite number >= 0, got {collision_weight!r}")
+    except MPAError as exc:
+        _fail(exc)
     info = _train_run(
         "Q model",
         epochs,
@@ -217,11 +260,11 @@ def train_baseline_cmd(
     name: str = typer.Argument(..., help="ad-mlp-cf, bc-safe or diffusion"),
     data: list[Path] = typer.Option(..., help=DATA_HELP),
     out: Path = typer.Option(None, help="checkpoint folder (default: assets/policies/NAME)"),
-    epochs: int = typer.Option(20, help="epochs"),
-    batch_size: int = typer.Option(32, help="batch size"),
+    epochs: int = typer.Option(20, min=1, max=100_000, help="epochs"),
+    batch_size: int = typer.Option(32, min=1, max=65_536, help="batch size"),
     lr: float = typer.Option(1e-3, help="learning rate"),
     device: str = typer.Option("auto", help="auto (CUDA when present), cpu or cuda; torchrun for several GPUs"),
-    seed: int = typer.Option(0, help="random seed"),
+    seed: int = typer.Option(0, min=0, max=MAX_SEED, help="random seed"),
 ) -> None:
     """Train a baseline on the counterfactual data."""
     from mpa.method.baselines import BASELINES
@@ -230,8 +273,11 @@ def train_baseline_cmd(
 
     if name not in BASELINES:
         _fail(MPAError(f"unknown baseline {name!r}; known: {', '.join(BASELINES)}"))
-    target = out or Path(__file__).resolve().parents[1] / "assets" / "policies" / name
-    cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed)
+    try:
+        target = _checkpoint_out(out or Path(__file__).resolve().parents[1] / "assets" / "policies" / name)
+        cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=_positive(lr, "--lr"), seed=seed)
+    except MPAError as exc:
+        _fail(exc)
     info = _train_run(name, epochs, lambda p: train_baseline(name, data, target, cfg, progress=p, device=device))
     typer.echo(json.dumps({"checkpoint": str(target), "epochs": info["epochs_run"]}))
 
@@ -241,10 +287,10 @@ def train_base(
     name: str = typer.Argument(..., help="ad-mlp, ltf or vad"),
     data: Path = typer.Option(Path("data"), help="folder with train.zarr (and val.zarr) from `mpa dataset build`"),
     out: Path = typer.Option(None, help="checkpoint folder (default: assets/policies/NAME)"),
-    epochs: int = typer.Option(20, help="epochs"),
-    batch_size: int = typer.Option(32, help="batch size"),
+    epochs: int = typer.Option(20, min=1, max=100_000, help="epochs"),
+    batch_size: int = typer.Option(32, min=1, max=65_536, help="batch size"),
     lr: float = typer.Option(1e-3, help="learning rate"),
-    seed: int = typer.Option(0, help="random seed"),
+    seed: int = typer.Option(0, min=0, max=MAX_SEED, help="random seed"),
 ) -> None:
     """Train a base policy open loop (imitation of the expert waypoints)."""
     from rich.progress import Progress
@@ -254,8 +300,9 @@ def train_base(
 
     if name not in POLICY_NAMES:
         _fail(MPAError(f"unknown policy {name!r}; known: {', '.join(POLICY_NAMES)}"))
-    target = out or Path(__file__).resolve().parents[1] / "assets" / "policies" / name
     try:
+        target = _checkpoint_out(out or Path(__file__).resolve().parents[1] / "assets" / "policies" / name)
+        _positive(lr, "--lr")
         with Progress(disable=not sys.stderr.isatty()) as bar:
             task = bar.add_task(f"training {name}", total=epochs)
             info = train_policy(
@@ -285,16 +332,29 @@ def agent_serve_hugsim(
     agent: str = typer.Option("info-cruise", help="info-cruise, or a trained base policy: ad-mlp, ltf, vad"),
     output: Path = typer.Option(..., help="HUGSIM output folder holding obs_pipe / plan_pipe"),
     timeout: float = typer.Option(120.0, help="seconds to wait for each message before giving up"),
-    seed: int = typer.Option(0, help="policy seed"),
+    max_message_mb: float = typer.Option(
+        64.0, "--max-message-mb", help="largest (obs, info) message accepted, in MiB; a larger one is an error"
+    ),
+    seed: int = typer.Option(0, min=0, max=MAX_SEED, help="policy seed"),
 ) -> None:
     """Act as a HUGSIM AD client: read (obs, info) pickles, answer with plans, stop on 'Done'.
 
-    Reads pickles from the local pipes (HUGSIM's protocol; the one documented exception)."""
+    Reads pickles from the local pipes (HUGSIM's protocol; the one documented exception), only
+    after checking that the pipes are FIFOs of the current user that no one else can write,
+    in a folder no one else can write, and only through an allow-list unpickler (numbers,
+    containers, NumPy arrays): see mpa.bridge.pipes."""
+    import math
+
     from mpa.bridge.hugsim_client import InfoCruisePolicy, serve_hugsim
 
     learned = ("ad-mlp", "ltf", "vad")
     if agent not in ("info-cruise", *learned):
         _fail(MPAError(f"unknown observation-level agent {agent!r}; known: info-cruise, {', '.join(learned)}"))
+    if not (math.isfinite(timeout) and 0 < timeout <= 86400):
+        _fail(MPAError(f"--timeout must be in (0, 86400] seconds, got {timeout}"))
+    if not (math.isfinite(max_message_mb) and 0 < max_message_mb <= 16384):
+        _fail(MPAError(f"--max-message-mb must be in (0, 16384], got {max_message_mb}"))
+    max_bytes = max(1, int(max_message_mb * (1 << 20)))
     try:
         if agent == "info-cruise":
             policy = InfoCruisePolicy()
@@ -303,7 +363,7 @@ def agent_serve_hugsim(
             from mpa.policies.models import load_policy
 
             policy = HugsimObsPolicy(load_policy(ASSETS / agent))
-        n = serve_hugsim(policy, output, timeout=timeout)
+        n = serve_hugsim(policy, output, timeout=timeout, max_message_bytes=max_bytes)
     except MPAError as exc:
         _fail(exc)
     typer.echo(json.dumps({"plans": n}))
@@ -320,10 +380,10 @@ def sim_run(
     agent: str = typer.Option(
         "route-follower", help="route-follower, ad-mlp, ltf, vad, ad-mlp-cf, bc-safe, diffusion or mpa:BASE[+OPTION...]"
     ),
-    seed: int = typer.Option(0, help="random seed (traffic jitter)"),
+    seed: int = typer.Option(0, min=0, max=MAX_SEED, help="random seed (traffic jitter)"),
     out: Path = typer.Option(Path("out/episode"), help="output folder for the record"),
     export_hugsim: bool = typer.Option(False, "--export-hugsim", help="also write OUT/hugsim/ in HUGSIM's format"),
-    max_steps: int = typer.Option(200, help="episode step limit"),
+    max_steps: int = typer.Option(200, min=1, max=100_000, help="episode step limit"),
     select: str = typer.Option(
         "base", help="base: execute the agent's plan; oracle: argmax of weighted oracle Q over 21 candidates"
     ),
@@ -337,24 +397,30 @@ def sim_run(
 
     from mpa.agents import make_agent
     from mpa.config import SimConfig
-    from mpa.records.atomic import write_text
     from mpa.records.hugsim_format import write_hugsim
     from mpa.scene.catalog import resolve_scene
     from mpa.scene.io import load_scene
     from mpa.sim.runner import run_episode
+    from mpa.storage.atomic import write_text
+    from mpa.storage.names import check_name
+    from mpa.storage.outputs import claim_output
 
     try:
-        sc = load_scene(resolve_scene(scene))
-        driver = make_agent(agent, seed=seed)
-        cfg = SimConfig(max_steps=max_steps)
-        from mpa.sim.runner import SelectionConfig
-
         try:
             w = tuple(float(x) for x in weights.split(","))
         except ValueError as exc:
             raise MPAError(f"--weights must be 4 comma-separated numbers, got {weights!r}") from exc
-        if len(w) != 4:
-            raise MPAError(f"--weights must be 4 comma-separated numbers, got {weights!r}")
+        if len(w) != 4 or not all(math.isfinite(x) and x >= 0 for x in w):
+            raise MPAError(f"--weights must be 4 comma-separated finite non-negative numbers, got {weights!r}")
+        if select not in ("base", "oracle"):
+            raise MPAError(f"--select must be base or oracle, not {select!r}")
+        check_name(agent, "agent name")
+        sc = load_scene(resolve_scene(scene))
+        driver = make_agent(agent, seed=seed)
+        claim_output(out, "mpa sim run", legacy=("record.json", "metrics.json"))  # before driving the episode
+        cfg = SimConfig(max_steps=max_steps)
+        from mpa.sim.runner import SelectionConfig
+
         selection = SelectionConfig(mode=select, weights=w, candidates=candidates)
         with Progress(transient=True, disable=not sys.stderr.isatty()) as bar:
             task = bar.add_task(f"{sc.id} / {agent}", total=max_steps)
@@ -397,9 +463,9 @@ def viz(
     record: str = typer.Option(None, help="episode record folder to replay"),
     splats: str = typer.Option(None, help="a 3DGS .ply to view"),
     host: str = typer.Option("127.0.0.1", help="bind address (loopback unless asked otherwise)"),
-    port: int = typer.Option(8080, help="port"),
+    port: int = typer.Option(8080, min=1, max=65_535, help="port"),
     out: Path = typer.Option(Path("out/viz"), help="export folder"),
-    seed: int = typer.Option(0, help="random seed of live episodes"),
+    seed: int = typer.Option(0, min=0, max=MAX_SEED, help="random seed of live episodes"),
 ) -> None:
     """Open the browser viewer (viser)."""
     from mpa_viz.app import main as viz_main
@@ -412,7 +478,9 @@ def record_export(
     folder: Path = typer.Argument(..., help="episode record folder"),
     rrd: Path = typer.Option(..., "--rrd", help="output .rrd file for the rerun viewer"),
     cameras: bool = typer.Option(True, help="render the six cameras per step (scenes with splats)"),
-    seed: int = typer.Option(0, help="export is deterministic; accepted so every command takes --seed"),
+    seed: int = typer.Option(
+        0, min=0, max=MAX_SEED, help="export is deterministic; accepted so every command takes --seed"
+    ),
 ) -> None:
     """Write an episode record for the rerun viewer."""
     from mpa.records.episode import EpisodeRecord
@@ -421,6 +489,8 @@ def record_export(
     from mpa.scene.io import load_scene
 
     try:
+        if rrd.exists() and (not rrd.is_file() or rrd.read_bytes()[:3] != b"RRF"):
+            raise MPAError(f"{rrd}: exists and is not a rerun recording (.rrd); refusing to overwrite it")
         rec = EpisodeRecord.load(folder)
         scene = None
         try:
@@ -440,22 +510,38 @@ def score(
         False, "--hugsim", help="FOLDER is in HUGSIM's format (data.pkl, ground.ply, scene.ply)"
     ),
     as_json: bool = typer.Option(False, "--json", help="print one JSON line"),
-    seed: int = typer.Option(0, help="scoring is deterministic; accepted so every command takes --seed"),
+    seed: int = typer.Option(
+        0, min=0, max=MAX_SEED, help="scoring is deterministic; accepted so every command takes --seed"
+    ),
 ) -> None:
-    """Score an episode with HUGSIM's metrics (x100)."""
+    """Score an episode with HUGSIM's metrics (x100).
+
+    An episode with no scored frame (no key frame with a plan) or without ground points is an
+    error (exit 2), never NaN or a silent DAC of 0 (see mpa.metrics.hugsim.check_scorable)."""
+    import dataclasses
+    import math
+
     from mpa.metrics.hugsim import score_episode
-    from mpa.records.episode import EpisodeRecord
+    from mpa.records.episode import RECORD_ARRAYS, EpisodeRecord
     from mpa.records.hugsim_format import episode_from_hugsim
 
     try:
-        ep = episode_from_hugsim(folder) if hugsim else EpisodeRecord.load(folder).to_scoring()
+        if hugsim:
+            ep = episode_from_hugsim(folder)
+        else:
+            ep = EpisodeRecord.load(folder).to_scoring()
+            if ep.source.startswith("<"):  # name the file the arrays came from in errors
+                ep = dataclasses.replace(ep, source=str(folder / RECORD_ARRAYS))
         t0 = time.perf_counter()
-        result = score_episode(ep).as_dict()
+        result = score_episode(ep, strict=True).as_dict()
         result["seconds"] = time.perf_counter() - t0
+        bad = [k for k, v in result.items() if not math.isfinite(v)]
+        if bad:  # cannot happen after check_scorable; kept so NaN can never be printed
+            raise MPAError(f"{ep.source}: metrics {', '.join(bad)} are undefined for this episode")
     except MPAError as exc:
         _fail(exc)
     if as_json:
-        typer.echo(json.dumps(result))
+        typer.echo(json.dumps(result, allow_nan=False))
     else:
         for k, v in result.items():
             typer.echo(f"{k:>8}: {v:.4f}")
@@ -464,7 +550,9 @@ def score(
 @scenes_app.command("list")
 def scenes_list(
     as_json: bool = typer.Option(False, "--json", help="print JSON"),
-    seed: int = typer.Option(0, help="listing is deterministic; accepted so every command takes --seed"),
+    seed: int = typer.Option(
+        0, min=0, max=MAX_SEED, help="listing is deterministic; accepted so every command takes --seed"
+    ),
 ) -> None:
     """List the bundled scenes."""
     from mpa.scene.catalog import list_scenes
@@ -483,12 +571,14 @@ def scenes_list(
 @scenes_app.command("build")
 def scenes_build(
     out: Path = typer.Option(None, help="output folder (default: the bundled scenes/suite)"),
-    seed: int = typer.Option(0, help="random seed of the suite"),
+    seed: int = typer.Option(0, min=0, max=MAX_SEED, help="random seed of the suite"),
     preset: str = typer.Option("default", help="default (60/20/30/10) or paper (290/70/70/10)"),
     town: str = typer.Option(None, help="with --count: A (train town) or B (unseen town)"),
-    count: int = typer.Option(None, help="build this many scenes of the chosen kind instead of a preset suite"),
+    count: int = typer.Option(
+        None, min=1, max=100_000, help="build this many scenes of the chosen kind instead of a preset suite"
+    ),
     safety_critical: bool = typer.Option(False, "--safety-critical", help="with --count: adversarial scenes"),
-    workers: int = typer.Option(2, help="worker processes"),
+    workers: int = typer.Option(2, min=1, max=256, help="worker processes"),
 ) -> None:
     """Build procedural scenes (deterministic from the seed) and their manifest."""
     from rich.progress import Progress
@@ -503,7 +593,11 @@ def scenes_build(
             if town is not None or safety_critical:
                 raise MPAError("--town and --safety-critical need --count")
             jobs = suite.suite_jobs(preset, seed)
-        target = out or scenes_root() / "suite"
+        if town not in (None, "A", "B"):
+            raise MPAError(f"--town must be A or B, not {town!r}")
+        from mpa.storage.outputs import claim_output
+
+        target = claim_output(out or scenes_root() / "suite", "mpa scenes build", legacy=("manifest.json",))
         with Progress(disable=not sys.stderr.isatty()) as bar:
             task = bar.add_task("building scenes", total=len(jobs))
             results = suite.build_jobs(jobs, target, workers, progress=lambda: bar.advance(task))
@@ -521,22 +615,22 @@ def scenes_import_commonroad(
     out: Path = typer.Option(..., help="scene folder to write"),
     ego_obstacle: int = typer.Option(None, help="use this recorded vehicle as the ego instead of the planning problem"),
     town: str = typer.Option("B", help="splat style: A or B"),
-    seed: int = typer.Option(0, help="random seed of the generated splats"),
+    seed: int = typer.Option(0, min=0, max=MAX_SEED, help="random seed of the generated splats"),
 ) -> None:
-    """Import a CommonRoad scenario (lanelets, obstacles, planning problem) as a scene."""
-    import os
-    import shutil
+    """Import a CommonRoad scenario (lanelets, obstacles, planning problem) as a scene.
 
+    OUT must be absent, empty, or a scene folder this command wrote (it is then replaced whole);
+    anything else is refused and left as it is."""
     from mpa.scene.commonroad_import import import_commonroad
-    from mpa.scene.io import save_scene
+    from mpa.scene.io import SCENE_FILES, is_scene_folder, write_scene
+    from mpa.storage.outputs import check_replaceable
 
     try:
+        if town not in ("A", "B"):
+            raise MPAError(f"--town must be A or B, not {town!r}")
+        check_replaceable(out, is_scene_folder, lambda rel: rel in SCENE_FILES, "a scene folder")  # before the work
         scene = import_commonroad(xml, ego_obstacle=ego_obstacle, town=town, seed=seed)
-        tmp = out.parent / f".tmp-{out.name}-{os.getpid()}"
-        shutil.rmtree(tmp, ignore_errors=True)
-        save_scene(scene, tmp)
-        shutil.rmtree(out, ignore_errors=True)
-        os.replace(tmp, out)  # no partial scene folder is ever left behind
+        write_scene(scene, out)  # no partial scene folder is ever left behind
     except MPAError as exc:
         _fail(exc)
     typer.echo(
@@ -548,17 +642,21 @@ def scenes_import_commonroad(
 def scenes_figures(
     scenes: list[str] = typer.Argument(..., help="scene folders or bundled scene ids"),
     out: Path = typer.Option(Path("out/figures"), help="output folder"),
-    height: int = typer.Option(225, help="camera image height"),
-    width: int = typer.Option(400, help="camera image width"),
-    step: int = typer.Option(8, help="expert-log step of the camera views"),
-    seed: int = typer.Option(0, help="figures are deterministic; accepted so every command takes --seed"),
+    height: int = typer.Option(225, min=16, max=4096, help="camera image height"),
+    width: int = typer.Option(400, min=16, max=4096, help="camera image width"),
+    step: int = typer.Option(8, min=0, help="expert-log step of the camera views"),
+    seed: int = typer.Option(
+        0, min=0, max=MAX_SEED, help="figures are deterministic; accepted so every command takes --seed"
+    ),
 ) -> None:
     """Write a top view and a six-camera contact sheet per scene."""
     from mpa.scene.catalog import resolve_scene
     from mpa.scene.figures import camera_sheet, top_view
     from mpa.scene.io import load_scene
+    from mpa.storage.outputs import claim_output
 
     try:
+        claim_output(out, "mpa scenes figures")
         for name in scenes:
             sc = load_scene(resolve_scene(name))
             top_view(sc, out / f"{sc.id}_top.png")
@@ -572,16 +670,16 @@ def scenes_figures(
 @scenes_app.command("build-demo")
 def scenes_build_demo(
     out: Path = typer.Option(None, help="scenes root (default: the bundled scenes/ folder)"),
-    seed: int = typer.Option(0, help="unused by the hand-built scenes; kept for the CLI contract"),
+    seed: int = typer.Option(0, min=0, max=MAX_SEED, help="unused by the hand-built scenes; kept for the CLI contract"),
 ) -> None:
-    """Rebuild the two hand-built demo scenes."""
+    """Rebuild the two hand-built demo scenes (each replaced only if it is a scene folder)."""
     from mpa.scene.builders import BUILDERS
     from mpa.scene.catalog import scenes_root
-    from mpa.scene.io import save_scene
+    from mpa.scene.io import write_scene
 
     root = out or scenes_root()
     for name, build in BUILDERS.items():
-        save_scene(build(), root / "demo" / name)
+        write_scene(build(), root / "demo" / name)
         typer.echo(f"wrote {root / 'demo' / name}")
 
 
@@ -605,10 +703,22 @@ def _eval_scenes(splits, scenes: Path | None, limit: int) -> list[tuple[str, str
                 raise MPAError(f"{len(missing)} scenes of split {s!r} are not built; run `mpa scenes build --seed 0`")
             chosen += [(e["id"], e["path"], s) for e in rows]
     else:
+        if not scenes.is_dir():
+            raise MPAError(
+                f"{scenes}: --scenes must be a folder of scene folders ({'a file' if scenes.exists() else 'not found'})"
+            )
         folders = sorted(p for p in scenes.iterdir() if (p / "scene.json").is_file())
         if not folders:
             raise MPAError(f"no scene folders in {scenes}")
-        chosen = [(p.name, str(p), scenes.name) for p in folders]
+        from mpa.scene.io import read_scene_id
+
+        ids: dict[str, Path] = {}
+        for p in folders:  # one name everywhere: the scene's id (validated by the reader)
+            sid = read_scene_id(p)
+            if sid in ids:
+                raise MPAError(f"scene folders {ids[sid]} and {p} hold the same scene id {sid!r}")
+            ids[sid] = p
+        chosen = [(sid, str(p), scenes.name) for sid, p in ids.items()]
     return chosen
 
 
@@ -619,11 +729,15 @@ def eval_cmd(
     quick: bool = typer.Option(False, "--quick", help="a small version: 2 scenes per split, seed 0 only"),
     splits: list[str] = typer.Option(None, "--splits", help="scene splits: in_domain, unseen, safety_critical"),
     scenes: Path = typer.Option(None, help="a folder of scene folders instead of splits"),
-    seeds: list[int] = typer.Option([0, 1, 2], "--seeds", help="episode seeds (repeat the option)"),
+    seeds: list[int] = typer.Option(
+        [0, 1, 2], "--seeds", min=0, max=MAX_SEED, help="episode seeds (repeat the option)"
+    ),
     out: Path = typer.Option(Path("out/results"), help="results folder (resumable)"),
-    limit: int = typer.Option(0, help="at most this many scenes per split (0: all), taken evenly over the split"),
-    max_steps: int = typer.Option(200, help="episode step limit"),
-    workers: int = typer.Option(1, help="local worker processes"),
+    limit: int = typer.Option(
+        0, min=0, help="at most this many scenes per split (0: all), taken evenly over the split"
+    ),
+    max_steps: int = typer.Option(200, min=1, max=100_000, help="episode step limit"),
+    workers: int = typer.Option(1, min=1, max=256, help="local worker processes"),
     ray: str = typer.Option(None, help="'auto', an address, or 'local' (a local Ray with --workers CPUs)"),
     models: list[Path] = typer.Option(None, "--models", help="checkpoint folders searched before assets/ (repeat)"),
 ) -> None:
@@ -683,17 +797,25 @@ def benchmark_cmd(
     out: Path = typer.Option(Path("out/benchmark"), help="benchmark folder (resumable)"),
     quick: bool = typer.Option(False, "--quick", help="small version of every table: 2 scenes per split, seed 0"),
     parts: list[str] = typer.Option(None, "--parts", help="main, ablations, samples, guidance, modes, steps (repeat)"),
-    seeds: list[int] = typer.Option([0, 1, 2], "--seeds", help="episode seeds of the tables (repeat)"),
-    ablation_seeds: list[int] = typer.Option([0], "--ablation-seeds", help="episode seeds of the ablations (repeat)"),
-    study_seeds: list[int] = typer.Option([0], "--study-seeds", help="episode seeds of the studies (repeat)"),
-    seed: int = typer.Option(0, help="seed of the studies' data generation and training"),
-    limit: int = typer.Option(0, help="at most this many scenes per split (0: all)"),
+    seeds: list[int] = typer.Option(
+        [0, 1, 2], "--seeds", min=0, max=MAX_SEED, help="episode seeds of the tables (repeat)"
+    ),
+    ablation_seeds: list[int] = typer.Option(
+        [0], "--ablation-seeds", min=0, max=MAX_SEED, help="episode seeds of the ablations (repeat)"
+    ),
+    study_seeds: list[int] = typer.Option(
+        [0], "--study-seeds", min=0, max=MAX_SEED, help="episode seeds of the studies (repeat)"
+    ),
+    seed: int = typer.Option(0, min=0, max=MAX_SEED, help="seed of the studies' data generation and training"),
+    limit: int = typer.Option(0, min=0, help="at most this many scenes per split (0: all)"),
     split_limit: list[str] = typer.Option(None, "--split-limit", help="SPLIT=N: another limit for one split (repeat)"),
-    ablation_limit: int = typer.Option(0, help="ablations: at most this many of those scenes per split (0: all)"),
-    study_limit: int = typer.Option(0, help="studies: at most this many of those scenes per split (0: all)"),
-    train_scenes: int = typer.Option(0, help="studies: at most this many train scenes for new data (0: all)"),
-    max_steps: int = typer.Option(200, help="episode step limit"),
-    workers: int = typer.Option(1, help="local worker processes"),
+    ablation_limit: int = typer.Option(
+        0, min=0, help="ablations: at most this many of those scenes per split (0: all)"
+    ),
+    study_limit: int = typer.Option(0, min=0, help="studies: at most this many of those scenes per split (0: all)"),
+    train_scenes: int = typer.Option(0, min=0, help="studies: at most this many train scenes for new data (0: all)"),
+    max_steps: int = typer.Option(200, min=1, max=100_000, help="episode step limit"),
+    workers: int = typer.Option(1, min=1, max=256, help="local worker processes"),
     ray: str = typer.Option(None, help="'auto', an address, or 'local' (a local Ray with --workers CPUs)"),
 ) -> None:
     """The paper's tables, ablations and scaling studies in one resumable run; OUT/report.md."""
@@ -722,6 +844,9 @@ def benchmark_cmd(
             ablation_limit=ablation_limit,
             study_limit=study_limit,
         )
+        from mpa.storage.outputs import claim_output
+
+        claim_output(out, "mpa benchmark", legacy=("report.md", "main", "ablations", "studies"))  # before any work
         chosen = []
         for split in ("in_domain", "unseen", "safety_critical"):
             chosen += _eval_scenes([split], None, limits.get(split, limit))
@@ -745,19 +870,21 @@ def study_cmd(
     base: str = typer.Option("ltf", help="base policy of the MPA agent"),
     values: list[str] = typer.Option(None, "--values", help="the study's points (repeat; default: the paper's)"),
     splits: list[str] = typer.Option(["unseen", "safety_critical"], "--splits", help="scene splits to evaluate on"),
-    seeds: list[int] = typer.Option([0], "--seeds", help="episode seeds (repeat the option)"),
-    seed: int = typer.Option(0, help="seed of data generation and training"),
-    limit: int = typer.Option(0, help="at most this many scenes per split (0: all)"),
+    seeds: list[int] = typer.Option([0], "--seeds", min=0, max=MAX_SEED, help="episode seeds (repeat the option)"),
+    seed: int = typer.Option(0, min=0, max=MAX_SEED, help="seed of data generation and training"),
+    limit: int = typer.Option(0, min=0, help="at most this many scenes per split (0: all)"),
     quick: bool = typer.Option(
         False, "--quick", help="small: 2 points, 2 scenes per split, 6 train scenes, short runs"
     ),
     data: list[Path] = typer.Option(None, "--data", help="modes study: counterfactual data (default: generated, T=5)"),
-    train_scenes: int = typer.Option(0, help="steps / modes: at most this many train scenes for new data (0: all)"),
-    adapter_epochs: int = typer.Option(60, help="epochs of each adapter"),
-    value_epochs: int = typer.Option(4, help="epochs of each Q model (steps study)"),
+    train_scenes: int = typer.Option(
+        0, min=0, help="steps / modes: at most this many train scenes for new data (0: all)"
+    ),
+    adapter_epochs: int = typer.Option(60, min=1, max=100_000, help="epochs of each adapter"),
+    value_epochs: int = typer.Option(4, min=1, max=100_000, help="epochs of each Q model (steps study)"),
     out: Path = typer.Option(None, help="study folder (default out/studies/NAME; resumable)"),
-    max_steps: int = typer.Option(200, help="episode step limit"),
-    workers: int = typer.Option(1, help="local worker processes"),
+    max_steps: int = typer.Option(200, min=1, max=100_000, help="episode step limit"),
+    workers: int = typer.Option(1, min=1, max=256, help="local worker processes"),
 ) -> None:
     """A scaling study: prepares each point's data and checkpoints, evaluates, plots study.png."""
     from rich.progress import Progress
@@ -784,12 +911,15 @@ def study_cmd(
         if name not in STUDIES:
             raise MPAError(f"unknown study {name!r}; known: {', '.join(STUDIES)}")
         study_values(STUDIES[name], cfg)  # bad points fail before the scenes are looked up
+        from mpa.storage.outputs import claim_output
+
+        out = claim_output(out or Path("out/studies") / name, "mpa study", legacy=("study.json", "eval"))
         chosen = _eval_scenes(splits, None, limit)
         with Progress(disable=not sys.stderr.isatty()) as bar:
             task = bar.add_task(f"study {name}", total=None)
             result = run_study(
                 name,
-                out or Path("out/studies") / name,
+                out,
                 cfg,
                 chosen,
                 list(seeds),

@@ -20,6 +20,17 @@ class FormatError(MPAError, ValueError):
         where = f"{self.path}: field '{field}'" if field else self.path
         super().__init__(f"{where}: {problem}")
 
+    def __reduce__(self):  # cross process boundaries (pool, Ray) intact
+        return (type(self), (self.path, self.field, self.problem))
+
 
 class InputError(MPAError, ValueError):
     """A value passed in code (a plan, an action, a parameter) is invalid."""
+
+
+class UnknownName(InputError, KeyError):
+    """A name (agent, metric, study, ...) that no registry knows. Also a KeyError, for callers
+    that look names up like keys."""
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return str(self.args[0]) if self.args else ""

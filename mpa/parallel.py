@@ -1,12 +1,16 @@
 """Run independent tasks in order of submission: in this process, on a local process pool
 (spawn: numba's OpenMP runtime does not survive fork), or on Ray. Results come back in job
-order, so every backend gives the same output."""
+order, so every backend gives the same output. An MPAError raised in a worker reaches the
+caller as the same error (FormatError pickles with its file and field), not as a pickling or
+Ray wrapper error."""
 
 from __future__ import annotations
 
 import multiprocessing
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
+
+from mpa.errors import MPAError
 
 
 def run_tasks(
@@ -36,7 +40,13 @@ def run_tasks(
         )
         task = ray.remote(fn)
         for ref in [task.remote(j, *shared) for j in jobs]:
-            done(ray.get(ref))
+            try:
+                result = ray.get(ref)
+            except ray.exceptions.RayTaskError as exc:
+                if isinstance(exc.cause, MPAError):  # a worker's bad-input error, as the worker raised it
+                    raise exc.cause from None
+                raise
+            done(result)
     elif workers > 1:
         with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
             for r in pool.map(fn, jobs, *[[s] * len(jobs) for s in shared]):

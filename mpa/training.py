@@ -147,7 +147,7 @@ def loss_curve_png(history: list[dict], path: Path, title: str) -> None:
     """Every logged component per epoch on a log scale, as a PNG."""
     import cv2
 
-    from mpa.records.atomic import atomic_path
+    from mpa.storage.atomic import atomic_path
 
     w, h, m = 520, 300, 40
     img = np.full((h, w, 3), 255, np.uint8)

@@ -13,7 +13,7 @@ from mpa.errors import FormatError
 def save_weights(model: torch.nn.Module, path: Path) -> None:
     from safetensors.torch import save_file
 
-    from mpa.records.atomic import atomic_path
+    from mpa.storage.atomic import atomic_path
 
     with atomic_path(path) as tmp:
         save_file({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}, str(tmp))

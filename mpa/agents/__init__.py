@@ -47,4 +47,6 @@ def make_agent(name: str, seed: int = 0, models: tuple = (), **kwargs):
         from mpa.agents.oracle import OracleSelector
 
         return OracleSelector(make_agent(name[len("oracle:") :], seed=seed, models=models), seed=seed)
-    raise KeyError(f"unknown agent {name!r}; known: {', '.join(known_agents())}")
+    from mpa.errors import UnknownName
+
+    raise UnknownName(f"unknown agent {name!r}; known: {', '.join(known_agents())}")

@@ -63,9 +63,10 @@ def run_benchmark(out: Path, scenes: list[tuple[str, str, str]], cfg: BenchmarkC
     from mpa.evaluation.run import evaluate
     from mpa.evaluation.studies import StudyConfig, quick_training, run_study
     from mpa.evaluation.tables import write_tables
-    from mpa.records.atomic import write_text
+    from mpa.storage.atomic import write_text
+    from mpa.storage.outputs import claim_output
 
-    out = Path(out)
+    out = claim_output(Path(out), "mpa benchmark", legacy=("report.md", "main", "ablations", "studies"))
     say = say or (lambda _msg: None)
     sections: list[str] = []
     for part in ("main", "ablations"):

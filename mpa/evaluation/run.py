@@ -1,7 +1,10 @@
 """Run every (agent, scene, seed) episode of an evaluation, resumably.
 
     RESULTS/
-      eval.json                               format, agents, scenes, seeds (checked on resume)
+      .mpa-output.json                        marks the folder as an `mpa eval` output
+      eval.json                               format, agents, scenes, seeds
+      settings.json                           the settings that decide an episode's result, with their hash
+                                              (max_steps, model folders): a resume with others is refused
       episodes/AGENT/SCENE/seedS/             record (ours), hugsim/ (HUGSIM's format), metrics.json
       summary.json, tables.md, tables.csv     (``mpa.evaluation.tables``)
 
@@ -11,11 +14,15 @@ skipping the episodes that have one."""
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from mpa.errors import FormatError, InputError
+from mpa.storage.names import check_name, inside
+from mpa.storage.outputs import claim_output
+from mpa.storage.settings import check_settings
 
 FORMAT = "mpa-eval/1"
 METRICS = ("rc", "nc", "dac", "ttc", "com", "hdscore")
@@ -33,11 +40,19 @@ class EvalJob:
 
 
 def safe_agent_dir(agent: str) -> str:
+    check_name(agent, "agent name")
     return agent.replace(":", "_").replace("+", "_").replace("=", "")
 
 
 def episode_dir(out: Path, job: EvalJob) -> Path:
-    return Path(out) / "episodes" / safe_agent_dir(job.agent) / job.scene / f"seed{job.seed}"
+    """The episode's folder; agent and scene names are checked to be plain names and the path to
+    lie inside ``out``."""
+    folder = Path(out) / "episodes" / safe_agent_dir(job.agent) / check_name(job.scene, "scene id") / f"seed{job.seed}"
+    return inside(out, folder)
+
+
+def _settings(max_steps: int, models: tuple[str, ...]) -> dict:
+    return {"format": FORMAT, "max_steps": int(max_steps), "models": [str(Path(m).resolve()) for m in models]}
 
 
 def run_job(job: EvalJob, out: str) -> dict:
@@ -46,15 +61,15 @@ def run_job(job: EvalJob, out: str) -> dict:
 
     from mpa.agents import make_agent
     from mpa.config import SimConfig
-    from mpa.records.atomic import write_text
     from mpa.records.hugsim_format import write_hugsim
     from mpa.scene.io import load_scene
     from mpa.sim.runner import run_episode
+    from mpa.storage.atomic import write_text
 
     folder = episode_dir(Path(out), job)
     done = folder / "metrics.json"
     if done.is_file():
-        return json.loads(done.read_text())
+        return _stored_row(done, job)
     torch.set_num_threads(1)
     scene = load_scene(job.path)
     rec = run_episode(
@@ -74,6 +89,26 @@ def run_job(job: EvalJob, out: str) -> dict:
         "steps": rec.num_steps,
     }
     write_text(done, json.dumps(row))
+    return row
+
+
+def _stored_row(path: Path, job: EvalJob) -> dict:
+    """A finished episode's metrics, checked to be of this job (same settings)."""
+    try:
+        row = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise FormatError(path, None, f"not JSON ({exc}); delete this episode folder to rerun it") from exc
+    if not isinstance(row, dict):
+        raise FormatError(path, None, "expected a JSON object")
+    for key, want in (("agent", job.agent), ("scene", job.scene), ("seed", job.seed), ("max_steps", job.max_steps)):
+        if row.get(key) != want:
+            raise FormatError(path, key, f"{row.get(key)!r} in the stored episode, {want!r} asked")
+    if [str(Path(m).resolve()) for m in row.get("models", [])] != [str(Path(m).resolve()) for m in job.models]:
+        raise FormatError(path, "models", f"{row.get('models')!r} in the stored episode, {list(job.models)!r} asked")
+    for key in METRICS:
+        v = row.get(key)
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+            raise FormatError(path, key, f"expected a finite number, got {v!r}")
     return row
 
 
@@ -110,27 +145,44 @@ def evaluate(
 ) -> list[dict]:
     """All episodes; returns their metric rows in job order. ``models``: checkpoint folders
     searched before assets/ (agent options ``adapter=NAME`` / ``value=NAME``)."""
-    from mpa.records.atomic import write_text
+    from mpa.storage.atomic import write_text
 
     if not agents or not scenes or not seeds:
         raise InputError("an evaluation needs at least one agent, one scene and one seed")
+    for a in agents:
+        check_name(a, "agent name")
+    for sid, _path, _split in scenes:
+        check_name(sid, "scene id")
     check_agents(agents, tuple(str(m) for m in models))
     out = Path(out)
-    spec = {"format": FORMAT, "max_steps": max_steps}
     meta_path = out / "eval.json"
     if meta_path.is_file():
         try:
             old = json.loads(meta_path.read_text())
-        except json.JSONDecodeError as exc:
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise FormatError(meta_path, None, f"not JSON ({exc})") from exc
-        if old.get("format") != FORMAT:
-            raise FormatError(
-                meta_path, "format", f"results of another version ({old.get('format')!r}, want {FORMAT!r})"
+        if not isinstance(old, dict) or old.get("format") != FORMAT:
+            got = old.get("format") if isinstance(old, dict) else old
+            raise FormatError(meta_path, "format", f"results of another version ({got!r}, want {FORMAT!r})")
+        if "max_steps" in old and old["max_steps"] != max_steps:  # folders made before settings.json
+            raise InputError(
+                f"{out}: resuming `mpa eval` with other settings than the run in this folder: "
+                f"max_steps: {old['max_steps']} in the folder, {max_steps} now"
             )
-        if old.get("max_steps") != max_steps:
-            raise FormatError(meta_path, "max_steps", f"{old.get('max_steps')} in the folder, {max_steps} asked")
-    out.mkdir(parents=True, exist_ok=True)
-    write_text(meta_path, json.dumps({**spec, "agents": agents, "seeds": seeds, "scenes": [s[0] for s in scenes]}))
+    claim_output(out, "mpa eval", legacy=("eval.json",))
+    check_settings(out / "settings.json", _settings(max_steps, tuple(str(m) for m in models)), "mpa eval")
+    write_text(
+        meta_path,
+        json.dumps(
+            {
+                "format": FORMAT,
+                "max_steps": max_steps,
+                "agents": agents,
+                "seeds": seeds,
+                "scenes": [s[0] for s in scenes],
+            }
+        ),
+    )
     jobs = plan_jobs(agents, scenes, seeds, max_steps, models)
     from mpa.parallel import run_tasks
 

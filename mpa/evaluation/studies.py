@@ -179,7 +179,7 @@ def plot(study: Study, values: tuple, table: dict, base: str, path: Path) -> Non
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from mpa.records.atomic import atomic_path
+    from mpa.storage.atomic import atomic_path
 
     splits = sorted(table)
     fig, axes = plt.subplots(1, max(len(splits), 1), figsize=(4.6 * max(len(splits), 1), 3.6), squeeze=False)
@@ -223,13 +223,15 @@ def run_study(
 ) -> dict:
     from mpa.evaluation.run import evaluate
     from mpa.evaluation.tables import write_tables
-    from mpa.records.atomic import write_text
+    from mpa.storage.atomic import write_text
 
     if study not in STUDIES:
         raise InputError(f"unknown study {study!r}; known: {', '.join(STUDIES)}")
     s = STUDIES[study]
     values = study_values(s, cfg)
-    root = Path(root)
+    from mpa.storage.outputs import claim_output
+
+    root = claim_output(Path(root), "mpa study", legacy=("study.json", "eval"))
     models = prepare(study, root, cfg, say)
     agents = [agent_for(study, cfg.base, v) for v in values]
     rows = evaluate(agents, scenes, seeds, root / "eval", cfg.workers, None, max_steps, progress, models)

@@ -64,7 +64,7 @@ def csv_text(summary: dict) -> str:
 
 
 def write_tables(out: Path, rows: list[dict], agents: list[str]) -> dict:
-    from mpa.records.atomic import write_text
+    from mpa.storage.atomic import write_text
 
     summary = summarize(rows)
     write_text(Path(out) / "summary.json", json.dumps({"format": FORMAT, "agents": summary}, indent=1))

@@ -34,6 +34,9 @@ from mpa.sim.rewards import PRINCIPLE_NAMES
 
 ASSETS = Path(__file__).resolve().parents[2] / "assets" / "mpa"
 BASES = ("ad-mlp", "ltf", "vad")
+MAX_SAMPLES = 1000  # each sample is a denoising chain: bounds memory and time of one decision
+MAX_INFERENCE_STEPS = 1000
+MAX_GUIDANCE = 1000.0
 WEIGHT_SCALE = (0.0, 1.0, 1.0, 1.0)  # the agent's multipliers of the caller's weights: no progress term
 
 
@@ -56,8 +59,12 @@ class MPAConfig:
     def __post_init__(self) -> None:
         if self.base not in BASES:
             raise InputError(f"unknown MPA base policy {self.base!r}; known: {', '.join(BASES)}")
-        if self.samples < 1:
-            raise InputError("MPA needs k >= 1 samples")
+        if not 1 <= self.samples <= MAX_SAMPLES:
+            raise InputError(f"MPA samples k must be 1..{MAX_SAMPLES}, got {self.samples}")
+        if self.inference_steps is not None and not 1 <= self.inference_steps <= MAX_INFERENCE_STEPS:
+            raise InputError(f"MPA denoising steps must be 1..{MAX_INFERENCE_STEPS}, got {self.inference_steps}")
+        if not (np.isfinite(self.guidance) and 0 <= self.guidance <= MAX_GUIDANCE):
+            raise InputError(f"MPA guidance scale must be a finite number in [0, {MAX_GUIDANCE}], got {self.guidance}")
         if len(self.weights) != 4 or not all(np.isfinite(self.weights)) or min(self.weights) < 0:
             raise InputError(f"MPA weights must be 4 finite non-negative numbers, got {self.weights}")
         if self.margin is not None and not (np.isfinite(self.margin) and self.margin >= 0):

@@ -7,7 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mpa.records.atomic import atomic_path
+from mpa.storage.atomic import atomic_path
 
 
 def canvas(lo: np.ndarray, hi: np.ndarray, scale: float, background=(245, 245, 245)):

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mpa.records.atomic import atomic_path
+from mpa.storage.atomic import atomic_path
 from mpa.records.episode import EpisodeRecord
 
 

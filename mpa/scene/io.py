@@ -23,8 +23,10 @@ import numpy as np
 from safetensors.numpy import load_file, save
 
 from mpa.errors import FormatError
-from mpa.records.atomic import write_bytes, write_text
 from mpa.scene.model import AGENT_KINDS, CONTROLLERS, AgentSpec, Lane, Scene
+from mpa.storage.atomic import write_bytes, write_text
+from mpa.storage.names import check_name
+from mpa.storage.outputs import staged_folder
 
 SCENE_JSON = "scene.json"
 ARRAYS = "arrays.safetensors"
@@ -91,6 +93,42 @@ def save_scene(scene: Scene, folder: str | Path) -> Path:
     return folder
 
 
+SCENE_FILES = frozenset({SCENE_JSON, ARRAYS, SPLATS})
+
+
+def is_scene_folder(folder: Path) -> bool:
+    """``folder`` holds a scene.json of our format (a folder we may replace)."""
+    try:
+        meta = json.loads((Path(folder) / SCENE_JSON).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return False
+    return isinstance(meta, dict) and meta.get("format") == "mpa-scene/1"
+
+
+def read_scene_id(folder: str | Path) -> str:
+    """The validated id of a scene folder, without loading its arrays."""
+    jpath = Path(folder) / SCENE_JSON
+    try:
+        meta = json.loads(jpath.read_text())
+    except FileNotFoundError:
+        raise FormatError(jpath, None, "missing file of the scene folder") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise FormatError(jpath, None, f"invalid JSON ({exc})") from exc
+    if not isinstance(meta, dict):
+        raise FormatError(jpath, None, f"expected a JSON object, got {type(meta).__name__}")
+    return check_name(_need(meta, "id", jpath, "", str), "scene id", jpath, "id")
+
+
+def write_scene(scene: Scene, folder: str | Path) -> Path:
+    """Save ``scene`` as ``folder`` atomically: the folder appears whole or not at all, and an
+    existing folder is replaced only when it is a scene folder holding nothing but scene files."""
+    folder = Path(folder)
+    check_name(scene.id, "scene id")
+    with staged_folder(folder, is_scene_folder, lambda rel: rel in SCENE_FILES, "a scene folder") as tmp:
+        save_scene(scene, tmp)
+    return folder
+
+
 def _need(obj: dict, key: str, path: Path, where: str, kind=None):
     if not isinstance(obj, dict) or key not in obj:
         raise FormatError(path, f"{where}{key}", "missing")
@@ -111,6 +149,13 @@ def _number(obj: dict, key: str, path: Path, where: str, positive: bool = True, 
             path, f"{where}{key}", f"must be a {'positive ' if positive else ''}finite number, got {value!r}"
         )
     return float(value)
+
+
+def _strings(value: list, path: Path, field: str) -> list[str]:
+    for j, v in enumerate(value):
+        if not isinstance(v, str):
+            raise FormatError(path, f"{field}[{j}]", f"expected a lane id (str), got {type(v).__name__}")
+    return value
 
 
 def _points(value, path: Path, field: str, dim: int) -> np.ndarray:
@@ -135,9 +180,16 @@ def load_scene(folder: str | Path) -> Scene:
             raise FormatError(p, None, "missing file of the scene folder")
     try:
         meta = json.loads(jpath.read_text())
-    except json.JSONDecodeError as exc:
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise FormatError(jpath, None, f"invalid JSON ({exc})") from exc
-    scene_id = _need(meta, "id", jpath, "", str)
+    if not isinstance(meta, dict):
+        raise FormatError(jpath, None, f"expected a JSON object, got {type(meta).__name__}")
+    scene_id = check_name(_need(meta, "id", jpath, "", str), "scene id", jpath, "id")  # ids become folder names
+    for key in ("town", "split", "description"):
+        if key in meta and not isinstance(meta[key], str):
+            raise FormatError(jpath, key, f"expected str, got {type(meta[key]).__name__}")
+    if not isinstance(meta.get("meta", {}), dict):
+        raise FormatError(jpath, "meta", "must be an object")
     dt = _number(meta, "dt", jpath, "")
     speed_limit = _number(meta, "speed_limit", jpath, "")
     lanes = []
@@ -148,11 +200,13 @@ def load_scene(folder: str | Path) -> Scene:
                 id=_need(lane, "id", jpath, where, str),
                 centerline=_points(_need(lane, "centerline", jpath, where), jpath, where + "centerline", 2),
                 width=_number(lane, "width", jpath, where),
-                successors=tuple(_need(lane, "successors", jpath, where, list)),
+                successors=tuple(_strings(_need(lane, "successors", jpath, where, list), jpath, where + "successors")),
                 speed_limit=_number(lane, "speed_limit", jpath, where, default=speed_limit),
             )
         )
     ids = {lane.id for lane in lanes}
+    if len(ids) != len(lanes):
+        raise FormatError(jpath, "lanes", "lane ids are not unique")
     for i, lane in enumerate(lanes):
         for s in lane.successors:
             if s not in ids:
@@ -177,8 +231,11 @@ def load_scene(folder: str | Path) -> Scene:
         params = a.get("params", {})
         if not isinstance(params, dict):
             raise FormatError(jpath, where + "params", "must be an object")
+        agent_id = a.get("id", str(i))
+        if not isinstance(agent_id, (str, int)) or isinstance(agent_id, bool):
+            raise FormatError(jpath, where + "id", f"expected str, got {type(agent_id).__name__}")
         if controller in ("idm", "log_idm"):
-            lane_ids = _need(params, "lanes", jpath, where + "params.", list)
+            lane_ids = _strings(_need(params, "lanes", jpath, where + "params.", list), jpath, where + "params.lanes")
             for lid in lane_ids:
                 if lid not in ids:
                     raise FormatError(jpath, where + "params.lanes", f"unknown lane id {lid!r}")
@@ -189,7 +246,7 @@ def load_scene(folder: str | Path) -> Scene:
             _points(_need(params, "path", jpath, where + "params."), jpath, where + "params.path", 2)
             _number(params, "speed", jpath, where + "params.")
             _number(params, "start_time", jpath, where + "params.", positive=False, default=0.0)
-        agents.append(AgentSpec(a.get("id", str(i)), kind, *map(float, size), controller, params))
+        agents.append(AgentSpec(str(agent_id), kind, *map(float, size), controller, params))
     try:
         arrays = load_file(str(apath))
     except Exception as exc:  # safetensors raises its own error types

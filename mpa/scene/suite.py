@@ -8,16 +8,15 @@ turn). Building is deterministic from the seed; each scene folder appears atomic
 from __future__ import annotations
 
 import json
-import os
-import shutil
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
 from mpa.errors import InputError
-from mpa.records.atomic import write_text
 from mpa.scene.generator import LAYOUTS, SAFETY_KINDS, build_scene
-from mpa.scene.io import save_scene
+from mpa.scene.io import is_scene_folder, write_scene
+from mpa.storage.atomic import write_text
+from mpa.storage.names import check_name, inside
 
 PRESETS = {
     "default": {"train": 60, "in_domain": 20, "unseen": 30, "safety_critical": 10},
@@ -70,13 +69,9 @@ def custom_jobs(seed: int, town: str, count: int, safety_critical: bool) -> list
 
 def _build_one(job: SceneJob, out: str) -> dict:
     scene = build_scene(job.seed, job.town, job.layout, job.safety, split=job.split)
-    final = Path(out) / scene.id
-    if not (final / "scene.json").is_file():
-        tmp = Path(out) / f".tmp-{scene.id}-{os.getpid()}"
-        shutil.rmtree(tmp, ignore_errors=True)
-        save_scene(scene, tmp)
-        shutil.rmtree(final, ignore_errors=True)
-        os.replace(tmp, final)  # the folder appears whole or not at all
+    final = inside(out, Path(out) / check_name(scene.id, "scene id"))
+    if not is_scene_folder(final):
+        write_scene(scene, final)  # appears whole or not at all; a foreign folder is refused
     return {"id": scene.id, "split": job.split, "town": job.town, "layout": scene.meta["layout"], "safety": job.safety}
 
 
