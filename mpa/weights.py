@@ -40,3 +40,21 @@ def load_weights(model: torch.nn.Module, path: Path, kind: str, device: str | No
     model.load_state_dict(state)
     dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
     return model.to(dev).eval()
+
+
+def build_and_load(make, cfg, cfg_path: Path, weights: Path, kind: str, device: str | None) -> torch.nn.Module:
+    """Build the model of a validated config and load (and check) its weights."""
+    try:
+        model = make(cfg)
+    except (RuntimeError, ValueError, AssertionError, MemoryError) as exc:
+        raise FormatError(cfg_path, "config", f"cannot build a {kind} model from it ({exc})") from exc
+    try:
+        model = load_weights(model, weights, kind, device)
+    except (RuntimeError, ValueError, TypeError) as exc:
+        if isinstance(exc, FormatError):
+            raise
+        raise FormatError(weights, None, f"cannot load the {kind} weights ({exc})") from exc
+    for name, tensor in model.state_dict().items():
+        if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+            raise FormatError(weights, name, "holds NaN or infinite values")
+    return model

@@ -20,6 +20,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from mpa.errors import FormatError, InputError
+from mpa.storage.jsonfile import read_json
 from mpa.storage.names import check_name, inside
 from mpa.storage.outputs import claim_output
 from mpa.storage.settings import check_settings
@@ -94,12 +95,7 @@ def run_job(job: EvalJob, out: str) -> dict:
 
 def _stored_row(path: Path, job: EvalJob) -> dict:
     """A finished episode's metrics, checked to be of this job (same settings)."""
-    try:
-        row = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise FormatError(path, None, f"not JSON ({exc}); delete this episode folder to rerun it") from exc
-    if not isinstance(row, dict):
-        raise FormatError(path, None, "expected a JSON object")
+    row = read_json(path, "episode's metrics", kind=dict)
     for key, want in (("agent", job.agent), ("scene", job.scene), ("seed", job.seed), ("max_steps", job.max_steps)):
         if row.get(key) != want:
             raise FormatError(path, key, f"{row.get(key)!r} in the stored episode, {want!r} asked")
@@ -157,12 +153,9 @@ def evaluate(
     out = Path(out)
     meta_path = out / "eval.json"
     if meta_path.is_file():
-        try:
-            old = json.loads(meta_path.read_text())
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise FormatError(meta_path, None, f"not JSON ({exc})") from exc
-        if not isinstance(old, dict) or old.get("format") != FORMAT:
-            got = old.get("format") if isinstance(old, dict) else old
+        old = read_json(meta_path, "evaluation file", kind=dict)
+        if old.get("format") != FORMAT:
+            got = old.get("format")
             raise FormatError(meta_path, "format", f"results of another version ({got!r}, want {FORMAT!r})")
         if "max_steps" in old and old["max_steps"] != max_steps:  # folders made before settings.json
             raise InputError(

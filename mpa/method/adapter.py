@@ -9,8 +9,10 @@ import numpy as np
 import torch
 from torch import nn
 
+from mpa import checks as c
 from mpa.method.diffusion import DiffusionConfig, MultiModeDenoiser
 from mpa.policies import features as F
+from mpa.policies.models import POLICY_NAMES
 
 
 @dataclass(frozen=True)
@@ -21,6 +23,17 @@ class AdapterConfig:
     horizon: int = F.HORIZON
     cond_dim: int = 128
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+
+    def __post_init__(self) -> None:
+        c.check_choice(self.base, "base", POLICY_NAMES)
+        c.check_int(self.latent_dim, "latent_dim", 1, c.MAX_DIM)
+        c.check_int(self.ego_dim, "ego_dim", 1, c.MAX_DIM)
+        c.check_int(self.horizon, "horizon", 1, c.MAX_HORIZON)
+        c.check_int(self.cond_dim, "cond_dim", 1, c.MAX_DIM)
+        c.check_nested(self, "diffusion", DiffusionConfig)
+        if self.diffusion.horizon != self.horizon:
+            got = self.diffusion.horizon
+            raise c.ConfigError("diffusion.horizon", f"must equal horizon ({self.horizon}), got {got}")
 
 
 def _mlp(sizes: list[int]) -> nn.Sequential:

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from mpa import checks as c
 from mpa.errors import InputError
 from mpa.method.adapter import _mlp
 from mpa.method.diffusion import DiffusionConfig, MultiModeDenoiser
@@ -33,6 +34,19 @@ class DiffusionPlannerConfig:
     cond_dim: int = 128
     seed: int = 0
     diffusion: DiffusionConfig = field(default_factory=lambda: DiffusionConfig(modes=1, relax=0.0))
+
+    def __post_init__(self) -> None:
+        c.set_checked(self, "image_hw", c.check_ints(self.image_hw, "image_hw", 2, 1, c.MAX_IMAGE))
+        c.check_int(self.cameras, "cameras", 1, c.MAX_CAMERAS)
+        c.check_int(self.width, "width", 4, c.MAX_WIDTH, multiple=4)  # 4 attention heads
+        c.check_int(self.ego_dim, "ego_dim", 1, c.MAX_DIM)
+        c.check_int(self.horizon, "horizon", 1, c.MAX_HORIZON)
+        c.check_int(self.cond_dim, "cond_dim", 1, c.MAX_DIM)
+        c.check_int(self.seed, "seed", 0, c.MAX_SEED)
+        c.check_nested(self, "diffusion", DiffusionConfig)
+        if self.diffusion.horizon != self.horizon:
+            got = self.diffusion.horizon
+            raise c.ConfigError("diffusion.horizon", f"must equal horizon ({self.horizon}), got {got}")
 
 
 class DiffusionPlanner(nn.Module):

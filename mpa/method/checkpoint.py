@@ -1,5 +1,6 @@
 """Checkpoints of the method's models: ``model.safetensors`` + ``config.json`` (kind, config,
-training summary). Loading checks the kind and every tensor's name and shape."""
+training summary). Loading checks the kind, every config field (``mpa.checks``) and every
+tensor's name and shape."""
 
 from __future__ import annotations
 
@@ -9,8 +10,11 @@ from pathlib import Path
 
 from torch import nn
 
+from mpa.checks import ConfigError, config_from_dict
 from mpa.errors import FormatError, InputError
-from mpa.weights import load_weights, save_weights
+from mpa.policies.features import check_config_features
+from mpa.storage.jsonfile import read_json
+from mpa.weights import build_and_load, save_weights
 
 
 def _kinds() -> dict:
@@ -25,27 +29,8 @@ def _kinds() -> dict:
     }
 
 
-def config_from_dict(cls, raw: dict):
-    """A (possibly nested) frozen config dataclass from JSON; lists become tuples."""
-    import typing
-
-    hints = typing.get_type_hints(cls)
-    unknown = set(raw) - set(hints)
-    if unknown:
-        raise TypeError(f"unknown config field {sorted(unknown)[0]!r}")
-    kwargs = {}
-    for name, value in raw.items():
-        t = hints[name]
-        if dataclasses.is_dataclass(t) and isinstance(value, dict):
-            value = config_from_dict(t, value)
-        elif isinstance(value, list):
-            value = tuple(value)
-        kwargs[name] = value
-    return cls(**kwargs)
-
-
 def save_model(model: nn.Module, folder: str | Path, training: dict | None = None) -> Path:
-    from mpa.records.atomic import write_text
+    from mpa.storage.atomic import write_text
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -58,21 +43,27 @@ def save_model(model: nn.Module, folder: str | Path, training: dict | None = Non
 
 
 def load_model(folder: str | Path, kind: str, device: str | None = None) -> nn.Module:
+    kinds = _kinds()
+    if kind not in kinds:
+        raise InputError(f"unknown checkpoint kind {kind!r}; known: {', '.join(kinds)}")
     folder = Path(folder)
     cfg_path, weights = folder / "config.json", folder / "model.safetensors"
     for p in (cfg_path, weights):
         if not p.is_file():
             raise FormatError(p, None, f"missing file of the {kind} checkpoint")
+    meta = read_json(cfg_path, f"{kind} checkpoint config")
+    if not isinstance(meta, dict):
+        raise FormatError(cfg_path, None, f"expected a JSON object, got {type(meta).__name__}")
+    if meta.get("kind") != kind:
+        raise FormatError(cfg_path, "kind", f"a {meta.get('kind')!r} checkpoint, expected {kind!r}")
+    if "config" not in meta:
+        raise FormatError(cfg_path, "config", "missing")
+    model_cls, cfg_cls = kinds[kind]
     try:
-        meta = json.loads(cfg_path.read_text())
-    except json.JSONDecodeError as exc:
-        raise FormatError(cfg_path, None, f"not JSON ({exc})") from exc
-    if not isinstance(meta, dict) or meta.get("kind") != kind:
-        got = meta.get("kind") if isinstance(meta, dict) else None
-        raise FormatError(cfg_path, "kind", f"a {got!r} checkpoint, expected {kind!r}")
-    model_cls, cfg_cls = _kinds()[kind]
-    try:
-        cfg = config_from_dict(cfg_cls, meta["config"])
-    except (TypeError, KeyError, InputError) as exc:
+        cfg = config_from_dict(cfg_cls, meta["config"], "config.")
+    except ConfigError as exc:
+        raise FormatError(cfg_path, exc.field, exc.problem) from None
+    except InputError as exc:
         raise FormatError(cfg_path, "config", f"invalid {kind} config ({exc})") from exc
-    return load_weights(model_cls(cfg), weights, kind, device)
+    check_config_features(cfg, cfg_path, "config.")
+    return build_and_load(model_cls, cfg, cfg_path, weights, kind, device)

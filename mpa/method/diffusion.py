@@ -14,10 +14,12 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from mpa import checks as c
 from mpa.errors import InputError
 from mpa.method.unet import ConditionalUnet1D
 
 SCHEDULERS = ("ddpm", "ddim")
+BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")  # what both schedulers support
 
 
 @dataclass(frozen=True)
@@ -32,10 +34,19 @@ class DiffusionConfig:
     relax: float = 0.02  # weight of the mean-over-modes term added to the min (0: pure winner-takes-all)
 
     def __post_init__(self) -> None:
-        if self.scheduler not in SCHEDULERS:
-            raise InputError(f"unknown scheduler {self.scheduler!r}; known: {', '.join(SCHEDULERS)}")
-        if self.modes < 1 or not (1 <= self.inference_steps <= self.train_steps):
-            raise InputError("diffusion needs modes >= 1 and 1 <= inference_steps <= train_steps")
+        if self.scheduler not in SCHEDULERS:  # the message the CLI options have always given
+            raise c.ConfigError("scheduler", f"unknown scheduler {self.scheduler!r}; known: {', '.join(SCHEDULERS)}")
+        c.check_int(self.modes, "modes", 1, c.MAX_MODES)
+        c.check_int(self.horizon, "horizon", 1, c.MAX_HORIZON)
+        c.check_int(self.train_steps, "train_steps", 1, c.MAX_DIFFUSION_STEPS)
+        c.check_int(self.inference_steps, "inference_steps", 1, self.train_steps)
+        c.check_choice(self.beta_schedule, "beta_schedule", BETA_SCHEDULES)
+        widths = c.check_ints(self.widths, "widths", 2, 1, c.MAX_WIDTH)
+        for i, w in enumerate(widths):  # GroupNorm(min(8, w), w) needs 8 | w above 8
+            if w > 8 and w % 8:
+                raise c.ConfigError(f"widths[{i}]", f"must be at most 8 or a multiple of 8, got {w}")
+        c.set_checked(self, "widths", widths)
+        c.check_float(self.relax, "relax", 0.0, 10.0)
 
 
 def make_scheduler(kind: str, cfg: DiffusionConfig):

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from mpa import checks as c
 from mpa.method.adapter import _mlp
 from mpa.policies import features as F
 from mpa.policies.models import ImageBackbone, PolicyConfig
@@ -36,6 +37,19 @@ class QConfig:
     bev_res: float = 1.5
     bev_channels: int = 6
     lookup_offsets: tuple[float, ...] = (-1.0, 0.0, 1.0)  # [m] beside the path
+
+    def __post_init__(self) -> None:
+        c.check_choice(self.encoder, "encoder", ("ltf",))
+        c.set_checked(self, "image_hw", c.check_ints(self.image_hw, "image_hw", 2, 1, c.MAX_IMAGE))
+        c.check_int(self.token_dim, "token_dim", 4, c.MAX_WIDTH, multiple=4)  # 4 attention heads
+        c.check_int(self.bev_grid, "bev_grid", 1, c.MAX_GRID)
+        c.check_int(self.hidden, "hidden", 4, c.MAX_WIDTH, multiple=4)
+        c.check_int(self.ego_dim, "ego_dim", 1, c.MAX_DIM)
+        c.check_int(self.horizon, "horizon", 1, c.MAX_HORIZON)
+        c.check_int(self.bev_size, "bev_size", self.bev_grid, c.MAX_RASTER, multiple=self.bev_grid)
+        c.check_float(self.bev_res, "bev_res", 0.0, 100.0, lo_open=True)
+        c.check_int(self.bev_channels, "bev_channels", 1, c.MAX_CHANNELS)
+        c.set_checked(self, "lookup_offsets", c.check_floats(self.lookup_offsets, "lookup_offsets", 16, -100.0, 100.0))
 
 
 class BEVEncoder(nn.Module):

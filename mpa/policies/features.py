@@ -6,8 +6,11 @@ so training and deployment compute the same features.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
+from mpa.errors import FormatError
 from mpa.geometry import polyline_interp, polyline_project, world_to_ego
 
 HISTORY = 4  # past poses at 0.5 s (2 log steps) spacing
@@ -102,3 +105,10 @@ def set_feature_normalizer(mean_buf, std_buf, ego: np.ndarray) -> None:
     std = ego.std(0)
     mean_buf.copy_(torch.as_tensor(ego.mean(0)))
     std_buf.copy_(torch.as_tensor(np.where(std < 1e-2, 1.0, std)))
+
+
+def check_config_features(cfg: object, path: Path, prefix: str = "") -> None:
+    """A loaded config must match this version's feature layout (ego features, plan length)."""
+    for name, want in (("ego_dim", EGO_DIM), ("horizon", HORIZON)):
+        if hasattr(cfg, name) and getattr(cfg, name) != want:
+            raise FormatError(path, f"{prefix}{name}", f"{getattr(cfg, name)}, but the features have {want}")

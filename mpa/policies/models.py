@@ -18,8 +18,11 @@ import numpy as np
 import torch
 from torch import nn
 
+from mpa import checks as c
 from mpa.errors import FormatError, InputError
 from mpa.policies import features as F
+from mpa.storage.jsonfile import read_json
+from mpa.weights import build_and_load
 
 POLICY_NAMES = ("ad-mlp", "ltf", "vad")
 
@@ -39,17 +42,33 @@ class PolicyConfig:
     queries: int = 8
 
     def __post_init__(self) -> None:
-        if self.name not in POLICY_NAMES:
-            raise InputError(f"unknown policy {self.name!r}; known: {', '.join(POLICY_NAMES)}")
+        if self.name not in POLICY_NAMES:  # the message the CLI has always given
+            raise c.ConfigError("name", f"unknown policy {self.name!r}; known: {', '.join(POLICY_NAMES)}")
+        c.set_checked(self, "image_hw", c.check_ints(self.image_hw, "image_hw", 2, 1, c.MAX_IMAGE))
+        c.check_int(self.cameras, "cameras", 1, c.MAX_CAMERAS)
+        c.check_int(self.ego_dim, "ego_dim", 1, c.MAX_DIM)
+        c.check_int(self.horizon, "horizon", 1, c.MAX_HORIZON)
+        c.check_int(self.width, "width", 4, c.MAX_WIDTH, multiple=4)  # 4 attention heads
+        c.check_int(self.latent_dim, "latent_dim", 1, c.MAX_DIM)
+        c.check_int(self.bev_grid, "bev_grid", 1, c.MAX_GRID)
+        c.check_int(self.bev_channels, "bev_channels", 1, c.MAX_CHANNELS)
+        c.check_int(self.bev_size, "bev_size", self.bev_grid, c.MAX_RASTER, multiple=self.bev_grid)
+        c.check_int(self.queries, "queries", 1, c.MAX_QUERIES)
 
     @staticmethod
     def from_json(path: Path) -> PolicyConfig:
+        """The validated config of a policy checkpoint's config.json (its ``training`` summary
+        ignored); a FormatError naming the file and field otherwise."""
+        path = Path(path)
+        raw = read_json(path, "policy config")
+        if not isinstance(raw, dict):
+            raise FormatError(path, None, f"expected a JSON object, got {type(raw).__name__}")
         try:
-            raw = json.loads(path.read_text())
-            raw["image_hw"] = tuple(raw["image_hw"])
-            return PolicyConfig(**raw)
-        except (OSError, json.JSONDecodeError, TypeError, KeyError) as exc:
-            raise FormatError(path, None, f"invalid policy config ({exc})") from exc
+            cfg = c.config_from_dict(PolicyConfig, {k: v for k, v in raw.items() if k != "training"})
+        except c.ConfigError as exc:
+            raise FormatError(path, exc.field, exc.problem) from None
+        F.check_config_features(cfg, path)
+        return cfg
 
 
 class BasePolicy(nn.Module):
@@ -255,7 +274,7 @@ def make_policy(name: str, **overrides) -> BasePolicy:
 
 
 def save_policy(policy: BasePolicy, folder: str | Path, extra: dict | None = None) -> Path:
-    from mpa.records.atomic import write_text
+    from mpa.storage.atomic import write_text
     from mpa.weights import save_weights
 
     folder = Path(folder)
@@ -273,13 +292,5 @@ def load_policy(folder: str | Path, device: str | None = None) -> BasePolicy:
     for p in (cfg_path, weights):
         if not p.is_file():
             raise FormatError(p, None, "missing file of the policy checkpoint")
-    raw = json.loads(cfg_path.read_text())
-    raw.pop("training", None)
-    try:
-        raw["image_hw"] = tuple(raw["image_hw"])
-        cfg = PolicyConfig(**raw)
-    except (TypeError, KeyError, InputError) as exc:
-        raise FormatError(cfg_path, None, f"invalid policy config ({exc})") from exc
-    from mpa.weights import load_weights
-
-    return load_weights(MODELS[cfg.name](cfg), weights, f"{cfg.name} policy", device)
+    cfg = PolicyConfig.from_json(cfg_path)
+    return build_and_load(MODELS[cfg.name], cfg, cfg_path, weights, f"{cfg.name} policy", device)

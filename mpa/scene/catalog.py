@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
+import os
+from pathlib import Path, PurePosixPath, PureWindowsPath
 
-from mpa.errors import FormatError
+from mpa.errors import FormatError, InputError
+from mpa.storage.jsonfile import read_json
 
 REPO_SCENES = Path(__file__).resolve().parents[2] / "scenes"
 
@@ -14,26 +15,60 @@ def scenes_root() -> Path:
     return REPO_SCENES
 
 
-def list_scenes(root: Path | None = None) -> list[dict]:
-    """Entries of scenes/manifest.json; it may include a sub-manifest (the built suite)."""
-    root = root or scenes_root()
-    manifest = root / "manifest.json"
+def _read_manifest(manifest: Path) -> dict:
     if not manifest.is_file():
         raise FormatError(manifest, None, "scene manifest not found")
-    try:
-        entries = json.loads(manifest.read_text())["scenes"]
-    except (json.JSONDecodeError, KeyError, TypeError) as exc:
-        raise FormatError(manifest, "scenes", f"invalid manifest ({exc})") from exc
+    return read_json(manifest, "scene manifest", kind=dict)
+
+
+def _relative_path(value: object, manifest: Path, field: str) -> PurePosixPath:
+    """A manifest path: relative, below the manifest's folder (no absolute path, no '..')."""
+    if not isinstance(value, str) or not value:
+        raise FormatError(manifest, field, f"expected a relative folder path, got {value!r}")
+    rel = PurePosixPath(value.replace("\\", "/"))
+    if rel.is_absolute() or PureWindowsPath(value).drive or ".." in rel.parts:
+        raise FormatError(manifest, field, f"{value!r} points outside the scenes folder (absolute or '..')")
+    return rel
+
+
+def list_scenes(root: Path | None = None, built: bool = False) -> list[dict]:
+    """Entries ``{"id", "split", "path"}`` of ROOT/manifest.json (``path`` resolved under
+    ROOT), validated: ids and splits safe names, paths relative and inside ROOT. With
+    ``built``, each entry also says whether its scene folder exists (``"built": bool``)."""
+    from mpa.storage.names import check_name
+
+    root = Path(root or scenes_root())
+    manifest = root / "manifest.json"
+    data = _read_manifest(manifest)
+    if "scenes" not in data:
+        raise FormatError(manifest, "scenes", "missing")
+    entries = data["scenes"]
+    if not isinstance(entries, list):
+        raise FormatError(manifest, "scenes", f"expected a list of entries, got {type(entries).__name__}")
     out = []
     for i, e in enumerate(entries):
+        where = f"scenes[{i}]"
+        if not isinstance(e, dict):
+            raise FormatError(manifest, where, f"expected an object, got {type(e).__name__}")
         for k in ("id", "split", "path"):
             if k not in e:
-                raise FormatError(manifest, f"scenes[{i}].{k}", "missing")
-        out.append({"id": e["id"], "split": e["split"], "path": str((root / e["path"]).resolve())})
+                raise FormatError(manifest, f"{where}.{k}", "missing")
+        check_name(e["id"], "scene id", manifest, f"{where}.id")
+        check_name(e["split"], "split", manifest, f"{where}.split")
+        rel = _relative_path(e["path"], manifest, f"{where}.path")
+        row = {"id": e["id"], "split": e["split"], "path": str((root / rel).resolve())}
+        if built:
+            row["built"] = (Path(row["path"]) / "scene.json").is_file()
+        out.append(row)
     return out
 
 
-def resolve_scene(name_or_path: str) -> Path:
+def resolve_scene(name_or_path: str | os.PathLike) -> Path:
+    """A scene folder given as a path, else the bundled scene of that id."""
+    if isinstance(name_or_path, os.PathLike):
+        name_or_path = os.fspath(name_or_path)
+    if not isinstance(name_or_path, str) or not name_or_path:
+        raise InputError(f"expected a scene folder or bundled scene id, got {name_or_path!r}")
     p = Path(name_or_path)
     if p.is_dir():
         return p

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import shapely
 
-from mpa.errors import FormatError
+from mpa.errors import FormatError, InputError, MPAError
 from mpa.geometry import cumulative_length, polyline_interp, polyline_project
 from mpa.scene.model import AgentSpec, Lane, Scene
 from mpa.scene.roads import resample
@@ -42,6 +42,16 @@ KINDS = {
 }
 
 
+MAX_FILE_BYTES = 256 * 2**20
+MAX_COORD = 1e7  # [m] |x|, |y| of any point (UTM coordinates stay below)
+MAX_EXTENT = 2000.0  # [m] side of the lanelet network's bounding box (splats fill it on a grid)
+MAX_LANE_LENGTH = 100_000.0  # [m] all lanelet centre lines together
+MAX_OUTSIDE = 1000.0  # [m] how far outside the lanelet network's bounding box a state may lie
+MAX_SPEED = 100.0  # [m/s]
+MAX_TIME_STEP = 1_000_000
+MAX_OBSTACLE_SIZE = 100.0  # [m]
+
+
 def _num(v) -> float:
     """A CommonRoad value that may be an Interval / AngleInterval: its midpoint."""
     if hasattr(v, "start") and hasattr(v, "end"):
@@ -64,14 +74,103 @@ def _pos(p) -> np.ndarray:
 def _box(shape, where: str, path: Path) -> tuple[float, float]:
     name = type(shape).__name__
     if hasattr(shape, "length") and hasattr(shape, "width"):
-        return float(shape.length), float(shape.width)
-    if hasattr(shape, "radius"):
-        return 2 * float(shape.radius), 2 * float(shape.radius)
-    if hasattr(shape, "shapely_object"):  # polygon / shape group: its minimum rotated rectangle
+        size = float(shape.length), float(shape.width)
+    elif hasattr(shape, "radius"):
+        size = 2 * float(shape.radius), 2 * float(shape.radius)
+    elif hasattr(shape, "shapely_object"):  # polygon / shape group: its minimum rotated rectangle
         rect = np.asarray(shape.shapely_object.minimum_rotated_rectangle.exterior.coords)[:4]
+        if len(rect) < 3:
+            raise FormatError(path, f"{where}.shape", f"degenerate {name}")
         e = np.linalg.norm(np.diff(rect[:3], axis=0), axis=1)
-        return float(e.max()), float(e.min())
-    raise FormatError(path, f"{where}.shape", f"unsupported obstacle shape {name}")
+        size = float(e.max()), float(e.min())
+    else:
+        raise FormatError(path, f"{where}.shape", f"unsupported obstacle shape {name}")
+    if not all(np.isfinite(v) and 0.0 < v <= MAX_OBSTACLE_SIZE for v in size):
+        raise FormatError(path, f"{where}.shape", f"size {size} m: expected positive sizes up to {MAX_OBSTACLE_SIZE} m")
+    return size
+
+
+def _finite(values, path: Path, field: str, what: str, lo: float = -np.inf, hi: float = np.inf) -> np.ndarray:
+    """``values`` as floats, all finite and within [lo, hi]; a FormatError naming the field otherwise."""
+    try:
+        arr = np.asarray(values, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise FormatError(path, field, f"{what} is not numeric ({exc})") from exc
+    bad = ~np.isfinite(arr) | (arr < lo) | (arr > hi)
+    if bad.any():
+        at = np.argwhere(bad)[0] if arr.ndim else ()
+        index = f" (at index {at[0]})" if arr.ndim else ""
+        problem = "is NaN or infinite" if not np.isfinite(arr[tuple(at)]) else f"is outside [{lo:g}, {hi:g}]"
+        raise FormatError(path, field, f"{what} {arr[tuple(at)]:g}{index} {problem}")
+    return arr
+
+
+def _check_state(state, path: Path, field: str, box: np.ndarray, time_step: bool = True) -> None:
+    """A CommonRoad state: position inside the map's (padded) bounds, finite orientation,
+    velocity and time step (interval values are checked at their midpoints)."""
+    try:
+        xy = _pos(state.position)
+    except (TypeError, AttributeError, ValueError) as exc:
+        raise FormatError(path, f"{field}.position", f"unsupported position ({exc})") from exc
+    _finite(xy, path, f"{field}.position", "position")
+    lo, hi = box[0] - MAX_OUTSIDE, box[1] + MAX_OUTSIDE
+    if (xy < lo).any() or (xy > hi).any():
+        raise FormatError(
+            path,
+            f"{field}.position",
+            f"{xy.round(2).tolist()} lies more than {MAX_OUTSIDE:g} m outside the lanelet network "
+            f"({lo.round(1).tolist()} .. {hi.round(1).tolist()})",
+        )
+    checks = [("orientation", -100.0, 100.0), ("velocity", -MAX_SPEED, MAX_SPEED)]
+    for name, lo_v, hi_v in checks + ([("time_step", 0, MAX_TIME_STEP)] if time_step else []):
+        raw = getattr(state, name, None)
+        if raw is None and name != "time_step":
+            continue
+        try:
+            value = _num(raw)
+        except (TypeError, ValueError, AttributeError) as exc:
+            raise FormatError(path, f"{field}.{name}", f"not a number ({exc})") from exc
+        _finite(value, path, f"{field}.{name}", name.replace("_", " "), lo_v, hi_v)
+
+
+def _check_scenario(path: Path, scenario, problems) -> None:
+    """Every number the import uses, before anything is built: finite coordinates inside a
+    bounded map, finite bounded states and time step, lanelet polylines of >= 2 points."""
+    _finite(scenario.dt, path, "timeStepSize", "time step size", 1e-4, 10.0)
+    lanelets = scenario.lanelet_network.lanelets
+    if not lanelets:
+        raise FormatError(path, "lanelet", "scenario has no lanelets")
+    total = 0.0
+    lows, highs = [], []
+    for ll in lanelets:
+        where = f"lanelet[{ll.lanelet_id}]"
+        for side in ("left_vertices", "right_vertices", "center_vertices"):
+            v = _finite(getattr(ll, side), path, f"{where}.{side}", "a point", -MAX_COORD, MAX_COORD)
+            if v.ndim != 2 or v.shape[1] != 2 or len(v) < 2:
+                raise FormatError(path, f"{where}.{side}", f"{len(v)} points: a lanelet bound needs at least 2")
+            lows.append(v.min(0))
+            highs.append(v.max(0))
+        total += float(np.linalg.norm(np.diff(ll.center_vertices, axis=0), axis=1).sum())
+    box = np.array([np.min(lows, 0), np.max(highs, 0)])
+    extent = box[1] - box[0]
+    if (extent > MAX_EXTENT).any():
+        raise FormatError(
+            path, "lanelet", f"the lanelet network spans {extent.round(1).tolist()} m; at most {MAX_EXTENT:g} m a side"
+        )
+    if total > MAX_LANE_LENGTH:
+        raise FormatError(path, "lanelet", f"{total:.0f} m of lanelets; at most {MAX_LANE_LENGTH:g} m")
+    for kind, obstacles in (
+        ("dynamicObstacle", scenario.dynamic_obstacles),
+        ("staticObstacle", scenario.static_obstacles),
+    ):
+        for obs in obstacles:
+            where = f"{kind}[{obs.obstacle_id}]"
+            _check_state(obs.initial_state, path, f"{where}.initialState", box)
+            pred = getattr(obs, "prediction", None)
+            for j, st in enumerate(getattr(getattr(pred, "trajectory", None), "state_list", None) or []):
+                _check_state(st, path, f"{where}.trajectory.state[{j}]", box)
+    for pid, pp in problems.planning_problem_dict.items():
+        _check_state(pp.initial_state, path, f"planningProblem[{pid}].initialState", box, time_step=False)
 
 
 def _resample_track(times: np.ndarray, xy: np.ndarray, yaw: np.ndarray, v: np.ndarray, t_out: np.ndarray):
@@ -124,23 +223,45 @@ def _lane_path_from(net_lanes: dict, start: int, goal: set[int] | None, min_leng
 def import_commonroad(xml: str | Path, ego_obstacle: int | None = None, town: str = "B", seed: int = 0) -> Scene:
     from commonroad.common.file_reader import CommonRoadFileReader
 
+    from mpa.storage.names import check_name
+
     path = Path(xml)
+    if ego_obstacle is not None and (isinstance(ego_obstacle, bool) or not isinstance(ego_obstacle, int)):
+        raise InputError(f"ego_obstacle must be an obstacle id (an integer), got {ego_obstacle!r}")
     if not path.is_file():
         raise FormatError(path, None, "CommonRoad file not found")
+    check_name(path.stem, "scene id (the file name without .xml)", path, "file name")
+    if path.stat().st_size > MAX_FILE_BYTES:
+        raise FormatError(path, None, f"{path.stat().st_size} bytes: larger than {MAX_FILE_BYTES} for a scenario")
     try:
         scenario, problems = CommonRoadFileReader(str(path)).open()
     except Exception as exc:  # commonroad-io raises many kinds of errors on bad XML
         raise FormatError(path, None, f"cannot read CommonRoad scenario ({type(exc).__name__}: {exc})") from exc
+    _check_scenario(path, scenario, problems)
+    try:
+        return _import(path, scenario, problems, ego_obstacle, town, seed)
+    except MPAError:
+        raise
+    except (ValueError, IndexError, shapely.errors.GEOSException) as exc:  # geometry the checks did not foresee
+        raise FormatError(path, None, f"cannot build a scene from it ({type(exc).__name__}: {exc})") from exc
+
+
+def _import(path: Path, scenario, problems, ego_obstacle: int | None, town: str, seed: int) -> Scene:
     net = scenario.lanelet_network
     lanelets = {ll.lanelet_id: ll for ll in net.lanelets}
-    if not lanelets:
-        raise FormatError(path, "lanelet", "scenario has no lanelets")
     dt_in = float(scenario.dt)
     # --- ego start and route
     if ego_obstacle is not None:
         obs = scenario.obstacle_by_id(ego_obstacle)
-        if obs is None or obs not in scenario.dynamic_obstacles:
-            raise FormatError(path, f"dynamicObstacle[{ego_obstacle}]", "no dynamic obstacle with this id")
+        field = f"dynamicObstacle[{ego_obstacle}]"
+        if obs is None:
+            raise FormatError(path, field, "no dynamic obstacle with this id (--ego-obstacle)")
+        if obs not in scenario.dynamic_obstacles:
+            raise FormatError(
+                path, field, f"obstacle {ego_obstacle} is a {type(obs).__name__}: the ego must be a dynamic obstacle"
+            )
+        if not hasattr(obs.prediction, "trajectory"):
+            raise FormatError(path, f"{field}.prediction", "the ego vehicle needs a recorded trajectory")
         states = [obs.initial_state] + list(obs.prediction.trajectory.state_list)
         start_xy, start_yaw, start_v = _pos(states[0].position), _num(states[0].orientation), _num(states[0].velocity)
         goal = None
@@ -156,9 +277,14 @@ def import_commonroad(xml: str | Path, ego_obstacle: int | None = None, town: st
             for ids in lg.values():
                 goal |= set(ids)
         else:
-            for gs in pp.goal.state_list:
+            for j, gs in enumerate(pp.goal.state_list):
                 if hasattr(gs, "position"):
-                    goal |= set(net.find_lanelet_by_position([_pos(gs.position)])[0])
+                    try:
+                        gxy = _pos(gs.position)
+                    except (TypeError, AttributeError) as exc:
+                        raise FormatError(path, f"planningProblem.goalState[{j}].position", str(exc)) from exc
+                    _finite(gxy, path, f"planningProblem.goalState[{j}].position", "position", -MAX_COORD, MAX_COORD)
+                    goal |= set(net.find_lanelet_by_position([gxy])[0])
     start_ids = net.find_lanelet_by_position([start_xy])[0]
     if not start_ids:
         raise FormatError(
@@ -266,6 +392,13 @@ def import_commonroad(xml: str | Path, ego_obstacle: int | None = None, town: st
         rows.append(np.tile([xy[0], xy[1], yaw, 0.0], (LOG_STEPS, 1)))
         valid.append(np.ones(LOG_STEPS, bool))
         parked.append((np.array([xy[0], xy[1], yaw]), (length, width, 1.6)))
+    if not specs:
+        raise FormatError(
+            path,
+            "dynamicObstacle",
+            "no obstacle to import: the scenario has no dynamic or static obstacle present at its start "
+            "(a scene needs at least one agent besides the ego)",
+        )
     return _finish(
         path,
         scenario,

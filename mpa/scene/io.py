@@ -25,6 +25,7 @@ from safetensors.numpy import load_file, save
 from mpa.errors import FormatError
 from mpa.scene.model import AGENT_KINDS, CONTROLLERS, AgentSpec, Lane, Scene
 from mpa.storage.atomic import write_bytes, write_text
+from mpa.storage.jsonfile import read_json
 from mpa.storage.names import check_name
 from mpa.storage.outputs import staged_folder
 
@@ -99,8 +100,8 @@ SCENE_FILES = frozenset({SCENE_JSON, ARRAYS, SPLATS})
 def is_scene_folder(folder: Path) -> bool:
     """``folder`` holds a scene.json of our format (a folder we may replace)."""
     try:
-        meta = json.loads((Path(folder) / SCENE_JSON).read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        meta = read_json(Path(folder) / SCENE_JSON, "scene file")
+    except FormatError:
         return False
     return isinstance(meta, dict) and meta.get("format") == "mpa-scene/1"
 
@@ -108,14 +109,7 @@ def is_scene_folder(folder: Path) -> bool:
 def read_scene_id(folder: str | Path) -> str:
     """The validated id of a scene folder, without loading its arrays."""
     jpath = Path(folder) / SCENE_JSON
-    try:
-        meta = json.loads(jpath.read_text())
-    except FileNotFoundError:
-        raise FormatError(jpath, None, "missing file of the scene folder") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise FormatError(jpath, None, f"invalid JSON ({exc})") from exc
-    if not isinstance(meta, dict):
-        raise FormatError(jpath, None, f"expected a JSON object, got {type(meta).__name__}")
+    meta = read_json(jpath, "scene folder", kind=dict)
     return check_name(_need(meta, "id", jpath, "", str), "scene id", jpath, "id")
 
 
@@ -178,12 +172,7 @@ def load_scene(folder: str | Path) -> Scene:
     for p in (jpath, apath):
         if not p.is_file():
             raise FormatError(p, None, "missing file of the scene folder")
-    try:
-        meta = json.loads(jpath.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise FormatError(jpath, None, f"invalid JSON ({exc})") from exc
-    if not isinstance(meta, dict):
-        raise FormatError(jpath, None, f"expected a JSON object, got {type(meta).__name__}")
+    meta = read_json(jpath, "scene folder", kind=dict)
     scene_id = check_name(_need(meta, "id", jpath, "", str), "scene id", jpath, "id")  # ids become folder names
     for key in ("town", "split", "description"):
         if key in meta and not isinstance(meta[key], str):
@@ -268,6 +257,9 @@ def load_scene(folder: str | Path) -> Scene:
             raise FormatError(apath, name, f"expected shape {shape}, got {arr.shape}")
         if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
             raise FormatError(apath, name, "holds NaN or inf")
+    if len(arrays["ground_points"]) == 0:  # HUGSIM's DAC would score every drive 0
+        where, field = (folder / SPLATS, "semantic") if splats is not None else (apath, "ground_points")
+        raise FormatError(where, field, "no ground points (road / ground splats): the drivable-area check needs them")
     if len(arrays["route"]) < 2:
         raise FormatError(apath, "route", "needs at least 2 points")
     if len(arrays["ego_log"]) < 1:

@@ -24,6 +24,7 @@ from pathlib import Path
 
 from mpa.errors import FormatError, InputError
 from mpa.storage.atomic import write_text
+from mpa.storage.jsonfile import read_json
 
 MARKER = ".mpa-output.json"
 
@@ -43,10 +44,7 @@ def _marker_kind(folder: Path) -> str | None:
     path = folder / MARKER
     if not path.is_file():
         return None
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise FormatError(path, None, f"damaged output marker ({exc})") from exc
+    data = read_json(path, "output marker", max_bytes=1 << 16)
     if not isinstance(data, dict) or not isinstance(data.get("kind"), str):
         raise FormatError(path, "kind", "damaged output marker: expected an object with a string 'kind'")
     return data["kind"]

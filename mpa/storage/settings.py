@@ -13,6 +13,7 @@ from pathlib import Path
 
 from mpa.errors import FormatError, InputError
 from mpa.storage.atomic import write_text
+from mpa.storage.jsonfile import read_json
 
 
 def canonical(settings: dict) -> str:
@@ -42,10 +43,7 @@ def check_settings(path: str | Path, settings: dict, command: str) -> str:
     settings = json.loads(canonical(settings))
     digest = settings_hash(settings)
     if path.is_file():
-        try:
-            old = json.loads(path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise FormatError(path, None, f"not JSON ({exc})") from exc
+        old = read_json(path, "run settings file")
         if not isinstance(old, dict) or not isinstance(old.get("settings"), dict):
             raise FormatError(path, "settings", "missing or not an object")
         if old.get("hash") != digest:
