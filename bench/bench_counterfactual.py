@@ -7,7 +7,7 @@ at policy resolution, 1 vs 2 workers.
 from __future__ import annotations
 
 import json
-import shutil
+import tempfile
 import time
 from pathlib import Path
 
@@ -26,11 +26,10 @@ def main(seed: int = typer.Option(0, help="seed"), out: Path = Path("bench/resul
     cfg = GenerateConfig(horizon=5, beams=4, frame_stride=16, seed=seed, image_hw=(48, 84))
     results = {"scenes": [s.name for s in scenes]}
     for workers in (1, 2):
-        tmp = Path(f"out/bench_cf_{workers}")
-        shutil.rmtree(tmp, ignore_errors=True)
-        t0 = time.perf_counter()
-        m = generate(scenes, tmp, cfg, workers=workers)
-        dt = time.perf_counter() - t0
+        with tempfile.TemporaryDirectory(prefix="bench_cf_") as tmp:  # a fresh folder: nothing of the user's is removed
+            t0 = time.perf_counter()
+            m = generate(scenes, Path(tmp) / "data", cfg, workers=workers)
+            dt = time.perf_counter() - t0
         results[f"workers_{workers}"] = {
             "transitions": m["transitions"],
             "seconds": dt,

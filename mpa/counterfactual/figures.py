@@ -3,25 +3,70 @@ dataset statistics (counts per mode, return histograms, rejections per filter) a
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from mpa.counterfactual.generate import SHARDS
+from mpa.counterfactual.generate import load_manifest, read_shard
+from mpa.errors import InputError, MPAError
 from mpa.geometry import box_corners, ego_to_world
 from mpa.records.canvas import canvas, write_png
 
 
-def fan(data_dir: str | Path, scene, out: str | Path, frame: int | None = None, px_per_m: float = 6.0) -> Path:
-    import zarr
+def scene_for_shard(data_dir: str | Path, sid: str, entry: dict | None = None):
+    """(scene, None) for the shard of scene ``sid``, or (None, why) when it cannot be found.
 
-    root = zarr.open_group(str(Path(data_dir) / SHARDS / scene.id), mode="r")
-    tr = {k: np.asarray(root[f"transitions/{k}"][:]) for k in ("state", "plan", "frame", "collided")}
-    ego = np.asarray(root["states/ego"][:])
+    From the dataset's provenance: the scene folder recorded in the manifest (or in the shard),
+    if it still holds the scene of this id; otherwise the bundled scene of this id."""
+    from mpa.scene.catalog import list_scenes
+    from mpa.scene.io import load_scene
+
+    if entry is None:
+        entry = load_manifest(data_dir)["shards"].get(sid, {})
+    candidates, why = [], []
+    if isinstance(entry.get("scene_dir"), str):
+        candidates.append(Path(entry["scene_dir"]))
+    else:
+        try:
+            attrs, _ = read_shard(data_dir, sid, names=())
+            if isinstance(attrs.get("scene_dir"), str):
+                candidates.append(Path(attrs["scene_dir"]))
+        except MPAError as exc:
+            why.append(str(exc))
+    try:
+        candidates += [Path(e["path"]) for e in list_scenes() if e["id"] == sid]
+    except (MPAError, OSError) as exc:
+        why.append(f"bundled scenes unavailable ({exc})")
+    for folder in candidates:
+        if not (folder / "scene.json").is_file():
+            why.append(f"{folder}: no scene folder there")
+            continue
+        try:
+            scene = load_scene(folder)
+        except MPAError as exc:
+            why.append(str(exc))
+            continue
+        if scene.id != sid:
+            why.append(f"{folder} now holds scene {scene.id!r}")
+            continue
+        return scene, None
+    return None, "; ".join(why) or "no scene folder recorded and no bundled scene of this id"
+
+
+def fan(data_dir: str | Path, scene, out: str | Path, frame: int | None = None, px_per_m: float = 6.0) -> Path:
+    names = ("states/ego",) + tuple(f"transitions/{k}" for k in ("state", "plan", "frame", "collided"))
+    _, arrays = read_shard(data_dir, scene.id, names=names)
+    tr = {k: arrays[f"transitions/{k}"] for k in ("state", "plan", "frame", "collided")}
+    ego = arrays["states/ego"]
     frames = np.unique(tr["frame"])
-    f0 = frames[0] if frame is None else frame
+    if not len(frames):
+        raise InputError(f"the shard of scene {scene.id!r} holds no transitions: no fan to draw")
+    if frame is not None and frame not in frames:
+        raise InputError(f"frame {frame} of scene {scene.id!r} is not a reference frame ({frames.tolist()})")
+    f0 = int(frames[0] if frame is None else frame)
+    if f0 >= len(scene.ego_log):
+        raise InputError(f"frame {f0} lies beyond the drive of scene {scene.id!r}: is this the shard's scene?")
     sel = tr["frame"] == f0
     poses = ego[tr["state"][sel], :3]
     worlds = ego_to_world(tr["plan"][sel], poses)
@@ -59,11 +104,12 @@ def statistics(data_dir: str | Path, out: str | Path) -> dict:
     from mpa.counterfactual.generate import load_shards
 
     data_dir = Path(data_dir)
-    m = json.loads((data_dir / "manifest.json").read_text())
+    m = load_manifest(data_dir)
     d = load_shards(data_dir)
-    counts = np.zeros((3, 7), np.int64)
-    for r, s in d["mode"]:
-        counts[r, s] += 1
+    mode = d["mode"].astype(np.int64)
+    top = mode.max(0) + 1 if len(mode) else (0, 0)
+    counts = np.zeros((max(3, int(top[0])), max(7, int(top[1]))), np.int64)
+    np.add.at(counts, (mode[:, 0], mode[:, 1]), 1)
     totals = d["returns"].sum(1)
     hist, edges = np.histogram(totals, bins=24)
     rej_lat = sum(v["rejected_lateral"] for v in m["shards"].values())

@@ -7,19 +7,26 @@ per-principle T-step returns come from executing its plan for T steps from the s
 to them.
 
     DATA/
-      manifest.json                       config, per-shard counts
+      .mpa-output.json                    the folder is the output of `mpa counterfactual generate`
+      settings.json                       the full GenerateConfig (checked on resume)
+      manifest.json                       config, per-shard counts and provenance (scene folder)
       shards/SCENE_ID/ (zarr)             states/{images, bev, ego, features (history)}; transitions/{state, plan,
                                           base_plan, mode, rewards (T, 4), returns (4,), best,
                                           collided, done, depth, frame}
-A shard appears atomically (built in a temp folder, renamed), so a rerun skips finished
-scenes and an interrupted run leaves no shard that a reader would accept.
+                                          attrs: format, scene, scene_dir, counts, config, arrays
+                                          (per array: shape, dtype, chunk count, sha256)
+
+A shard is named by its scene id, here and in the manifest. It appears atomically (built in a
+temp folder, renamed), so a rerun skips finished scenes and an interrupted run leaves no shard
+that a reader would accept; every reader verifies each array against its recorded checksum.
 """
 
 from __future__ import annotations
 
 import json
-import os
-import shutil
+import math
+import re
+import sys
 import zlib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -30,8 +37,55 @@ from mpa.counterfactual.augment import AugmentConfig
 from mpa.counterfactual.beam import BeamConfig, beam_search
 from mpa.errors import FormatError, InputError
 from mpa.policies import features as F
+from mpa.scene.io import read_scene_id
+from mpa.storage.checksums import read_zarr_array, write_zarr_array
+from mpa.storage.names import check_name, inside
 
 SHARDS = "shards"
+MANIFEST = "manifest.json"
+SETTINGS = "settings.json"
+MANIFEST_FORMAT = "mpa-counterfactual/1"
+SHARD_FORMAT = "mpa-counterfactual-shard/1"
+COMMAND = "mpa counterfactual generate"
+STATE_ARRAYS = ("images", "bev", "ego", "features")
+# transition arrays: dtype and trailing shape (T: the horizon), also of an empty shard
+TRANSITION_ARRAYS = {
+    "state": (np.int64, ()),
+    "plan": (np.float32, (F.HORIZON, 2)),
+    "base_plan": (np.float32, (F.HORIZON, 2)),
+    "mode": (np.int16, (2,)),
+    "rewards": (np.float32, ("T", 4)),
+    "returns": (np.float32, (4,)),
+    "best": (np.float32, (F.HORIZON, 2)),
+    "collided": (np.bool_, ()),
+    "done": (np.bool_, ()),
+    "depth": (np.int16, ()),
+    "frame": (np.int32, ()),
+}
+COUNT_KEYS = ("transitions", "states", "rejected_lateral", "rejected_reward", "collided")
+MAX_BEAMS, MAX_DEPTH, MAX_FRAME_STRIDE, MAX_IMAGE_SIDE = 64, 24, 100_000, 1024
+_ARRAY_NAMES = "|".join(STATE_ARRAYS + tuple(TRANSITION_ARRAYS))
+_SHARD_FILE = re.compile(
+    rf"zarr\.json|(states|transitions)/zarr\.json|(states|transitions)/({_ARRAY_NAMES})/(zarr\.json|c(/\d+)+)"
+)
+REGENERATE = f"regenerate it: rerun `{COMMAND}` with the same --out and settings"
+
+
+def _int(value, name: str, lo: int, hi: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not lo <= value <= hi:
+        raise InputError(f"{name} must be an integer in {lo}..{hi}, not {value!r}")
+    return int(value)
+
+
+def _real(value, name: str, lo: float, hi: float, open_lo: bool = False) -> float:
+    ok = (
+        isinstance(value, (int, float, np.integer, np.floating))
+        and not isinstance(value, bool)
+        and math.isfinite(value)
+    )
+    if not ok or value > hi or value < lo or (open_lo and value == lo):
+        raise InputError(f"{name} must be a finite number in {'(' if open_lo else '['}{lo}, {hi}], not {value!r}")
+    return float(value)
 
 
 @dataclass(frozen=True)
@@ -55,12 +109,41 @@ class GenerateConfig:
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
     def __post_init__(self) -> None:
-        if not 1 <= self.horizon <= 2 * F.HORIZON:
+        put = object.__setattr__  # frozen: normalise numpy scalars to plain numbers (stored as JSON)
+        if not isinstance(self.base, str) or not self.base.strip():
+            raise InputError(f"the base agent must be a non-empty name, not {self.base!r}")
+        if isinstance(self.horizon, (int, np.integer)) and not isinstance(self.horizon, bool):
+            put(self, "horizon", int(self.horizon))
+        if (
+            not isinstance(self.horizon, int)
+            or isinstance(self.horizon, bool)
+            or not 1 <= self.horizon <= 2 * F.HORIZON
+        ):
             raise InputError(
                 f"counterfactual horizon T must be 1..{2 * F.HORIZON} steps (the plan's 3 s), not {self.horizon}"
             )
-        if self.depth < 0:
+        if isinstance(self.depth, (int, np.integer)) and not isinstance(self.depth, bool) and self.depth < 0:
             raise InputError(f"beam depth must be >= 0 (0: the horizon), not {self.depth}")
+        put(self, "beams", _int(self.beams, "beams (K, --beams)", 1, MAX_BEAMS))
+        put(self, "depth", _int(self.depth, "beam depth (--depth, 0: the horizon)", 0, MAX_DEPTH))
+        put(self, "frame_stride", _int(self.frame_stride, "frame stride (--frame-stride)", 1, MAX_FRAME_STRIDE))
+        put(self, "seed", _int(self.seed, "seed (--seed)", 0, 2**63 - 1))
+        put(self, "gamma", _real(self.gamma, "gamma", 0.0, 1.0, open_lo=True))
+        put(self, "lateral_limit", _real(self.lateral_limit, "lateral_limit", 0.0, 1e6, open_lo=True))
+        put(self, "min_step_reward", _real(self.min_step_reward, "min_step_reward", -1e30, 1e30))
+        if not isinstance(self.cameras, (bool, np.bool_)):
+            raise InputError(f"cameras must be true or false, not {self.cameras!r}")
+        put(self, "cameras", bool(self.cameras))
+        hw = tuple(self.image_hw) if isinstance(self.image_hw, (tuple, list)) else ()
+        if len(hw) != 2:
+            raise InputError(f"image_hw must be (height, width), not {self.image_hw!r}")
+        put(self, "image_hw", tuple(_int(v, n, 8, MAX_IMAGE_SIDE) for v, n in zip(hw, ("image height", "image width"))))
+        w = tuple(self.weights) if isinstance(self.weights, (tuple, list)) else ()
+        if len(w) != 4:
+            raise InputError(f"weights must be 4 numbers (one per principle), not {self.weights!r}")
+        put(self, "weights", tuple(_real(v, "each principle weight", -1e6, 1e6) for v in w))
+        if not isinstance(self.augment, AugmentConfig):
+            raise InputError(f"augment must be an AugmentConfig, not {type(self.augment).__name__}")
 
     @property
     def beam_depth(self) -> int:
@@ -87,20 +170,181 @@ def _state_at(engine, scene, t: int):
     )
 
 
-def generate_shard(scene_dir: str, out: str, cfg: GenerateConfig) -> dict:
-    """Generate (or skip, if present) the shard of one scene; returns its counts."""
+# --- shards on disk --------------------------------------------------------------------------
+
+
+def _group_attrs(folder: Path) -> dict | None:
+    """The attributes of the zarr group at ``folder`` (read as JSON), or None."""
+    try:
+        meta = json.loads((folder / "zarr.json").read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return None
+    if not isinstance(meta, dict) or meta.get("node_type") != "group" or not isinstance(meta.get("attributes"), dict):
+        return None
+    return meta["attributes"]
+
+
+def _is_shard(folder: Path) -> bool:
+    """A shard this command wrote (our format marker, or a shard from before the marker)."""
+    attrs = _group_attrs(folder)
+    if attrs is None:
+        return False
+    legacy = "format" not in attrs and {"scene", "counts", "config"} <= set(attrs)
+    return attrs.get("format") == SHARD_FORMAT or legacy
+
+
+def _shard_file(rel: str) -> bool:
+    return _SHARD_FILE.fullmatch(rel) is not None
+
+
+def _diff(old: dict, new: dict) -> list[str]:
+    keys = sorted(set(old) | set(new))
+    return [
+        f"{k}: {json.dumps(old.get(k))} in the shard, {json.dumps(new.get(k))} now"
+        for k in keys
+        if old.get(k) != new.get(k)
+    ]
+
+
+def _check_counts(counts: object, path: object, field: str) -> dict:
+    if not isinstance(counts, dict):
+        raise FormatError(path, field, f"expected an object of counts, got {type(counts).__name__}")
+    for k in COUNT_KEYS:
+        v = counts.get(k)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise FormatError(path, f"{field}.{k}", f"expected a non-negative integer, got {v!r}")
+    per_mode = counts.get("per_mode", {})
+    if not isinstance(per_mode, dict) or not all(
+        isinstance(v, int) and not isinstance(v, bool) for v in per_mode.values()
+    ):
+        raise FormatError(path, f"{field}.per_mode", "expected an object of integer counts")
+    return counts
+
+
+def shard_path(out: str | Path, sid: str) -> Path:
+    """The folder of scene ``sid``'s shard inside ``out`` (a safe name, never outside ``out``)."""
+    out = Path(out)
+    check_name(sid, "scene id")
+    return inside(out, out / SHARDS / sid)
+
+
+def read_shard(out: str | Path, sid: str, names: tuple[str, ...] | None = None) -> tuple[dict, dict]:
+    """(attrs, arrays) of the shard of scene ``sid``, every array verified against its recorded
+    shape, dtype, chunk count and checksum (a FormatError naming the shard and array otherwise).
+
+    ``names``: the arrays to read (``"states/ego"``, ``"transitions/plan"``, ...; all by default)."""
     import zarr
 
+    path = Path(out) / SHARDS / check_name(sid, "shard (scene id)", Path(out) / MANIFEST, "shards")
+    if not (path / "zarr.json").is_file():
+        raise FormatError(path, None, f"shard missing (the manifest lists it); {REGENERATE}")
+    try:
+        root = zarr.open_group(str(path), mode="r")
+        attrs = dict(root.attrs)
+    except Exception as exc:
+        raise FormatError(path, None, f"not a readable zarr group ({type(exc).__name__}: {exc})") from exc
+    if "format" not in attrs and "arrays" not in attrs:
+        raise FormatError(
+            path, "arrays", f"no checksums recorded: the shard was written before shards were verified; {REGENERATE}"
+        )
+    if attrs.get("format") != SHARD_FORMAT:
+        raise FormatError(path, "format", f"expected {SHARD_FORMAT!r}, got {attrs.get('format')!r}")
+    records = attrs.get("arrays")
+    if not isinstance(records, dict):
+        raise FormatError(path, "arrays", f"no checksums recorded (got {type(records).__name__}); {REGENERATE}")
+    if attrs.get("scene") != sid:
+        raise FormatError(path, "scene", f"the shard holds scene {attrs.get('scene')!r}, but is listed as {sid!r}")
+    _check_counts(attrs.get("counts"), path, "counts")
+    if not isinstance(attrs.get("config"), dict):
+        raise FormatError(path, "config", "missing or not an object")
+    wanted = names or tuple(f"states/{k}" for k in STATE_ARRAYS) + tuple(f"transitions/{k}" for k in TRANSITION_ARRAYS)
+    arrays = {}
+    for name in wanted:
+        if name not in records:
+            raise FormatError(path, f"arrays.{name}", f"no checksum recorded for this array; {REGENERATE}")
+        try:
+            arrays[name] = read_zarr_array(root, name, records[name], path)
+        except FormatError as exc:
+            raise FormatError(exc.path, exc.field, f"{exc.problem}; {REGENERATE}") from exc
+    _check_shard_arrays(arrays, attrs, path)
+    return attrs, arrays
+
+
+def _check_shard_arrays(arrays: dict, attrs: dict, path: Path) -> None:
+    """Lengths and indices agree (the data matches its checksums; this guards the records)."""
+    n_states = {len(v) for k, v in arrays.items() if k.startswith("states/")}
+    n_trans = {len(v) for k, v in arrays.items() if k.startswith("transitions/")}
+    if len(n_states) > 1 or len(n_trans) > 1:
+        raise FormatError(path, "arrays", "arrays of the shard differ in length")
+    counts = attrs["counts"]
+    if n_trans and counts["transitions"] != next(iter(n_trans)):
+        raise FormatError(path, "counts.transitions", f"{counts['transitions']} but the arrays hold {n_trans.pop()}")
+    if n_states and counts["states"] != next(iter(n_states)):
+        raise FormatError(path, "counts.states", f"{counts['states']} but the arrays hold {n_states.pop()}")
+    state = arrays.get("transitions/state")
+    if state is not None and len(state) and (state.min() < 0 or state.max() >= counts["states"]):
+        raise FormatError(path, "transitions/state", f"state indices outside 0..{counts['states'] - 1}")
+    for name, ndim in (("transitions/mode", 2), ("transitions/returns", 2), ("transitions/plan", 3), ("states/ego", 2)):
+        if name in arrays and arrays[name].ndim != ndim:
+            raise FormatError(path, name, f"expected {ndim} dimensions, got shape {arrays[name].shape}")
+    mode = arrays.get("transitions/mode")
+    if mode is not None and len(mode) and (mode.shape[1] != 2 or mode.min() < 0):
+        raise FormatError(path, "transitions/mode", "expected (rotation, scale) labels >= 0")
+
+
+def _write_shard(tmp: Path, states: dict, trans: dict, attrs: dict) -> None:
+    import zarr
+
+    root = zarr.open_group(str(tmp), mode="w")
+    sg, tg = root.create_group("states"), root.create_group("transitions")
+    records = {}
+    for k, v in states.items():
+        records[f"states/{k}"] = write_zarr_array(sg, k, np.stack(v), 64)
+    horizon = attrs["config"]["horizon"]
+    for k, (dtype, tail) in TRANSITION_ARRAYS.items():
+        v = trans[k]
+        tail = tuple(horizon if d == "T" else d for d in tail)
+        arr = np.concatenate(v) if v else np.zeros((0, *tail), dtype)
+        records[f"transitions/{k}"] = write_zarr_array(tg, k, arr, 1024)
+    root.attrs.update({**attrs, "arrays": records})
+
+
+def _existing_shard(final: Path, sid: str, cfg_dict: dict) -> dict | None:
+    """The counts of a finished shard of this scene and settings (None: build it)."""
+    if not (final / "zarr.json").is_file() or not _is_shard(final):
+        return None  # absent, or foreign (then staged_folder refuses to replace it)
+    attrs = _group_attrs(final) or {}
+    if attrs.get("format") != SHARD_FORMAT or "arrays" not in attrs:
+        return None  # written before checksums: ours, rebuilt
+    old = attrs.get("config")
+    if isinstance(old, dict) and old != cfg_dict:  # JSON values (1 == 1.0)
+        raise InputError(
+            f"{final}: the shard was generated with other settings ({'; '.join(_diff(old, cfg_dict))}); "
+            "use another --out (or the shard's settings)"
+        )
+    try:
+        attrs, _ = read_shard(final.parent.parent, sid)
+    except FormatError as exc:
+        print(f"warning: rebuilding a damaged shard: {exc}", file=sys.stderr)
+        return None
+    return dict(attrs["counts"])
+
+
+def generate_shard(scene_dir: str, out: str, cfg: GenerateConfig) -> dict:
+    """Generate (or skip, if present with the same settings) the shard of one scene; returns its counts."""
     from mpa.agents import make_agent
     from mpa.policies.dataset import drive_length
     from mpa.scene.io import load_scene
     from mpa.sim.engine import Engine
+    from mpa.storage.outputs import check_replaceable, staged_folder
 
     scene = load_scene(scene_dir)
-    final = Path(out) / SHARDS / scene.id
-    if (final / "zarr.json").is_file():
-        root = zarr.open_group(str(final), mode="r")
-        return dict(root.attrs["counts"])
+    final = shard_path(out, scene.id)
+    cfg_dict = _jsonable(cfg)
+    counts = _existing_shard(final, scene.id, cfg_dict)
+    if counts is not None:
+        return counts
+    check_replaceable(final, _is_shard, _shard_file, "a counterfactual shard")  # refuse before the work
     engine = Engine(scene)
     agent = make_agent(cfg.base)
     renderer = None
@@ -196,20 +440,15 @@ def generate_shard(scene_dir: str, out: str, cfg: GenerateConfig) -> dict:
             beam_states = WorldState.concat([nxt])
     counts["transitions"] = int(sum(len(x) for x in trans["state"]))
     counts["states"] = len(states["ego"])
-    tmp = Path(out) / SHARDS / f".tmp-{scene.id}-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    root = zarr.open_group(str(tmp), mode="w")
-    sg, tg = root.create_group("states"), root.create_group("transitions")
-    for k, v in states.items():
-        arr = np.stack(v)
-        sg.create_array(k, data=arr, chunks=(min(64, len(arr)), *arr.shape[1:]))
-    for k, v in trans.items():
-        arr = np.concatenate(v) if v else np.zeros(0)
-        tg.create_array(k, data=arr, chunks=(max(min(1024, len(arr)), 1), *arr.shape[1:]))
-    root.attrs.update({"scene": scene.id, "counts": counts, "config": _jsonable(cfg)})
-    final.parent.mkdir(parents=True, exist_ok=True)
-    shutil.rmtree(final, ignore_errors=True)
-    os.replace(tmp, final)
+    attrs = {
+        "format": SHARD_FORMAT,
+        "scene": scene.id,
+        "scene_dir": str(Path(scene_dir).resolve()),
+        "counts": counts,
+        "config": cfg_dict,
+    }
+    with staged_folder(final, _is_shard, _shard_file, "a counterfactual shard") as tmp:
+        _write_shard(tmp, states, trans, attrs)
     return counts
 
 
@@ -242,12 +481,41 @@ def generate(
     ray_address: str | None = None,
     progress=None,
 ) -> dict:
-    """All shards (skipping finished ones), then the manifest."""
+    """All shards (skipping finished ones), then the manifest.
+
+    Before any work: the scene ids are read (each one a safe name, each at most once), ``out``
+    is claimed as this command's output (a folder of other files is refused) and the settings
+    are stored there (a resume with other settings is refused)."""
+    from mpa.storage.outputs import claim_output
+    from mpa.storage.settings import check_settings
+
     if not scene_dirs:
         raise InputError("no scenes to generate counterfactual data from")
+    if not isinstance(cfg, GenerateConfig):
+        raise InputError(f"expected a GenerateConfig, got {type(cfg).__name__}")
+    _int(workers, "workers (--workers)", 1, 4096)
+    folders: dict[str, Path] = {}
+    for folder in map(Path, scene_dirs):
+        sid = read_scene_id(folder)
+        if sid in folders:
+            raise InputError(
+                f"two scene folders have the scene id {sid!r}: {folders[sid]} and {folder}; "
+                "shards are named by scene id, so each id may appear once in a run"
+            )
+        folders[sid] = folder
+    from mpa.agents import make_agent
+
+    make_agent(cfg.base)  # an unknown base agent fails before the folder is touched
     out = Path(out)
+    claim_output(out, COMMAND, legacy=(MANIFEST, SHARDS))
+    cfg_dict = _jsonable(cfg)
+    check_settings(out / SETTINGS, cfg_dict, COMMAND)
+    if (out / SHARDS).is_symlink() or ((out / SHARDS).exists() and not (out / SHARDS).is_dir()):
+        raise InputError(f"{out / SHARDS}: expected the folder of shards, found a file or link; choose another --out")
     (out / SHARDS).mkdir(parents=True, exist_ok=True)
-    jobs = [str(p) for p in scene_dirs]
+    for sid in folders:
+        shard_path(out, sid)  # inside out
+    jobs = [str(p) for p in folders.values()]
     from mpa.parallel import run_tasks
 
     results = run_tasks(
@@ -260,37 +528,80 @@ def generate(
         progress=(lambda _: progress()) if progress else None,
     )
     manifest = {
-        "format": "mpa-counterfactual/1",
-        "config": _jsonable(cfg),
-        "shards": {Path(j).name: r for j, r in zip(jobs, results)},
+        "format": MANIFEST_FORMAT,
+        "config": cfg_dict,
+        "shards": {
+            sid: {**r, "scene": sid, "scene_dir": str(Path(j).resolve())} for sid, j, r in zip(folders, jobs, results)
+        },
         "transitions": int(sum(r["transitions"] for r in results)),
     }
-    from mpa.records.atomic import write_text
+    from mpa.storage.atomic import write_text
 
-    write_text(out / "manifest.json", json.dumps(manifest, indent=1))
+    write_text(out / MANIFEST, json.dumps(manifest, indent=1))
     return manifest
 
 
-def load_shards(out: str | Path) -> dict[str, np.ndarray]:
-    """All shards concatenated (transition state indices made global)."""
-    import zarr
+def load_manifest(out: str | Path) -> dict:
+    """The validated manifest of a counterfactual dataset (a FormatError naming the field)."""
+    path = Path(out) / MANIFEST
+    if not path.is_file():
+        raise FormatError(path, None, "missing: not a counterfactual dataset (or generation did not finish)")
+    try:
+        m = json.loads(path.read_bytes().decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise FormatError(path, None, f"not a JSON manifest ({exc})") from exc
+    except OSError as exc:
+        raise FormatError(path, None, f"unreadable ({exc})") from exc
+    if not isinstance(m, dict):
+        raise FormatError(path, None, f"expected a JSON object, got {type(m).__name__}")
+    if m.get("format") != MANIFEST_FORMAT:
+        raise FormatError(path, "format", f"expected {MANIFEST_FORMAT!r}, got {m.get('format')!r}")
+    shards = m.get("shards")
+    if not isinstance(shards, dict):
+        raise FormatError(path, "shards", f"expected an object of scene id -> counts, got {type(shards).__name__}")
+    for sid, entry in shards.items():
+        check_name(sid, "shard (scene id)", path, "shards")
+        _check_counts(entry, path, f"shards.{sid}")
+        if "scene_dir" in entry and not isinstance(entry["scene_dir"], str):
+            raise FormatError(
+                path, f"shards.{sid}.scene_dir", f"expected a path, got {type(entry['scene_dir']).__name__}"
+            )
+    total = m.get("transitions")
+    if isinstance(total, bool) or not isinstance(total, int) or total < 0:
+        raise FormatError(path, "transitions", f"expected a non-negative integer, got {total!r}")
+    if total != sum(e["transitions"] for e in shards.values()):
+        raise FormatError(path, "transitions", f"{total} differs from the sum over the shards")
+    if not isinstance(m.get("config"), dict):
+        raise FormatError(path, "config", "missing or not an object")
+    return m
 
+
+def load_shards(out: str | Path) -> dict[str, np.ndarray]:
+    """All shards concatenated (transition state indices made global), each verified."""
     out = Path(out)
-    manifest = out / "manifest.json"
-    if not manifest.is_file():
-        raise FormatError(manifest, None, "missing: not a counterfactual dataset (or generation did not finish)")
-    m = json.loads(manifest.read_text())
+    m = load_manifest(out)
     data: dict[str, list] = {}
     offset = 0
-    for sid in m["shards"]:
-        root = zarr.open_group(str(out / SHARDS / sid), mode="r")
-        n_states = root["states/ego"].shape[0]
-        for k in ("images", "bev", "ego", "features"):
-            data.setdefault(f"state_{k}", []).append(np.asarray(root[f"states/{k}"][:]))
-        for k in root["transitions"].array_keys():
-            arr = np.asarray(root[f"transitions/{k}"][:])
+    horizons = set()
+    for sid, entry in m["shards"].items():
+        attrs, arrays = read_shard(out, sid)
+        if attrs["counts"]["transitions"] != entry["transitions"]:
+            raise FormatError(
+                out / MANIFEST,
+                f"shards.{sid}.transitions",
+                f"{entry['transitions']} but the shard holds {attrs['counts']['transitions']}",
+            )
+        horizons.add(arrays["transitions/rewards"].shape[1:])
+        if len(horizons) > 1:
+            raise FormatError(out / SHARDS / sid, "transitions/rewards", "a horizon T other than the other shards'")
+        for k in STATE_ARRAYS:
+            data.setdefault(f"state_{k}", []).append(arrays[f"states/{k}"])
+        for k in TRANSITION_ARRAYS:
+            arr = arrays[f"transitions/{k}"]
             data.setdefault(k, []).append(arr + offset if k == "state" else arr)
-        offset += n_states
+        offset += attrs["counts"]["states"]
+    if not data:
+        raise FormatError(out / MANIFEST, "shards", "lists no shard")
     return {k: np.concatenate(v) for k, v in data.items()}
 
 

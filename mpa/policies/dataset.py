@@ -4,20 +4,31 @@ and ground truth for auxiliary losses (BEV raster, agent boxes, lane pieces).
     DATA.zarr/
       images (N, 6, H, W, 3) uint8   ego (N, EGO_DIM) f4      target (N, 6, 2) f4
       bev (N, C, 32, 32) uint8        agents (N, 8, 7) f4      lanes (N, 8, 4, 2) f4
-      scene (N,) i4  frame (N,) i4    attrs: scenes, split, image_hw, stride, seed
+      scene (N,) i4  frame (N,) i4    attrs: format, scenes, split, image_hw, stride, seed, samples,
+                                      arrays (per array: shape, dtype, chunk count, sha256)
+
+The dataset appears atomically (built in a temp folder beside it, renamed); an existing folder
+is replaced only when it is an expert dataset holding nothing but its zarr files. Readers
+verify every array against its recorded checksum (a missing chunk file would read as zeros).
 """
 
 from __future__ import annotations
 
-import shutil
+import re
 from pathlib import Path
 
 import numpy as np
 
 from mpa.errors import FormatError, InputError
 from mpa.policies import features as F
+from mpa.storage.checksums import StreamDigest, read_zarr_array
 
 BEV_SIZE, BEV_RES = 32, 1.5
+FORMAT = "mpa-expert-dataset/1"
+MAX_IMAGE_SIDE, MAX_STRIDE = 1024, 100_000
+REQUIRED = ("images", "ego", "target", "bev", "agents", "lanes", "scene", "frame")
+_FILE = re.compile(rf"zarr\.json|({'|'.join(REQUIRED)})/(zarr\.json|c(/\d+)+)")
+REBUILD = "rebuild it with `mpa dataset build`"
 
 
 def drive_length(ego_log: np.ndarray) -> int:
@@ -78,6 +89,43 @@ def scene_samples(scene, image_hw=(48, 84), stride: int = 2):
         }
 
 
+def _is_dataset(folder: Path) -> bool:
+    """An expert dataset (a zarr group whose attributes carry our format marker)."""
+    import json
+
+    try:
+        meta = json.loads((folder / "zarr.json").read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return False
+    attrs = meta.get("attributes") if isinstance(meta, dict) else None
+    return isinstance(attrs, dict) and attrs.get("format") == FORMAT
+
+
+def _dataset_file(rel: str) -> bool:
+    return _FILE.fullmatch(rel) is not None
+
+
+def check_target(out: str | Path) -> Path:
+    """``out`` if a dataset may be written there (absent, empty, or an earlier expert dataset
+    holding only its files); an InputError otherwise."""
+    from mpa.storage.outputs import check_replaceable
+
+    check_replaceable(Path(out), _is_dataset, _dataset_file, "an expert dataset (zarr)")
+    return Path(out)
+
+
+def check_build_options(image_hw, stride: int, seed: int = 0) -> tuple[int, int]:
+    """(height, width) if the build options are valid; an InputError naming the option otherwise."""
+    hw = tuple(image_hw) if isinstance(image_hw, (tuple, list)) else ()
+    if len(hw) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) and 8 <= v <= MAX_IMAGE_SIDE for v in hw):
+        raise InputError(f"--image-hw must be two integers height,width in 8..{MAX_IMAGE_SIDE}, not {image_hw!r}")
+    if isinstance(stride, bool) or not isinstance(stride, int) or not 1 <= stride <= MAX_STRIDE:
+        raise InputError(f"--stride must be an integer in 1..{MAX_STRIDE}, not {stride!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise InputError(f"--seed must be a non-negative integer, not {seed!r}")
+    return hw  # type: ignore[return-value]
+
+
 def build_dataset(
     scene_dirs: list[Path],
     out: str | Path,
@@ -87,70 +135,118 @@ def build_dataset(
     split: str = "train",
     progress=None,
 ) -> Path:
+    """Render the expert dataset of ``scene_dirs`` into the zarr folder ``out`` (replacing an
+    earlier expert dataset there, refusing any other folder)."""
     import zarr
 
     from mpa.scene.io import load_scene
+    from mpa.storage.checksums import ZARR_CONFIG
+    from mpa.storage.outputs import staged_folder
 
     if not scene_dirs:
         raise InputError("no scenes to build a dataset from")
-    out = Path(out)
-    tmp = out.parent / f".tmp-{out.name}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    root = zarr.open_group(str(tmp), mode="w")
-    arrays = {}
-    ids = []
-    count = 0
-    for si, folder in enumerate(scene_dirs):
-        scene = load_scene(folder)
-        ids.append(scene.id)
-        rows = list(scene_samples(scene, image_hw, stride))
-        if progress:
-            progress()
-        if not rows:
-            continue
-        batch = {k: np.stack([r[k] for r in rows]) for k in rows[0]}
-        batch["scene"] = np.full(len(rows), si, np.int32)
-        batch["frame"] = batch["frame"].astype(np.int32)
-        for k, v in batch.items():
-            if k not in arrays:
-                arrays[k] = root.create_array(k, shape=(0, *v.shape[1:]), chunks=(256, *v.shape[1:]), dtype=v.dtype)
-            arrays[k].append(v)
-        count += len(rows)
-    root.attrs.update(
-        {
-            "format": "mpa-expert-dataset/1",
-            "scenes": ids,
-            "split": split,
-            "image_hw": list(image_hw),
-            "stride": stride,
-            "seed": seed,
-            "samples": count,
-        }
-    )
-    shutil.rmtree(out, ignore_errors=True)
-    tmp.rename(out)
+    image_hw = check_build_options(image_hw, stride, seed)
+    out = check_target(out)
+    what = "an expert dataset (zarr)"
+    with staged_folder(out, _is_dataset, _dataset_file, what) as tmp:
+        root = zarr.open_group(str(tmp), mode="w")
+        arrays, digests = {}, {}
+        ids = []
+        count = 0
+        for si, folder in enumerate(scene_dirs):
+            scene = load_scene(folder)
+            ids.append(scene.id)
+            rows = list(scene_samples(scene, image_hw, stride))
+            if progress:
+                progress()
+            if not rows:
+                continue
+            batch = {k: np.stack([r[k] for r in rows]) for k in rows[0]}
+            batch["scene"] = np.full(len(rows), si, np.int32)
+            batch["frame"] = batch["frame"].astype(np.int32)
+            for k, v in batch.items():
+                if k not in arrays:
+                    arrays[k] = root.create_array(
+                        k, shape=(0, *v.shape[1:]), chunks=(256, *v.shape[1:]), dtype=v.dtype, config=ZARR_CONFIG
+                    )
+                    digests[k] = StreamDigest()
+                arrays[k].append(v)
+                digests[k].update(v)
+            count += len(rows)
+        if not count:
+            raise InputError(f"the scenes give no expert samples (drives too short for stride {stride})")
+        root.attrs.update(
+            {
+                "format": FORMAT,
+                "scenes": ids,
+                "split": split,
+                "image_hw": list(image_hw),
+                "stride": stride,
+                "seed": seed,
+                "samples": count,
+                "arrays": {k: digests[k].record(chunks=arrays[k].nchunks) for k in arrays},
+            }
+        )
     return out
 
 
-REQUIRED = ("images", "ego", "target", "bev", "agents", "lanes", "scene", "frame")
+def _attrs(path: Path, attrs: dict) -> dict:
+    if attrs.get("format") != FORMAT:
+        raise FormatError(path, "format", f"expected {FORMAT!r}, got {attrs.get('format')!r}: not an expert dataset")
+    if "arrays" not in attrs:
+        raise FormatError(path, "arrays", f"no checksums recorded: written before datasets were verified; {REBUILD}")
+    if not isinstance(attrs["arrays"], dict):
+        raise FormatError(path, "arrays", f"expected an object of array records, got {type(attrs['arrays']).__name__}")
+    hw = attrs.get("image_hw")
+    if not (isinstance(hw, list) and len(hw) == 2 and all(isinstance(v, int) and not isinstance(v, bool) for v in hw)):
+        raise FormatError(path, "image_hw", f"expected [height, width], got {hw!r}")
+    scenes = attrs.get("scenes")
+    if not isinstance(scenes, list) or not all(isinstance(v, str) for v in scenes):
+        raise FormatError(path, "scenes", "expected a list of scene ids")
+    n = attrs.get("samples")
+    if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+        raise FormatError(path, "samples", f"expected a non-negative integer, got {n!r}")
+    return attrs
 
 
 def load_dataset(path: str | Path) -> dict[str, np.ndarray]:
+    """The arrays of an expert dataset (and its ``attrs``), each verified against its checksum."""
     import zarr
 
     path = Path(path)
     if not path.exists():
         raise FormatError(path, None, "dataset not found")
+    if not (path / "zarr.json").is_file():
+        raise FormatError(path, None, "not a zarr dataset (no zarr.json)")
     try:
         root = zarr.open_group(str(path), mode="r")
+        attrs = dict(root.attrs)
     except Exception as exc:
-        raise FormatError(path, None, f"not a zarr dataset ({exc})") from exc
+        raise FormatError(path, None, f"not a zarr dataset ({type(exc).__name__}: {exc})") from exc
+    attrs = _attrs(path, attrs)
     out = {}
     for k in REQUIRED:
-        if k not in root:
-            raise FormatError(path, k, "missing array")
-        out[k] = np.asarray(root[k][:])
-    if out["ego"].shape[1] != F.EGO_DIM:
-        raise FormatError(path, "ego", f"expected {F.EGO_DIM} features, got {out['ego'].shape[1]}")
-    out["attrs"] = dict(root.attrs)
+        if k not in attrs["arrays"]:
+            raise FormatError(path, f"arrays.{k}", f"no checksum recorded for this array; {REBUILD}")
+        try:
+            out[k] = read_zarr_array(root, k, attrs["arrays"][k], path)
+        except FormatError as exc:
+            raise FormatError(exc.path, exc.field, f"{exc.problem}; {REBUILD}") from exc
+    n, (h, w) = attrs["samples"], attrs["image_hw"]
+    shapes = {
+        "images": (n, 6, h, w, 3),
+        "ego": (n, F.EGO_DIM),
+        "target": (n, F.HORIZON, 2),
+        "scene": (n,),
+        "frame": (n,),
+    }
+    for k, shape in shapes.items():
+        if out[k].shape != shape:
+            raise FormatError(path, k, f"expected shape {shape}, got {out[k].shape}")
+    for k in ("bev", "agents", "lanes"):
+        if len(out[k]) != n:
+            raise FormatError(path, k, f"expected {n} samples, got {len(out[k])}")
+    if n and (out["scene"].min() < 0 or out["scene"].max() >= len(attrs["scenes"])):
+        raise FormatError(path, "scene", f"scene indices outside 0..{len(attrs['scenes']) - 1}")
+    out["attrs"] = attrs
     return out
