@@ -67,17 +67,26 @@ def counterfactual_generate(
     try:
         if (split is None) == (scenes is None):
             raise MPAError("give exactly one of --split or --scenes")
+        # options first (nothing is read or written before they are valid)
+        cfg = GenerateConfig(base=base, horizon=horizon, beams=beams, depth=depth, frame_stride=frame_stride, seed=seed)
+        if out.exists() and not out.is_dir():
+            raise MPAError(f"--out {out}: is a file, expected a folder")
         if split is not None:
             folders = [Path(e["path"]) for e in list_scenes() if e["split"] == split]
+        elif not scenes.exists():
+            raise MPAError(f"--scenes {scenes}: no such folder")
+        elif not scenes.is_dir():
+            raise MPAError(f"--scenes {scenes}: is a file, expected a folder of scene folders")
+        elif (scenes / "scene.json").is_file():
+            folders = [scenes]  # one scene folder
         else:
-            folders = sorted(p for p in scenes.iterdir() if (p / "scene.json").is_file()) if scenes.is_dir() else []
+            folders = sorted(p for p in scenes.iterdir() if (p / "scene.json").is_file())
         folders = [f for f in folders if (f / "scene.json").is_file()]
         if not folders:
             raise MPAError(f"no built scenes in {'split ' + split if split else scenes}")
         from mpa.agents import make_agent
 
         make_agent(base)  # fail early on a checkpoint that does not load
-        cfg = GenerateConfig(base=base, horizon=horizon, beams=beams, depth=depth, frame_stride=frame_stride, seed=seed)
         with Progress(disable=not sys.stderr.isatty()) as bar:
             task = bar.add_task("counterfactual shards", total=len(folders))
             manifest = generate(folders, out, cfg, workers=workers, ray_address=ray, progress=lambda: bar.advance(task))
@@ -94,16 +103,28 @@ def counterfactual_stats(
     seed: int = typer.Option(0, min=0, max=MAX_SEED, help="deterministic; accepted so every command takes --seed"),
 ) -> None:
     """Dataset statistics and counterfactual fans as PNGs."""
-    from mpa.counterfactual.figures import fan, statistics
-    from mpa.scene.catalog import resolve_scene
-    from mpa.scene.io import load_scene
+    from mpa.counterfactual.figures import fan, scene_for_shard, statistics
+    from mpa.counterfactual.generate import load_manifest
+    from mpa.errors import InputError
 
     try:
-        stats = statistics(data, out / "stats.png")
-        manifest = json.loads((data / "manifest.json").read_text())
-        for sid in list(manifest["shards"])[:fans]:
-            fan(data, load_scene(resolve_scene(sid)), out / f"fan_{sid}.png")
-    except (MPAError, OSError, KeyError) as exc:
+        if not data.is_dir():
+            problem = "no such folder" if not data.exists() else "is a file"
+            raise MPAError(f"{data}: {problem}, expected a counterfactual dataset folder")
+        if out.exists() and not out.is_dir():
+            raise MPAError(f"--out {out}: is a file, expected a folder")
+        manifest = load_manifest(data)
+        stats = statistics(data, out / "stats.png")  # verifies every shard
+        for sid, entry in list(manifest["shards"].items())[:fans]:
+            scene, why = scene_for_shard(data, sid, entry)  # from the dataset's provenance
+            if scene is None:
+                typer.echo(f"warning: no fan for scene {sid!r}: {why}", err=True)
+                continue
+            try:
+                fan(data, scene, out / f"fan_{sid}.png")
+            except InputError as exc:  # a shard without transitions
+                typer.echo(f"warning: no fan for scene {sid!r}: {exc}", err=True)
+    except (MPAError, OSError) as exc:
         _fail(exc)
     typer.echo(json.dumps({k: stats[k] for k in ("transitions", "rejected_lateral", "rejected_reward", "collided")}))
 
@@ -124,16 +145,30 @@ def dataset_build(
     """Render the expert dataset of a split: cameras, ego features, waypoints, auxiliary GT."""
     from rich.progress import Progress
 
-    from mpa.policies.dataset import build_dataset
+    from mpa.policies.dataset import build_dataset, check_build_options, check_target
     from mpa.scene.catalog import list_scenes
+    from mpa.storage.outputs import claim_output
 
     try:
-        hw = tuple(int(v) for v in image_hw.split(","))
+        try:
+            hw = tuple(int(v) for v in image_hw.split(","))
+        except ValueError:
+            raise MPAError(f"--image-hw must be two integers height,width (e.g. 48,84), not {image_hw!r}") from None
+        check_build_options(hw, stride, seed)
+        if out.exists() and not out.is_dir():
+            raise MPAError(f"--out {out}: is a file, expected a folder")
         folders = [Path(e["path"]) for e in list_scenes() if e["split"] == split]
+        if not folders:
+            raise MPAError(f"no scenes in split {split!r}")
         missing = [f for f in folders if not (f / "scene.json").is_file()]
         if missing:
             raise MPAError(f"{len(missing)} scenes of split {split!r} are not built; run `mpa scenes build --seed 0`")
+        if holdout >= len(folders):
+            raise MPAError(f"--holdout {holdout} leaves no training scenes (split {split!r} has {len(folders)})")
         train, val = folders[: len(folders) - holdout], folders[len(folders) - holdout :]
+        claim_output(out, "mpa dataset build", legacy=("train.zarr", "val.zarr"))
+        check_target(out / "train.zarr")  # a foreign folder there is refused before any rendering
+        check_target(out / "val.zarr")
         with Progress(disable=not sys.stderr.isatty()) as bar:
             task = bar.add_task("rendering expert frames", total=len(folders))
             build_dataset(train, out / "train.zarr", hw, stride, seed, split, progress=lambda: bar.advance(task))
@@ -518,11 +553,10 @@ def score(
 
     An episode with no scored frame (no key frame with a plan) or without ground points is an
     error (exit 2), never NaN or a silent DAC of 0 (see mpa.metrics.hugsim.check_scorable)."""
-    import dataclasses
     import math
 
     from mpa.metrics.hugsim import score_episode
-    from mpa.records.episode import RECORD_ARRAYS, EpisodeRecord
+    from mpa.records.episode import EpisodeRecord
     from mpa.records.hugsim_format import episode_from_hugsim
 
     try:
@@ -530,8 +564,6 @@ def score(
             ep = episode_from_hugsim(folder)
         else:
             ep = EpisodeRecord.load(folder).to_scoring()
-            if ep.source.startswith("<"):  # name the file the arrays came from in errors
-                ep = dataclasses.replace(ep, source=str(folder / RECORD_ARRAYS))
         t0 = time.perf_counter()
         result = score_episode(ep, strict=True).as_dict()
         result["seconds"] = time.perf_counter() - t0

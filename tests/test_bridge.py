@@ -159,3 +159,227 @@ def test_learned_policy_answers_hugsim_observations(tmp_path):
         pol.plan({"rgb": {}}, {**info, "timestamp": 9.0})
     with pytest.raises(InputError, match="command"):
         pol.plan(obs, {k: v for k, v in info.items() if k != "command"})
+
+
+# ------------------------------------------------------------------ pipe security (issue 14, item 3)
+def _fifo(path, mode):
+    import os
+
+    os.mkfifo(path)
+    os.chmod(path, mode)  # chmod, not mkfifo's mode: the umask must not change the test
+    return path
+
+
+@pytest.mark.parametrize("mode", [0o666, 0o620, 0o602, 0o660])
+def test_pre_existing_pipe_writable_by_others_is_refused(tmp_path, mode):
+    from mpa.bridge.pipes import UnsafePipe
+
+    _fifo(tmp_path / "obs_pipe", mode)
+    with pytest.raises(UnsafePipe, match=f"obs_pipe: unsafe pipe: mode {mode:04o} is writable by group or others"):
+        make_pipes(tmp_path)
+    with pytest.raises(UnsafePipe, match="writable by group or others"):
+        receive(tmp_path / "obs_pipe", timeout=0.2)  # the helpers check at every open, too
+
+
+def test_regular_file_or_symlink_in_place_of_a_pipe_is_refused(tmp_path):
+    import os
+
+    from mpa.bridge.pipes import UnsafePipe
+
+    (tmp_path / "obs_pipe").write_bytes(b"\x80\x04K\x01.")
+    os.chmod(tmp_path / "obs_pipe", 0o600)
+    with pytest.raises(UnsafePipe, match="obs_pipe: unsafe pipe: is a regular file, not a named pipe"):
+        make_pipes(tmp_path)
+    with pytest.raises(UnsafePipe, match="regular file"):
+        receive(tmp_path / "obs_pipe", timeout=0.2)
+    elsewhere = tmp_path / "private"
+    elsewhere.mkdir(mode=0o700)
+    _fifo(elsewhere / "real", 0o600)  # even a symlink to a pipe of ours is refused (lstat)
+    d = tmp_path / "d"
+    d.mkdir(mode=0o700)
+    os.symlink(elsewhere / "real", d / "plan_pipe")
+    with pytest.raises(UnsafePipe, match="plan_pipe: unsafe pipe: is a symlink"):
+        make_pipes(d)
+    d2 = tmp_path / "d2"
+    d2.mkdir(mode=0o700)
+    os.symlink(tmp_path / "missing", d2 / "obs_pipe")  # a dangling symlink: mkfifo must not follow it
+    with pytest.raises(UnsafePipe, match="obs_pipe: unsafe pipe: is a symlink"):
+        make_pipes(d2)
+    assert not (tmp_path / "missing").exists()
+    (d2 / "obs_pipe").unlink()
+    os.mkdir(d2 / "obs_pipe")
+    with pytest.raises(UnsafePipe, match="is a folder"):
+        make_pipes(d2)
+
+
+@pytest.mark.parametrize("mode", [0o777, 0o770, 0o702])
+def test_folder_writable_by_others_and_not_sticky_is_refused(tmp_path, mode):
+    import os
+
+    from mpa.bridge.pipes import UnsafePipe
+
+    d = tmp_path / "shared"
+    d.mkdir()
+    os.chmod(d, mode)
+    with pytest.raises(UnsafePipe, match=f"shared: unsafe pipe folder: mode {mode:04o} is writable by group or others"):
+        make_pipes(d)
+    assert not (d / "obs_pipe").exists()  # refused before anything was created
+    os.chmod(d, mode | 0o1000)  # sticky and ours (like /tmp for its owner): accepted
+    obs, plan = make_pipes(d)
+    assert oct(obs.stat().st_mode & 0o7777) == "0o600" and oct(plan.stat().st_mode & 0o7777) == "0o600"
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "geteuid") or __import__("os").geteuid() != 0, reason="needs root")
+def test_pipe_or_folder_owned_by_another_user_is_refused(tmp_path):
+    import os
+
+    from mpa.bridge.pipes import UnsafePipe
+
+    _fifo(tmp_path / "obs_pipe", 0o600)
+    os.chown(tmp_path / "obs_pipe", 12345, 12345)
+    with pytest.raises(UnsafePipe, match="obs_pipe: unsafe pipe: owned by uid 12345, not by the current user"):
+        make_pipes(tmp_path)
+    d = tmp_path / "theirs"
+    d.mkdir(mode=0o755)
+    os.chown(d, 12345, 12345)
+    with pytest.raises(UnsafePipe, match="theirs: unsafe pipe folder: owned by uid 12345"):
+        make_pipes(d)
+
+
+def test_ownership_is_checked_against_the_current_user(tmp_path, monkeypatch):
+    import os
+
+    from mpa.bridge.pipes import UnsafePipe
+
+    make_pipes(tmp_path)
+    monkeypatch.setattr(os, "geteuid", lambda: os.stat(tmp_path).st_uid + 1)  # we are someone else now
+    with pytest.raises(UnsafePipe, match="owned by uid"):
+        make_pipes(tmp_path)
+    with pytest.raises(UnsafePipe, match="owned by uid"):
+        send(tmp_path / "obs_pipe", "x", timeout=0.2)
+
+
+def test_our_pipes_are_0600_whatever_the_umask(tmp_path):
+    import os
+    import stat
+
+    for umask in (0o000, 0o022, 0o277):
+        out = tmp_path / f"u{umask:o}" / "out"
+        out.parent.mkdir()
+        old = os.umask(umask)
+        try:
+            obs, plan = make_pipes(out)
+        finally:
+            os.umask(old)
+        for p in (obs, plan):
+            st = os.lstat(p)
+            assert stat.S_ISFIFO(st.st_mode) and stat.S_IMODE(st.st_mode) == 0o600
+        assert stat.S_IMODE(os.stat(out).st_mode) == 0o700
+    out = tmp_path / "u0" / "out"
+    assert make_pipes(out) == (out / "obs_pipe", out / "plan_pipe")  # our own 0600 pipes are accepted
+
+
+def test_swap_between_check_and_open_is_caught(tmp_path, monkeypatch):
+    import os
+
+    from mpa.bridge import pipes
+
+    obs, _ = make_pipes(tmp_path)
+    other = _fifo(tmp_path / "other", 0o600)
+    real_verify = pipes.verify_pipe
+    monkeypatch.setattr(pipes, "verify_pipe", lambda p: real_verify(other))  # checked one inode ...
+    with pytest.raises(pipes.UnsafePipe, match="replaced between check and open"):
+        pipes.receive(obs, timeout=0.2)  # ... opened another
+    os.unlink(obs)
+    os.symlink(other, obs)  # swapped for a symlink after the check: O_NOFOLLOW refuses it
+    with pytest.raises(pipes.UnsafePipe, match="became a symlink"):
+        pipes.receive(obs, timeout=0.2)
+
+
+def test_oversized_message_is_refused(tmp_path):
+    from mpa.bridge.pipes import MessageTooLarge
+
+    obs_pipe, plan_pipe = make_pipes(tmp_path)
+    big = np.zeros(5000)  # ~40 kB pickled
+    with pytest.raises(MessageTooLarge, match="exceeds the limit of 1000 bytes"):
+        send(obs_pipe, big, timeout=0.2, max_bytes=1000)
+    errors = []
+    t = threading.Thread(target=lambda: _send_catching(obs_pipe, big, errors))
+    t.start()
+    with pytest.raises(MessageTooLarge, match="obs_pipe: message exceeds the limit of 1000 bytes"):
+        receive(obs_pipe, timeout=30, max_bytes=1000)
+    t.join(30)
+    send_small = threading.Thread(target=lambda: send(obs_pipe, np.zeros(3), timeout=30))
+    send_small.start()
+    assert receive(obs_pipe, timeout=30, max_bytes=1000).shape == (3,)  # under the limit: fine
+    send_small.join(30)
+
+
+def _send_catching(path, message, errors):
+    try:
+        send(path, message, timeout=30)
+    except Exception as exc:  # the reader hangs up after the limit: a broken pipe here
+        errors.append(exc)
+
+
+def test_message_naming_a_callable_is_refused_even_from_a_safe_pipe(tmp_path):
+    import os
+    import pickle
+
+    from mpa.bridge.pipes import UnsafePipe
+
+    class Evil:
+        def __reduce__(self):
+            return (os.system, ("echo pwned",))
+
+    obs_pipe, _ = make_pipes(tmp_path)
+
+    def writer():
+        for _ in range(2000):
+            try:
+                fd = os.open(obs_pipe, os.O_WRONLY | os.O_NONBLOCK)
+                break
+            except OSError:
+                import time
+
+                time.sleep(0.005)
+        os.write(fd, pickle.dumps(({"rgb": {}}, {"x": Evil()})))
+        os.close(fd)
+
+    t = threading.Thread(target=writer)
+    t.start()
+    with pytest.raises(UnsafePipe, match="refusing to load global posix.system"):
+        receive(obs_pipe, timeout=30)
+    t.join(30)
+
+
+def test_cli_serve_hugsim_refuses_unsafe_pipes_and_oversized_messages(tmp_path):
+    import os
+
+    from typer.testing import CliRunner
+
+    from mpa.cli import app
+
+    runner = CliRunner()
+    bad = tmp_path / "bad"
+    bad.mkdir(mode=0o700)
+    _fifo(bad / "obs_pipe", 0o666)
+    res = runner.invoke(app, ["agent", "serve-hugsim", "--output", str(bad), "--timeout", "5"])
+    assert res.exit_code == 2 and "obs_pipe: unsafe pipe: mode 0666 is writable by group or others" in res.stderr
+    assert "Traceback" not in res.output
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    os.chmod(shared, 0o777)
+    res = runner.invoke(app, ["agent", "serve-hugsim", "--output", str(shared), "--timeout", "5"])
+    assert res.exit_code == 2 and "unsafe pipe folder" in res.stderr and "not sticky" in res.stderr
+    res = runner.invoke(app, ["agent", "serve-hugsim", "--output", str(tmp_path), "--max-message-mb", "0"])
+    assert res.exit_code == 2 and "--max-message-mb" in res.stderr
+    ok = tmp_path / "ok"
+    obs_pipe, _ = make_pipes(ok)
+    t = threading.Thread(target=lambda: _send_catching(obs_pipe, ({"rgb": np.zeros(4000)}, _info()), []))
+    t.start()
+    res = runner.invoke(
+        app, ["agent", "serve-hugsim", "--output", str(ok), "--timeout", "30", "--max-message-mb", "0.01"]
+    )
+    t.join(30)
+    assert res.exit_code == 2 and "exceeds the limit of 10485 bytes" in res.stderr, res.output

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from mpa.bridge.pipes import (
+    DEFAULT_MAX_MESSAGE_BYTES,
     DONE,
     PeerClosed,
     PipeTimeout,
@@ -44,11 +45,20 @@ class InfoCruisePolicy:
         for k in INFO_KEYS:
             if k not in info:
                 raise InputError(f"HUGSIM info is missing key {k!r}")
-        v = float(info["ego_velo"])
-        ego = np.asarray(info.get("ego_box", [*info["ego_pos"][:2], 0, 1.6, 3.0, 1.5, info["ego_rot"][2]]), float)
+        try:
+            v = float(np.asarray(info["ego_velo"], float).reshape(-1)[0])
+            ego = np.asarray(info.get("ego_box", [*info["ego_pos"][:2], 0, 1.6, 3.0, 1.5, info["ego_rot"][2]]), float)
+            boxes = np.asarray(info["obj_boxes"], float).reshape(-1, 7)
+            if ego.shape != (7,):
+                raise ValueError(f"ego_box has shape {ego.shape}, expected (7,)")
+        except (TypeError, ValueError, IndexError) as exc:
+            raise InputError(
+                f"HUGSIM info: ego_velo, ego_box / ego_pos, ego_rot and obj_boxes must be numeric ({exc})"
+            ) from exc
+        if not (np.isfinite(v) and np.all(np.isfinite(ego)) and np.all(np.isfinite(boxes))):
+            raise InputError("HUGSIM info: ego_velo, ego_box or obj_boxes holds NaN or inf")
         gap = 1e6
-        for b in info["obj_boxes"]:
-            b = np.asarray(b, float)
+        for b in boxes:
             dx, dy = b[0] - ego[0], b[1] - ego[1]
             c, s = np.cos(ego[6]), np.sin(ego[6])
             lon, lat = c * dx + s * dy, -s * dx + c * dy
@@ -65,12 +75,21 @@ class InfoCruisePolicy:
         return np.stack([np.asarray(xs), np.zeros(self.horizon)], -1)
 
 
-def serve_hugsim(policy, output: str | Path, timeout: float = 60.0, max_messages: int | None = None) -> int:
-    """Answer HUGSIM's simulator until it sends 'Done'. Returns the number of plans sent."""
+def serve_hugsim(
+    policy,
+    output: str | Path,
+    timeout: float = 60.0,
+    max_messages: int | None = None,
+    max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+) -> int:
+    """Answer HUGSIM's simulator until it sends 'Done'. Returns the number of plans sent.
+
+    The pipes are created (0600) or verified before the first read (``make_pipes``) and again
+    at every open; one message may hold at most ``max_message_bytes``."""
     obs_pipe, plan_pipe = make_pipes(output)
     sent = 0
     while max_messages is None or sent < max_messages:
-        message = receive(obs_pipe, timeout)
+        message = receive(obs_pipe, timeout, max_message_bytes)
         if isinstance(message, str) and message == DONE:
             log.info("HUGSIM sent Done after %d plans", sent)
             return sent
@@ -78,7 +97,7 @@ def serve_hugsim(policy, output: str | Path, timeout: float = 60.0, max_messages
             raise PeerClosed(f"{obs_pipe}: expected (obs, info), got {type(message).__name__}")
         obs, info = message
         plan = validate_plans(policy.plan(obs, info))[0]
-        send(plan_pipe, ego_plan_to_hugsim(plan), timeout)
+        send(plan_pipe, ego_plan_to_hugsim(plan), timeout, max_message_bytes)
         sent += 1
     return sent
 
@@ -87,13 +106,14 @@ class ExternalHugsimPolicy:
     """Our simulator's side: send (obs, info) in HUGSIM's format to an external AD client and
     use its plan. Works with ``ClosedLoopEnv`` observations and info."""
 
-    def __init__(self, output: str | Path, timeout: float = 30.0):
+    def __init__(self, output: str | Path, timeout: float = 30.0, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES):
         self.obs_pipe, self.plan_pipe = make_pipes(output)
         self.timeout = timeout
+        self.max_message_bytes = max_message_bytes
 
     def plan(self, obs, info: dict) -> np.ndarray:
-        send(self.obs_pipe, (obs, info), self.timeout)
-        reply = receive(self.plan_pipe, self.timeout)
+        send(self.obs_pipe, (obs, info), self.timeout, self.max_message_bytes)
+        reply = receive(self.plan_pipe, self.timeout, self.max_message_bytes)
         if reply is None:
             raise PeerClosed(f"{self.plan_pipe}: the AD client reported a crash (None plan)")
         try:

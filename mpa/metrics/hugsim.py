@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mpa._points_kernel import PointGrid, cell_occupancy, count_in_boxes
+from mpa.errors import FormatError
 from mpa.geometry import sat_overlap, world_to_ego
 from mpa.metrics.episode import ScoringEpisode
 
@@ -251,7 +252,8 @@ class EpisodeScore:
         return float(self.frame_score.mean() * self.rc) if len(self.frame_score) else float("nan")
 
     def as_dict(self) -> dict[str, float]:
-        """The six HUGSIM numbers x100."""
+        """The six HUGSIM numbers x100 (NaN, except RC, when no frame was scored: see
+        ``check_scorable``, which ``score_episode(..., strict=True)`` applies first)."""
         m = self.means
         return {
             "rc": 100.0 * self.rc,
@@ -263,13 +265,46 @@ class EpisodeScore:
         }
 
 
-def score_episode(ep: ScoringEpisode, cfg: ScoreConfig = ScoreConfig()) -> EpisodeScore:
+def check_scorable(ep: ScoringEpisode, cfg: ScoreConfig = ScoreConfig()) -> None:
+    """Refuse an episode whose scores would be undefined or silently wrong.
+
+    - No scored frame (no key frame with a plan of at least 2 points): NC, DAC, TTC, COM and
+      HDScore are means over an empty set, so undefined (NaN, which is not JSON). RC alone is
+      defined, but reporting it next to blanks invites averaging the blanks as 0 or 100, so
+      the episode is an error rather than a partial score.
+    - DAC requested and no ground points: every footprint is off-road, DAC is 0 and HDScore 0
+      whatever was driven; that is a missing input (a scene without ground splats, an empty
+      ground.ply), not a result.
+    With at least one scored frame and ground points every number is finite: the inputs are
+    checked finite by ScoringEpisode and each sub-metric is a mean of values in {0, 0.5, 1}.
+    """
+    scored = int(np.count_nonzero(ep.is_key_frame & (ep.plan_len >= 2)))
+    if scored == 0:
+        raise FormatError(
+            ep.source,
+            "planned_traj",
+            f"no frame to score: none of the {ep.num_frames} frames is a key frame with a plan of at least "
+            "2 points, so NC, DAC, TTC, COM and HDScore are undefined",
+        )
+    if "dac" in cfg.metrics and len(ep.ground_xy) == 0:
+        raise FormatError(
+            ep.source,
+            "ground points",
+            "empty: without drivable-area (ground) points DAC would be 0 for any drive",
+        )
+
+
+def score_episode(ep: ScoringEpisode, cfg: ScoreConfig = ScoreConfig(), strict: bool = False) -> EpisodeScore:
+    """Score ``ep``. ``strict`` first applies ``check_scorable`` (FormatError instead of NaN
+    or a DAC of 0 from missing ground points)."""
+    if strict:
+        check_scorable(ep, cfg)
     pf = prepare(ep, cfg)
     f = len(pf.traj)
     values = np.ones((f, len(SubMetric)))
     for name in cfg.metrics:
         if name not in METRICS:
-            raise KeyError(f"unknown metric {name!r}; known: {sorted(METRICS)}")
+            raise KeyError(f"unknown metric {name!r}; known: {sorted(METRICS)}")  # a programming error
         res = METRICS[name](pf, cfg)
         values[:, SubMetric[name.upper()]] = np.where(res.valid, res.value, 1.0)
     mult = np.prod([values[:, SubMetric[n.upper()]] for n in cfg.multiplicative], axis=0) if f else np.zeros(0)

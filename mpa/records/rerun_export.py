@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mpa.storage.atomic import atomic_path
 from mpa.records.episode import EpisodeRecord
+from mpa.storage.atomic import atomic_path
 
 
 def _quat_z(yaw: np.ndarray) -> np.ndarray:
