@@ -1,6 +1,22 @@
 """The viser app: live stepping, replay scrubbing, principle ablation, cameras, metrics, export.
 
 ``ViewerApp`` builds the GUI and reacts to it; the play loop lives in ``main``.
+
+The GUI is viser's server-level GUI: every connected browser sees and drives the same episode
+(one shared viewer), while the camera, notices of rejected input and export downloads are per
+client. Nothing a client sends or a file holds may stop the server or leave the shared state half
+updated:
+
+- every value a client sends goes through :class:`mpa_viz.guard.ClientGuard` first (options,
+  bounds, finiteness, types; only ``value`` may be set); a rejected one never lands, the sender's
+  widget is put back and the status line says why;
+- every action runs in :meth:`ViewerApp.guarded`: an MPAError (a bad file or value) is logged as
+  one line, any other exception with its traceback, both shown in the status line; the action
+  builds what it needs (scene, session, record index, first frame) before it replaces the current
+  state, so a failure leaves the last good episode in place and Reset / Step keep working;
+- folders typed into the panel (record, results) must lie inside the allowed roots (the working
+  folder, the export folder and what was given on the command line); scenes come from the
+  catalog by id, never from a client-typed path.
 """
 
 from __future__ import annotations
@@ -17,21 +33,37 @@ from pathlib import Path
 import numpy as np
 import viser
 
-from mpa.errors import MPAError
+from mpa.errors import InputError, MPAError
 from mpa.records.episode import EpisodeRecord
 from mpa.scene.catalog import list_scenes, resolve_scene
 from mpa.scene.io import load_scene
 from mpa.sim.rewards import PRINCIPLE_NAMES
+from mpa.storage.names import check_name, is_safe_name
 from mpa_viz import layers
 from mpa_viz.frames import Frame, ReplayIndex
+from mpa_viz.guard import ClientGuard
 from mpa_viz.live import LiveSession
 
 log = logging.getLogger("mpa_viz")
 CAMERA_HW = (90, 160)
+EXPORT_KIND = "mpa viz export"
+EXPORT_FILES = {"metrics.json", "frames.csv", "hugsim/data.pkl", "hugsim/ground.ply", "hugsim/scene.ply"}
+MAX_MESSAGE = 400
 
 
 def _safe_name(text: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_.-]", "_", text)[:80] or "episode"
+    """A path component made of ``text``: other characters become ``_``, no leading dot or ``..``."""
+    name = re.sub(r"[^A-Za-z0-9_.-]", "_", str(text))
+    name = re.sub(r"\.{2,}", "_", name).lstrip("._-")[:80]
+    return name or "episode"
+
+
+def _md(text: object) -> str:
+    """Text shown in a markdown panel: escaped (a file's content is not markup) and short."""
+    text = str(text)
+    if len(text) > MAX_MESSAGE:
+        text = text[: MAX_MESSAGE - 3] + "..."
+    return re.sub(r"([\\`*_{}\[\]()<>#+!|~])", r"\\\1", text).replace("\n", " ")
 
 
 def available_agents() -> list[str]:
@@ -48,10 +80,18 @@ def available_agents() -> list[str]:
 
 
 class ViewerApp:
-    def __init__(self, server: viser.ViserServer, out_dir: Path = Path("out/viz"), seed: int = 0):
+    def __init__(
+        self,
+        server: viser.ViserServer,
+        out_dir: Path = Path("out/viz"),
+        seed: int = 0,
+        roots: list[str | Path] | None = None,
+    ):
         self.server = server
         self.out_dir = Path(out_dir).resolve()
         self.seed = seed
+        # folders a client may open through the panel: these and everything inside them
+        self.roots = [Path(r).resolve() for r in (roots if roots is not None else [Path.cwd()])] + [self.out_dir]
         self.lock = threading.RLock()
         self.live: LiveSession | None = None
         self._quiet = False  # set while the app itself changes a dropdown
@@ -60,20 +100,42 @@ class ViewerApp:
         self.playing = False
         self.scene = None
         self.renderer = None
+        self.guard = ClientGuard(server, self._report_rejection)
         self._build_gui()
         server.on_client_connect(self._place_camera)
 
     # ------------------------------------------------------------------ GUI
+    def _entries(self) -> list[dict]:
+        """The catalog's scenes that exist on disk ([] with a message when the catalog is bad)."""
+        try:
+            entries = list_scenes()
+            return [
+                e
+                for e in entries
+                if isinstance(e.get("id"), str)
+                and isinstance(e.get("split"), str)
+                and (Path(e["path"]) / "scene.json").is_file()
+            ]
+        except Exception as exc:
+            self._error(exc)
+            return []
+
     def _build_gui(self) -> None:
         gui = self.server.gui
         self.status = gui.add_markdown("**MPA viewer** - choose a scene")
         tabs = gui.add_tab_group()
+        entries = self._entries()
+        startup_error = self.status.content if entries == [] else None
+        try:
+            agents = available_agents()
+        except Exception as exc:
+            self._error(exc)
+            agents = ["route-follower"]
         with tabs.add_tab("Live"):
-            entries = [e for e in list_scenes() if (Path(e["path"]) / "scene.json").is_file()]
             splits = sorted({e["split"] for e in entries}) or ["demo"]
             self.split = gui.add_dropdown("Split", splits, initial_value="demo" if "demo" in splits else splits[0])
-            self.scene_dd = gui.add_dropdown("Scene", self._scene_ids(self.split.value) or ["-"])
-            self.agent_dd = gui.add_dropdown("Agent", available_agents())
+            self.scene_dd = gui.add_dropdown("Scene", self._scene_ids(self.split.value, entries) or ["-"])
+            self.agent_dd = gui.add_dropdown("Agent", agents)
             self.mode_dd = gui.add_dropdown(
                 "Execute", ["base", "oracle"], hint="base: the agent's plan; oracle: the best weighted candidate"
             )
@@ -121,26 +183,44 @@ class ViewerApp:
                 self.cam_images[spec.name] = gui.add_image(blank, label=spec.name)
         with gui.add_folder("Export"):
             self.export_btn = gui.add_button("Export JSON / CSV / HUGSIM")
-        self.split.on_update(lambda _: None if self._quiet else self._on_split())
-        self.scene_dd.on_update(lambda _: None if self._quiet else self.guarded(self.load_live))
-        self.mode_dd.on_update(lambda _: self.guarded(self.load_live))
-        self.agent_dd.on_update(lambda _: self.guarded(self.load_live))
-        self.play_btn.on_click(lambda _: self._toggle_play())
-        self.step_btn.on_click(lambda _: self.guarded(self.step))
-        self.reset_btn.on_click(lambda _: self.guarded(self.load_live))
-        self.open_btn.on_click(lambda _: self.guarded(lambda: self.open_record(self.record_path.value)))
-        self.timeline.on_update(lambda _: self.guarded(lambda: self.show_replay(int(self.timeline.value))))
-        self.inspect.on_update(lambda _: self.guarded(self.draw))
-        self.results_btn.on_click(lambda _: self.guarded(lambda: self.open_results(self.results_path.value)))
-        self.results_sort.on_update(lambda _: self.guarded(self._list_results))
-        self.results_dd.on_update(lambda _: None if self._quiet else self.guarded(self.open_result_episode))
-        self.jump_dd.on_update(lambda _: None if self._quiet else self.guarded(self.jump_to_disagreement))
+        on = self._on
+        on(self.split, self._on_split, quiet=True)
+        on(self.scene_dd, self.load_live, quiet=True)
+        on(self.mode_dd, self.load_live)
+        on(self.agent_dd, self.load_live)
+        on(self.play_btn, self._toggle_play)
+        on(self.step_btn, self.step)
+        on(self.reset_btn, self.load_live)
+        on(self.cameras_cb, lambda: None)
+        on(self.record_path, lambda: None)
+        on(self.open_btn, lambda: self.open_record(self.user_folder(self.record_path.value, "record folder")))
+        on(self.timeline, lambda: self.show_replay(int(self.timeline.value)), quiet=True)
+        on(self.speed, lambda: None)
+        on(self.inspect, self.draw)
+        on(self.results_path, lambda: None)
+        on(self.results_btn, lambda: self.open_results(self.user_folder(self.results_path.value, "results folder")))
+        on(self.results_sort, self._list_results)
+        on(self.results_dd, self.open_result_episode, quiet=True)
+        on(self.jump_dd, self.jump_to_disagreement, quiet=True)
         for h in self.enable_cb + self.weight_sl:
-            h.on_update(lambda _: self.guarded(self.on_weights))
-        self.export_btn.on_click(lambda event: self.guarded(lambda: self.export(event.client)))
+            on(h, self.on_weights)
+        self.guard.on_update(self.export_btn, lambda event: self.guarded(lambda: self.export(event.client)))
+        if startup_error is not None:
+            self.status.content = startup_error
 
-    def _scene_ids(self, split: str) -> list[str]:
-        return [e["id"] for e in list_scenes() if e["split"] == split and (Path(e["path"]) / "scene.json").is_file()]
+    def _on(self, handle, action, quiet: bool = False) -> None:
+        """Run ``action`` when a client changes ``handle`` (its value checked by the guard);
+        with ``quiet``, not when the app itself changes it inside a quiet section."""
+
+        def run(event) -> None:
+            if quiet and self._quiet and event.client_id is None:
+                return
+            self.guarded(action)
+
+        self.guard.on_update(handle, run)
+
+    def _scene_ids(self, split: str, entries: list[dict] | None = None) -> list[str]:
+        return [e["id"] for e in (self._entries() if entries is None else entries) if e["split"] == split]
 
     def _on_split(self) -> None:
         ids = self._scene_ids(self.split.value)
@@ -148,14 +228,65 @@ class ViewerApp:
             self.scene_dd.options = ids
             self.scene_dd.value = ids[0]
 
-    def guarded(self, fn) -> None:
-        """Run a GUI action; bad input shows a message and a log line, never kills the server."""
+    def _error(self, exc: BaseException) -> None:
+        """Log an error and show it in the status line: an MPAError (bad input) as its message,
+        anything else with its traceback in the log."""
+        if isinstance(exc, MPAError):
+            log.error("%s", exc)
+            self.status.content = f"**Error:** {_md(exc)}"
+        else:
+            log.error("unexpected error", exc_info=exc)
+            self.status.content = f"**Error:** {_md(f'{type(exc).__name__}: {exc}')} (details in the log)"
+
+    def guarded(self, fn) -> bool:
+        """Run a GUI action; bad input shows a message and a log line, never kills the server.
+        True when the action succeeded."""
         try:
             with self.lock:
                 fn()
-        except (MPAError, KeyError, IndexError, ValueError, OSError) as exc:
-            log.error("%s", exc)
-            self.status.content = f"**Error:** {exc}"
+            return True
+        except Exception as exc:
+            self._error(exc)
+            return False
+
+    def _report_rejection(self, client, text: str) -> None:
+        """A client's update was rejected: tell that client and show it in the status line."""
+        self.status.content = f"**Rejected:** {_md(text)}"
+        if client is not None:
+            client.add_notification("Input rejected", text[:MAX_MESSAGE], auto_close_seconds=8.0, color="red")
+
+    def user_folder(self, text: str, what: str) -> Path:
+        """A folder typed into the panel: it must exist and lie inside one of the allowed roots."""
+        if not isinstance(text, str) or not text.strip():
+            raise InputError(f"{what}: enter a folder")
+        if len(text) > 4096 or any(ord(c) < 32 for c in text):
+            raise InputError(f"{what}: not a usable path")
+        path = Path(text.strip()).expanduser()
+        try:
+            resolved = path.resolve()
+        except (OSError, RuntimeError) as exc:
+            raise InputError(f"{what} {text!r:.80}: cannot resolve ({exc})") from None
+        if not any(resolved == r or r in resolved.parents for r in self.roots):
+            allowed = ", ".join(str(r) for r in self.roots)
+            raise InputError(f"{what} {resolved} is outside the folders this viewer may open ({allowed})")
+        if not resolved.is_dir():
+            raise InputError(f"{what} {resolved}: no such folder")
+        return resolved
+
+    def _choice(self, handle) -> str:
+        """The dropdown's value, which must be one of its options (and not the '-' placeholder)."""
+        value = handle.value
+        if value not in handle.options or value == "-":
+            raise InputError(f"{handle.label}: {value!r:.60} is not one of its options")
+        return value
+
+    def _scene_path(self, scene_id: str) -> Path:
+        """A catalog scene by id (never a path a client typed)."""
+        check_name(scene_id, "scene id")
+        for e in self._entries():
+            if e["id"] == scene_id:
+                return Path(e["path"])
+        raise InputError(f"scene {scene_id!r} is not in the scene catalog")
 
     # -------------------------------------------------------------- sessions
     @property
@@ -167,14 +298,27 @@ class ViewerApp:
         return np.array([c.value for c in self.enable_cb], bool)
 
     def set_scene(self, scene) -> None:
-        self.scene = scene
-        self.server.scene.reset()
-        layers.add_static_scene(self.server, scene)
-        self.renderer = None
-        if scene.splats is not None:
+        """Draw ``scene`` (or clear the world for None); on failure the previous scene is drawn
+        again and the error raised."""
+        renderer = None
+        if scene is not None and scene.splats is not None:
             from mpa.render.observer import SceneRenderer
 
-            self.renderer = SceneRenderer(scene)
+            renderer = SceneRenderer(scene)  # before the view changes: a failure leaves it as it was
+        previous = self.scene
+        try:
+            self.server.scene.reset()
+            if scene is not None:
+                layers.add_static_scene(self.server, scene)
+        except Exception:
+            try:
+                self.server.scene.reset()
+                if previous is not None:
+                    layers.add_static_scene(self.server, previous)
+            except Exception:  # pragma: no cover - the previous scene drew before
+                log.exception("could not redraw the previous scene")
+            raise
+        self.scene, self.renderer = scene, renderer
         for client in self.server.get_clients().values():
             self._place_camera(client)
 
@@ -182,39 +326,53 @@ class ViewerApp:
         """Chase view: behind and above the ego's start, looking down the road."""
         if self.scene is None:
             return
-        e = self.scene.ego_log[0]
-        c, s = np.cos(e[2]), np.sin(e[2])
-        client.camera.up_direction = (0.0, 0.0, 1.0)
-        client.camera.position = (e[0] - 22 * c, e[1] - 22 * s, 16.0)
-        client.camera.look_at = (e[0] + 12 * c, e[1] + 12 * s, 0.0)
+        try:
+            e = np.asarray(self.scene.ego_log[0], float)
+            if not np.isfinite(e[:3]).all():
+                return
+            c, s = np.cos(e[2]), np.sin(e[2])
+            client.camera.up_direction = (0.0, 0.0, 1.0)
+            client.camera.position = (e[0] - 22 * c, e[1] - 22 * s, 16.0)
+            client.camera.look_at = (e[0] + 12 * c, e[1] + 12 * s, 0.0)
+        except Exception:  # a camera is a nicety: never fail a connection or a load for it
+            log.exception("could not place the camera")
 
     def load_live(self, scene_ref: str | None = None) -> None:
-        scene = load_scene(resolve_scene(scene_ref or self.scene_dd.value))
+        """Start (or restart) a live episode: of ``scene_ref`` (a catalog id or a scene folder,
+        from code or the command line) or of the Scene dropdown's choice. Everything is built
+        first; the running episode is replaced only when all of it worked."""
+        path = resolve_scene(scene_ref) if scene_ref else self._scene_path(self._choice(self.scene_dd))
+        agent, mode = self._choice(self.agent_dd), self._choice(self.mode_dd)
+        scene = load_scene(path)
+        live = LiveSession(scene, agent, seed=self.seed, mode=mode)
+        live.set_weights(self.weights, self.enabled)
+        frame = live.step()
+        self.set_scene(scene)
+        self.live, self.replay, self.frame, self.playing = live, None, frame, False
         self._quiet = True
         try:  # show what is loaded in the dropdowns
-            entry = next((e for e in list_scenes() if e["id"] == scene.id), None)
+            entry = next((e for e in self._entries() if e["id"] == scene.id), None)
             if entry is not None and entry["split"] in self.split.options:
                 self.split.value = entry["split"]
-                self.scene_dd.options = self._scene_ids(entry["split"])
+                self.scene_dd.options = self._scene_ids(entry["split"]) or ["-"]
                 self.scene_dd.value = scene.id
+            self.timeline.disabled = True
         finally:
             self._quiet = False
-        self.replay = None
-        self.playing = False
-        self.set_scene(scene)
-        self.live = LiveSession(scene, self.agent_dd.value, seed=self.seed, mode=self.mode_dd.value)
-        self.live.set_weights(self.weights, self.enabled)
-        self.frame = None
-        note = self.live.weight_note
-        self.status.content = f"**Live:** {scene.id} - {scene.description}" + (f" ({note})" if note else "")
-        self.step()
+        note = live.weight_note
+        self.status.content = f"**Live:** {_md(scene.id)} - {_md(scene.description)}" + (
+            f" ({_md(note)})" if note else ""
+        )
+        self.draw()
+        if live.learned:
+            self._update_disagreements()
 
     def step(self) -> Frame | None:
         if self.live is None:
-            raise MPAError("no live episode: choose a scene")
+            raise InputError("no live episode: choose a scene")
         if self.live.done:
             self.playing = False
-            self.status.content = f"**Episode over:** {self.live.driver.recorder.termination}"
+            self.status.content = f"**Episode over:** {_md(self.live.driver.recorder.termination)}"
             return self.frame
         self.frame = self.live.step()
         self.draw()
@@ -222,31 +380,65 @@ class ViewerApp:
             self._update_disagreements()
         return self.frame
 
-    def open_record(self, path: str) -> None:
+    def _record_scene(self, record: EpisodeRecord) -> tuple[object, str]:
+        """The catalog scene a record names (None and why not, when there is none)."""
+        scene_id = record.meta.get("scene", "")
+        if not is_safe_name(scene_id):
+            return None, f"its scene {scene_id!r:.60} is not a scene id"
+        try:
+            return load_scene(self._scene_path(scene_id)), ""
+        except MPAError as exc:
+            log.warning("record's scene: %s", exc)
+            return None, f"scene {scene_id} not shown: {exc}"
+        except Exception as exc:
+            log.error("record's scene %s", scene_id, exc_info=exc)
+            return None, f"scene {scene_id} not shown: {type(exc).__name__}: {exc}"
+
+    def open_record(self, path: str | Path) -> None:
+        """Replay a record folder. Read, checked and indexed first; the current episode is
+        replaced only when that worked."""
         folder = Path(path).expanduser()
         record = EpisodeRecord.load(folder)
-        scene_id = record.meta.get("scene", "")
+        replay = ReplayIndex(record, folder)
+        first = replay.frame(0, self.weights, self.enabled)
+        scene, note = self._record_scene(record)
+        self.set_scene(scene)
+        self.live, self.playing, self.replay, self.frame = None, False, replay, first
+        self._quiet = True
         try:
-            scene = load_scene(resolve_scene(scene_id))
-        except MPAError:
-            scene = None
-        self.live = None
-        self.playing = False
-        if scene is not None:
-            self.set_scene(scene)
-        self.replay = ReplayIndex(record)
-        self.timeline.max = max(len(self.replay) - 1, 1)
-        self.timeline.disabled = False
-        self.timeline.value = 0
-        self.status.content = f"**Replay:** {folder.name} ({len(self.replay)} frames, {record.meta.get('termination')})"
-        self.show_replay(0)
+            self.timeline.value = 0
+            self.timeline.max = max(len(replay) - 1, 1)
+            self.timeline.disabled = False
+        finally:
+            self._quiet = False
+        termination = record.meta.get("termination")
+        self.status.content = f"**Replay:** {_md(folder.name)} ({len(replay)} frames, {_md(termination)})" + (
+            f"  \n{_md(note)}" if note else ""
+        )
+        self.draw()
         self._update_disagreements()
 
     def show_replay(self, i: int) -> None:
         if self.replay is None:
             return
-        self.frame = self.replay.frame(min(max(i, 0), len(self.replay) - 1), self.weights, self.enabled)
+        self.frame = self.replay.frame(min(max(int(i), 0), len(self.replay) - 1), self.weights, self.enabled)
         self.draw()
+
+    def advance_replay(self) -> None:
+        """The play loop's replay step: the next frame, or stop at the end."""
+        if self.replay is None:
+            self.playing = False
+            return
+        nxt = int(self.timeline.value) + 1
+        if nxt >= len(self.replay):
+            self.playing = False
+            return
+        self._quiet = True
+        try:
+            self.timeline.value = nxt
+        finally:
+            self._quiet = False
+        self.show_replay(nxt)  # here, so that a failure reaches the play loop (which stops)
 
     def on_weights(self) -> None:
         if self.live is not None:
@@ -258,17 +450,18 @@ class ViewerApp:
         if self.frame is not None:
             self.draw()
 
-    def open_results(self, path: str) -> None:
+    def open_results(self, path: str | Path) -> None:
         from mpa_viz.results import load_results
 
-        self.results_rows = load_results(path)
+        rows = load_results(path)
+        self.results_rows = rows
         self._list_results()
-        self.status.content = f"**Results:** {len(self.results_rows)} episodes in {path}"
+        self.status.content = f"**Results:** {len(rows)} episodes in {_md(path)}"
 
     def _list_results(self) -> None:
         from mpa_viz.results import label, sort_rows
 
-        self.results_rows = sort_rows(self.results_rows, self.results_sort.value)
+        self.results_rows = sort_rows(self.results_rows, self._choice(self.results_sort))
         self._quiet = True
         try:
             self.results_dd.options = ["-"] + [label(r) for r in self.results_rows]
@@ -307,13 +500,14 @@ class ViewerApp:
         )
 
     def jump_to_disagreement(self) -> None:
-        if self.jump_dd.value == "-":
+        value = self._choice(self.jump_dd) if self.jump_dd.value != "-" else "-"
+        if value == "-":
             return
-        i = int(self.jump_dd.value)
+        i = int(value)
         if self.replay is not None:
-            self.timeline.value = i  # moves the replay (its handler draws)
+            self.timeline.value = min(i, len(self.replay) - 1)  # moves the replay (its handler draws)
             self.show_replay(i)
-        elif self.live is not None and i < len(self.live.frames):
+        elif self.live is not None and 0 <= i < len(self.live.frames):
             self.frame = self.live.frames[i]
             self.draw()
 
@@ -371,7 +565,7 @@ class ViewerApp:
     @staticmethod
     def _base_candidate(f: Frame) -> int:
         """The unrotated, unscaled augmentation (the base plan itself)."""
-        if not len(f.candidates_world):
+        if not len(f.candidates_world) or f.candidates_world.shape[1:] != f.base_world.shape:
             return -1
         d = np.abs(f.candidates_world - f.base_world[None]).sum((1, 2))
         return int(np.argmin(d))
@@ -387,23 +581,19 @@ class ViewerApp:
         return self.export_record(record, client)
 
     def export_record(self, record: EpisodeRecord, client=None) -> dict[str, Path]:
-        from mpa.records.atomic import write_text
+        """metrics.json, frames.csv and hugsim/ in ``out_dir/SCENE_seedN``: built in a temp folder
+        and moved into place; an existing folder is replaced only when it is one of our exports
+        holding nothing but our files."""
         from mpa.records.hugsim_format import write_hugsim
+        from mpa.storage.atomic import write_text
+        from mpa.storage.outputs import MARKER, staged_folder
 
-        stem = _safe_name(f"{record.meta.get('scene', 'episode')}_seed{record.meta.get('seed', 0)}")
+        meta = record.meta if isinstance(record.meta, dict) else {}
+        stem = check_name(_safe_name(f"{meta.get('scene', 'episode')}_seed{meta.get('seed', 0)}"), "export name")
         folder = (self.out_dir / stem).resolve()
         if self.out_dir not in folder.parents:
-            raise MPAError(f"export path {folder} leaves the output folder {self.out_dir}")
-        folder.mkdir(parents=True, exist_ok=True)
-        metrics = record.meta.get("metrics", {})
-        write_text(
-            folder / "metrics.json",
-            json.dumps(
-                {"meta": {k: v for k, v in record.meta.items() if k != "metrics"}, "metrics": metrics},
-                indent=1,
-                default=str,
-            ),
-        )
+            raise InputError(f"export path {folder} leaves the output folder {self.out_dir}")
+        metrics = meta.get("metrics", {})
         buf = io.StringIO()
         w = csv.writer(buf)
         w.writerow(
@@ -432,14 +622,40 @@ class ViewerApp:
                     *a["rewards"][i].round(6),
                 ]
             )
-        write_text(folder / "frames.csv", buf.getvalue())
-        write_hugsim(folder / "hugsim", record.hugsim_frames(), a["ground_points"], a["obstacle_points"])
+        frames = record.hugsim_frames()
+
+        def is_ours(path: Path) -> bool:
+            try:
+                return json.loads((path / MARKER).read_text()).get("kind") == EXPORT_KIND
+            except (OSError, ValueError, AttributeError):
+                return False
+
+        with staged_folder(folder, is_ours, lambda rel: rel in EXPORT_FILES or rel == MARKER, "a viewer export") as tmp:
+            write_text(tmp / MARKER, json.dumps({"kind": EXPORT_KIND}))
+            write_text(
+                tmp / "metrics.json",
+                json.dumps(
+                    {"meta": {k: v for k, v in meta.items() if k != "metrics"}, "metrics": metrics},
+                    indent=1,
+                    default=str,
+                ),
+            )
+            write_text(tmp / "frames.csv", buf.getvalue())
+            write_hugsim(tmp / "hugsim", frames, a["ground_points"], a["obstacle_points"])
         paths = {"json": folder / "metrics.json", "csv": folder / "frames.csv", "pkl": folder / "hugsim" / "data.pkl"}
         if client is not None:
             for key in ("json", "csv", "pkl"):
                 client.send_file_download(paths[key].name, paths[key].read_bytes())
-        self.status.content = f"**Exported** to {folder}"
+        self.status.content = f"**Exported** to {_md(folder)}"
         return paths
+
+    def open_splats(self, path: str | Path) -> None:
+        """Show a splat PLY (the ``--splats`` mode)."""
+        from mpa.render.splats import read_ply
+
+        cloud = read_ply(path)
+        layers.add_splats(self.server, cloud, source=str(path))
+        self.status.content = f"**Splats:** {_md(Path(path).name)} ({len(cloud)} gaussians)"
 
 
 def main(
@@ -451,14 +667,17 @@ def main(
     out: str = "out/viz",
     seed: int = 0,
     serve_seconds: float | None = None,
+    allow: list[str] | None = None,
 ) -> None:
+    """Serve the viewer. Folders typed into the panel may lie under the working folder, the
+    export folder, the folder of ``record`` / ``splats`` and the folders in ``allow``."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     server = viser.ViserServer(host=host, port=port, verbose=False)
-    app = ViewerApp(server, Path(out), seed=seed)
+    roots = [Path.cwd(), *(Path(p).expanduser() for p in allow or [])]
+    roots += [Path(p).expanduser().resolve().parent for p in (record, splats) if p]
+    app = ViewerApp(server, Path(out), seed=seed, roots=roots)
     if splats:
-        from mpa.render.splats import read_ply
-
-        app.guarded(lambda: layers.add_splats(server, read_ply(splats)))
+        app.guarded(lambda: app.open_splats(splats))
     elif record:
         app.guarded(lambda: app.open_record(record))
     else:
@@ -471,13 +690,17 @@ def main(
         if not app.playing:
             continue
         now = time.time()
-        if app.live is not None:
-            app.guarded(app.step)
-        elif app.replay is not None and now - last >= 0.25 / max(app.speed.value, 1e-3):
-            last = now
-            nxt = int(app.timeline.value) + 1
-            if nxt >= len(app.replay):
-                app.playing = False
+        try:
+            if app.live is not None:
+                ok = app.guarded(app.step)
+            elif app.replay is not None and now - last >= 0.25 / max(float(app.speed.value), 1e-3):
+                last = now
+                ok = app.guarded(app.advance_replay)
             else:
-                app.timeline.value = nxt
+                ok = True
+        except Exception:  # pragma: no cover - guarded catches; the loop must never end on an error
+            log.exception("play loop")
+            ok = False
+        if not ok:
+            app.playing = False  # one error, not one per tick
     server.stop()

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
-from mpa.errors import InputError
+from mpa.errors import FormatError
 from mpa.geometry import ego_to_world
-from mpa.records.episode import EpisodeRecord
+from mpa.records.episode import RECORD_ARRAYS, RECORD_JSON, EpisodeRecord
 from mpa.sim.rewards import PRINCIPLE_NAMES, PrincipleWeights
 
 
@@ -78,24 +79,100 @@ def world_plan(plan: np.ndarray, pose: np.ndarray) -> np.ndarray:
     return np.concatenate([start, world], 1).reshape(*plan.shape[:-2], plan.shape[-2] + 1, 2)
 
 
-class ReplayIndex:
-    """Random access to the frames of a recorded episode (scrubbing is O(1) per frame)."""
+# array -> the shape it must have: T steps, A agents, K candidates, H / P plan points ("" any size);
+# "finite": every value must be finite (candidate arrays may hold NaN: those candidates are skipped)
+_SHAPES = {
+    "timestamps": (("T",), True),
+    "ego_state": (("T", "3+"), True),
+    "ego_box": (("T", 7), True),
+    "agent_boxes": (("T", "A", 7), False),
+    "agent_valid": (("T", "A"), True),
+    "plan": (("T", "H", 2), True),
+    "candidates": (("T", "K", "P", 2), False),
+    "candidate_q": (("T", "K", 4), False),
+    "chosen": (("T",), True),
+    "rc": (("T",), True),
+    "frame_metrics": (("T", 5), True),
+}
 
-    def __init__(self, record: EpisodeRecord):
+
+def check_record(record: EpisodeRecord, folder: str | Path | None = None) -> None:
+    """What the replay reads of a record, checked up front: a FormatError naming the file and
+    field instead of a TypeError / IndexError in the middle of drawing."""
+    base = Path(folder) if folder is not None else Path("<record>")
+    jpath, apath = base / RECORD_JSON, base / RECORD_ARRAYS
+    meta = record.meta
+    if not isinstance(meta, dict):
+        raise FormatError(jpath, None, f"must hold a JSON object, not {type(meta).__name__}")
+    sel = meta.get("selection", {})
+    if not isinstance(sel, dict):
+        raise FormatError(jpath, "selection", f"must be an object, not {type(sel).__name__}")
+    scale = sel.get("agent_weight_scale", [1.0] * 4)
+    if (
+        not isinstance(scale, list)
+        or len(scale) != 4
+        or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in scale)
+    ):
+        raise FormatError(jpath, "selection.agent_weight_scale", "must be 4 finite numbers")
+    arrays = record.arrays
+    if not isinstance(arrays, dict):
+        raise FormatError(apath, None, "no arrays")
+    sizes: dict[str, int] = {}
+    for key, (shape, finite) in _SHAPES.items():
+        a = arrays.get(key)
+        if not isinstance(a, np.ndarray):
+            raise FormatError(apath, key, "missing")
+        if not (np.issubdtype(a.dtype, np.number) or a.dtype == bool):
+            raise FormatError(apath, key, f"must be numeric, not {a.dtype}")
+        if a.ndim != len(shape):
+            raise FormatError(apath, key, f"must have {len(shape)} dimensions, not shape {a.shape}")
+        for dim, want in zip(a.shape, shape):
+            if isinstance(want, int) and dim != want:
+                raise FormatError(apath, key, f"shape {a.shape} is not {shape}")
+            if want == "3+" and dim < 3:
+                raise FormatError(apath, key, f"shape {a.shape}: at least 3 columns")
+            if isinstance(want, str) and want.isalpha() and sizes.setdefault(want, dim) != dim:
+                raise FormatError(apath, key, f"shape {a.shape}: {want} = {dim}, elsewhere {sizes[want]}")
+        if finite and not np.isfinite(a).all():
+            raise FormatError(apath, key, "holds NaN or infinite values")
+    if sizes["T"] < 1:
+        raise FormatError(apath, "timestamps", "no steps")
+    valid = arrays["agent_valid"].astype(bool)
+    if not np.isfinite(arrays["agent_boxes"][valid]).all():
+        raise FormatError(apath, "agent_boxes", "NaN or infinite boxes of valid agents")
+    chosen = arrays["chosen"]
+    if (chosen != np.round(chosen)).any() or (chosen < -1).any() or (chosen >= sizes["K"]).any():
+        raise FormatError(apath, "chosen", f"must be candidate indices in -1..{sizes['K'] - 1}")
+    if "candidate_q_true" in arrays:
+        qt = arrays["candidate_q_true"]
+        if not isinstance(qt, np.ndarray) or qt.shape != arrays["candidate_q"].shape:
+            want = arrays["candidate_q"].shape
+            raise FormatError(apath, "candidate_q_true", f"must have the shape of candidate_q {want}")
+    names = record.agent_names
+    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        raise FormatError(jpath, "agent_names", "must be a list of strings")
+    if len(names) != sizes["A"]:
+        raise FormatError(jpath, "agent_names", f"{len(names)} names for {sizes['A']} agents")
+
+
+class ReplayIndex:
+    """Random access to the frames of a recorded episode (scrubbing is O(1) per frame). The
+    record is checked first (:func:`check_record`); ``folder`` names it in errors."""
+
+    def __init__(self, record: EpisodeRecord, folder: str | Path | None = None):
+        check_record(record, folder)
         self.record = record
         a = record.arrays
         self.n = record.num_steps
-        self.pose = a["ego_state"][:, :3]
-        self.times = a["timestamps"]
-        fm = a["frame_metrics"]
+        self.pose = a["ego_state"][:, :3].astype(float)
+        self.times = a["timestamps"].astype(float)
+        fm = a["frame_metrics"].astype(float)
         # running means of the per-frame metrics and the best rc so far, computed once
         counts = np.arange(1, self.n + 1)[:, None]
         self.running = np.cumsum(fm, axis=0) / counts
-        self.rc = np.minimum(np.maximum.accumulate(a["rc"]), 1.0)
+        self.rc = np.minimum(np.maximum.accumulate(a["rc"].astype(float)), 1.0)
         # the recorded agent's own weight multipliers: totals re-ranked as the agent ranked them
         scale = record.meta.get("selection", {}).get("agent_weight_scale", [1.0] * 4)
-        if len(scale) != 4 or not np.all(np.isfinite(scale)):
-            raise InputError(f"{record.meta.get('path', 'record')}: selection.agent_weight_scale must be 4 numbers")
         self.weight_scale = np.asarray(scale, float)
 
     def __len__(self) -> int:
@@ -108,14 +185,17 @@ class ReplayIndex:
         if not 0 <= i < self.n:
             raise IndexError(f"frame {i} outside 0..{self.n - 1}")
         a = self.record.arrays
-        q = a["candidate_q"][i]
-        valid_k = ~np.isnan(q).any(-1) & (np.abs(a["candidates"][i]).sum((-1, -2)) > 0)
+        q = a["candidate_q"][i].astype(float)
+        cand = a["candidates"][i].astype(float)
+        valid_k = np.isfinite(q).all(-1) & np.isfinite(cand).all((-1, -2)) & (np.abs(cand).sum((-1, -2)) > 0)
         q = q[valid_k]
+        chosen = int(a["chosen"][i])  # an index of all K candidates -> of the valid ones drawn
+        chosen = int(valid_k[:chosen].sum()) if chosen >= 0 and valid_k[chosen] else -1
         w = PrincipleWeights().as_array() if weights is None else np.asarray(weights, float)
         w = w * self.weight_scale
         e = np.ones(4) if enabled is None else np.asarray(enabled, float)
-        q_true = a["candidate_q_true"][i][valid_k] if "candidate_q_true" in a else np.zeros((0, 4))
-        learned = len(q_true) and not np.isnan(q_true).any() and not np.allclose(q_true, q)
+        q_true = a["candidate_q_true"][i][valid_k].astype(float) if "candidate_q_true" in a else np.zeros((0, 4))
+        learned = len(q_true) and np.isfinite(q_true).all() and not np.allclose(q_true, q)
         q_true = q_true if learned else None
         run = self.running[i]
         metrics = {
@@ -134,10 +214,10 @@ class ReplayIndex:
             agent_valid=a["agent_valid"][i].astype(bool),
             agent_names=self.record.agent_names,
             base_world=world_plan(a["plan"][i], self.pose[i]),
-            candidates_world=world_plan(a["candidates"][i][valid_k], self.pose[i]),
+            candidates_world=world_plan(cand[valid_k], self.pose[i]),
             q=q,
             totals=q @ (w * e),
-            chosen=int(a["chosen"][i]),
+            chosen=chosen,
             trail=self.pose[: i + 1, :2],
             metrics=metrics,
             q_true=q_true,

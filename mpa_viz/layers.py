@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from mpa.errors import InputError
 from mpa.render.splats import GaussianCloud, covariances
 from mpa.scene.model import Scene
 from mpa_viz.frames import Frame
@@ -46,16 +47,33 @@ def polyline_segments(line: np.ndarray, z: float) -> np.ndarray:
     return np.stack([p[:-1], p[1:]], 1)
 
 
-def add_splats(server, cloud: GaussianCloud, name: str = "/world/splats") -> None:
+def splat_arrays(cloud: GaussianCloud, source: str = "splats") -> dict[str, np.ndarray]:
+    """The arrays viser draws, checked: (N, 3) finite centers, (N, 3, 3) covariances, colours and
+    opacities (an InputError naming ``source`` instead of NaN in the browser or a shape error)."""
+    n = len(cloud)
+    shapes = {"means": (n, 3), "scales": (n, 3), "quats": (n, 4), "opacity": (n,), "colors": (n, 3)}
+    for key, shape in shapes.items():
+        a = np.asarray(getattr(cloud, key))
+        if a.shape != shape or not np.issubdtype(a.dtype, np.number):
+            raise InputError(f"{source}: splat {key} of shape {a.shape} {a.dtype}, expected {shape} numbers")
     if len(cloud) > MAX_SPLATS:  # keep the browser responsive: a deterministic subsample
         cloud = cloud.select(np.linspace(0, len(cloud) - 1, MAX_SPLATS).astype(np.int64))
-    server.scene.add_gaussian_splats(
-        name,
-        centers=cloud.means.astype(np.float32),
-        covariances=covariances(cloud).astype(np.float32),
-        rgbs=cloud.colors.astype(np.float32),
-        opacities=cloud.opacity[:, None].astype(np.float32),
-    )
+    with np.errstate(all="ignore"):
+        out = {
+            "centers": cloud.means.astype(np.float32),
+            "covariances": covariances(cloud).astype(np.float32),
+            "rgbs": np.clip(cloud.colors, 0.0, 1.0).astype(np.float32),
+            "opacities": np.clip(cloud.opacity, 0.0, 1.0)[:, None].astype(np.float32),
+        }
+    for key, a in out.items():
+        bad = int((~np.isfinite(a.reshape(len(a), -1))).any(1).sum())
+        if bad:
+            raise InputError(f"{source}: {bad} of {len(a)} splats have NaN or infinite {key}")
+    return out
+
+
+def add_splats(server, cloud: GaussianCloud, name: str = "/world/splats", source: str = "splats") -> None:
+    server.scene.add_gaussian_splats(name, **splat_arrays(cloud, source))
 
 
 def add_static_scene(server, scene: Scene, show_splats: bool = True) -> None:

@@ -4,6 +4,7 @@ as a sortable list of episodes for the viewer."""
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 from mpa.errors import FormatError
@@ -15,6 +16,8 @@ def load_results(folder: str | Path) -> list[dict]:
     """Every finished episode's metrics row, with the path of its record (and, in a benchmark
     folder, the results folder it belongs to as ``part``)."""
     folder = Path(folder).expanduser()
+    if not folder.is_dir():
+        raise FormatError(folder, None, "no such results folder")
     meta = folder / "eval.json"
     if meta.is_file():
         return _episodes(folder, "")
@@ -24,13 +27,30 @@ def load_results(folder: str | Path) -> list[dict]:
     return [r for sub in nested for r in _episodes(sub, str(sub.relative_to(folder)))]
 
 
+def _check_row(row: object, path: Path) -> dict:
+    """The fields the list shows and sorts by, checked (a FormatError naming the file and field)."""
+    if not isinstance(row, dict):
+        raise FormatError(path, None, f"must hold a JSON object, not {type(row).__name__}")
+    for key, kinds, what in (("hdscore", (int, float), "a number"), ("agent", str, "text"), ("scene", str, "text")):
+        v = row.get(key)
+        if not isinstance(v, kinds) or isinstance(v, bool) or (key == "hdscore" and not math.isfinite(v)):
+            raise FormatError(path, key, f"must be {what}, not {v!r:.60}")
+    seed = row.get("seed")
+    if not isinstance(seed, int) or isinstance(seed, bool):
+        raise FormatError(path, "seed", f"must be an integer, not {seed!r:.60}")
+    return row
+
+
 def _episodes(folder: Path, part: str) -> list[dict]:
     rows = []
     for m in sorted((folder / "episodes").glob("*/*/seed*/metrics.json")):
         try:
             row = json.loads(m.read_text())
-        except json.JSONDecodeError as exc:
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise FormatError(m, None, f"not JSON ({exc})") from exc
+        except OSError as exc:
+            raise FormatError(m, None, f"cannot read ({exc.strerror or exc})") from exc
+        row = _check_row(row, m)
         row["record"] = str(m.parent / "record")
         row["part"] = part
         rows.append(row)
