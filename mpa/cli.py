@@ -111,9 +111,10 @@ def counterfactual_stats(
         if not data.is_dir():
             problem = "no such folder" if not data.exists() else "is a file"
             raise MPAError(f"{data}: {problem}, expected a counterfactual dataset folder")
-        if out.exists() and not out.is_dir():
-            raise MPAError(f"--out {out}: is a file, expected a folder")
         manifest = load_manifest(data)
+        from mpa.storage.outputs import claim_output
+
+        claim_output(out, "mpa counterfactual stats", legacy=("stats.png",))  # never overwrites a user's PNGs
         stats = statistics(data, out / "stats.png")  # verifies every shard
         for sid, entry in list(manifest["shards"].items())[:fans]:
             scene, why = scene_for_shard(data, sid, entry)  # from the dataset's provenance
@@ -501,11 +502,24 @@ def viz(
     port: int = typer.Option(8080, min=1, max=65_535, help="port"),
     out: Path = typer.Option(Path("out/viz"), help="export folder"),
     seed: int = typer.Option(0, min=0, max=MAX_SEED, help="random seed of live episodes"),
+    allow: list[Path] = typer.Option(
+        None, "--allow", help="another folder whose records / results the panel may open (repeat)"
+    ),
 ) -> None:
-    """Open the browser viewer (viser)."""
+    """Open the browser viewer (viser). Folders typed into its panel must lie under the working
+    folder, the export folder, the folder of --record / --splats, or an --allow folder."""
     from mpa_viz.app import main as viz_main
 
-    viz_main(scene=scene, record=record, splats=splats, host=host, port=port, out=str(out), seed=seed)
+    viz_main(
+        scene=scene,
+        record=record,
+        splats=splats,
+        host=host,
+        port=port,
+        out=str(out),
+        seed=seed,
+        allow=[str(a) for a in allow or ()],
+    )
 
 
 @app.command("record")

@@ -41,3 +41,22 @@ def empty_road() -> Scene:
 
 def car(id_, controller="log", **params):
     return AgentSpec(id_, "car", 4.5, 1.9, 1.6, controller, params)
+
+
+def run_cli(*args):
+    """``mpa ARGS`` in this process (paths and numbers may be passed as they are)."""
+    from typer.testing import CliRunner
+
+    from mpa.cli import app
+
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+def assert_refused(result, *fragments):
+    """Exit 2, an `error:` line naming the problem (each fragment), no traceback."""
+    assert result.exit_code == 2, (result.exit_code, result.output, result.exception)
+    assert "Traceback" not in result.output
+    text = result.output.replace("\n", " ")
+    assert "error: " in text or "Error" in text, result.output
+    for f in fragments:
+        assert f in text, (f, result.output)

@@ -7,28 +7,14 @@ import shutil
 from pathlib import Path
 
 import pytest
-from typer.testing import CliRunner
 
-from mpa.cli import app
 from mpa.scene.builders import BUILDERS
 from mpa.scene.io import save_scene
 from mpa.storage.outputs import MARKER
+from tests.conftest import DATA, assert_refused
+from tests.conftest import run_cli as run
 
-DATA = Path(__file__).parent / "data"
 COMMONROAD = DATA / "commonroad" / "ZAM_Tutorial-1_2_T-1.xml"
-
-
-def run(*args):
-    return CliRunner().invoke(app, [str(a) for a in args])
-
-
-def assert_refused(result, *fragments):
-    """Exit 2, one `error:` line naming the problem, no traceback."""
-    assert result.exit_code == 2, (result.exit_code, result.output, result.exception)
-    assert "Traceback" not in result.output
-    text = result.output.replace("\n", " ")
-    for f in fragments:
-        assert f in text, (f, result.output)
 
 
 @pytest.fixture
@@ -222,6 +208,7 @@ BAD_OPTIONS = [
     (("eval", "--agents", "route-follower", "--scenes", "SCENES", "--out", "UNDERFILE"), "cannot create"),
     (("eval", "--agents", "route-follower", "--scenes", "SCENES", "--out", "/proc/mpa-out"), "cannot create"),
     (("sim", "run", "--out", "AFILE", "--max-steps", 2), "is a file"),
+    (("sim", "run", "--out", "/proc", "--max-steps", 2), "not writable"),
     (("scenes", "build", "--count", 0), "--count"),
     (("scenes", "build", "--count", 1, "--town", "C", "--out", "OUT"), "--town"),
     (("scenes", "import-commonroad", COMMONROAD, "--out", "OUT", "--town", "Z"), "--town"),

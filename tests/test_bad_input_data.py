@@ -223,6 +223,19 @@ SHARD_CASES = {
 }
 
 
+def test_stats_never_writes_into_a_foreign_folder(cf, tmp_path):
+    figs = tmp_path / "figs"
+    figs.mkdir()
+    (figs / "stats.txt").write_text("mine")
+    code, out = _cli("counterfactual", "stats", cf / "data", "--out", figs)
+    assert code == 2 and "refusing to write into it" in out, out
+    assert sorted(p.name for p in figs.iterdir()) == ["stats.txt"]
+    code, out = _cli("counterfactual", "stats", cf / "data", "--out", tmp_path / "new")
+    assert code == 0, out
+    code, out = _cli("counterfactual", "stats", cf / "data", "--out", tmp_path / "new")  # its own folder: again
+    assert code == 0 and (tmp_path / "new" / "stats.png").is_file(), out
+
+
 @pytest.mark.parametrize("case", list(SHARD_CASES))
 def test_damaged_counterfactual_data(case, data, tmp_path):
     damage, fragment = SHARD_CASES[case]
@@ -361,16 +374,10 @@ def test_generate_bad_options(cf, tmp_path):
     assert (tmp_path / "afile").read_text() == "x"
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root may write into a read-only folder")
-def test_generate_read_only_out(cf, tmp_path):
-    ro = tmp_path / "ro"
-    ro.mkdir()
-    ro.chmod(0o555)
-    try:
-        code, out = _cli("counterfactual", "generate", "--scenes", cf / "scenes", "--out", ro, *GEN)
-        assert code == 2 and "not writable" in out, out
-    finally:
-        ro.chmod(0o755)
+def test_generate_read_only_out(cf):
+    """An existing folder nobody may write into, root included (/proc): refused before any work."""
+    code, out = _cli("counterfactual", "generate", "--scenes", cf / "scenes", "--out", "/proc", *GEN)
+    assert code == 2 and "not writable" in out, out
 
 
 def test_generate_refuses_a_folder_of_foreign_files(cf, tmp_path):

@@ -13,29 +13,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 from safetensors.numpy import load_file, save_file
-from typer.testing import CliRunner
 
-from mpa.cli import app
 from mpa.errors import FormatError, InputError
-from tests.conftest import DATA, REPO
+from tests.conftest import DATA, REPO, assert_refused
+from tests.conftest import run_cli as run
 
 CR = DATA / "commonroad" / "ZAM_Tutorial-1_2_T-1.xml"
 POLICIES = REPO / "assets" / "policies"
 METHOD = REPO / "assets" / "mpa"
-
-
-def run(*args):
-    return CliRunner().invoke(app, [str(a) for a in args])
-
-
-def assert_refused(result, *fragments):
-    """Exit 2, an `error:` line naming the problem, no traceback."""
-    assert result.exit_code == 2, (result.exit_code, result.output, result.exception)
-    assert "Traceback" not in result.output
-    text = result.output.replace("\n", " ")
-    assert "error: " in text, result.output
-    for f in fragments:
-        assert f in text, (f, result.output)
 
 
 def _set(obj: dict, dotted: str, value) -> None:

@@ -106,3 +106,11 @@ def test_benchmark_folder_lists_the_episodes_of_every_results_folder(results, tm
     assert len(listed) == 2 * len(rows)
     assert {r["part"] for r in listed} == {"main", "studies/samples/eval"}
     assert label(listed[0]).endswith(listed[0]["part"])
+
+
+def test_a_scene_in_two_splits_is_one_episode_counted_in_both(tmp_path):
+    scenes = [(SCENES[0][0], SCENES[0][1], "in_domain"), (SCENES[0][0], SCENES[0][1], "unseen")]
+    rows = evaluate(["route-follower"], scenes, [0], tmp_path / "r", max_steps=3)
+    assert [r["split"] for r in rows] == ["in_domain", "unseen"]
+    assert rows[0]["hdscore"] == rows[1]["hdscore"]
+    assert set(summarize(rows)["route-follower"]) == {"in_domain", "unseen"}

@@ -105,7 +105,8 @@ def _stored_row(path: Path, job: EvalJob) -> dict:
         v = row.get(key)
         if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
             raise FormatError(path, key, f"expected a finite number, got {v!r}")
-    return row
+    # a scene listed in two splits is one episode (the split is a label, not a setting)
+    return {**row, "split": job.split, "path": job.path}
 
 
 def check_agents(agents: list[str], models: tuple[str, ...] = ()) -> None:

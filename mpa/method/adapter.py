@@ -30,10 +30,7 @@ class AdapterConfig:
         c.check_int(self.ego_dim, "ego_dim", 1, c.MAX_DIM)
         c.check_int(self.horizon, "horizon", 1, c.MAX_HORIZON)
         c.check_int(self.cond_dim, "cond_dim", 1, c.MAX_DIM)
-        c.check_nested(self, "diffusion", DiffusionConfig)
-        if self.diffusion.horizon != self.horizon:
-            got = self.diffusion.horizon
-            raise c.ConfigError("diffusion.horizon", f"must equal horizon ({self.horizon}), got {got}")
+        DiffusionConfig.check_inside(self, self.horizon)
 
 
 def _mlp(sizes: list[int]) -> nn.Sequential:

@@ -33,6 +33,14 @@ class DiffusionConfig:
     widths: tuple[int, int] = (48, 96)
     relax: float = 0.02  # weight of the mean-over-modes term added to the min (0: pure winner-takes-all)
 
+    @staticmethod
+    def check_inside(owner: object, horizon: int) -> None:
+        """``owner.diffusion`` is a DiffusionConfig over the owner's plan ``horizon``."""
+        c.check_nested(owner, "diffusion", DiffusionConfig)
+        if owner.diffusion.horizon != horizon:
+            got = owner.diffusion.horizon
+            raise c.ConfigError("diffusion.horizon", f"must equal horizon ({horizon}), got {got}")
+
     def __post_init__(self) -> None:
         if self.scheduler not in SCHEDULERS:  # the message the CLI options have always given
             raise c.ConfigError("scheduler", f"unknown scheduler {self.scheduler!r}; known: {', '.join(SCHEDULERS)}")
