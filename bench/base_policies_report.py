@@ -25,8 +25,8 @@ def _episode(args):
     import torch
 
     torch.set_num_threads(1)  # one process per core: no thread oversubscription
-    from mpa.agents import make_agent
     from mpa.geometry import world_to_ego
+    from mpa.registry import make_agent
     from mpa.scene.io import load_scene
     from mpa.sim.runner import run_episode
 

@@ -24,7 +24,7 @@ def main(
 ) -> None:
     import torch
 
-    from mpa.agents import make_agent
+    from mpa.registry import make_agent
     from mpa.scene.catalog import resolve_scene
     from mpa.scene.io import load_scene
     from mpa.sim.engine import Engine
@@ -36,17 +36,19 @@ def main(
     results: dict = {"threads": 1, "scene": scene.id}
     for base in ("ad-mlp", "ltf", "vad"):
         agent = make_agent(f"mpa:{base}", seed=seed)
-        images, feats = agent.base._features(engine, state)
-        agent.base._features = lambda e, s, _i=images, _f=feats: (_i, _f)  # time the decision, not the cameras
+        agent.reset(engine, state)
+        images, feats = agent.base.observe(engine, state, images=True)
+        # time the decision, not the cameras
+        agent.base.observe = lambda e, s, images=False, _i=images, _f=feats: (_i, _f)
         for _ in range(3):
-            agent.decide(engine, state)
+            agent.act(engine, state)
         times = []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            d = agent.decide(engine, state)
+            d = agent.act(engine, state)
             times.append(time.perf_counter() - t0)
         results[f"mpa:{base}"] = {
-            "candidates": int(len(d.candidates)),
+            "candidates": d.num_candidates,
             "ddim_steps": agent.adapter.denoiser.cfg.inference_steps,
             "decision_ms_median": 1e3 * float(np.median(times)),
             "decision_ms_p90": 1e3 * float(np.percentile(times, 90)),

@@ -22,6 +22,9 @@ class _Group(TyperGroup):
     their traceback."""
 
     def invoke(self, ctx):
+        from mpa.threads import configure
+
+        configure()  # threads sized to this process's cores, idle OpenMP threads that do not spin (issue 15)
         try:
             return super().invoke(ctx)
         except MPAError as exc:
@@ -84,7 +87,7 @@ def counterfactual_generate(
         folders = [f for f in folders if (f / "scene.json").is_file()]
         if not folders:
             raise MPAError(f"no built scenes in {'split ' + split if split else scenes}")
-        from mpa.agents import make_agent
+        from mpa.registry import make_agent
 
         make_agent(base)  # fail early on a checkpoint that does not load
         with Progress(disable=not sys.stderr.isatty()) as bar:
@@ -213,7 +216,15 @@ def _positive(value: float, option: str) -> float:
 
 
 def _method_assets() -> Path:
-    return Path(__file__).resolve().parents[1] / "assets" / "mpa"
+    from mpa.resources import assets_dir
+
+    return assets_dir("mpa")
+
+
+def _policy_assets() -> Path:
+    from mpa.resources import assets_dir
+
+    return assets_dir("policies")
 
 
 DATA_HELP = "counterfactual dataset folder(s) from `mpa counterfactual generate` (repeat the option)"
@@ -310,7 +321,7 @@ def train_baseline_cmd(
     if name not in BASELINES:
         _fail(MPAError(f"unknown baseline {name!r}; known: {', '.join(BASELINES)}"))
     try:
-        target = _checkpoint_out(out or Path(__file__).resolve().parents[1] / "assets" / "policies" / name)
+        target = _checkpoint_out(out or _policy_assets() / name)
         cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=_positive(lr, "--lr"), seed=seed)
     except MPAError as exc:
         _fail(exc)
@@ -337,7 +348,7 @@ def train_base(
     if name not in POLICY_NAMES:
         _fail(MPAError(f"unknown policy {name!r}; known: {', '.join(POLICY_NAMES)}"))
     try:
-        target = _checkpoint_out(out or Path(__file__).resolve().parents[1] / "assets" / "policies" / name)
+        target = _checkpoint_out(out or _policy_assets() / name)
         _positive(lr, "--lr")
         with Progress(disable=not sys.stderr.isatty()) as bar:
             task = bar.add_task(f"training {name}", total=epochs)
@@ -382,8 +393,8 @@ def agent_serve_hugsim(
     import math
 
     from mpa.bridge.hugsim_client import InfoCruisePolicy, serve_hugsim
+    from mpa.registry import BASE_POLICIES as learned
 
-    learned = ("ad-mlp", "ltf", "vad")
     if agent not in ("info-cruise", *learned):
         _fail(MPAError(f"unknown observation-level agent {agent!r}; known: info-cruise, {', '.join(learned)}"))
     if not (math.isfinite(timeout) and 0 < timeout <= 86400):
@@ -395,10 +406,10 @@ def agent_serve_hugsim(
         if agent == "info-cruise":
             policy = InfoCruisePolicy()
         else:
-            from mpa.policies.agent import ASSETS, HugsimObsPolicy
+            from mpa.policies.agent import HugsimObsPolicy, policy_assets
             from mpa.policies.models import load_policy
 
-            policy = HugsimObsPolicy(load_policy(ASSETS / agent))
+            policy = HugsimObsPolicy(load_policy(policy_assets() / agent))
         n = serve_hugsim(policy, output, timeout=timeout, max_message_bytes=max_bytes)
     except MPAError as exc:
         _fail(exc)
@@ -431,9 +442,9 @@ def sim_run(
     """Run one closed-loop episode; write the record, OUT/metrics.json and OUT/episode.png."""
     from rich.progress import Progress
 
-    from mpa.agents import make_agent
     from mpa.config import SimConfig
     from mpa.records.hugsim_format import write_hugsim
+    from mpa.registry import make_agent
     from mpa.scene.catalog import resolve_scene
     from mpa.scene.io import load_scene
     from mpa.sim.runner import run_episode

@@ -67,16 +67,10 @@ def _md(text: object) -> str:
 
 
 def available_agents() -> list[str]:
-    """The agents whose checkpoints are installed: base policies, baselines, MPA per base."""
-    from mpa.agents import BASELINES, LEARNED
-    from mpa.method.agent import ASSETS as MPA_ASSETS
-    from mpa.method.agent import BASES
-    from mpa.policies.agent import ASSETS
+    """The agents whose checkpoints are installed (the registry's list)."""
+    from mpa.registry import installed_agents
 
-    names = ["route-follower"] + [n for n in (*LEARNED, *BASELINES) if (ASSETS / n / "config.json").is_file()]
-    if (MPA_ASSETS / "value" / "config.json").is_file():
-        names += [f"mpa:{b}" for b in BASES if (MPA_ASSETS / f"adapter-{b}" / "config.json").is_file()]
-    return names
+    return installed_agents()
 
 
 class ViewerApp:
@@ -672,6 +666,7 @@ def main(
     """Serve the viewer. Folders typed into the panel may lie under the working folder, the
     export folder, the folder of ``record`` / ``splats`` and the folders in ``allow``."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    __import__("mpa.threads").threads.configure()  # thread counts and non-spinning waits (issue 15)
     server = viser.ViserServer(host=host, port=port, verbose=False)
     roots = [Path.cwd(), *(Path(p).expanduser() for p in allow or [])]
     roots += [Path(p).expanduser().resolve().parent for p in (record, splats) if p]

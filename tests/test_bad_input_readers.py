@@ -275,9 +275,7 @@ def test_config_errors_cross_processes_intact():
 
 # ---- the commands that read checkpoints
 def test_cli_sim_run_refuses_a_damaged_base_policy(tmp_path, monkeypatch):
-    import mpa.policies.agent as policy_agent
-
-    monkeypatch.setattr(policy_agent, "ASSETS", tmp_path / "policies")
+    monkeypatch.setenv("MPA_ASSETS", str(tmp_path))
     folder = _copy_ckpt("policy", tmp_path / "policies" / "ad-mlp")
     cases = [
         ("latent_dim", 1e7, "field 'latent_dim'"),
@@ -297,9 +295,7 @@ def test_cli_sim_run_refuses_a_damaged_base_policy(tmp_path, monkeypatch):
 
 
 def test_cli_sim_run_refuses_a_damaged_diffusion_baseline(tmp_path, monkeypatch):
-    import mpa.policies.agent as policy_agent
-
-    monkeypatch.setattr(policy_agent, "ASSETS", tmp_path / "policies")
+    monkeypatch.setenv("MPA_ASSETS", str(tmp_path))
     folder = _copy_ckpt("diffusion-planner", tmp_path / "policies" / "diffusion")
     _edit_config(folder, "config.diffusion.modes", 1e7)
     res = run("sim", "run", "--agent", "diffusion", "--max-steps", 2, "--out", tmp_path / "ep")
@@ -431,8 +427,8 @@ def test_import_commonroad_derives_a_safe_scene_id(tmp_path):
 @pytest.fixture(scope="module")
 def record_dir(tmp_path_factory):
     """A real 5-step record of the route follower on the bundled demo scene."""
-    from mpa.agents import make_agent
     from mpa.config import SimConfig
+    from mpa.registry import make_agent
     from mpa.scene.catalog import resolve_scene
     from mpa.scene.io import load_scene
     from mpa.sim.runner import run_episode

@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from mpa.agents import make_agent
 from mpa.counterfactual.augment import AugmentConfig
 from mpa.counterfactual.beam import BeamConfig, beam_search
 from mpa.errors import InputError
+from mpa.registry import make_agent
 from mpa.scene.catalog import resolve_scene
 from mpa.scene.io import load_scene
 from mpa.sim.engine import Engine

@@ -35,7 +35,7 @@ def test_lanelets_obstacles_and_planning_problem_are_imported(us101):
 
 
 def test_imported_scene_round_trips_and_drives(tmp_path, us101):
-    from mpa.agents import make_agent
+    from mpa.registry import make_agent
     from mpa.scene.io import save_scene
     from mpa.sim.runner import run_episode
 

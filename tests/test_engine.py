@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from mpa.agents import make_agent
 from mpa.config import SimConfig
 from mpa.errors import InputError
+from mpa.registry import make_agent
 from mpa.sim.engine import Engine
 from mpa.sim.rewards import Principle
 from mpa.sim.runner import run_episode

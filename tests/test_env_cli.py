@@ -114,9 +114,9 @@ def test_env_passes_gymnasium_checker():
 def test_episode_png_is_written_and_not_blank(tmp_path):
     import cv2
 
-    from mpa.agents import make_agent
     from mpa.config import SimConfig
     from mpa.records.figures import render_episode_png
+    from mpa.registry import make_agent
     from mpa.sim.runner import run_episode
 
     scene = load_scene(resolve_scene("intersection_left"))

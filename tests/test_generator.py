@@ -3,10 +3,10 @@ import json
 import numpy as np
 import pytest
 
-from mpa.agents import make_agent
 from mpa.agents.route_follower import RouteFollower
 from mpa.config import SimConfig
 from mpa.errors import FormatError, InputError
+from mpa.registry import make_agent
 from mpa.scene.generator import LAYOUTS, build_scene
 from mpa.scene.io import load_scene, save_scene
 from mpa.sim.engine import Engine

@@ -5,12 +5,12 @@ import shutil
 import numpy as np
 import pytest
 
-from mpa.agents import make_agent
 from mpa.config import SimConfig
 from mpa.errors import FormatError
 from mpa.metrics.hugsim import score_episode
 from mpa.records.episode import EpisodeRecord
 from mpa.records.hugsim_format import episode_from_hugsim, load_data_pkl, write_hugsim
+from mpa.registry import make_agent
 from mpa.scene.builders import BUILDERS
 from mpa.scene.catalog import resolve_scene
 from mpa.scene.io import load_scene, save_scene

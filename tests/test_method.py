@@ -1,6 +1,7 @@
 """The MPA method: multi-mode diffusion, Q model, agent selection, checkpoints, training CLIs."""
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -184,21 +185,35 @@ def _agent(q_table=None, enabled=(True, True, True, True), seed=0, adapter=True,
     return MPAAgent(PolicyAgent.from_name("ad-mlp"), ad, q, cfg)
 
 
+def _decide(agent, eng, st, **kw):
+    """One world's decision of a freshly reset agent, unbatched."""
+    agent.reset(eng, st)
+    d = agent.act(eng, st, **kw)
+    return SimpleNamespace(
+        plan=d.plan[0],
+        base_plan=d.base_plan[0],
+        candidates=d.candidates[0],
+        q=d.q[0],
+        totals=d.totals[0],
+        chosen=int(d.chosen[0]),
+    )
+
+
 def test_selection_honours_weights_and_disabled_principles(engine_state):
     eng, st = engine_state
     table = np.array([[5, 0, 0, 0], [0, 5, 0, 0], [0, 0, 5, 0], [0, 0, 0, 5], [1, 1, 1, 1], [2, 2, -9, 2]], float)
     agent = _agent(table)
-    d = agent.decide(eng, st)
+    d = _decide(agent, eng, st)
     np.testing.assert_allclose(d.totals, table.sum(1))
     assert d.chosen == 0 and np.allclose(d.plan, d.candidates[0])  # first of the tied best
     for p in range(4):
         w = np.zeros(4)
         w[p] = 1.0
-        assert agent.decide(eng, st, weights=w).chosen == p
+        assert _decide(agent, eng, st, weights=w).chosen == p
     off = _agent(table, enabled=(True, True, False, True))  # no collision principle: row 5 wins (6)
-    assert off.decide(eng, st).chosen == 5
-    assert agent.decide(eng, st, enabled=(True, True, False, True)).chosen == 5  # the caller's switches too
-    assert off.decide(eng, st, enabled=(True, True, True, True)).chosen == 5  # the agent's own stay off
+    assert _decide(off, eng, st).chosen == 5
+    assert _decide(agent, eng, st, enabled=(True, True, False, True)).chosen == 5  # the caller's switches too
+    assert _decide(off, eng, st, enabled=(True, True, True, True)).chosen == 5  # the agent's own stay off
 
 
 def test_margin_keeps_the_base_plan_unless_a_sample_beats_it(engine_state):
@@ -207,10 +222,10 @@ def test_margin_keeps_the_base_plan_unless_a_sample_beats_it(engine_state):
     table = np.array([[1, 1, 1, 1], [0, 0, 0, 0], [1, 0, 0, 0], [0, 0, 0, 3], [0, 2, 0, 0], [1, 2, 1, 2], [0, 0, 1, 0]])
     table = table.astype(float)
     for margin, chosen in ((0.0, 5), (1.9, 5), (2.0, 0), (5.0, 0)):  # 6 > 4 + margin?
-        d = _agent(table, margin=margin).decide(eng, st)
+        d = _decide(_agent(table, margin=margin), eng, st)
         assert d.candidates.shape == (7, 6, 2) and d.chosen == chosen, margin
         np.testing.assert_array_equal(d.candidates[0], d.base_plan)
-    d = _agent(table, margin=1.0, weights=(1.0, 0.0, 1.0, 1.0)).decide(eng, st)  # route=W options scale weights
+    d = _decide(_agent(table, margin=1.0, weights=(1.0, 0.0, 1.0, 1.0)), eng, st)  # route=W options scale weights
     np.testing.assert_allclose(d.totals, table @ [1, 0, 1, 1])
     assert d.chosen == 0  # 4 vs base 3: not better by more than the margin of 1
     c = MPAConfig.parse("mpa:ltf+no-route+margin=1.5+collision=2")
@@ -240,12 +255,12 @@ def test_driver_scores_with_the_agents_own_weight_multipliers(engine_state):
 def test_decisions_are_deterministic_for_a_seed(engine_state):
     eng, st = engine_state
     a, b, c = _agent(seed=0), _agent(seed=0), _agent(seed=1)
-    da, db, dc = a.decide(eng, st), b.decide(eng, st), c.decide(eng, st)
+    da, db, dc = _decide(a, eng, st), _decide(b, eng, st), _decide(c, eng, st)
     np.testing.assert_array_equal(da.candidates, db.candidates)
     np.testing.assert_array_equal(da.q, db.q)
     assert da.candidates.shape == (6, 6, 2) and da.q.shape == (6, 4)
     assert not np.allclose(da.candidates, dc.candidates)
-    no_ad = _agent(adapter=False).decide(eng, st)  # ablation: the 21 augmentations of the base plan
+    no_ad = _decide(_agent(adapter=False), eng, st)  # ablation: the 21 augmentations of the base plan
     assert no_ad.candidates.shape == (21, 6, 2)
     np.testing.assert_allclose(np.median(no_ad.candidates, 0), no_ad.base_plan, atol=1.5)
 

@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mpa.agents import make_agent
 from mpa.config import SimConfig
 from mpa.metrics.hugsim import score_episode
+from mpa.registry import make_agent
 from mpa.scene.catalog import resolve_scene
 from mpa.scene.io import load_scene
 from mpa.sim.runner import SelectionConfig, run_episode
@@ -262,7 +262,6 @@ def test_browser_step_and_slider_rerank(tmp_path):
 def test_viewer_shows_a_message_for_a_checkpoint_of_the_wrong_kind(tmp_path, monkeypatch):
     import viser
 
-    import mpa.policies.agent as policy_agent
     from mpa.policies.models import make_policy, save_policy
     from mpa_viz.app import ViewerApp
 
@@ -270,7 +269,7 @@ def test_viewer_shows_a_message_for_a_checkpoint_of_the_wrong_kind(tmp_path, mon
     cfg = json.loads((tmp_path / "policies" / "ltf" / "config.json").read_text())
     cfg["name"] = "ltf"
     (tmp_path / "policies" / "ltf" / "config.json").write_text(json.dumps(cfg))
-    monkeypatch.setattr(policy_agent, "ASSETS", tmp_path / "policies")
+    monkeypatch.setenv("MPA_ASSETS", str(tmp_path))
     server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
     try:
         app = ViewerApp(server, tmp_path / "exports")

@@ -19,9 +19,9 @@ import viser
 import zstandard
 from websockets.sync.client import connect
 
-from mpa.agents import make_agent
 from mpa.config import SimConfig
 from mpa.records.episode import EpisodeRecord
+from mpa.registry import make_agent
 from mpa.scene.catalog import resolve_scene
 from mpa.scene.io import load_scene
 from mpa.sim.runner import SelectionConfig, run_episode

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mpa.agents.base import Agent, Decision
 from mpa.geometry import polyline_project, world_to_ego
 from mpa.sim.agents import idm_accel
 from mpa.sim.engine import Engine
@@ -13,7 +14,7 @@ from mpa.sim.state import WorldState
 
 
 @dataclass
-class RouteFollower:
+class RouteFollower(Agent):
     """Plans (B, H, 2) along the route; speed from IDM against the nearest agent on the route
     ahead (cars and pedestrians), capped by the speed limit and a lateral-acceleration limit
     on the route curvature. Vectorized over worlds."""
@@ -29,7 +30,10 @@ class RouteFollower:
     prediction_times: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0)
     ignore_agents: bool = False  # the "naive" driver of the safety-critical checks
 
-    def plan_batch(self, engine: Engine, state: WorldState) -> np.ndarray:
+    def act(self, engine: Engine, state: WorldState, weights=None, enabled=None) -> Decision:
+        return Decision.of_plans(self._plans(engine, state))
+
+    def _plans(self, engine: Engine, state: WorldState) -> np.ndarray:
         cfg = engine.config
         ctx = engine.ctx
         ego = state.ego
@@ -98,6 +102,3 @@ class RouteFollower:
             speeds[:, k], sk[:, k] = vk, s
         pts, _ = engine.route_point(sk)
         return world_to_ego(pts, ego[:, :3])
-
-    def plan(self, engine: Engine, state: WorldState) -> np.ndarray:
-        return self.plan_batch(engine, state)

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mpa.agents.base import Agent
 from mpa.counterfactual.augment import AugmentConfig, augment
 from mpa.errors import InputError
 from mpa.sim.engine import Engine
@@ -62,8 +63,8 @@ def beam_search(
     history: np.ndarray | None = None,
 ) -> list[BeamStep]:
     """``history`` (P, 4): the ego's past poses [x, y, yaw, v] before ``state``, oldest first.
-    Agents with a pose history (``set_history``) plan every beam from that beam's own past
-    (the given history, then the beam's path), never from another beam's."""
+    The agent is reset before every beam's plan with that beam's own past (the given history,
+    then the beam's path), so a policy with a pose history never plans from another beam's."""
     if state.batch_size != 1:
         raise InputError("beam search starts from one world")
     past = [] if history is None else [np.asarray(h, float) for h in history]
@@ -106,7 +107,6 @@ def beam_search(
     return steps
 
 
-def _plan(agent, engine: Engine, state: WorldState, hist: list[np.ndarray]) -> np.ndarray:
-    if hasattr(agent, "set_history"):
-        agent.set_history(engine, hist[:-1])  # the agent appends the current pose itself
+def _plan(agent: Agent, engine: Engine, state: WorldState, hist: list[np.ndarray]) -> np.ndarray:
+    agent.reset(engine, state, history=hist[:-1])  # this beam's own past; the agent appends the current pose
     return agent.plan_batch(engine, state)

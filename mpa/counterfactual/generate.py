@@ -332,8 +332,8 @@ def _existing_shard(final: Path, sid: str, cfg_dict: dict) -> dict | None:
 
 def generate_shard(scene_dir: str, out: str, cfg: GenerateConfig) -> dict:
     """Generate (or skip, if present with the same settings) the shard of one scene; returns its counts."""
-    from mpa.agents import make_agent
     from mpa.policies.dataset import drive_length
+    from mpa.registry import make_agent
     from mpa.scene.io import load_scene
     from mpa.sim.engine import Engine
     from mpa.storage.outputs import check_replaceable, staged_folder
@@ -503,7 +503,7 @@ def generate(
                 "shards are named by scene id, so each id may appear once in a run"
             )
         folders[sid] = folder
-    from mpa.agents import make_agent
+    from mpa.registry import make_agent
 
     make_agent(cfg.base)  # an unknown base agent fails before the folder is touched
     out = Path(out)

@@ -4,15 +4,16 @@
 from __future__ import annotations
 
 from mpa.errors import InputError
+from mpa.registry import BASE_POLICIES as BASES
+from mpa.registry import BASELINES
 
-BASES = ("ad-mlp", "ltf", "vad")
 # the default selection has no progress term (route multiplier 0): its row is "+route=1", which
 # adds it back; "+no-base" drops the base plan from the candidates (plain argmax over samples)
 ABLATION_OPTIONS = ("", "+no-adapter", "+no-q", "+no-base", "+route=1", "+no-dist", "+no-collision", "+no-speed")
 
 
 def main_agents() -> list[str]:
-    return [*BASES, *(f"mpa:{b}" for b in BASES), "ad-mlp-cf", "bc-safe", "diffusion", "oracle:ltf"]
+    return [*BASES, *(f"mpa:{b}" for b in BASES), *BASELINES, "oracle:ltf"]
 
 
 def ablation_agents(bases=BASES) -> list[str]:

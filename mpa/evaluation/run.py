@@ -58,20 +58,19 @@ def _settings(max_steps: int, models: tuple[str, ...]) -> dict:
 
 def run_job(job: EvalJob, out: str) -> dict:
     """One episode (or its stored metrics when already done)."""
-    import torch
-
-    from mpa.agents import make_agent
     from mpa.config import SimConfig
     from mpa.records.hugsim_format import write_hugsim
+    from mpa.registry import make_agent
     from mpa.scene.io import load_scene
     from mpa.sim.runner import run_episode
     from mpa.storage.atomic import write_text
+    from mpa.threads import configure
 
     folder = episode_dir(Path(out), job)
     done = folder / "metrics.json"
     if done.is_file():
         return _stored_row(done, job)
-    torch.set_num_threads(1)
+    configure()  # this process's share of the cores (a pool worker: set by its pool), non-spinning waits
     scene = load_scene(job.path)
     rec = run_episode(
         scene,
@@ -111,7 +110,7 @@ def _stored_row(path: Path, job: EvalJob) -> dict:
 
 def check_agents(agents: list[str], models: tuple[str, ...] = ()) -> None:
     """Every agent name resolves and its checkpoints load, before any episode runs."""
-    from mpa.agents import make_agent
+    from mpa.registry import make_agent
 
     for a in agents:
         try:

@@ -151,10 +151,10 @@ def prepare(study: str, root: Path, cfg: StudyConfig, progress: Callable[[str], 
             say(f"{s.x_label} {v}: adapter")
             a = None
             if modes is not None:
-                from mpa.policies.agent import ASSETS
+                from mpa.policies.agent import policy_assets
                 from mpa.policies.models import load_policy
 
-                pol = load_policy(ASSETS / cfg.base, device="cpu")
+                pol = load_policy(policy_assets() / cfg.base, device="cpu")
                 diffusion = DiffusionConfig(modes=modes)
                 a = AdapterConfig(base=pol.cfg.name, latent_dim=pol.cfg.latent_dim, diffusion=diffusion)
             train_adapter(cfg.base, data, adapter_dir, acfg, adapter_cfg=a, device="cpu")

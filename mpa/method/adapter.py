@@ -82,6 +82,8 @@ class ResidualAdapter(nn.Module):
         generator=None,
         plan_score=None,
         guidance_scale: float = 0.0,
+        scheduler: str | None = None,
+        inference_steps: int | None = None,
     ) -> torch.Tensor:
         """(B, K, 6, 2) candidate plans = base plan + sampled residuals (ceil(K / N) noise draws
         of every mode; the first K are kept). ``plan_score`` (plans (C, 6, 2) -> (C,)) turns on
@@ -98,5 +100,5 @@ class ResidualAdapter(nn.Module):
             def guidance(x0):
                 return plan_score(base[0] + x0 * self.res_std + self.res_mean)
 
-        res = self.denoiser.sample(cond, draws, generator, guidance, guidance_scale)[:, :k]
+        res = self.denoiser.sample(cond, draws, generator, guidance, guidance_scale, scheduler, inference_steps)[:, :k]
         return base + res * self.res_std + self.res_mean

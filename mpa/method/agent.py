@@ -21,7 +21,6 @@ The caller's weights (the selection config: 1 / 1 / 20 / 1) are multiplied by th
 
 from __future__ import annotations
 
-import dataclasses
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,11 +28,21 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from mpa.agents.base import Agent, Decision
 from mpa.errors import InputError
+from mpa.policies.agent import PolicyAgent
+from mpa.policies.models import POLICY_NAMES
 from mpa.sim.rewards import PRINCIPLE_NAMES
 
-ASSETS = Path(__file__).resolve().parents[2] / "assets" / "mpa"
-BASES = ("ad-mlp", "ltf", "vad")
+
+def method_assets() -> Path:
+    """The shipped adapter and Q-model checkpoints (``assets/mpa``)."""
+    from mpa.resources import assets_dir
+
+    return assets_dir("mpa")
+
+
+BASES = POLICY_NAMES  # an MPA agent adapts one of the base policies
 MAX_SAMPLES = 1000  # each sample is a denoising chain: bounds memory and time of one decision
 MAX_INFERENCE_STEPS = 1000
 MAX_GUIDANCE = 1000.0
@@ -136,33 +145,24 @@ def find_model(name: str, search: tuple[Path, ...]) -> Path | None:
     return None
 
 
-@dataclass
-class Decision:
-    """One MPA decision: base plan (H, 2), candidates (K, H, 2), learned Q (K, 4), weighted
-    totals (K,), the chosen index."""
+class MPAAgent(Agent):
+    """``mpa:BASE[+OPTION...]``: the base policy's plan, K adapter samples, their learned
+    per-principle Q and the selection rule of ``cfg``. Its collaborators are used as given:
+    sampling settings (``steps=``, ``ddpm``) are passed to each sampling call, and the cameras
+    the Q model needs are asked of the base agent per call."""
 
-    base_plan: np.ndarray
-    candidates: np.ndarray
-    q: np.ndarray
-    totals: np.ndarray
-    chosen: int
+    selects = True
 
-    @property
-    def plan(self) -> np.ndarray:
-        return self.candidates[self.chosen]
-
-
-class MPAAgent:
-    def __init__(self, base_agent, adapter, value, cfg: MPAConfig):
+    def __init__(self, base_agent: PolicyAgent, adapter, value, cfg: MPAConfig):
         self.base, self.adapter, self.value, self.cfg = base_agent, adapter, value, cfg
-        if adapter is not None and (cfg.inference_steps or cfg.scheduler):
-            d = adapter.cfg.diffusion
-            d = dataclasses.replace(
-                d, inference_steps=cfg.inference_steps or d.inference_steps, scheduler=cfg.scheduler or d.scheduler
+        if adapter is not None and cfg.inference_steps and cfg.inference_steps > adapter.cfg.diffusion.train_steps:
+            raise InputError(
+                f"MPA denoising steps {cfg.inference_steps} exceed the adapter's {adapter.cfg.diffusion.train_steps}"
+                " training steps"
             )
-            adapter.denoiser.cfg = d
-        if value is not None:
-            self.base.render_images = True  # the Q model sees the cameras even for an ego-only base
+
+    def reset(self, engine, state, history=None) -> None:
+        self.base.reset(engine, state, history)
 
     @property
     def enabled(self) -> np.ndarray:
@@ -174,13 +174,12 @@ class MPAAgent:
         return np.asarray(self.cfg.weights, float)
 
     @staticmethod
-    def from_name(name: str, seed: int = 0, assets: Path = ASSETS, models: tuple[Path, ...] = ()) -> MPAAgent:
-        """``models``: folders searched for checkpoints before ``assets``."""
+    def from_name(name: str, seed: int = 0, assets: Path | None = None, models: tuple[Path, ...] = ()) -> MPAAgent:
+        """``models``: folders searched for checkpoints before ``assets`` (default: assets/mpa)."""
         from mpa.method.checkpoint import load_model
-        from mpa.policies.agent import PolicyAgent
 
         cfg = MPAConfig.parse(name, seed)
-        search = (*map(Path, models), Path(assets))
+        search = (*map(Path, models), Path(assets) if assets is not None else method_assets())
         where = " or ".join(str(p) for p in search)
         base = PolicyAgent.from_name(cfg.base)
         adapter = value = None
@@ -204,14 +203,15 @@ class MPAAgent:
         return MPAAgent(base, adapter, value, cfg)
 
     @torch.no_grad()
-    def decide(self, engine, state, weights=None, enabled=None) -> Decision:
+    def act(self, engine, state, weights=None, enabled=None) -> Decision:
         """weights / enabled (4,) from the caller multiply / restrict the agent's own."""
         from mpa.counterfactual.augment import augment
         from mpa.counterfactual.oracle import rank
 
         if state.batch_size != 1:
             raise InputError("the MPA agent decides for one world at a time")
-        images, feats = self.base._features(engine, state)
+        # the Q model sees the cameras even for an ego-only base
+        images, feats = self.base.observe(engine, state, images=self.value is not None)
         step = int(state.step[0])
         seed = [self.cfg.seed, step, zlib.crc32(engine.scene.id.encode())]
         pol = self.base.policy
@@ -231,7 +231,15 @@ class MPAAgent:
                     return self.value(*scene, f, plans[None])[0] @ wt
 
             cands = self.adapter.sample(
-                out["latent"], torch.as_tensor(feats), out["waypoints"], self.cfg.samples, gen, score, self.cfg.guidance
+                out["latent"],
+                torch.as_tensor(feats),
+                out["waypoints"],
+                self.cfg.samples,
+                gen,
+                score,
+                self.cfg.guidance,
+                scheduler=self.cfg.scheduler,
+                inference_steps=self.cfg.inference_steps,
             )
             cands = cands[0].double().numpy()
         else:
@@ -251,7 +259,4 @@ class MPAAgent:
             q = np.zeros((len(cands), 4))
             totals = -np.abs(cands - cands.mean(0)).sum((1, 2))
             chosen = int(np.argmax(totals))
-        return Decision(base_plan, cands, q, totals, chosen)
-
-    def plan_batch(self, engine, state) -> np.ndarray:
-        return self.decide(engine, state).plan[None]
+        return Decision.of_candidates(base_plan, cands, q, totals, chosen)

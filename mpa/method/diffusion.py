@@ -105,8 +105,13 @@ class MultiModeDenoiser(nn.Module):
         generator: torch.Generator | None = None,
         guidance=None,
         guidance_scale: float = 0.0,
+        scheduler: str | None = None,
+        inference_steps: int | None = None,
     ) -> torch.Tensor:
         """cond (B, D) -> (B, draws * N, L, 2): every mode denoised from ``draws`` noises.
+
+        ``scheduler`` / ``inference_steps`` override the config's sampling settings (DDPM and
+        DDIM swap here, the trained model is the same).
 
         All B * draws * N chains run as one batch; chain j of mode n follows output n.
         ``guidance`` (chains' predicted clean samples (C, L, 2) -> (C,) scores, differentiable)
@@ -116,8 +121,8 @@ class MultiModeDenoiser(nn.Module):
         n = self.cfg.modes
         b = len(cond)
         chains = b * draws * n
-        sched = make_scheduler(self.cfg.scheduler, self.cfg)
-        sched.set_timesteps(self.cfg.inference_steps)
+        sched = make_scheduler(scheduler or self.cfg.scheduler, self.cfg)
+        sched.set_timesteps(inference_steps or self.cfg.inference_steps)
         x = torch.randn((chains, self.cfg.horizon, 2), generator=generator, device=cond.device)
         c = cond.repeat_interleave(draws * n, 0)
         mode = torch.arange(n, device=cond.device).repeat(b * draws)

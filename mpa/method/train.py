@@ -31,10 +31,10 @@ def _finish(model, out: Path, history: list[dict], title: str, extra: dict, star
 
 
 def _base_policy(base: str | Path):
-    from mpa.policies.agent import ASSETS
+    from mpa.policies.agent import policy_assets
     from mpa.policies.models import load_policy
 
-    folder = Path(base) if Path(base).is_dir() else ASSETS / str(base)
+    folder = Path(base) if Path(base).is_dir() else policy_assets() / str(base)
     if not (folder / "config.json").is_file():
         raise InputError(f"no base policy checkpoint {base!r} (looked in {folder})")
     return load_policy(folder, device="cpu"), folder

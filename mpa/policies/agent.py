@@ -1,5 +1,5 @@
-"""Closed-loop adapter: a trained policy as an agent of the engine (``plan_batch``), and as an
-observation-level policy for the HUGSIM bridge (``plan(obs, info)``)."""
+"""Closed-loop adapter: a trained policy as an agent of the engine (the agent protocol of
+``mpa.agents.base``), and as an observation-level policy for the HUGSIM bridge (``plan(obs, info)``)."""
 
 from __future__ import annotations
 
@@ -7,45 +7,54 @@ from pathlib import Path
 
 import numpy as np
 
+from mpa.agents.base import Agent, Decision
 from mpa.errors import InputError
 from mpa.policies import features as F
 from mpa.policies.models import BasePolicy, load_policy
 from mpa.render.cameras import NUSCENES_RIG
 
-ASSETS = Path(__file__).resolve().parents[2] / "assets" / "policies"
+
+def policy_assets() -> Path:
+    """The shipped base-policy and baseline checkpoints (``assets/policies``)."""
+    from mpa.resources import assets_dir
+
+    return assets_dir("policies")
 
 
-class PolicyAgent:
+class PolicyAgent(Agent):
     """Feeds a policy the same features as the dataset: six cameras rendered from the splats
-    and ego features from the current state and its own pose history."""
+    and ego features from the current state and its own pose history. The history is the
+    agent's episode state: ``reset`` starts it (empty, or the given past poses), every ``act``
+    appends the current pose."""
 
     def __init__(self, policy: BasePolicy):
         self.policy = policy
+        self._engine = None
         self._renderer = None
-        self._engine_id = None
         self._history: list[np.ndarray] = []
-        self.render_images = False  # render the cameras even when the policy does not use them
 
     @staticmethod
-    def from_name(name: str) -> PolicyAgent:
-        folder = ASSETS / name
+    def from_name(name: str, assets: Path | None = None) -> PolicyAgent:
+        folder = (assets or policy_assets()) / name
         if not (folder / "config.json").is_file():
             raise InputError(f"no checkpoint for {name!r} in {folder}; train it with `mpa train base {name}`")
         return PolicyAgent(load_policy(folder))
 
-    def set_history(self, engine, poses: list[np.ndarray]) -> None:
-        """Replace the pose history (past [x, y, yaw, v], oldest first, without the current
-        pose): for planning from states that are not this episode's (counterfactual beams)."""
-        self._history = [np.asarray(p, float)[:4].copy() for p in poses]
-        self._engine_id = id(engine)
-        self._history_given = True
+    def reset(self, engine, state, history: list[np.ndarray] | None = None) -> None:
+        if self._renderer is not None and self._renderer.scene is not engine.scene:
+            self._renderer = None  # rendered from the splats of another scene
+        self._engine = engine
+        self._history = [np.asarray(p, float)[:4].copy() for p in history or ()]
 
-    def _features(self, engine, state) -> tuple[np.ndarray, np.ndarray]:
+    def observe(self, engine, state, images: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """(1, 6, h, w, 3) camera images and (1, F) ego features of the one world of ``state``;
+        appends its pose to the history. The cameras are rendered when the policy uses them or
+        ``images`` asks for them (an MPA agent's Q model sees them even for an ego-only base)."""
+        if engine is not self._engine:
+            raise InputError("PolicyAgent: reset(engine, state) before act() on this engine")
+        if state.batch_size != 1:
+            raise InputError("PolicyAgent drives one world at a time (its pose history is per episode)")
         ego = state.ego[0]
-        given = getattr(self, "_history_given", False)
-        self._history_given = False
-        if not given and (int(state.step[0]) == 0 or self._engine_id != id(engine)):
-            self._history = []
         self._history.append(ego[:4].copy())
         hist = self._history
         past = np.stack([hist[max(len(hist) - 1 - 2 * k, 0)][:3] for k in range(F.HISTORY, 0, -1)] + [ego[:3]])
@@ -54,23 +63,20 @@ class PolicyAgent:
         a = (ego[3] - prev[3]) / dt
         yr = np.angle(np.exp(1j * (ego[2] - prev[2]))) / dt
         feats = F.ego_features(past, ego[3], a, yr, engine.scene.speed_limit, engine.ctx.route, engine.ctx.route_cum)
-        if self.policy.uses_images or self.render_images:
-            if self._engine_id != id(engine) or self._renderer is None:
+        if self.policy.uses_images or images:
+            if self._renderer is None:
                 from mpa.render.observer import SceneRenderer
 
                 self._renderer = SceneRenderer(engine.scene)
             outs = self._renderer.render(ego, state.agents[0], state.agent_valid[0], *self.policy.cfg.image_hw)
-            images = np.stack([outs[c.name].rgb for c in NUSCENES_RIG])[None]
+            rgb = np.stack([outs[c.name].rgb for c in NUSCENES_RIG])[None]
         else:
-            images = np.zeros((1, 6, *self.policy.cfg.image_hw, 3), np.uint8)
-        self._engine_id = id(engine)
-        return images, feats[None]
+            rgb = np.zeros((1, 6, *self.policy.cfg.image_hw, 3), np.uint8)
+        return rgb, feats[None]
 
-    def plan_batch(self, engine, state) -> np.ndarray:
-        if state.batch_size != 1:
-            raise InputError("PolicyAgent drives one world at a time (its pose history is per episode)")
-        images, feats = self._features(engine, state)
-        return self.policy.predict(images, feats)
+    def act(self, engine, state, weights=None, enabled=None) -> Decision:
+        images, feats = self.observe(engine, state)
+        return Decision.of_plans(self.policy.predict(images, feats))
 
 
 class HugsimObsPolicy:

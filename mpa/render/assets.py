@@ -14,8 +14,9 @@ import numpy as np
 import trimesh
 
 from mpa.render.splats import GaussianCloud, Semantic
+from mpa.resources import assets_dir
 
-ASSETS = Path(__file__).resolve().parents[2] / "assets" / "meshes"
+ASSETS = assets_dir("meshes")
 
 
 def _box(extents, center, color):

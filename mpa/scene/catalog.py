@@ -6,9 +6,10 @@ import os
 from pathlib import Path, PurePosixPath, PureWindowsPath
 
 from mpa.errors import FormatError, InputError
+from mpa.resources import bundled_scenes
 from mpa.storage.jsonfile import read_json
 
-REPO_SCENES = Path(__file__).resolve().parents[2] / "scenes"
+REPO_SCENES = bundled_scenes()  # package data of an installed wheel, or the checkout's scenes/
 
 
 def scenes_root() -> Path:

@@ -412,6 +412,7 @@ def _drive(scene: Scene, naive: bool, steps: int = LOG_STEPS - 1):
     eng = Engine(scene, SimConfig(max_steps=steps))
     st = eng.reset(1, seed=0)
     driver = RouteFollower(ignore_agents=naive)
+    driver.reset(eng, st)
     ego, agents, valid = [st.ego[0]], [st.agents[0]], [st.agent_valid[0]]
     out = None
     while not st.done[0]:

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mpa.agents.base import Agent
 from mpa.config import SimConfig
 from mpa.errors import InputError
 from mpa.metrics.hugsim import score_episode
@@ -176,21 +177,34 @@ class StepView:
 
 
 class EpisodeDriver:
-    """Steps one episode: agent -> (candidates, oracle Q, selection) -> engine -> record.
-    ``mpa sim run`` and the viewer both drive episodes through this class."""
+    """Steps one episode: agent decision -> engine -> record. ``mpa sim run``, the evaluation
+    and the viewer all drive episodes through this class. With ``selection.mode == "oracle"``
+    or ``selection.candidates`` the agent is wrapped in the oracle (``mpa.agents.oracle``), the
+    same one as the ``oracle:BASE`` agent."""
 
     def __init__(
         self,
         scene: Scene,
-        agent,
+        agent: Agent,
         seed: int = 0,
         config: SimConfig = SimConfig(),
         selection: SelectionConfig = SelectionConfig(),
         agent_name: str = "agent",
     ):
+        from mpa.agents.oracle import OracleAgent
+
         self.engine = Engine(scene, config)
-        self.agent, self.seed, self.selection, self.agent_name = agent, seed, selection, agent_name
+        self.seed, self.selection, self.agent_name = seed, selection, agent_name
+        self.driven = agent  # the agent as given (``agent`` may wrap it in the oracle)
+        if not isinstance(agent, Agent):
+            raise InputError(f"{type(agent).__name__} does not implement the agent protocol (mpa.agents.base.Agent)")
+        if (selection.mode == "oracle" or selection.candidates) and not isinstance(agent, OracleAgent):
+            agent = OracleAgent(
+                agent, selection.horizon, selection.gamma, seed=seed, execute=selection.mode == "oracle"
+            )
+        self.agent = agent
         self.state = self.engine.reset(1, seed=seed)
+        self.agent.reset(self.engine, self.state)
         self.recorder = EpisodeRecorder(self.engine)
         self.last: StepView | None = None
 
@@ -203,53 +217,27 @@ class EpisodeDriver:
         MPA ablations) stay disabled and its own weight multipliers apply."""
         from mpa.counterfactual.oracle import rank
 
-        on = np.asarray(self.selection.enabled if enabled is None else enabled, bool)
-        on = on & np.asarray(getattr(self.agent, "enabled", np.ones(4, bool)), bool)
+        on = np.asarray(self.selection.enabled if enabled is None else enabled, bool) & self.agent.enabled
         w = np.asarray(self.selection.weights if weights is None else weights, float)
         return rank(q, w * self.agent_weight_scale, on)
 
     @property
     def agent_weight_scale(self) -> np.ndarray:
         """(4,) the agent's own multipliers of the selection weights (an MPA agent's; else ones)."""
-        return np.broadcast_to(np.asarray(getattr(self.agent, "weight_scale", 1.0), float), 4)
+        return np.broadcast_to(np.asarray(self.agent.weight_scale, float), 4)
 
     def step(self) -> StepView:
-        from mpa.counterfactual.augment import augment
-        from mpa.counterfactual.oracle import oracle_q
-
         if self.done:
             raise InputError("episode is over")
         sel = self.selection
-        q_true = np.zeros((0, 4))
-        oracle = sel.mode == "oracle" or sel.candidates
-        if hasattr(self.agent, "decide"):  # a learned selector (MPA): its candidates and learned Q
-            d = self.agent.decide(self.engine, self.state, weights=sel.weights, enabled=sel.enabled)
-            base, cands, q, totals, chosen = d.base_plan, d.candidates, d.q, d.totals, d.chosen
-            if oracle:
-                q_true = oracle_q(self.engine, self.state, cands, sel.horizon, sel.gamma)
-            if sel.mode == "oracle":  # the privileged upper bound: the simulator scores them
-                totals = self.score(q_true)
-                chosen = int(np.argmax(totals))
-            executed = cands[chosen]
-        else:
-            base = self.agent.plan_batch(self.engine, self.state)[0]
-            cands = np.zeros((0, *base.shape))
-            q = np.zeros((0, 4))
-            totals = np.zeros(0)
-            chosen = -1
-            executed = base
-            if oracle:
-                step = int(self.state.step[0])
-                cands = augment(base, rng=np.random.default_rng([self.seed, step])).plans
-                q = q_true = oracle_q(self.engine, self.state, cands, sel.horizon, sel.gamma)
-                totals = self.score(q)
-                if sel.mode == "oracle":
-                    chosen = int(np.argmax(totals))
-                    executed = cands[chosen]
+        d = self.agent.act(self.engine, self.state, weights=sel.weights, enabled=sel.enabled)
+        chosen = int(d.chosen[0])
+        executed = d.plan[0]
+        q_true = np.zeros((0, 4)) if d.q_true is None else d.q_true[0]
         pre = self.state
         self.state, out = self.engine.step_plans(self.state, executed[None])
-        self.recorder.add(pre, executed, out, candidates=cands, q=q, q_true=q_true, chosen=chosen)
-        self.last = StepView(pre, base, cands, q, totals, chosen, executed, out, q_true)
+        self.recorder.add(pre, executed, out, candidates=d.candidates[0], q=d.q[0], q_true=q_true, chosen=chosen)
+        self.last = StepView(pre, d.base_plan[0], d.candidates[0], d.q[0], d.totals[0], chosen, executed, out, q_true)
         return self.last
 
     def finish(self) -> EpisodeRecord:

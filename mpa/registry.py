@@ -1,0 +1,130 @@
+"""Agents by name: the one registry that the CLI, the evaluation presets, the viewer's agent
+list and the HUGSIM bridge read.
+
+    route-follower            privileged: follows the route with IDM on ground truth
+    ad-mlp | ltf | vad        the base policies (``mpa.policies.models.POLICY_NAMES``), assets/policies/NAME
+    ad-mlp-cf | bc-safe       baselines trained on counterfactual data, assets/policies/NAME
+    diffusion                 the diffusion-planner baseline, assets/policies/diffusion
+    mpa:BASE[+OPTION...]      the MPA agent (``mpa.method.agent``), assets/mpa/{adapter-BASE, value}
+    oracle:AGENT              the privileged oracle wrapped around any agent (``mpa.agents.oracle``)
+
+Every agent implements the protocol of ``mpa.agents.base``; every checkpoint is a folder with
+``config.json`` and ``model.safetensors`` found in the ``models`` folders given, then in the
+shipped assets (``mpa.resources``, ``MPA_ASSETS`` overrides)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from mpa.agents.base import Agent
+from mpa.errors import InputError, UnknownName
+from mpa.policies.models import POLICY_NAMES
+from mpa.storage.names import check_name
+
+BASE_POLICIES = POLICY_NAMES
+POLICY_BASELINES = ("ad-mlp-cf", "bc-safe")  # the base-policy architecture on counterfactual data
+BASELINES = (*POLICY_BASELINES, "diffusion")
+MPA_PREFIX, ORACLE_PREFIX = "mpa:", "oracle:"
+
+
+@dataclass(frozen=True)
+class AgentEntry:
+    """A registered agent (or family, for the prefixed names): what builds it and which
+    checkpoint folders it needs (relative to the asset folders)."""
+
+    name: str
+    kind: str  # privileged | policy | baseline | mpa | oracle
+    checkpoints: tuple[str, ...]
+    make: Callable[..., Agent]
+    help: str
+
+
+def _route_follower(name: str, seed: int, models: tuple) -> Agent:
+    from mpa.agents.route_follower import RouteFollower
+
+    return RouteFollower()
+
+
+def _policy(name: str, seed: int, models: tuple) -> Agent:
+    from mpa.policies.agent import PolicyAgent
+
+    return PolicyAgent.from_name(name)
+
+
+def _diffusion(name: str, seed: int, models: tuple) -> Agent:
+    import dataclasses
+
+    from mpa.method.checkpoint import load_model
+    from mpa.policies.agent import PolicyAgent, policy_assets
+
+    folder = policy_assets() / name
+    if not (folder / "config.json").is_file():
+        raise InputError(f"no checkpoint for {name!r} in {folder}; train it with `mpa train baseline {name}`")
+    model = load_model(folder, "diffusion-planner", device="cpu")
+    model.cfg = dataclasses.replace(model.cfg, seed=seed)  # its sampling noise follows the episode seed
+    return PolicyAgent(model)
+
+
+def _mpa(name: str, seed: int, models: tuple) -> Agent:
+    from mpa.method.agent import MPAAgent
+
+    return MPAAgent.from_name(name, seed=seed, models=tuple(models))
+
+
+def _oracle(name: str, seed: int, models: tuple) -> Agent:
+    from mpa.agents.oracle import OracleAgent
+
+    return OracleAgent(make_agent(name[len(ORACLE_PREFIX) :], seed=seed, models=models), seed=seed)
+
+
+ENTRIES: dict[str, AgentEntry] = {
+    "route-follower": AgentEntry(
+        "route-follower", "privileged", (), _route_follower, "follows the route with IDM on ground truth"
+    ),
+    **{n: AgentEntry(n, "policy", (f"policies/{n}",), _policy, "base policy") for n in BASE_POLICIES},
+    **{n: AgentEntry(n, "baseline", (f"policies/{n}",), _policy, "baseline") for n in POLICY_BASELINES},
+    "diffusion": AgentEntry("diffusion", "baseline", ("policies/diffusion",), _diffusion, "diffusion planner baseline"),
+}
+FAMILIES: dict[str, AgentEntry] = {
+    MPA_PREFIX: AgentEntry("mpa:BASE[+OPTION...]", "mpa", ("mpa/adapter-BASE", "mpa/value"), _mpa, "MPA"),
+    ORACLE_PREFIX: AgentEntry("oracle:AGENT", "oracle", (), _oracle, "privileged oracle around an agent"),
+}
+
+
+def known_agents() -> list[str]:
+    return [*ENTRIES, *(e.name for e in FAMILIES.values())]
+
+
+def entry(name: str) -> AgentEntry:
+    """The registry entry of an agent name (an UnknownName error naming the known ones)."""
+    check_name(name, "agent name")
+    if name in ENTRIES:
+        return ENTRIES[name]
+    for prefix, e in FAMILIES.items():
+        if name.startswith(prefix):
+            return e
+    raise UnknownName(f"unknown agent {name!r}; known: {', '.join(known_agents())}")
+
+
+def make_agent(name: str, seed: int = 0, models: tuple = ()) -> Agent:
+    """A fresh agent by name (its checkpoints loaded; ``models``: folders searched for the MPA
+    checkpoints before assets/mpa)."""
+    return entry(name).make(name, seed, tuple(models))
+
+
+def installed_agents() -> list[str]:
+    """The agents whose checkpoints are installed: the privileged driver, base policies,
+    baselines, and MPA for every base with an adapter (and the Q model)."""
+    from mpa.resources import assets_root
+
+    root = assets_root()
+
+    def have(folder: str) -> bool:
+        return (Path(root) / folder / "config.json").is_file()
+
+    names = [n for n, e in ENTRIES.items() if all(have(c) for c in e.checkpoints)]
+    if have("mpa/value"):
+        names += [f"{MPA_PREFIX}{b}" for b in BASE_POLICIES if have(f"mpa/adapter-{b}")]
+    return names
