@@ -25,10 +25,10 @@ def _episode(args):
     import torch
 
     torch.set_num_threads(1)  # one process per core: no thread oversubscription
+    from mpa.episodes.runner import run_episode
     from mpa.geometry import world_to_ego
     from mpa.registry import make_agent
     from mpa.scene.io import load_scene
-    from mpa.sim.runner import run_episode
 
     scene = load_scene(scene_path)
     rec = run_episode(scene, make_agent(name), seed=seed, agent_name=name)

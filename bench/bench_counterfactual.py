@@ -16,6 +16,7 @@ import typer
 
 def main(seed: int = typer.Option(0, help="seed"), out: Path = Path("bench/results_counterfactual.json")) -> None:
     from mpa.counterfactual.generate import GenerateConfig, generate
+    from mpa.registry import make_agent
     from mpa.scene.catalog import list_scenes
 
     scenes = [
@@ -28,7 +29,7 @@ def main(seed: int = typer.Option(0, help="seed"), out: Path = Path("bench/resul
     for workers in (1, 2):
         with tempfile.TemporaryDirectory(prefix="bench_cf_") as tmp:  # a fresh folder: nothing of the user's is removed
             t0 = time.perf_counter()
-            m = generate(scenes, Path(tmp) / "data", cfg, workers=workers)
+            m = generate(scenes, Path(tmp) / "data", cfg, workers=workers, make_agent=make_agent)
             dt = time.perf_counter() - t0
         results[f"workers_{workers}"] = {
             "transitions": m["transitions"],

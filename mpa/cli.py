@@ -16,10 +16,39 @@ from mpa.errors import MPAError
 MAX_SEED = 2**32 - 1  # numpy's SeedSequence takes any non-negative int; torch's manual_seed 64 bits
 
 
+def expand_lists(command, ctx, args: list[str]) -> list[str]:
+    """``--agents A B C`` -> ``--agents A --agents B --agents C`` for every option of the
+    invoked command that takes several values: the first word after the flag is always its
+    value (as click reads it), further words are values until the next option (``-...``)."""
+    i = 0
+    while hasattr(command, "get_command") and i < len(args):  # walk down groups to the invoked command
+        sub = command.get_command(ctx, args[i]) if not args[i].startswith("-") else None
+        if sub is None:
+            return args
+        command, i = sub, i + 1
+    # options (not arguments) declared with several values
+    multi = {o for p in getattr(command, "params", ()) if getattr(p, "multiple", False) for o in p.opts if o[:1] == "-"}
+    out, flag = list(args[:i]), None
+    for j, word in enumerate(args[i:], i):
+        if word == "--":
+            return out + args[j:]
+        if word.startswith("-"):
+            flag = word if word in multi else None
+            out.append(word)
+        elif flag is not None and out[-1] != flag:
+            out += [flag, word]  # a further value of a list option
+        else:
+            out.append(word)
+    return out
+
+
 class _Group(TyperGroup):
-    """The CLI's top group: any MPAError that reaches it (from this process or a worker) is one
-    line ``error: ...`` on stderr and exit 2, never a traceback; other exceptions are bugs and keep
-    their traceback."""
+    """The CLI's top group: list options take several values after one flag (``expand_lists``);
+    any MPAError that reaches it (from this process or a worker) is one line ``error: ...`` on
+    stderr and exit 2, never a traceback; other exceptions are bugs and keep their traceback."""
+
+    def parse_args(self, ctx, args):
+        return super().parse_args(ctx, expand_lists(self, ctx, list(args)))
 
     def invoke(self, ctx):
         from mpa.threads import configure
@@ -65,6 +94,7 @@ def counterfactual_generate(
     from rich.progress import Progress
 
     from mpa.counterfactual.generate import GenerateConfig, generate
+    from mpa.registry import make_agent
     from mpa.scene.catalog import list_scenes
 
     try:
@@ -87,12 +117,18 @@ def counterfactual_generate(
         folders = [f for f in folders if (f / "scene.json").is_file()]
         if not folders:
             raise MPAError(f"no built scenes in {'split ' + split if split else scenes}")
-        from mpa.registry import make_agent
-
         make_agent(base)  # fail early on a checkpoint that does not load
         with Progress(disable=not sys.stderr.isatty()) as bar:
             task = bar.add_task("counterfactual shards", total=len(folders))
-            manifest = generate(folders, out, cfg, workers=workers, ray_address=ray, progress=lambda: bar.advance(task))
+            manifest = generate(
+                folders,
+                out,
+                cfg,
+                workers=workers,
+                ray_address=ray,
+                progress=lambda: bar.advance(task),
+                make_agent=make_agent,
+            )
     except (MPAError, KeyError) as exc:
         _fail(exc)
     typer.echo(json.dumps({"out": str(out), "shards": len(manifest["shards"]), "transitions": manifest["transitions"]}))
@@ -227,7 +263,9 @@ def _policy_assets() -> Path:
     return assets_dir("policies")
 
 
-DATA_HELP = "counterfactual dataset folder(s) from `mpa counterfactual generate` (repeat the option)"
+DATA_HELP = (
+    "counterfactual dataset folder(s) from `mpa counterfactual generate` (one or more values, or repeat the flag)"
+)
 
 
 @train_app.command("adapter")
@@ -443,12 +481,11 @@ def sim_run(
     from rich.progress import Progress
 
     from mpa.config import SimConfig
-    from mpa.records.hugsim_format import write_hugsim
+    from mpa.episodes.runner import run_episode
+    from mpa.episodes.writer import write_episode
     from mpa.registry import make_agent
     from mpa.scene.catalog import resolve_scene
     from mpa.scene.io import load_scene
-    from mpa.sim.runner import run_episode
-    from mpa.storage.atomic import write_text
     from mpa.storage.names import check_name
     from mpa.storage.outputs import claim_output
 
@@ -466,7 +503,7 @@ def sim_run(
         driver = make_agent(agent, seed=seed)
         claim_output(out, "mpa sim run", legacy=("record.json", "metrics.json"))  # before driving the episode
         cfg = SimConfig(max_steps=max_steps)
-        from mpa.sim.runner import SelectionConfig
+        from mpa.episodes.runner import SelectionConfig
 
         selection = SelectionConfig(mode=select, weights=w, candidates=candidates)
         with Progress(transient=True, disable=not sys.stderr.isatty()) as bar:
@@ -481,27 +518,10 @@ def sim_run(
                 selection=selection,
             )
         rec.meta["path"] = str(out)
-        rec.save(out)
-        t0 = time.perf_counter()
-        from mpa.metrics.hugsim import score_episode
-
-        metrics = score_episode(rec.to_scoring()).as_dict()
-        metrics["seconds"] = time.perf_counter() - t0
-        write_text(out / "metrics.json", json.dumps(metrics))
-        from mpa.records.figures import render_episode_png
-
-        render_episode_png(rec, sc, out / "episode.png")
-        if export_hugsim:
-            write_hugsim(
-                out / "hugsim", rec.hugsim_frames(), rec.arrays["ground_points"], rec.arrays["obstacle_points"]
-            )
-    except (MPAError, KeyError) as exc:
+        row = write_episode(out, rec, scene=sc, hugsim=export_hugsim)
+    except MPAError as exc:
         _fail(exc)
-    typer.echo(
-        json.dumps(
-            {"scene": sc.id, "agent": agent, "steps": rec.num_steps, "termination": rec.meta["termination"], **metrics}
-        )
-    )
+    typer.echo(json.dumps(row))
 
 
 @app.command("viz")
@@ -514,7 +534,7 @@ def viz(
     out: Path = typer.Option(Path("out/viz"), help="export folder"),
     seed: int = typer.Option(0, min=0, max=MAX_SEED, help="random seed of live episodes"),
     allow: list[Path] = typer.Option(
-        None, "--allow", help="another folder whose records / results the panel may open (repeat)"
+        None, "--allow", help="another folder whose records / results the panel may open (one or more)"
     ),
 ) -> None:
     """Open the browser viewer (viser). Folders typed into its panel must lie under the working
@@ -640,8 +660,8 @@ def scenes_build(
     """Build procedural scenes (deterministic from the seed) and their manifest."""
     from rich.progress import Progress
 
-    from mpa.scene import suite
     from mpa.scene.catalog import scenes_root
+    from mpa.suite import build as suite
 
     try:
         if count is not None:
@@ -678,9 +698,9 @@ def scenes_import_commonroad(
 
     OUT must be absent, empty, or a scene folder this command wrote (it is then replaced whole);
     anything else is refused and left as it is."""
-    from mpa.scene.commonroad_import import import_commonroad
     from mpa.scene.io import SCENE_FILES, is_scene_folder, write_scene
     from mpa.storage.outputs import check_replaceable
+    from mpa.suite.commonroad_import import import_commonroad
 
     try:
         if town not in ("A", "B"):
@@ -781,13 +801,13 @@ def _eval_scenes(splits, scenes: Path | None, limit: int) -> list[tuple[str, str
 
 @app.command("eval")
 def eval_cmd(
-    agents: list[str] = typer.Option(None, "--agents", help="agent names (repeat the option)"),
+    agents: list[str] = typer.Option(None, "--agents", help="agent names (one or more values, or repeat the flag)"),
     preset: str = typer.Option(None, help="main, ablations, samples or guidance: the agents and splits of a table"),
     quick: bool = typer.Option(False, "--quick", help="a small version: 2 scenes per split, seed 0 only"),
     splits: list[str] = typer.Option(None, "--splits", help="scene splits: in_domain, unseen, safety_critical"),
     scenes: Path = typer.Option(None, help="a folder of scene folders instead of splits"),
     seeds: list[int] = typer.Option(
-        [0, 1, 2], "--seeds", min=0, max=MAX_SEED, help="episode seeds (repeat the option)"
+        [0, 1, 2], "--seeds", min=0, max=MAX_SEED, help="episode seeds (one or more values, or repeat the flag)"
     ),
     out: Path = typer.Option(Path("out/results"), help="results folder (resumable)"),
     limit: int = typer.Option(
@@ -796,7 +816,9 @@ def eval_cmd(
     max_steps: int = typer.Option(200, min=1, max=100_000, help="episode step limit"),
     workers: int = typer.Option(1, min=1, max=256, help="local worker processes"),
     ray: str = typer.Option(None, help="'auto', an address, or 'local' (a local Ray with --workers CPUs)"),
-    models: list[Path] = typer.Option(None, "--models", help="checkpoint folders searched before assets/ (repeat)"),
+    models: list[Path] = typer.Option(
+        None, "--models", help="checkpoint folders searched before assets/ (one or more)"
+    ),
 ) -> None:
     """Closed-loop evaluation of agents on scene splits over seeds: records, tables, summary.json."""
     from rich.progress import Progress
@@ -853,19 +875,23 @@ def _split_limits(items) -> dict[str, int]:
 def benchmark_cmd(
     out: Path = typer.Option(Path("out/benchmark"), help="benchmark folder (resumable)"),
     quick: bool = typer.Option(False, "--quick", help="small version of every table: 2 scenes per split, seed 0"),
-    parts: list[str] = typer.Option(None, "--parts", help="main, ablations, samples, guidance, modes, steps (repeat)"),
+    parts: list[str] = typer.Option(
+        None, "--parts", help="main, ablations, samples, guidance, modes, steps (one or more)"
+    ),
     seeds: list[int] = typer.Option(
-        [0, 1, 2], "--seeds", min=0, max=MAX_SEED, help="episode seeds of the tables (repeat)"
+        [0, 1, 2], "--seeds", min=0, max=MAX_SEED, help="episode seeds of the tables (one or more)"
     ),
     ablation_seeds: list[int] = typer.Option(
-        [0], "--ablation-seeds", min=0, max=MAX_SEED, help="episode seeds of the ablations (repeat)"
+        [0], "--ablation-seeds", min=0, max=MAX_SEED, help="episode seeds of the ablations (one or more)"
     ),
     study_seeds: list[int] = typer.Option(
-        [0], "--study-seeds", min=0, max=MAX_SEED, help="episode seeds of the studies (repeat)"
+        [0], "--study-seeds", min=0, max=MAX_SEED, help="episode seeds of the studies (one or more)"
     ),
     seed: int = typer.Option(0, min=0, max=MAX_SEED, help="seed of the studies' data generation and training"),
     limit: int = typer.Option(0, min=0, help="at most this many scenes per split (0: all)"),
-    split_limit: list[str] = typer.Option(None, "--split-limit", help="SPLIT=N: another limit for one split (repeat)"),
+    split_limit: list[str] = typer.Option(
+        None, "--split-limit", help="SPLIT=N: another limit for one split (one or more)"
+    ),
     ablation_limit: int = typer.Option(
         0, min=0, help="ablations: at most this many of those scenes per split (0: all)"
     ),
@@ -925,9 +951,11 @@ def benchmark_cmd(
 def study_cmd(
     name: str = typer.Argument(..., help="steps (T, Figure 7), modes (N, Figure 8), samples (K) or guidance"),
     base: str = typer.Option("ltf", help="base policy of the MPA agent"),
-    values: list[str] = typer.Option(None, "--values", help="the study's points (repeat; default: the paper's)"),
+    values: list[str] = typer.Option(None, "--values", help="the study's points (one or more; default: the paper's)"),
     splits: list[str] = typer.Option(["unseen", "safety_critical"], "--splits", help="scene splits to evaluate on"),
-    seeds: list[int] = typer.Option([0], "--seeds", min=0, max=MAX_SEED, help="episode seeds (repeat the option)"),
+    seeds: list[int] = typer.Option(
+        [0], "--seeds", min=0, max=MAX_SEED, help="episode seeds (one or more values, or repeat the flag)"
+    ),
     seed: int = typer.Option(0, min=0, max=MAX_SEED, help="seed of data generation and training"),
     limit: int = typer.Option(0, min=0, help="at most this many scenes per split (0: all)"),
     quick: bool = typer.Option(

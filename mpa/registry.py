@@ -6,7 +6,7 @@ list and the HUGSIM bridge read.
     ad-mlp-cf | bc-safe       baselines trained on counterfactual data, assets/policies/NAME
     diffusion                 the diffusion-planner baseline, assets/policies/diffusion
     mpa:BASE[+OPTION...]      the MPA agent (``mpa.method.agent``), assets/mpa/{adapter-BASE, value}
-    oracle:AGENT              the privileged oracle wrapped around any agent (``mpa.agents.oracle``)
+    oracle:AGENT              the privileged oracle wrapped around any agent (``mpa.counterfactual.oracle``)
 
 Every agent implements the protocol of ``mpa.agents.base``; every checkpoint is a folder with
 ``config.json`` and ``model.safetensors`` found in the ``models`` folders given, then in the
@@ -74,7 +74,7 @@ def _mpa(name: str, seed: int, models: tuple) -> Agent:
 
 
 def _oracle(name: str, seed: int, models: tuple) -> Agent:
-    from mpa.agents.oracle import OracleAgent
+    from mpa.counterfactual.oracle import OracleAgent
 
     return OracleAgent(make_agent(name[len(ORACLE_PREFIX) :], seed=seed, models=models), seed=seed)
 

@@ -21,8 +21,6 @@ updated:
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import logging
 import re
@@ -47,7 +45,6 @@ from mpa_viz.live import LiveSession
 log = logging.getLogger("mpa_viz")
 CAMERA_HW = (90, 160)
 EXPORT_KIND = "mpa viz export"
-EXPORT_FILES = {"metrics.json", "frames.csv", "hugsim/data.pkl", "hugsim/ground.ply", "hugsim/scene.ply"}
 MAX_MESSAGE = 400
 
 
@@ -575,10 +572,10 @@ class ViewerApp:
         return self.export_record(record, client)
 
     def export_record(self, record: EpisodeRecord, client=None) -> dict[str, Path]:
-        """metrics.json, frames.csv and hugsim/ in ``out_dir/SCENE_seedN``: built in a temp folder
-        and moved into place; an existing folder is replaced only when it is one of our exports
-        holding nothing but our files."""
-        from mpa.records.hugsim_format import write_hugsim
+        """The episode folder (``mpa.episodes.writer``: record, metrics.json, frames.csv, hugsim/)
+        in ``out_dir/SCENE_seedN``: built in a temp folder and moved into place; an existing folder
+        is replaced only when it is one of our exports holding nothing but our files."""
+        from mpa.episodes.writer import EPISODE_FILES, write_episode
         from mpa.storage.atomic import write_text
         from mpa.storage.outputs import MARKER, staged_folder
 
@@ -587,36 +584,6 @@ class ViewerApp:
         folder = (self.out_dir / stem).resolve()
         if self.out_dir not in folder.parents:
             raise InputError(f"export path {folder} leaves the output folder {self.out_dir}")
-        metrics = meta.get("metrics", {})
-        buf = io.StringIO()
-        w = csv.writer(buf)
-        w.writerow(
-            [
-                "step",
-                "time",
-                "nc",
-                "dac",
-                "ttc",
-                "com",
-                "score",
-                "rc",
-                "collision",
-                *[f"r_{n}" for n in PRINCIPLE_NAMES],
-            ]
-        )
-        a = record.arrays
-        for i in range(record.num_steps):
-            w.writerow(
-                [
-                    i,
-                    a["timestamps"][i],
-                    *a["frame_metrics"][i].round(6),
-                    a["rc"][i],
-                    int(a["collision"][i]),
-                    *a["rewards"][i].round(6),
-                ]
-            )
-        frames = record.hugsim_frames()
 
         def is_ours(path: Path) -> bool:
             try:
@@ -624,18 +591,10 @@ class ViewerApp:
             except (OSError, ValueError, AttributeError):
                 return False
 
-        with staged_folder(folder, is_ours, lambda rel: rel in EXPORT_FILES or rel == MARKER, "a viewer export") as tmp:
+        ours = lambda rel: rel in EPISODE_FILES or rel == MARKER  # noqa: E731
+        with staged_folder(folder, is_ours, ours, "a viewer export") as tmp:
             write_text(tmp / MARKER, json.dumps({"kind": EXPORT_KIND}))
-            write_text(
-                tmp / "metrics.json",
-                json.dumps(
-                    {"meta": {k: v for k, v in meta.items() if k != "metrics"}, "metrics": metrics},
-                    indent=1,
-                    default=str,
-                ),
-            )
-            write_text(tmp / "frames.csv", buf.getvalue())
-            write_hugsim(tmp / "hugsim", frames, a["ground_points"], a["obstacle_points"])
+            write_episode(tmp, record)  # the same episode folder as `mpa sim run` and `mpa eval`
         paths = {"json": folder / "metrics.json", "csv": folder / "frames.csv", "pkl": folder / "hugsim" / "data.pkl"}
         if client is not None:
             for key in ("json", "csv", "pkl"):
@@ -666,7 +625,9 @@ def main(
     """Serve the viewer. Folders typed into the panel may lie under the working folder, the
     export folder, the folder of ``record`` / ``splats`` and the folders in ``allow``."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    __import__("mpa.threads").threads.configure()  # thread counts and non-spinning waits (issue 15)
+    from mpa.threads import configure
+
+    configure()  # thread counts and non-spinning waits (issue 15)
     server = viser.ViserServer(host=host, port=port, verbose=False)
     roots = [Path.cwd(), *(Path(p).expanduser() for p in allow or [])]
     roots += [Path(p).expanduser().resolve().parent for p in (record, splats) if p]

@@ -9,6 +9,7 @@ import numpy as np
 
 from mpa.errors import FormatError
 from mpa.geometry import ego_to_world
+from mpa.metrics.running import prefix_results
 from mpa.records.episode import RECORD_ARRAYS, RECORD_JSON, EpisodeRecord
 from mpa.sim.rewards import PRINCIPLE_NAMES, PrincipleWeights
 
@@ -166,11 +167,9 @@ class ReplayIndex:
         self.n = record.num_steps
         self.pose = a["ego_state"][:, :3].astype(float)
         self.times = a["timestamps"].astype(float)
-        fm = a["frame_metrics"].astype(float)
-        # running means of the per-frame metrics and the best rc so far, computed once
-        counts = np.arange(1, self.n + 1)[:, None]
-        self.running = np.cumsum(fm, axis=0) / counts
-        self.rc = np.minimum(np.maximum.accumulate(a["rc"].astype(float)), 1.0)
+        # the running metrics shown at frame i: ``mpa score`` of the first i + 1 frames (HUGSIM's
+        # scores of that prefix, where the last plans' look-ahead stops at frame i), in one pass
+        self.running = prefix_results(record.to_scoring())
         # the recorded agent's own weight multipliers: totals re-ranked as the agent ranked them
         scale = record.meta.get("selection", {}).get("agent_weight_scale", [1.0] * 4)
         self.weight_scale = np.asarray(scale, float)
@@ -197,15 +196,7 @@ class ReplayIndex:
         q_true = a["candidate_q_true"][i][valid_k].astype(float) if "candidate_q_true" in a else np.zeros((0, 4))
         learned = len(q_true) and np.isfinite(q_true).all() and not np.allclose(q_true, q)
         q_true = q_true if learned else None
-        run = self.running[i]
-        metrics = {
-            "rc": 100 * self.rc[i],
-            "nc": 100 * run[0],
-            "dac": 100 * run[1],
-            "ttc": 100 * run[2],
-            "com": 100 * run[3],
-            "hdscore": 100 * run[4] * self.rc[i],
-        }
+        metrics = dict(self.running[i])
         return Frame(
             step=i,
             time=float(self.times[i]),

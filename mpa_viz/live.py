@@ -6,11 +6,13 @@ import threading
 
 import numpy as np
 
-from mpa.agents import make_agent
 from mpa.config import SimConfig
+from mpa.episodes.runner import EpisodeDriver, SelectionConfig
+from mpa.metrics.running import RunningScore
 from mpa.records.episode import EpisodeRecord
+from mpa.registry import make_agent
 from mpa.scene.model import Scene
-from mpa.sim.runner import EpisodeDriver, SelectionConfig, boxes7
+from mpa.sim.boxes import boxes7
 from mpa_viz.frames import Frame, world_plan
 
 
@@ -45,11 +47,15 @@ class LiveSession:
                 self.agent_name,
             )
             self.frames: list[Frame] = []
+            scene = self.driver.engine.scene
+            # the episode's HUGSIM scores, one frame per step (what ``mpa score`` gives the record so far)
+            self.scorer = RunningScore(np.asarray(scene.ground_points, float)[:, :2], scene.obstacle_points)
+            self._trail = np.zeros((max(self.max_steps, 1) + 1, 2))  # past ego positions, filled step by step
 
     @property
     def learned(self) -> bool:
         """The agent selects with a learned Q (MPA): the oracle's Q is shown beside it."""
-        return hasattr(self.driver.agent, "decide")
+        return self.driver.driven.selects
 
     @property
     def weight_note(self) -> str:
@@ -96,7 +102,12 @@ class LiveSession:
             eng = self.driver.engine
             ego_box, agent_boxes = boxes7(eng, view.state)
             pose = view.state.ego[0, :3]
-            trail = np.concatenate([np.array([fr.ego_box[:2] for fr in self.frames]).reshape(-1, 2), ego_box[:, :2]])
+            n = len(self.frames)
+            if n >= len(self._trail):
+                self._trail = np.concatenate([self._trail, np.zeros_like(self._trail)])
+            self._trail[n] = ego_box[0, :2]
+            trail = self._trail[: n + 1]  # a view: later steps write only past its end
+            self._score_last_step()
             frame = Frame(
                 step=int(view.state.step[0]),
                 time=float(view.state.step[0] * eng.config.dt),
@@ -128,10 +139,32 @@ class LiveSession:
         rec.termination = saved[0]
         return out
 
+    def _score_last_step(self) -> None:
+        """Feed the step just recorded to the running scorer, as ``EpisodeRecord.to_scoring``
+        reads it (the stored plan turned into HUGSIM's world-frame plan the same way)."""
+        rec = self.driver.recorder
+        r = rec.rows
+        plan = EpisodeRecord(
+            {}, {"ego_state": np.asarray(r["ego_state"][-1])[None], "plan": np.asarray(r["plan"][-1])[None]}
+        ).hugsim_plan()[0]
+        names = list(self.driver.engine.ctx.agents.names)
+        self.scorer.add(
+            r["timestamps"][-1],
+            r["ego_box"][-1],
+            r["agent_boxes"][-1],
+            np.asarray(r["agent_valid"][-1]).astype(bool),
+            np.array([nm == "car" for nm in names], bool),
+            plan,
+            len(plan),
+            float(self.driver.engine.config.plan_dt),
+            r["rc"][-1],
+        )
+
     def running_metrics(self) -> dict[str, float]:
-        if not self.driver.recorder.chosen:
-            return {}
-        return dict(self.partial_record().meta["metrics"])
+        """HUGSIM's six numbers of the steps so far: equal to ``mpa score`` of the record of
+        these steps ({} before the first step). Scored incrementally: a step costs the same
+        at step 10 and step 1000."""
+        return self.scorer.result()
 
     def record(self) -> EpisodeRecord:
         with self.lock:

@@ -51,7 +51,8 @@ def _episodes(folder: Path, part: str) -> list[dict]:
         except OSError as exc:
             raise FormatError(m, None, f"cannot read ({exc.strerror or exc})") from exc
         row = _check_row(row, m)
-        row["record"] = str(m.parent / "record")
+        old_layout = m.parent / "record"  # results written before the one episode writer
+        row["record"] = str(old_layout if (old_layout / "record.json").is_file() else m.parent)
         row["part"] = part
         rows.append(row)
     return rows

@@ -7,14 +7,14 @@ import numpy as np
 import pytest
 
 from mpa.agents.base import NO_CANDIDATE, Agent, Decision
-from mpa.agents.oracle import OracleAgent
 from mpa.config import SimConfig
+from mpa.counterfactual.oracle import OracleAgent
+from mpa.episodes.runner import SelectionConfig, run_episode
 from mpa.errors import InputError, UnknownName
 from mpa.registry import BASE_POLICIES, entry, installed_agents, known_agents, make_agent
 from mpa.scene.catalog import resolve_scene
 from mpa.scene.io import load_scene
 from mpa.sim.engine import Engine
-from mpa.sim.runner import SelectionConfig, run_episode
 from tests.conftest import REPO
 
 

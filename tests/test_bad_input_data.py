@@ -21,6 +21,7 @@ from mpa.cli import app
 from mpa.counterfactual.generate import SHARDS, GenerateConfig, generate, load_shards
 from mpa.errors import FormatError, InputError
 from mpa.policies.dataset import build_dataset, load_dataset
+from mpa.registry import make_agent
 from mpa.scene.catalog import resolve_scene
 from mpa.storage import checksums
 
@@ -483,7 +484,7 @@ def test_generate_config_validation():
 def test_library_resume_names_the_differing_setting(cf, data):
     cfg = GenerateConfig(horizon=2, beams=1, frame_stride=40)
     with pytest.raises(InputError, match=r"gamma: 0.9 in the folder, 0.5 now"):
-        generate([cf / "scenes" / "folder_a"], data, replace(cfg, gamma=0.5))
+        generate([cf / "scenes" / "folder_a"], data, replace(cfg, gamma=0.5), make_agent=make_agent)
 
 
 # --- checksums helper ----------------------------------------------------------------------------

@@ -40,7 +40,7 @@ DELETE = object()
 # ===================================================================== checkpoints
 # the kinds and where their shipped checkpoints are; the field prefix inside config.json
 CKPTS = {
-    "policy": (POLICIES / "ad-mlp", ""),
+    "policy": (POLICIES / "ad-mlp", "config."),
     "adapter": (METHOD / "adapter-ad-mlp", "config."),
     "value": (METHOD / "value", "config."),
     "diffusion-planner": (POLICIES / "diffusion", "config."),
@@ -74,7 +74,7 @@ def _edit_config(folder: Path, dotted: str, value) -> None:
 
 # (kind, dotted field (without the config. prefix), value, message fragment)
 FIELD_CASES = [
-    # the base policy's flat config
+    # the base policy's config
     ("policy", "width", "64", "must be an integer"),
     ("policy", "latent_dim", 1e7, "must be an integer in [1, 4096]"),
     ("policy", "latent_dim", 10_000_000, "must be an integer in [1, 4096]"),
@@ -278,9 +278,9 @@ def test_cli_sim_run_refuses_a_damaged_base_policy(tmp_path, monkeypatch):
     monkeypatch.setenv("MPA_ASSETS", str(tmp_path))
     folder = _copy_ckpt("policy", tmp_path / "policies" / "ad-mlp")
     cases = [
-        ("latent_dim", 1e7, "field 'latent_dim'"),
-        ("width", "64", "field 'width'"),
-        ("name", DELETE, "field 'name': missing"),
+        ("config.latent_dim", 1e7, "field 'config.latent_dim'"),
+        ("config.width", "64", "field 'config.width'"),
+        ("config.name", DELETE, "field 'config.name': missing"),
     ]
     original = (folder / "config.json").read_text()
     for field, value, fragment in cases:
@@ -412,7 +412,7 @@ def test_cli_import_commonroad_refuses_bad_scenarios(tmp_path, name, text, args,
 
 
 def test_import_commonroad_derives_a_safe_scene_id(tmp_path):
-    from mpa.scene.commonroad_import import import_commonroad
+    from mpa.suite.commonroad_import import import_commonroad
 
     bad = tmp_path / "my scenario;rm.xml"
     bad.write_text(CR_TEXT)
@@ -428,10 +428,10 @@ def test_import_commonroad_derives_a_safe_scene_id(tmp_path):
 def record_dir(tmp_path_factory):
     """A real 5-step record of the route follower on the bundled demo scene."""
     from mpa.config import SimConfig
+    from mpa.episodes.runner import run_episode
     from mpa.registry import make_agent
     from mpa.scene.catalog import resolve_scene
     from mpa.scene.io import load_scene
-    from mpa.sim.runner import run_episode
 
     rec = run_episode(
         load_scene(resolve_scene("straight_lead")), make_agent("route-follower"), 0, SimConfig(max_steps=5)

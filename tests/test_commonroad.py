@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from mpa.errors import FormatError
-from mpa.scene.commonroad_import import import_commonroad
 from mpa.scene.io import load_scene
+from mpa.suite.commonroad_import import import_commonroad
 from tests.conftest import DATA
 
 CR = DATA / "commonroad"
@@ -35,9 +35,9 @@ def test_lanelets_obstacles_and_planning_problem_are_imported(us101):
 
 
 def test_imported_scene_round_trips_and_drives(tmp_path, us101):
+    from mpa.episodes.runner import run_episode
     from mpa.registry import make_agent
     from mpa.scene.io import save_scene
-    from mpa.sim.runner import run_episode
 
     folder = save_scene(us101, tmp_path / "us101")
     loaded = load_scene(folder)

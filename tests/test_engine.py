@@ -2,11 +2,11 @@ import numpy as np
 import pytest
 
 from mpa.config import SimConfig
+from mpa.episodes.runner import run_episode
 from mpa.errors import InputError
 from mpa.registry import make_agent
 from mpa.sim.engine import Engine
 from mpa.sim.rewards import Principle
-from mpa.sim.runner import run_episode
 from tests.conftest import car, straight_scene
 
 

@@ -83,7 +83,9 @@ def test_cli_contract(tmp_path):
     assert res.returncode == 0, res.stderr
     metrics = json.loads((out / "metrics.json").read_text())
     keys = {"rc", "nc", "dac", "ttc", "com", "hdscore", "seconds"}
-    assert set(metrics) == keys
+    assert set(metrics) == keys - {"seconds"} | {"scene", "agent", "seed", "steps", "termination"}
+    assert json.loads(res.stdout) == metrics and metrics["seed"] == 3 and metrics["agent"] == "route-follower"
+    assert (out / "frames.csv").is_file() and (out / "episode.png").is_file()
     ours = json.loads(run_cli("score", str(out), "--json").stdout)
     theirs = json.loads(run_cli("score", "--hugsim", str(out / "hugsim"), "--json").stdout)
     assert set(ours) == keys
@@ -115,9 +117,9 @@ def test_episode_png_is_written_and_not_blank(tmp_path):
     import cv2
 
     from mpa.config import SimConfig
+    from mpa.episodes.runner import run_episode
     from mpa.records.figures import render_episode_png
     from mpa.registry import make_agent
-    from mpa.sim.runner import run_episode
 
     scene = load_scene(resolve_scene("intersection_left"))
     rec = run_episode(scene, make_agent("route-follower"), seed=0, config=SimConfig(max_steps=30))

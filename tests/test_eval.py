@@ -41,7 +41,8 @@ def test_tables_are_means_of_the_episodes(results):
     # each episode folder has our record, HUGSIM's format and its metrics
     job = plan_jobs(AGENTS, SCENES, [0], 12)[0]
     folder = episode_dir(out, job)
-    assert (folder / "record" / "record.json").is_file() and (folder / "hugsim" / "data.pkl").is_file()
+    assert (folder / "record.json").is_file() and (folder / "hugsim" / "data.pkl").is_file()
+    assert (folder / "frames.csv").read_text().startswith("step,time,nc,dac,ttc,com,score,rc,collision")
 
 
 def test_resume_after_an_interruption_gives_the_same_tables(results, tmp_path):
@@ -114,3 +115,19 @@ def test_a_scene_in_two_splits_is_one_episode_counted_in_both(tmp_path):
     assert [r["split"] for r in rows] == ["in_domain", "unseen"]
     assert rows[0]["hdscore"] == rows[1]["hdscore"]
     assert set(summarize(rows)["route-follower"]) == {"in_domain", "unseen"}
+
+
+def test_list_options_take_several_values_after_one_flag(tmp_path):
+    """`--agents A B --seeds 0 1` (as documented) and the repeated form give the same episodes."""
+    scenes = tmp_path / "scenes"
+    scenes.mkdir()
+    shutil.copytree(SCENES[0][1], scenes / "straight_lead")
+    common = ["eval", "--scenes", str(scenes), "--max-steps", "2"]
+    one = CliRunner().invoke(app, [*common, "--agents", *AGENTS, "--seeds", "0", "1", "--out", str(tmp_path / "a")])
+    rep = [*common, "--agents", AGENTS[0], "--agents", AGENTS[1], "--seeds", "0", "--seeds", "1"]
+    two = CliRunner().invoke(app, [*rep, "--out", str(tmp_path / "b")])
+    assert one.exit_code == 0 and two.exit_code == 0, (one.output, two.output)
+    assert json.loads(one.output)["episodes"] == 4 == json.loads(two.output)["episodes"]
+    a = json.loads((tmp_path / "a" / "summary.json").read_text())["agents"]
+    b = json.loads((tmp_path / "b" / "summary.json").read_text())["agents"]
+    assert a == b and set(a) == set(AGENTS)

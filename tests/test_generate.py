@@ -6,6 +6,7 @@ import pytest
 
 from mpa.counterfactual.generate import SHARDS, GenerateConfig, generate, load_shards
 from mpa.errors import FormatError, InputError
+from mpa.registry import make_agent
 from mpa.scene.catalog import resolve_scene
 
 SCENES = [resolve_scene("straight_lead"), resolve_scene("intersection_left")]
@@ -15,7 +16,7 @@ CFG = GenerateConfig(horizon=3, beams=2, frame_stride=40, cameras=True, image_hw
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("cf")
-    generate(SCENES, out, CFG)
+    generate(SCENES, out, CFG, make_agent=make_agent)
     return out
 
 
@@ -36,17 +37,17 @@ def test_returns_are_discounted_sums_of_stored_rewards(dataset):
 
 def test_resume_equals_one_uninterrupted_run(dataset, tmp_path):
     out = tmp_path / "cf"
-    generate(SCENES[:1], out, CFG)
+    generate(SCENES[:1], out, CFG, make_agent=make_agent)
     (out / SHARDS / ".tmp-intersection_left-123").mkdir()  # a crashed run's leftovers
-    generate(SCENES, out, CFG)  # skips the finished scene, builds the other
+    generate(SCENES, out, CFG, make_agent=make_agent)  # skips the finished scene, builds the other
     a, b = load_shards(dataset), load_shards(out)
     for k in a:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
 def test_pool_and_ray_give_the_same_dataset(dataset, tmp_path):
-    generate(SCENES, tmp_path / "pool", CFG, workers=2)
-    generate(SCENES, tmp_path / "ray", CFG, workers=2, ray_address="local")
+    generate(SCENES, tmp_path / "pool", CFG, workers=2, make_agent=make_agent)
+    generate(SCENES, tmp_path / "ray", CFG, workers=2, ray_address="local", make_agent=make_agent)
     a, b, c = load_shards(dataset), load_shards(tmp_path / "pool"), load_shards(tmp_path / "ray")
     for k in a:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
@@ -55,11 +56,11 @@ def test_pool_and_ray_give_the_same_dataset(dataset, tmp_path):
 
 def test_bad_input(tmp_path):
     with pytest.raises(InputError):
-        generate([], tmp_path, CFG)
+        generate([], tmp_path, CFG, make_agent=make_agent)
     with pytest.raises(FormatError, match="manifest"):
         load_shards(tmp_path / "nothing")
     with pytest.raises(KeyError):
-        generate(SCENES[:1], tmp_path / "x", GenerateConfig(base="teleporter"))
+        generate(SCENES[:1], tmp_path / "x", GenerateConfig(base="teleporter"), make_agent=make_agent)
     shutil.rmtree(tmp_path / "x", ignore_errors=True)
 
 

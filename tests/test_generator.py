@@ -5,12 +5,12 @@ import pytest
 
 from mpa.agents.route_follower import RouteFollower
 from mpa.config import SimConfig
+from mpa.episodes.runner import run_episode
 from mpa.errors import FormatError, InputError
 from mpa.registry import make_agent
-from mpa.scene.generator import LAYOUTS, build_scene
 from mpa.scene.io import load_scene, save_scene
 from mpa.sim.engine import Engine
-from mpa.sim.runner import run_episode
+from mpa.suite.generator import LAYOUTS, build_scene
 from tests.conftest import REPO
 
 
@@ -90,7 +90,7 @@ def test_route_leaving_the_drivable_area_is_rejected(tmp_path):
 
 @pytest.fixture(scope="session")
 def default_suite(tmp_path_factory):
-    from mpa.scene import suite
+    from mpa.suite import build as suite
 
     out = tmp_path_factory.mktemp("suite")
     results = suite.build_jobs(suite.suite_jobs("default", 0), out, workers=2)
@@ -114,7 +114,7 @@ def test_default_suite_matches_the_manifest_and_is_feasible(default_suite):
 
 
 def test_presets_have_the_paper_split_sizes():
-    from mpa.scene.suite import PRESETS, suite_jobs
+    from mpa.suite.build import PRESETS, suite_jobs
 
     for name, sizes in PRESETS.items():
         jobs = suite_jobs(name, 0)

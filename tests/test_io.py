@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from mpa.config import SimConfig
+from mpa.episodes.runner import run_episode
 from mpa.errors import FormatError
 from mpa.metrics.hugsim import score_episode
 from mpa.records.episode import EpisodeRecord
@@ -14,7 +15,6 @@ from mpa.registry import make_agent
 from mpa.scene.builders import BUILDERS
 from mpa.scene.catalog import resolve_scene
 from mpa.scene.io import load_scene, save_scene
-from mpa.sim.runner import run_episode
 from tests.conftest import DATA
 
 

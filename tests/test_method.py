@@ -240,7 +240,7 @@ def test_margin_keeps_the_base_plan_unless_a_sample_beats_it(engine_state):
 
 
 def test_driver_scores_with_the_agents_own_weight_multipliers(engine_state):
-    from mpa.sim.runner import EpisodeDriver, SelectionConfig
+    from mpa.episodes.runner import EpisodeDriver, SelectionConfig
 
     eng, _ = engine_state
     table = np.array([[9, 0, 0, 0], [0, 1, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0]], float)

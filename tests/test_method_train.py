@@ -13,6 +13,7 @@ from typer.testing import CliRunner
 from mpa.cli import app
 from mpa.counterfactual.generate import GenerateConfig, generate
 from mpa.errors import InputError
+from mpa.registry import make_agent
 from mpa.scene.catalog import resolve_scene
 from mpa.training import TrainConfig
 
@@ -22,7 +23,7 @@ CFG = GenerateConfig(base="ad-mlp", horizon=2, beams=1, frame_stride=30, cameras
 @pytest.fixture(scope="module")
 def cf_data(tmp_path_factory):
     out = tmp_path_factory.mktemp("cf")
-    generate([resolve_scene("straight_lead")], out, CFG)
+    generate([resolve_scene("straight_lead")], out, CFG, make_agent=make_agent)
     return out
 
 
@@ -49,9 +50,9 @@ def test_training_writes_checkpoints_and_loss_curves(trained):
 
 def test_mpa_agent_drives_and_records_learned_and_oracle_q(trained):
     from mpa.config import SimConfig
+    from mpa.episodes.runner import EpisodeDriver, SelectionConfig
     from mpa.method.agent import MPAAgent
     from mpa.scene.io import load_scene
-    from mpa.sim.runner import EpisodeDriver, SelectionConfig
 
     agent = MPAAgent.from_name("mpa:ad-mlp+k=8", seed=0, assets=trained / "mpa")
     scene = load_scene(resolve_scene("straight_lead"))

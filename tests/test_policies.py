@@ -65,13 +65,13 @@ def test_bad_checkpoints_and_inputs(tmp_path):
     pol = make_policy("ltf", image_hw=HW)
     save_policy(pol, tmp_path / "ltf")
     cfg = json.loads((tmp_path / "ltf" / "config.json").read_text())
-    cfg["width"] = 32
+    cfg["config"]["width"] = 32
     (tmp_path / "ltf" / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(FormatError, match="does not match the config"):
         load_policy(tmp_path / "ltf")
     save_policy(make_policy("ad-mlp"), tmp_path / "mlp")
     cfg = json.loads((tmp_path / "mlp" / "config.json").read_text())
-    cfg["name"] = "vad"
+    cfg["config"]["name"] = "vad"
     (tmp_path / "mlp" / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(FormatError):
         load_policy(tmp_path / "mlp")
@@ -85,9 +85,9 @@ def test_bad_checkpoints_and_inputs(tmp_path):
 
 def test_policy_agent_drives_closed_loop(tiny_data, tmp_path):
     from mpa.config import SimConfig
+    from mpa.episodes.runner import run_episode
     from mpa.policies.agent import PolicyAgent
     from mpa.scene.io import load_scene
-    from mpa.sim.runner import run_episode
 
     train_policy("ad-mlp", tiny_data / "train.zarr", tmp_path / "m", TrainConfig(epochs=3, batch_size=16, seed=0))
     agent = PolicyAgent(load_policy(tmp_path / "m"))

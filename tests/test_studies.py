@@ -33,9 +33,11 @@ def _check(result, root):
 
 def test_modes_study_trains_one_adapter_per_mode_count(tmp_path):
     from mpa.counterfactual.generate import GenerateConfig, generate
+    from mpa.registry import make_agent
 
     data = tmp_path / "cf"
-    generate([resolve_scene("straight_lead")], data, GenerateConfig(base="ad-mlp", horizon=2, beams=1, frame_stride=30))
+    gcfg = GenerateConfig(base="ad-mlp", horizon=2, beams=1, frame_stride=30)
+    generate([resolve_scene("straight_lead")], data, gcfg, make_agent=make_agent)
     cfg = StudyConfig(base="ad-mlp", values=(1, 2), data=(str(data),), adapter_epochs=1)
     result = run_study("modes", tmp_path / "s", cfg, SCENES, [0], max_steps=4)
     for n in (1, 2):

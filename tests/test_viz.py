@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 
 from mpa.config import SimConfig
+from mpa.episodes.runner import SelectionConfig, run_episode
 from mpa.metrics.hugsim import score_episode
 from mpa.registry import make_agent
 from mpa.scene.catalog import resolve_scene
 from mpa.scene.io import load_scene
-from mpa.sim.runner import SelectionConfig, run_episode
 from mpa_viz import layers
 from mpa_viz.frames import ReplayIndex
 from mpa_viz.live import LiveSession
@@ -181,9 +181,10 @@ def test_export_stays_in_the_output_folder_and_scores_like_hugsim(tmp_path, demo
             app.step()
         paths = app.export()
         assert all((tmp_path / "exports") in p.resolve().parents for p in paths.values())
-        metrics = json.loads(paths["json"].read_text())["metrics"]
+        row = json.loads(paths["json"].read_text())
         theirs = score_episode(episode_from_hugsim(paths["pkl"].parent)).as_dict()
-        assert theirs == pytest.approx(metrics)
+        assert theirs == pytest.approx({k: row[k] for k in theirs})
+        assert (paths["json"].parent / "record.json").is_file()  # the same episode folder as `mpa sim run`
         assert paths["csv"].read_text().count("\n") == 1 + 6  # header + the first step and 5 more
         app.guarded(lambda: app.open_record(str(tmp_path / "missing")))
         assert "Error" in app.status.content  # a message, not a dead server
@@ -267,7 +268,7 @@ def test_viewer_shows_a_message_for_a_checkpoint_of_the_wrong_kind(tmp_path, mon
 
     save_policy(make_policy("ad-mlp"), tmp_path / "policies" / "ltf")  # an ad-mlp under the ltf name
     cfg = json.loads((tmp_path / "policies" / "ltf" / "config.json").read_text())
-    cfg["name"] = "ltf"
+    cfg["config"]["name"] = "ltf"
     (tmp_path / "policies" / "ltf" / "config.json").write_text(json.dumps(cfg))
     monkeypatch.setenv("MPA_ASSETS", str(tmp_path))
     server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)

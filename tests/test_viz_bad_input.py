@@ -20,11 +20,11 @@ import zstandard
 from websockets.sync.client import connect
 
 from mpa.config import SimConfig
+from mpa.episodes.runner import SelectionConfig, run_episode
 from mpa.records.episode import EpisodeRecord
 from mpa.registry import make_agent
 from mpa.scene.catalog import resolve_scene
 from mpa.scene.io import load_scene
-from mpa.sim.runner import SelectionConfig, run_episode
 from mpa_viz import layers
 from mpa_viz.app import ViewerApp, main
 

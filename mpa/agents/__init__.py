@@ -1,2 +1,3 @@
-"""Drivers of the engine's worlds: the agent protocol (``base``), the privileged route follower
-and the oracle. Agents are built by name through ``mpa.registry``."""
+"""Drivers of the engine's worlds: the agent protocol (``base``) and the privileged route
+follower. The oracle agent lives with the simulator-scored values it selects by
+(``mpa.counterfactual.oracle``); agents are built by name through ``mpa.registry``."""

@@ -11,7 +11,7 @@ import numpy as np
 from mpa.counterfactual.generate import load_manifest, read_shard
 from mpa.errors import InputError, MPAError
 from mpa.geometry import box_corners, ego_to_world
-from mpa.records.canvas import canvas, write_png
+from mpa.render.canvas import canvas, write_png
 
 
 def scene_for_shard(data_dir: str | Path, sid: str, entry: dict | None = None):

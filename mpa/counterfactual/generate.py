@@ -28,11 +28,13 @@ import math
 import re
 import sys
 import zlib
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from mpa.agents.base import Agent
 from mpa.counterfactual.augment import AugmentConfig
 from mpa.counterfactual.beam import BeamConfig, beam_search
 from mpa.errors import FormatError, InputError
@@ -330,10 +332,11 @@ def _existing_shard(final: Path, sid: str, cfg_dict: dict) -> dict | None:
     return dict(attrs["counts"])
 
 
-def generate_shard(scene_dir: str, out: str, cfg: GenerateConfig) -> dict:
-    """Generate (or skip, if present with the same settings) the shard of one scene; returns its counts."""
+def generate_shard(scene_dir: str, out: str, cfg: GenerateConfig, make_agent: Callable[[str], Agent]) -> dict:
+    """Generate (or skip, if present with the same settings) the shard of one scene; returns its
+    counts. ``make_agent(cfg.base)`` builds the base agent (a picklable callable, e.g.
+    ``mpa.registry.make_agent``: the shard may run in a worker process)."""
     from mpa.policies.dataset import drive_length
-    from mpa.registry import make_agent
     from mpa.scene.io import load_scene
     from mpa.sim.engine import Engine
     from mpa.storage.outputs import check_replaceable, staged_folder
@@ -480,8 +483,12 @@ def generate(
     workers: int = 1,
     ray_address: str | None = None,
     progress=None,
+    *,
+    make_agent: Callable[[str], Agent],
 ) -> dict:
-    """All shards (skipping finished ones), then the manifest.
+    """All shards (skipping finished ones), then the manifest. ``make_agent(name)`` builds the
+    base agent ``cfg.base`` (the CLI and the studies pass ``mpa.registry.make_agent``; it is
+    sent to the worker processes, so it must pickle: a module-level function).
 
     Before any work: the scene ids are read (each one a safe name, each at most once), ``out``
     is claimed as this command's output (a folder of other files is refused) and the settings
@@ -503,8 +510,6 @@ def generate(
                 "shards are named by scene id, so each id may appear once in a run"
             )
         folders[sid] = folder
-    from mpa.registry import make_agent
-
     make_agent(cfg.base)  # an unknown base agent fails before the folder is touched
     out = Path(out)
     claim_output(out, COMMAND, legacy=(MANIFEST, SHARDS))
@@ -523,6 +528,7 @@ def generate(
         jobs,
         str(out),
         cfg,
+        make_agent,
         workers=workers,
         ray_address=ray_address,
         progress=(lambda _: progress()) if progress else None,

@@ -1,11 +1,30 @@
-"""Oracle Q: the simulator's own T-step discounted per-principle returns of candidate plans,
-rolled out from forked copies of the current world state (batched)."""
+"""The privileged oracle: candidate plans scored by the simulator itself (``oracle_q``: the
+T-step discounted per-principle returns, rolled out batched from forked copies of the current
+world state) and the oracle agent that selects by them (``OracleAgent``).
+
+One oracle serves three uses, with the same candidates from the same random stream:
+
+- the agent ``oracle:BASE`` (the tables' privileged reference): the base policy's plan
+  augmented into the 21 counterfactual behaviours, argmax of the weighted simulator values;
+- ``mpa sim run --select oracle`` (and the viewer's Execute = oracle): the same, wrapped around
+  any agent; an agent that selects (MPA) keeps its own candidates, which the simulator re-ranks;
+- ``--candidates`` (the viewer): the same candidates and values, recorded and shown, while the
+  wrapped agent's own plan is driven (``execute=False``).
+
+The augmentation noise of step t in scene S with seed s is drawn from
+``default_rng([s, t, crc32(S)])``: stable across processes and independent of the caller."""
 
 from __future__ import annotations
 
+import zlib
+
 import numpy as np
 
+from mpa.agents.base import Agent, Decision
+from mpa.counterfactual.augment import augment
+from mpa.errors import InputError
 from mpa.sim.engine import Engine
+from mpa.sim.rewards import PrincipleWeights
 from mpa.sim.state import WorldState
 
 
@@ -24,3 +43,44 @@ def rank(q: np.ndarray, weights: np.ndarray, enabled: np.ndarray | None = None) 
     """Weighted totals (K,) of per-principle values; disabled principles count zero."""
     w = np.asarray(weights, float) * (np.ones(q.shape[-1]) if enabled is None else np.asarray(enabled, float))
     return q @ w
+
+
+class OracleAgent(Agent):
+    selects = True
+
+    def __init__(self, inner: Agent, horizon: int = 5, gamma: float = 0.9, seed: int = 0, execute: bool = True):
+        self.inner, self.horizon, self.gamma, self.seed, self.execute = inner, horizon, gamma, seed, execute
+
+    @property
+    def enabled(self) -> np.ndarray:
+        return self.inner.enabled
+
+    @property
+    def weight_scale(self) -> np.ndarray:
+        return self.inner.weight_scale
+
+    def reset(self, engine, state, history=None) -> None:
+        self.inner.reset(engine, state, history)
+
+    def rng(self, engine, state) -> np.random.Generator:
+        """The augmentation stream of this step (see the module doc)."""
+        return np.random.default_rng([self.seed, int(state.step[0]), zlib.crc32(engine.scene.id.encode())])
+
+    def act(self, engine, state, weights=None, enabled=None) -> Decision:
+        if state.batch_size != 1:
+            raise InputError("the oracle scores the candidates of one world at a time")
+        d = self.inner.act(engine, state, weights, enabled)
+        own = d.num_candidates > 0  # a selecting agent's own candidates (MPA, or an oracle)
+        cands = d.candidates[0] if own else augment(d.plan[0], rng=self.rng(engine, state)).plans
+        q_true = oracle_q(engine, state, cands, self.horizon, self.gamma)
+        w = PrincipleWeights().as_array() if weights is None else np.asarray(weights, float)
+        on = np.ones(4, bool) if enabled is None else np.asarray(enabled, bool)
+        totals = rank(q_true, w * self.weight_scale, on & self.enabled)
+        if own and not self.execute:  # the agent's own ranking and choice, the simulator's values beside them
+            return Decision(d.plan, d.base_plan, d.candidates, d.q, d.totals, d.chosen, q_true[None])
+        chosen = int(np.argmax(totals)) if self.execute else -1
+        q = d.q[0] if own else q_true
+        plan = cands[chosen] if self.execute else d.plan[0]
+        return Decision(
+            plan[None], d.base_plan, cands[None], q[None], totals[None], np.array([chosen], np.int64), q_true[None]
+        )

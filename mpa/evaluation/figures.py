@@ -7,7 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mpa.records.canvas import write_png
+from mpa.render.canvas import write_png
 
 COLORS = [
     (66, 133, 244),

@@ -5,7 +5,8 @@
       eval.json                               format, agents, scenes, seeds
       settings.json                           the settings that decide an episode's result, with their hash
                                               (max_steps, model folders): a resume with others is refused
-      episodes/AGENT/SCENE/seedS/             record (ours), hugsim/ (HUGSIM's format), metrics.json
+      episodes/AGENT/SCENE/seedS/             the episode folder of ``mpa.episodes.writer`` (record, frames.csv,
+                                              hugsim/, metrics.json: the job and its metrics)
       summary.json, tables.md, tables.csv     (``mpa.evaluation.tables``)
 
 An episode's metrics.json is written last and atomically, so an interrupted run resumes by
@@ -59,11 +60,10 @@ def _settings(max_steps: int, models: tuple[str, ...]) -> dict:
 def run_job(job: EvalJob, out: str) -> dict:
     """One episode (or its stored metrics when already done)."""
     from mpa.config import SimConfig
-    from mpa.records.hugsim_format import write_hugsim
+    from mpa.episodes.runner import run_episode
+    from mpa.episodes.writer import write_episode
     from mpa.registry import make_agent
     from mpa.scene.io import load_scene
-    from mpa.sim.runner import run_episode
-    from mpa.storage.atomic import write_text
     from mpa.threads import configure
 
     folder = episode_dir(Path(out), job)
@@ -79,17 +79,7 @@ def run_job(job: EvalJob, out: str) -> dict:
         SimConfig(max_steps=job.max_steps),
         job.agent,
     )
-    rec.save(folder / "record")
-    write_hugsim(folder / "hugsim", rec.hugsim_frames(), rec.arrays["ground_points"], rec.arrays["obstacle_points"])
-    row = {
-        **asdict(job),
-        "models": list(job.models),
-        **rec.meta["metrics"],
-        "termination": rec.meta["termination"],
-        "steps": rec.num_steps,
-    }
-    write_text(done, json.dumps(row))
-    return row
+    return write_episode(folder, rec, extra={**asdict(job), "models": list(job.models)})
 
 
 def _stored_row(path: Path, job: EvalJob) -> dict:

@@ -105,6 +105,7 @@ def _train_scene_dirs(limit: int) -> list[Path]:
 
 def _generate(out: Path, base: str, horizon: int, cfg: StudyConfig, progress, depth: int = 0, stride: int = 0) -> Path:
     from mpa.counterfactual.generate import GenerateConfig, generate
+    from mpa.registry import make_agent
 
     gcfg = GenerateConfig(
         base=base,
@@ -116,7 +117,7 @@ def _generate(out: Path, base: str, horizon: int, cfg: StudyConfig, progress, de
     )
     if not (out / "manifest.json").is_file():
         dirs = [Path(p) for p in cfg.scene_dirs] or _train_scene_dirs(cfg.train_scenes)
-        generate(dirs, out, gcfg, workers=cfg.workers, progress=progress)
+        generate(dirs, out, gcfg, workers=cfg.workers, progress=progress, make_agent=make_agent)
     return out
 
 

@@ -2,5 +2,6 @@
 
 from mpa.metrics.episode import ScoringEpisode
 from mpa.metrics.hugsim import METRICS, MetricResult, ScoreConfig, SubMetric, score_episode
+from mpa.metrics.running import RunningScore
 
-__all__ = ["METRICS", "MetricResult", "ScoreConfig", "ScoringEpisode", "SubMetric", "score_episode"]
+__all__ = ["METRICS", "MetricResult", "RunningScore", "ScoreConfig", "ScoringEpisode", "SubMetric", "score_episode"]

@@ -76,31 +76,55 @@ class PreparedFrames:
     frame_index: np.ndarray  # (F,) index in the episode
     scene_grid: PointGrid  # static points bucketed once for NC and TTC
     cache: dict = field(default_factory=dict)  # collision tests shared by NC and TTC
+    ground_grid: PointGrid | None = None  # ground points bucketed for DAC (None: built from episode.ground_xy)
+
+
+def plan_points(ego: np.ndarray, plan: np.ndarray, plan_len: np.ndarray, cfg: ScoreConfig):
+    """(F, P+1, 3) current pose + plan and its (F, P+1) valid mask, of ego boxes (F, 7) and
+    plans (F, P, 3) with plan_len valid points (each frame on its own)."""
+    n_pts = plan.shape[1] + 1
+    traj = np.concatenate([ego[:, None, [OBJ_X, OBJ_Y, OBJ_YAW]], plan], axis=1)
+    length = plan_len + 1
+    mask = np.arange(n_pts)[None] < length[:, None]
+    traj = np.where(mask[..., None], traj, 0.0)
+    last = traj[np.arange(len(traj)), length - 1, :2]
+    short = np.linalg.norm(last - traj[:, 0, :2], axis=-1) < cfg.short_plan_distance
+    traj[..., 2] = np.where(short[:, None], traj[:, :1, 2], traj[..., 2])
+    return traj, mask
+
+
+def walk_targets(t0: np.ndarray, dt: np.ndarray, n_pts: int) -> np.ndarray:
+    """(F, n_pts) the times t, t+dt, ..., t+(n_pts-1)*dt each planned point is checked at."""
+    k = np.arange(n_pts)
+    return t0[:, None] + np.cumsum(np.where(k == 0, 0.0, 1.0)[None] * dt[:, None], axis=1)
+
+
+WALK_TOLERANCE = 1e-5  # a recorded frame matches a target time within this many seconds
+
+
+def walk_frames(timestamps: np.ndarray, targets: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(F, P) index of the recorded frame whose boxes meet each planned point (HUGSIM's
+    timestamp walk): the walk stops at the first time no frame matches; later points reuse
+    the last found frame."""
+    tol = WALK_TOLERANCE
+    k = np.arange(targets.shape[1])
+    pos = np.clip(np.searchsorted(timestamps, targets - tol), 0, len(timestamps) - 1)
+    hit = np.abs(timestamps[pos] - targets) < tol
+    hit &= mask  # targets beyond planned_last_timestamp are never walked
+    found = np.cumprod(hit, axis=1).astype(bool)
+    count = found.sum(1)
+    idx = np.minimum(k[None], count[:, None] - 1)
+    return np.take_along_axis(pos, idx, axis=1)
 
 
 def prepare(ep: ScoringEpisode, cfg: ScoreConfig) -> PreparedFrames:
     scored = np.flatnonzero(ep.is_key_frame & (ep.plan_len >= 2))
     ego = ep.ego_box[scored]
-    n_pts = ep.plan.shape[1] + 1
-    traj = np.concatenate([ego[:, None, [OBJ_X, OBJ_Y, OBJ_YAW]], ep.plan[scored]], axis=1)
-    length = ep.plan_len[scored] + 1
-    mask = np.arange(n_pts)[None] < length[:, None]
-    traj = np.where(mask[..., None], traj, 0.0)
-    last = traj[np.arange(len(scored)), length - 1, :2]
-    short = np.linalg.norm(last - traj[:, 0, :2], axis=-1) < cfg.short_plan_distance
-    traj[..., 2] = np.where(short[:, None], traj[:, :1, 2], traj[..., 2])
-    # Boxes of the recorded frames at t, t+dt, ..., t+len*dt (HUGSIM's timestamp walk): the
-    # walk stops at the first time no frame matches; later points reuse the last found frame.
+    traj, mask = plan_points(ego, ep.plan[scored], ep.plan_len[scored], cfg)
+    # Boxes of the recorded frames at t, t+dt, ..., t+len*dt (HUGSIM's timestamp walk)
     dt = ep.plan_dt[scored]
-    k = np.arange(n_pts)
-    targets = ep.timestamps[scored][:, None] + np.cumsum(np.where(k == 0, 0.0, 1.0)[None] * dt[:, None], axis=1)
-    pos = np.clip(np.searchsorted(ep.timestamps, targets - 1e-5), 0, ep.num_frames - 1)
-    hit = np.abs(ep.timestamps[pos] - targets) < 1e-5
-    hit &= mask  # targets beyond planned_last_timestamp are never walked
-    found = np.cumprod(hit, axis=1).astype(bool)
-    count = found.sum(1)
-    idx = np.minimum(k[None], count[:, None] - 1)
-    obs_frame = np.take_along_axis(pos, idx, axis=1)
+    targets = walk_targets(ep.timestamps[scored], dt, traj.shape[1])
+    obs_frame = walk_frames(ep.timestamps, targets, mask)
     return PreparedFrames(traj, mask, obs_frame, ego, dt, ep, scored, PointGrid.build(ep.scene_xyz))
 
 
@@ -183,6 +207,11 @@ def time_to_collision(pf: PreparedFrames, cfg: ScoreConfig) -> MetricResult:
     return MetricResult(np.where(fail, 0.0, 1.0), np.ones(len(fail), bool))
 
 
+def ground_grid(ground_xy: np.ndarray) -> PointGrid:
+    """Ground points (G, 2) bucketed for DAC's cell occupancy."""
+    return PointGrid.build(np.concatenate([ground_xy, np.zeros((len(ground_xy), 1))], 1))
+
+
 def drivable_area_compliance(pf: PreparedFrames, cfg: ScoreConfig) -> MetricResult:
 
     ep = pf.episode
@@ -191,8 +220,8 @@ def drivable_area_compliance(pf: PreparedFrames, cfg: ScoreConfig) -> MetricResu
     length = np.repeat(pf.ego_box[:, None, OBJ_L], p, 1)[pf.mask]
     width = np.repeat(pf.ego_box[:, None, OBJ_W], p, 1)[pf.mask]
     poses = pf.traj[pf.mask]
-    ground = np.concatenate([ep.ground_xy, np.zeros((len(ep.ground_xy), 1))], 1)
-    occupied = cell_occupancy(PointGrid.build(ground), poses, length, width, m, n)
+    grid = pf.ground_grid if pf.ground_grid is not None else ground_grid(ep.ground_xy)
+    occupied = cell_occupancy(grid, poses, length, width, m, n)
     ratio = occupied.sum(1) / (m * n)
     per_point = np.ones((f, p))
     per_point[pf.mask] = np.where(ratio < 0.3, 0.0, np.where(ratio < 0.5, 0.5, 1.0))
@@ -294,21 +323,33 @@ def check_scorable(ep: ScoringEpisode, cfg: ScoreConfig = ScoreConfig()) -> None
         )
 
 
+def frame_values(pf: PreparedFrames, cfg: ScoreConfig) -> np.ndarray:
+    """(F, 4) the sub-metrics of each prepared frame (1 where a metric is not run)."""
+    values = np.ones((len(pf.traj), len(SubMetric)))
+    for name in cfg.metrics:
+        if name not in METRICS:
+            raise KeyError(f"unknown metric {name!r}; known: {sorted(METRICS)}")  # a programming error
+        res = METRICS[name](pf, cfg)
+        values[:, SubMetric[name.upper()]] = np.where(res.valid, res.value, 1.0)
+    return values
+
+
+def frame_scores(values: np.ndarray, cfg: ScoreConfig) -> np.ndarray:
+    """(F,) each frame's score: the product of the multiplicative sub-metrics times the
+    weighted mean of the others."""
+    f = len(values)
+    mult = np.prod([values[:, SubMetric[n.upper()]] for n in cfg.multiplicative], axis=0) if f else np.zeros(0)
+    wsum = sum(cfg.weights.values())
+    weighted = sum(w * values[:, SubMetric[n.upper()]] for n, w in cfg.weights.items()) / wsum
+    return mult * weighted
+
+
 def score_episode(ep: ScoringEpisode, cfg: ScoreConfig = ScoreConfig(), strict: bool = False) -> EpisodeScore:
     """Score ``ep``. ``strict`` first applies ``check_scorable`` (FormatError instead of NaN
     or a DAC of 0 from missing ground points)."""
     if strict:
         check_scorable(ep, cfg)
     pf = prepare(ep, cfg)
-    f = len(pf.traj)
-    values = np.ones((f, len(SubMetric)))
-    for name in cfg.metrics:
-        if name not in METRICS:
-            raise KeyError(f"unknown metric {name!r}; known: {sorted(METRICS)}")  # a programming error
-        res = METRICS[name](pf, cfg)
-        values[:, SubMetric[name.upper()]] = np.where(res.valid, res.value, 1.0)
-    mult = np.prod([values[:, SubMetric[n.upper()]] for n in cfg.multiplicative], axis=0) if f else np.zeros(0)
-    wsum = sum(cfg.weights.values())
-    weighted = sum(w * values[:, SubMetric[n.upper()]] for n, w in cfg.weights.items()) / wsum
+    values = frame_values(pf, cfg)
     rc = float(min(np.max(ep.rc), 1.0))
-    return EpisodeScore(values, mult * weighted, pf.frame_index, rc)
+    return EpisodeScore(values, frame_scores(values, cfg), pf.frame_index, rc)

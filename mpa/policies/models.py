@@ -10,8 +10,7 @@ policy exposes ``encode`` (its scene encoding, for the adapter) and ``predict``.
 
 from __future__ import annotations
 
-import json
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -19,10 +18,9 @@ import torch
 from torch import nn
 
 from mpa import checks as c
-from mpa.errors import FormatError, InputError
+from mpa.errors import InputError
 from mpa.policies import features as F
-from mpa.storage.jsonfile import read_json
-from mpa.weights import build_and_load
+from mpa.weights import load_checkpoint, read_checkpoint_config, save_checkpoint
 
 POLICY_NAMES = ("ad-mlp", "ltf", "vad")
 
@@ -57,18 +55,9 @@ class PolicyConfig:
 
     @staticmethod
     def from_json(path: Path) -> PolicyConfig:
-        """The validated config of a policy checkpoint's config.json (its ``training`` summary
-        ignored); a FormatError naming the file and field otherwise."""
-        path = Path(path)
-        raw = read_json(path, "policy config")
-        if not isinstance(raw, dict):
-            raise FormatError(path, None, f"expected a JSON object, got {type(raw).__name__}")
-        try:
-            cfg = c.config_from_dict(PolicyConfig, {k: v for k, v in raw.items() if k != "training"})
-        except c.ConfigError as exc:
-            raise FormatError(path, exc.field, exc.problem) from None
-        F.check_config_features(cfg, path)
-        return cfg
+        """The validated config of a policy checkpoint's config.json; a FormatError naming the
+        file and field otherwise."""
+        return read_checkpoint_config(Path(path), "policy", PolicyConfig, F.check_config_features)
 
 
 class BasePolicy(nn.Module):
@@ -274,23 +263,20 @@ def make_policy(name: str, **overrides) -> BasePolicy:
 
 
 def save_policy(policy: BasePolicy, folder: str | Path, extra: dict | None = None) -> Path:
-    from mpa.storage.atomic import write_text
-    from mpa.weights import save_weights
-
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    save_weights(policy, folder / "model.safetensors")
-    write_text(
-        folder / "config.json", json.dumps({**asdict(policy.cfg), **({"training": extra} if extra else {})}, indent=1)
-    )
-    return folder
+    """Write a base policy (or a policy baseline) as a ``policy`` checkpoint; ``extra`` is its
+    training summary."""
+    return save_checkpoint(policy, folder, "policy", extra)
 
 
 def load_policy(folder: str | Path, device: str | None = None) -> BasePolicy:
     folder = Path(folder)
-    cfg_path, weights = folder / "config.json", folder / "model.safetensors"
-    for p in (cfg_path, weights):
-        if not p.is_file():
-            raise FormatError(p, None, "missing file of the policy checkpoint")
-    cfg = PolicyConfig.from_json(cfg_path)
-    return build_and_load(MODELS[cfg.name], cfg, cfg_path, weights, f"{cfg.name} policy", device)
+    return load_checkpoint(
+        folder,
+        "policy",
+        PolicyConfig,
+        lambda cfg: MODELS[cfg.name](cfg),
+        device,
+        check=F.check_config_features,
+        label=lambda cfg: f"{cfg.name} policy",
+        rebuild=f"mpa train base {folder.name}" if folder.name in POLICY_NAMES else None,
+    )

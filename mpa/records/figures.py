@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 
 from mpa.geometry import box_corners, ego_to_world
-from mpa.records.canvas import canvas, write_png
 from mpa.records.episode import EpisodeRecord
+from mpa.render.canvas import canvas, write_png
 from mpa.scene.model import Scene
 
 

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 
 from mpa.geometry import box_corners
-from mpa.records.canvas import canvas, write_png
+from mpa.render.canvas import canvas, write_png
 from mpa.scene.model import Scene
 
 

@@ -12,9 +12,9 @@ from mpa.config import SimConfig
 from mpa.errors import InputError
 from mpa.geometry import polyline_project, world_to_ego
 from mpa.scene.model import Scene
+from mpa.sim.boxes import boxes7
 from mpa.sim.engine import Engine
 from mpa.sim.observers import GroundTruthObserver
-from mpa.sim.runner import boxes7
 
 
 class Command(enum.IntEnum):

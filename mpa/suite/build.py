@@ -13,10 +13,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mpa.errors import InputError
-from mpa.scene.generator import LAYOUTS, SAFETY_KINDS, build_scene
 from mpa.scene.io import is_scene_folder, write_scene
 from mpa.storage.atomic import write_text
 from mpa.storage.names import check_name, inside
+from mpa.suite.generator import LAYOUTS, SAFETY_KINDS, build_scene
 
 PRESETS = {
     "default": {"train": 60, "in_domain": 20, "unseen": 30, "safety_critical": 10},

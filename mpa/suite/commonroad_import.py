@@ -425,8 +425,8 @@ def _finish(path, scenario, town, seed, parts: dict):
     valid, parked, offset, ego_obstacle = parts["valid"], parts["parked"], parts["offset"], parts["ego_obstacle"]
     start_xy, start_yaw, start_v = parts["start"]
     from mpa.render.splats import GaussianCloud
-    from mpa.scene.generator import _drive, _near_route, _pad_rows
     from mpa.scene.splatting import TOWNS, road_splats, roadside_splats
+    from mpa.suite.generator import _drive, _near_route, _pad_rows
 
     style = TOWNS[town]
     rng = np.random.default_rng(seed)

@@ -9,47 +9,15 @@ import numpy as np
 
 from mpa.agents.base import Agent
 from mpa.config import SimConfig
+from mpa.counterfactual.oracle import OracleAgent, rank
 from mpa.errors import InputError
 from mpa.metrics.hugsim import score_episode
 from mpa.records.episode import STEP_KEYS, EpisodeRecord
 from mpa.scene.model import Scene
+from mpa.sim.boxes import boxes7
 from mpa.sim.engine import Engine
 from mpa.sim.rewards import PrincipleWeights
 from mpa.sim.state import WorldState
-
-
-def boxes7(engine: Engine, state: WorldState) -> tuple[np.ndarray, np.ndarray]:
-    """Ego (B, 7) and agent (B, A, 7) boxes as [x, y, z, w, l, h, yaw] (HUGSIM layout)."""
-    vp = engine.config.vehicle
-    e = state.ego
-    ego = np.stack(
-        [
-            e[:, 0],
-            e[:, 1],
-            np.zeros(len(e)),
-            np.full(len(e), vp.width),
-            np.full(len(e), vp.length),
-            np.full(len(e), vp.height),
-            e[:, 2],
-        ],
-        -1,
-    )
-    c = engine.ctx.agents
-    ag = state.agents
-    b, a = ag.shape[:2]
-    agents = np.stack(
-        [
-            ag[..., 0],
-            ag[..., 1],
-            np.zeros((b, a)),
-            np.broadcast_to(c.width, (b, a)),
-            np.broadcast_to(c.length, (b, a)),
-            np.broadcast_to(c.height, (b, a)),
-            ag[..., 2],
-        ],
-        -1,
-    )
-    return ego, agents
 
 
 class EpisodeRecorder:
@@ -179,7 +147,7 @@ class StepView:
 class EpisodeDriver:
     """Steps one episode: agent decision -> engine -> record. ``mpa sim run``, the evaluation
     and the viewer all drive episodes through this class. With ``selection.mode == "oracle"``
-    or ``selection.candidates`` the agent is wrapped in the oracle (``mpa.agents.oracle``), the
+    or ``selection.candidates`` the agent is wrapped in the oracle (``mpa.counterfactual.oracle``), the
     same one as the ``oracle:BASE`` agent."""
 
     def __init__(
@@ -191,8 +159,6 @@ class EpisodeDriver:
         selection: SelectionConfig = SelectionConfig(),
         agent_name: str = "agent",
     ):
-        from mpa.agents.oracle import OracleAgent
-
         self.engine = Engine(scene, config)
         self.seed, self.selection, self.agent_name = seed, selection, agent_name
         self.driven = agent  # the agent as given (``agent`` may wrap it in the oracle)
@@ -215,8 +181,6 @@ class EpisodeDriver:
     def score(self, q: np.ndarray, weights=None, enabled=None) -> np.ndarray:
         """Weighted totals of per-principle values; an agent's own disabled principles (the
         MPA ablations) stay disabled and its own weight multipliers apply."""
-        from mpa.counterfactual.oracle import rank
-
         on = np.asarray(self.selection.enabled if enabled is None else enabled, bool) & self.agent.enabled
         w = np.asarray(self.selection.weights if weights is None else weights, float)
         return rank(q, w * self.agent_weight_scale, on)

@@ -1,0 +1,124 @@
+"""The one checkpoint format (``mpa.weights``): every model kind saves and loads through it, and a
+config.json of an older format is refused with a message naming the format and how to rebuild."""
+
+import dataclasses
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from mpa.errors import FormatError
+from mpa.method.adapter import AdapterConfig, ResidualAdapter
+from mpa.method.baselines import DiffusionPlanner, DiffusionPlannerConfig
+from mpa.method.checkpoint import load_model, save_model
+from mpa.method.diffusion import DiffusionConfig
+from mpa.method.qmodel import QConfig, QModel
+from mpa.policies.models import load_policy, make_policy, save_policy
+from mpa.weights import CHECKPOINT_FORMAT
+from tests.conftest import REPO
+
+TINY = DiffusionConfig(modes=2, widths=(16, 32), train_steps=50, inference_steps=10, relax=0.0)
+PLANNER = DiffusionPlannerConfig(image_hw=(24, 42), width=16, diffusion=dataclasses.replace(TINY, modes=1))
+HW = (24, 42)
+
+
+def _models():
+    torch.manual_seed(0)
+    return {
+        "policy-ad-mlp": ("policy", make_policy("ad-mlp")),
+        "policy-ltf": ("policy", make_policy("ltf", image_hw=HW, width=16)),
+        "policy-vad": ("policy", make_policy("vad", image_hw=HW, width=16)),
+        "adapter": ("adapter", ResidualAdapter(AdapterConfig(base="ltf", diffusion=TINY))),
+        "value": ("value", QModel(QConfig(token_dim=16, bev_grid=2, hidden=16))),
+        "diffusion-planner": ("diffusion-planner", DiffusionPlanner(PLANNER)),
+    }
+
+
+def _save(kind, model, folder, training=None):
+    return save_policy(model, folder, training) if kind == "policy" else save_model(model, folder, training)
+
+
+def _load(kind, folder):
+    return load_policy(folder, device="cpu") if kind == "policy" else load_model(folder, kind, device="cpu")
+
+
+@pytest.mark.parametrize("name", list(_models()))
+def test_every_kind_round_trips(tmp_path, name):
+    kind, model = _models()[name]
+    with torch.no_grad():  # not the initial values: every tensor must really come back
+        for t in model.state_dict().values():
+            if t.is_floating_point():
+                t.add_(torch.randn_like(t) * 0.01)
+    _save(kind, model, tmp_path / name, {"note": "test", "epochs_run": 3})
+    meta = json.loads((tmp_path / name / "config.json").read_text())
+    assert list(meta) == ["format", "kind", "config", "training"]
+    assert meta["format"] == CHECKPOINT_FORMAT and meta["kind"] == kind
+    assert meta["config"] == json.loads(json.dumps(dataclasses.asdict(model.cfg)))
+    assert meta["training"] == {"note": "test", "epochs_run": 3}
+    back = _load(kind, tmp_path / name)
+    assert type(back) is type(model) and back.cfg == model.cfg
+    own, got = model.state_dict(), back.state_dict()
+    assert list(own) == list(got)
+    for k in own:
+        torch.testing.assert_close(got[k], own[k].cpu(), rtol=0, atol=0)
+
+
+def test_no_training_summary_is_left_out(tmp_path):
+    save_model(QModel(QConfig(token_dim=16, bev_grid=2, hidden=16)), tmp_path / "q")
+    assert "training" not in json.loads((tmp_path / "q" / "config.json").read_text())
+    load_model(tmp_path / "q", "value", device="cpu")
+
+
+def _old_policy_layout(meta: dict) -> dict:  # the flat PolicyConfig fields + "training"
+    return {**meta["config"], **({"training": meta["training"]} if "training" in meta else {})}
+
+
+def _old_method_layout(meta: dict) -> dict:  # {"kind", "config", "training"}
+    return {k: v for k, v in meta.items() if k != "format"}
+
+
+OLD = [
+    ("policy", "ad-mlp", _old_policy_layout, "mpa train base ad-mlp"),
+    ("policy", "bc-safe", _old_policy_layout, "mpa train baseline"),
+    ("adapter", "adapter", _old_method_layout, "mpa train adapter"),
+    ("value", "value", _old_method_layout, "mpa train value"),
+    ("diffusion-planner", "diffusion", _old_method_layout, "mpa train baseline diffusion"),
+]
+
+
+@pytest.mark.parametrize("kind, folder_name, old, hint", OLD, ids=[f"{c[0]}-{c[1]}" for c in OLD])
+def test_an_old_format_is_refused_with_how_to_rebuild(tmp_path, kind, folder_name, old, hint):
+    model = {m[0]: m[1] for m in _models().values()}[kind]
+    folder = _save(kind, model, tmp_path / folder_name, {"epochs_run": 1})
+    p = folder / "config.json"
+    p.write_text(json.dumps(old(json.loads(p.read_text()))))
+    with pytest.raises(FormatError) as err:
+        _load(kind, folder)
+    assert err.value.path == str(p) and err.value.field == "format"
+    assert f"expected '{CHECKPOINT_FORMAT}'" in str(err.value) and hint in str(err.value), str(err.value)
+
+
+def test_another_format_version_and_unknown_top_level_fields_are_refused(tmp_path):
+    folder = save_model(QModel(QConfig(token_dim=16, bev_grid=2, hidden=16)), tmp_path / "q")
+    p = folder / "config.json"
+    meta = json.loads(p.read_text())
+    p.write_text(json.dumps({**meta, "format": "mpa-checkpoint/2"}))
+    with pytest.raises(FormatError, match=r"field 'format': format 'mpa-checkpoint/2', expected 'mpa-checkpoint/1'"):
+        load_model(folder, "value")
+    p.write_text(json.dumps({**meta, "notes": "hi"}))
+    with pytest.raises(FormatError, match="field 'notes': unknown checkpoint field"):
+        load_model(folder, "value")
+    p.write_text(json.dumps({**meta, "kind": "policy"}))
+    with pytest.raises(FormatError, match="a 'policy' checkpoint, expected 'value'"):
+        load_model(folder, "value")
+
+
+def test_every_shipped_checkpoint_is_in_the_one_format():
+    folders = [p.parent for p in sorted((REPO / "assets").glob("*/*/config.json"))]
+    assert len(folders) >= 11
+    for f in folders:
+        meta = json.loads(Path(f / "config.json").read_text())
+        assert meta["format"] == CHECKPOINT_FORMAT, f
+        assert meta["kind"] in ("policy", "adapter", "value", "diffusion-planner"), f
+        assert set(meta) <= {"format", "kind", "config", "training"}, f
