@@ -60,3 +60,51 @@ def assert_refused(result, *fragments):
     assert "error: " in text or "Error" in text, result.output
     for f in fragments:
         assert f in text, (f, result.output)
+
+
+def make_episode(
+    n=8,
+    speed=4.0,
+    objs=None,
+    names=None,
+    ground=None,
+    scene=None,
+    plan_fn=None,
+    dt=0.25,
+    plan_dt=0.5,
+    ground_length=100.0,
+    rc_end=0.5,
+):
+    """A synthetic ScoringEpisode: the ego drives +x at ``speed``; plan = 6 points ``plan_dt``
+    apart; objs: (n, N, 7) boxes per frame; ground: a strip along the road unless given."""
+    from mpa.metrics.episode import ScoringEpisode
+
+    t = np.arange(n) * dt
+    ego = np.zeros((n, 7))
+    ego[:, 0] = speed * t
+    ego[:, 3:6] = [1.6, 3.0, 1.5]
+    k = np.arange(1, 7) * plan_dt
+    plan = np.zeros((n, 6, 3))
+    plan[:, :, 0] = ego[:, None, 0] + speed * k
+    if plan_fn is not None:
+        plan = plan_fn(plan, ego)
+    if objs is None:
+        objs = np.zeros((n, 0, 7))
+    names = names or ["car"] * objs.shape[1]
+    if ground is None:
+        gx, gy = np.meshgrid(np.arange(-10, ground_length, 0.3), np.arange(-3, 3, 0.3), indexing="ij")
+        ground = np.stack([gx.ravel(), gy.ravel()], -1)
+    return ScoringEpisode(
+        timestamps=t,
+        is_key_frame=np.ones(n, bool),
+        ego_box=ego,
+        obj_boxes=objs,
+        obj_valid=np.ones(objs.shape[:2], bool),
+        obj_is_car=np.array([[nm == "car" for nm in names]] * n).reshape(n, -1),
+        plan=plan,
+        plan_len=np.full(n, 6),
+        plan_dt=np.full(n, plan_dt),
+        rc=np.linspace(0.1, rc_end, n),
+        ground_xy=ground,
+        scene_xyz=np.zeros((0, 3)) if scene is None else scene,
+    )

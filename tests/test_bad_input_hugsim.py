@@ -352,7 +352,7 @@ def test_empty_ground_in_memory_is_refused_by_strict_scoring():
     """Our records go the same way: a scene without ground splats gives an episode without
     ground points, which ``score_episode(strict=True)`` (what ``mpa score`` uses) refuses."""
     from mpa.metrics.hugsim import score_episode
-    from tests.test_metrics_cases import make_episode
+    from tests.conftest import make_episode
 
     ep = make_episode(ground=np.zeros((0, 2)))
     assert score_episode(ep).as_dict()["dac"] == 0.0  # the silent number the check prevents

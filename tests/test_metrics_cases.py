@@ -4,39 +4,7 @@ import numpy as np
 
 from mpa.metrics.episode import ScoringEpisode
 from mpa.metrics.hugsim import SubMetric, score_episode
-
-
-def make_episode(n=8, speed=4.0, objs=None, names=None, ground=None, scene=None, plan_fn=None):
-    """Ego drives +x at ``speed``; plan = 6 points at 0.5 s. objs: (n, N, 7) boxes per frame."""
-    t = np.arange(n) * 0.25
-    ego = np.zeros((n, 7))
-    ego[:, 0] = speed * t
-    ego[:, 3:6] = [1.6, 3.0, 1.5]
-    k = np.arange(1, 7) * 0.5
-    plan = np.zeros((n, 6, 3))
-    plan[:, :, 0] = ego[:, None, 0] + speed * k
-    if plan_fn is not None:
-        plan = plan_fn(plan, ego)
-    if objs is None:
-        objs = np.zeros((n, 0, 7))
-    names = names or ["car"] * objs.shape[1]
-    if ground is None:
-        gx, gy = np.meshgrid(np.arange(-10, 100, 0.3), np.arange(-3, 3, 0.3), indexing="ij")
-        ground = np.stack([gx.ravel(), gy.ravel()], -1)
-    return ScoringEpisode(
-        timestamps=t,
-        is_key_frame=np.ones(n, bool),
-        ego_box=ego,
-        obj_boxes=objs,
-        obj_valid=np.ones(objs.shape[:2], bool),
-        obj_is_car=np.array([[nm == "car" for nm in names]] * n).reshape(n, -1),
-        plan=plan,
-        plan_len=np.full(n, 6),
-        plan_dt=np.full(n, 0.5),
-        rc=np.linspace(0.1, 0.5, n),
-        ground_xy=ground,
-        scene_xyz=np.zeros((0, 3)) if scene is None else scene,
-    )
+from tests.conftest import make_episode
 
 
 def parked(x, y=0.0, n=8, name_count=1):

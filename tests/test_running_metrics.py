@@ -19,6 +19,7 @@ from mpa.scene.catalog import resolve_scene
 from mpa.scene.io import load_scene
 from mpa_viz.frames import ReplayIndex
 from mpa_viz.live import LiveSession
+from tests.conftest import make_episode as make_synthetic_episode
 
 KEYS = ("rc", "nc", "dac", "ttc", "com", "hdscore")
 
@@ -48,37 +49,9 @@ def check_every_prefix(ep: ScoringEpisode) -> RunningScore:
 
 
 # ---------------------------------------------------------------- hand-made episodes
-def make_episode(n=40, dt=0.25, speed=4.0, objs=None, names=None, ground=None, scene=None, plan_fn=None, plan_dt=0.5):
-    """Ego drives +x at ``speed``; plan = 6 points at ``plan_dt``. objs: (n, N, 7) boxes per frame."""
-    t = np.arange(n) * dt
-    ego = np.zeros((n, 7))
-    ego[:, 0] = speed * t
-    ego[:, 3:6] = [1.6, 3.0, 1.5]
-    k = np.arange(1, 7) * plan_dt
-    plan = np.zeros((n, 6, 3))
-    plan[:, :, 0] = ego[:, None, 0] + speed * k
-    if plan_fn is not None:
-        plan = plan_fn(plan, ego)
-    if objs is None:
-        objs = np.zeros((n, 0, 7))
-    names = names or ["car"] * objs.shape[1]
-    if ground is None:
-        gx, gy = np.meshgrid(np.arange(-10, 150, 0.3), np.arange(-3, 3, 0.3), indexing="ij")
-        ground = np.stack([gx.ravel(), gy.ravel()], -1)
-    return ScoringEpisode(
-        timestamps=t,
-        is_key_frame=np.ones(n, bool),
-        ego_box=ego,
-        obj_boxes=objs,
-        obj_valid=np.ones(objs.shape[:2], bool),
-        obj_is_car=np.array([[nm == "car" for nm in names]] * n).reshape(n, -1),
-        plan=plan,
-        plan_len=np.full(n, 6),
-        plan_dt=np.full(n, plan_dt),
-        rc=np.linspace(0.1, 1.2, n),
-        ground_xy=ground,
-        scene_xyz=np.zeros((0, 3)) if scene is None else scene,
-    )
+def make_episode(n=40, **kw):
+    """The shared synthetic episode, longer: 40 frames on a 150 m strip, RC up to 1.2."""
+    return make_synthetic_episode(n=n, **{"ground_length": 150.0, "rc_end": 1.2, **kw})
 
 
 def boxes(x, y=0.0, n=40):
