@@ -27,6 +27,7 @@ REPO = Path(__file__).resolve().parents[1]
 #: the variables configure() sets; the "old" setup removes them (what the code did before)
 THREAD_ENV = (
     "OMP_WAIT_POLICY",
+    "GOMP_SPINCOUNT",
     "KMP_BLOCKTIME",
     "NUMBA_THREADING_LAYER",
     "OMP_NUM_THREADS",
@@ -41,6 +42,10 @@ SETUPS = {
     "new-workqueue": (True, {"NUMBA_THREADING_LAYER": "workqueue"}),
     "new-1thread": (True, {"MPA_THREADS": "1"}),
     "old+passive": (False, {"OMP_WAIT_POLICY": "PASSIVE"}),
+    "old+spin1k": (False, {"GOMP_SPINCOUNT": "1000"}),
+    "old+spin10k": (False, {"GOMP_SPINCOUNT": "10000"}),
+    "old+spin30k": (False, {"GOMP_SPINCOUNT": "30000"}),
+    "old+workqueue": (False, {"NUMBA_THREADING_LAYER": "workqueue"}),
 }
 BURN = "import time\nend = time.time() + {s}\nwhile time.time() < end:\n    pass\n"
 

@@ -53,7 +53,7 @@ class _Group(TyperGroup):
     def invoke(self, ctx):
         from mpa.threads import configure
 
-        configure()  # threads sized to this process's cores, idle OpenMP threads that do not spin (issue 15)
+        configure()  # threads sized to this process's cores, idle OpenMP threads spin only briefly (issue 15)
         try:
             return super().invoke(ctx)
         except MPAError as exc:

@@ -21,23 +21,28 @@ such processes on two cores, so every episode paid this.
   already imported is set directly (``torch.set_num_threads`` and, at the first call,
   ``torch.set_num_interop_threads``; ``numba.set_num_threads``, which holds for the calling
   thread, at most the pool's size).
-* **no spinning**: ``OMP_WAIT_POLICY=PASSIVE`` (GNU and LLVM OpenMP: an idle worker sleeps at
-  once) and ``KMP_BLOCKTIME=0`` (the same for Intel's OpenMP, MKL's), set in the environment
-  before the OpenMP runtime loads (it reads them once, when ``import torch`` or numba's first
-  parallel kernel loads it) and inherited by worker processes (spawned: they read them before
-  they import anything). ``NUMBA_THREADING_LAYER=omp``: numba's pool is then an OpenMP pool
-  with the same passive wait. Measured (``python -m bench.bench_threads``, docs/benchmarks.md):
-  omp with the passive policy is as fast as ``workqueue`` and neither spins; ``workqueue`` is
-  not safe when two Python threads launch parallel kernels at the same time (numba aborts the
+* **short spin**: ``GOMP_SPINCOUNT=10000`` (GNU OpenMP, torch's and numba's: an idle worker
+  spins 10,000 iterations, about 10 us, instead of 300,000, then sleeps) and ``KMP_BLOCKTIME=1``
+  (1 ms, the same for Intel's OpenMP), set in the environment before the OpenMP runtime loads
+  (it reads them once, when ``import torch`` or numba's first parallel kernel loads it) and
+  inherited by worker processes (spawned: they read them before they import anything).
+  ``NUMBA_THREADING_LAYER=omp``: numba's pool is then an OpenMP pool with the same short spin.
+  Measured (``python -m bench.bench_threads``, docs/benchmarks.md, 20-step ``mpa:ltf`` on a
+  quiet machine): the default spin 2.7 s alone, 11.6 s beside two busy processes; no spin at all
+  (``OMP_WAIT_POLICY=PASSIVE``) 4.8 s / 7.2 s (every wake-up costs a futex, and an episode runs
+  thousands of small parallel regions); the short spin 2.7 s / 6.1 s: as fast as the default
+  alone and faster than passive beside busy processes. ``workqueue`` (numba's non-OpenMP layer)
+  is not safe when two Python threads launch parallel kernels at the same time (numba aborts the
   process: "Concurrent access has been detected"); the viewer drives the engine from viser's
   callback threads and its play loop, serialised today only by the app's lock, while the omp
   layer is safe for concurrent calls. ``tbb`` is not installed here (a user who has it can ask
-  for it, below). So omp + passive.
+  for it, below). So omp + a short spin.
 
 Values the user set win: ``MPA_THREADS=N`` (the threads of every MPA process, worker or not),
-and ``OMP_WAIT_POLICY``, ``KMP_BLOCKTIME``, ``NUMBA_THREADING_LAYER`` already in the environment
-are kept; ``OMP_NUM_THREADS`` and ``NUMBA_NUM_THREADS``, when the user set them, are upper
-bounds. The variables MPA set itself are listed in ``MPA_THREADS_SET``, so that a worker process,
+and ``OMP_WAIT_POLICY``, ``GOMP_SPINCOUNT``, ``KMP_BLOCKTIME``, ``NUMBA_THREADING_LAYER`` already
+in the environment are kept (a wait policy of the user's also leaves ``GOMP_SPINCOUNT`` unset);
+``OMP_NUM_THREADS`` and ``NUMBA_NUM_THREADS``, when the user set them, are upper bounds. The
+variables MPA set itself are listed in ``MPA_THREADS_SET``, so that a worker process,
 which inherits them, does not take them for the user's.
 
 Thread counts do not change results: the ``prange`` loops are over independent items, and the
@@ -53,7 +58,10 @@ import sys
 #: the environment variables set here when the user has not: the OpenMP runtimes' wait policy
 #: and numba's threading layer. They must be in place before the OpenMP runtime / numba's
 #: threading layer start.
-WAIT_ENV = {"OMP_WAIT_POLICY": "PASSIVE", "KMP_BLOCKTIME": "0", "NUMBA_THREADING_LAYER": "omp"}
+WAIT_ENV = {"GOMP_SPINCOUNT": "10000", "KMP_BLOCKTIME": "1", "NUMBA_THREADING_LAYER": "omp"}
+#: what the user may have chosen instead (kept as given; a wait policy of theirs also keeps
+#: GOMP_SPINCOUNT unset, so that libgomp follows their policy)
+USER_WAIT_ENV = ("OMP_WAIT_POLICY", *WAIT_ENV)
 #: the thread-count variables: set here (for torch / numba to read when they load) when the
 #: library is not loaded yet; a value the user set is an upper bound.
 COUNT_ENV = ("OMP_NUM_THREADS", "NUMBA_NUM_THREADS")
@@ -96,7 +104,7 @@ def _set_env(name: str, value: str) -> None:
 
 def configure(cores: int | None = None) -> dict:
     """Size this process's torch and numba threads and make their idle threads wait without
-    spinning. ``cores``: the cores this process may use (default: its affinity, or what an
+    spinning long. ``cores``: the cores this process may use (default: its affinity, or what an
     earlier call decided); ``MPA_THREADS`` in the environment overrides it. Safe to call more
     than once (a later call with ``cores`` re-sizes the threads; the wait policy is fixed at the
     first). Imports neither torch nor numba: a library not loaded yet reads the settings from
@@ -109,10 +117,12 @@ def configure(cores: int | None = None) -> dict:
     numba_loaded = "numba" in sys.modules
     if first:
         marked = set(os.environ.get(MARK_ENV, "").split(","))
-        for name in ("MPA_THREADS", *COUNT_ENV, *WAIT_ENV):
+        for name in ("MPA_THREADS", *COUNT_ENV, *USER_WAIT_ENV):
             if name in os.environ and name not in marked:
                 _user[name] = os.environ[name]
         for name, value in WAIT_ENV.items():
+            if name == "GOMP_SPINCOUNT" and "OMP_WAIT_POLICY" in _user:
+                continue  # the user's policy decides how long idle threads spin
             if name not in _user:
                 _set_env(name, value)
                 if torch_loaded and name != "NUMBA_THREADING_LAYER":
@@ -151,7 +161,7 @@ def configure(cores: int | None = None) -> dict:
         cores=available_cores(),
         torch_threads=torch_threads,
         numba_threads=numba_threads,
-        wait={name: os.environ.get(name) for name in WAIT_ENV},
+        wait={name: os.environ.get(name) for name in USER_WAIT_ENV},
     )
     _state["late"] = sorted(set(_state.get("late", [])) | set(late))
     return dict(_state)
@@ -200,7 +210,7 @@ def threads_now() -> dict:
         "numba_pool": numba.config.NUMBA_NUM_THREADS,
         "numba_layer": numba.threading_layer() if parallel._is_initialized else None,
         "cores": available_cores(),
-        **{name: os.environ.get(name) for name in WAIT_ENV},
+        **{name: os.environ.get(name) for name in USER_WAIT_ENV},
     }
 
 

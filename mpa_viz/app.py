@@ -627,7 +627,7 @@ def main(
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     from mpa.threads import configure
 
-    configure()  # thread counts and non-spinning waits (issue 15)
+    configure()  # thread counts and short OpenMP spins (issue 15)
     server = viser.ViserServer(host=host, port=port, verbose=False)
     roots = [Path.cwd(), *(Path(p).expanduser() for p in allow or [])]
     roots += [Path(p).expanduser().resolve().parent for p in (record, splats) if p]

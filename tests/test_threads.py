@@ -59,7 +59,8 @@ def test_defaults_use_the_affinity_and_do_not_spin():
     cores = len(os.sched_getaffinity(0))
     assert decided["threads"] == cores and decided["late"] == []
     assert (now["torch"], now["numba"], now["numba_pool"]) == (cores, cores, cores)
-    assert (now["OMP_WAIT_POLICY"], now["KMP_BLOCKTIME"], now["NUMBA_THREADING_LAYER"]) == ("PASSIVE", "0", "omp")
+    assert (now["GOMP_SPINCOUNT"], now["KMP_BLOCKTIME"], now["NUMBA_THREADING_LAYER"]) == ("10000", "1", "omp")
+    assert now["OMP_WAIT_POLICY"] is None  # a short spin, not a policy (see mpa.threads)
     assert now["numba_layer"] == "omp"
 
 
@@ -78,12 +79,13 @@ def test_user_environment_wins():
     assert now["numba_pool"] == 1 and now["torch"] == len(os.sched_getaffinity(0))
     decided, now = _configured(OMP_WAIT_POLICY="ACTIVE", KMP_BLOCKTIME="200", NUMBA_THREADING_LAYER="workqueue")
     assert (now["OMP_WAIT_POLICY"], now["KMP_BLOCKTIME"], now["numba_layer"]) == ("ACTIVE", "200", "workqueue")
+    assert now["GOMP_SPINCOUNT"] is None  # the user's policy decides the spin
 
 
 def test_late_configure_sets_loaded_libraries_and_says_what_came_late():
     decided, now = _configured("import torch, numba", MPA_THREADS="1")
     assert (now["torch"], now["numba"], now["numba_layer"]) == (1, 1, "omp")
-    assert "OMP_WAIT_POLICY" in decided["late"]  # torch's OpenMP runtime had read its environment
+    assert "GOMP_SPINCOUNT" in decided["late"]  # torch's OpenMP runtime had read its environment
 
 
 def test_pool_worker_gets_its_share():
@@ -99,7 +101,7 @@ def test_ray_worker_gets_its_share():
     pytest.importorskip("ray")
     share = worker_share(2)
     for r in run_tasks(probe, [0, 1], workers=2, ray_address="local"):
-        assert (r["torch"], r["numba"]) == (share, share) and r["OMP_WAIT_POLICY"] == "PASSIVE"
+        assert (r["torch"], r["numba"]) == (share, share) and r["GOMP_SPINCOUNT"] == "10000"
 
 
 def _episode(tmp: Path, agent: str, **extra: str) -> tuple[bytes, dict]:

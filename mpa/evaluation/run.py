@@ -70,7 +70,7 @@ def run_job(job: EvalJob, out: str) -> dict:
     done = folder / "metrics.json"
     if done.is_file():
         return _stored_row(done, job)
-    configure()  # this process's share of the cores (a pool worker: set by its pool), non-spinning waits
+    configure()  # this process's share of the cores (a pool worker: set by its pool), short OpenMP spins
     scene = load_scene(job.path)
     rec = run_episode(
         scene,
