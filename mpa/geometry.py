@@ -1,12 +1,59 @@
 """Vectorized planar geometry: frames, oriented boxes, overlap tests.
 
-Boxes are arrays (..., 5) = (x, y, yaw, length, width) unless stated otherwise.
+Two box layouts, each named once here (index the columns by name, never by number):
+
+- :class:`PlanarBox` (..., 5) = (x, y, yaw, length, width): the collision test's oriented
+  rectangle; boxes are in this layout unless stated otherwise;
+- :class:`Box` (..., 7) = (x, y, z, width, length, height, yaw): HUGSIM's 3D box (z: the bottom
+  face), the layout of records, metrics and the HUGSIM format.
 """
 
 from __future__ import annotations
 
+from enum import IntEnum
+
 import numpy as np
 from scipy.spatial import cKDTree
+
+
+class PlanarBox(IntEnum):
+    """Columns of a planar oriented box (..., 5)."""
+
+    X = 0
+    Y = 1
+    YAW = 2
+    L = 3
+    W = 4
+
+
+class Box(IntEnum):
+    """Columns of HUGSIM's 3D box (..., 7): centre x, y; bottom z; width, length, height; yaw."""
+
+    X = 0
+    Y = 1
+    Z = 2
+    W = 3
+    L = 4
+    H = 5
+    YAW = 6
+
+
+def planar_boxes(x, y, yaw, length, width) -> np.ndarray:
+    """(..., 5) PlanarBox rows from broadcastable columns."""
+    cols = np.broadcast_arrays(*(np.asarray(v, float) for v in (x, y, yaw, length, width)))
+    return np.stack(cols, -1)
+
+
+def hugsim_boxes(x, y, z, width, length, height, yaw) -> np.ndarray:
+    """(..., 7) Box rows from broadcastable columns."""
+    cols = np.broadcast_arrays(*(np.asarray(v, float) for v in (x, y, z, width, length, height, yaw)))
+    return np.stack(cols, -1)
+
+
+def planar_of(boxes: np.ndarray) -> np.ndarray:
+    """HUGSIM boxes (..., 7) -> their planar rectangles (..., 5)."""
+    b = np.asarray(boxes, float)
+    return planar_boxes(b[..., Box.X], b[..., Box.Y], b[..., Box.YAW], b[..., Box.L], b[..., Box.W])
 
 
 def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
@@ -36,7 +83,7 @@ def world_to_ego(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
 
 def box_corners(boxes: np.ndarray) -> np.ndarray:
     """(..., 5) boxes -> (..., 4, 2) corners, counter-clockwise from front-left."""
-    x, y, yaw, length, width = (boxes[..., i] for i in range(5))
+    x, y, yaw, length, width = (boxes[..., i] for i in PlanarBox)
     c, s = np.cos(yaw), np.sin(yaw)
     hl, hw = length / 2.0, width / 2.0
     sx = np.array([1.0, -1.0, -1.0, 1.0])
@@ -57,9 +104,9 @@ def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     a, b = np.broadcast_arrays(np.asarray(a, float), np.asarray(b, float))
     shape = a.shape[:-1]
     a, b = a.reshape(-1, 5), b.reshape(-1, 5)
-    ra = 0.5 * np.hypot(a[:, 3], a[:, 4])
-    rb = 0.5 * np.hypot(b[:, 3], b[:, 4])
-    d2 = (a[:, 0] - b[:, 0]) ** 2 + (a[:, 1] - b[:, 1]) ** 2
+    ra = 0.5 * np.hypot(a[:, PlanarBox.L], a[:, PlanarBox.W])
+    rb = 0.5 * np.hypot(b[:, PlanarBox.L], b[:, PlanarBox.W])
+    d2 = (a[:, PlanarBox.X] - b[:, PlanarBox.X]) ** 2 + (a[:, PlanarBox.Y] - b[:, PlanarBox.Y]) ** 2
     out = np.zeros(len(a), dtype=bool)
     near = np.flatnonzero(d2 <= (ra + rb) ** 2 + 1e-9)
     if len(near):
@@ -72,7 +119,7 @@ def sat_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     ca, cb = box_corners(a), box_corners(b)  # (n, 4, 2)
     eps = 1e-9  # tolerance for floating error on exactly touching edges
     separated = np.zeros(len(a), dtype=bool)
-    for yaw in (a[:, 2], b[:, 2]):
+    for yaw in (a[:, PlanarBox.YAW], b[:, PlanarBox.YAW]):
         c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
         for ax, ay in ((c, s), (-s, c)):
             pa = ca[..., 0] * ax + ca[..., 1] * ay
@@ -114,15 +161,20 @@ def points_in_boxes_count(points: np.ndarray, boxes3d: np.ndarray, tree: cKDTree
     if len(points) == 0 or len(boxes3d) == 0:
         return np.zeros(len(boxes3d), dtype=np.int64)
     tree = cKDTree(points[:, :2]) if tree is None else tree
-    radius = 0.5 * np.hypot(boxes3d[:, 3], boxes3d[:, 4]) + 1e-6
-    owner, idx = neighbours_within(tree, boxes3d[:, :2], radius)
+    radius = 0.5 * np.hypot(boxes3d[:, Box.W], boxes3d[:, Box.L]) + 1e-6
+    owner, idx = neighbours_within(tree, boxes3d[:, [Box.X, Box.Y]], radius)
     if len(idx) == 0:
         return np.zeros(len(boxes3d), dtype=np.int64)
     p = points[idx]
     bx = boxes3d[owner]
-    local = world_to_ego(p[:, None, :2], bx[:, [0, 1, 6]])[:, 0]
-    dz = p[:, 2] - bx[:, 2]
-    inside = (np.abs(local[:, 0]) < bx[:, 4] / 2) & (np.abs(local[:, 1]) < bx[:, 3] / 2) & (dz > 0) & (dz < bx[:, 5])
+    local = world_to_ego(p[:, None, :2], bx[:, [Box.X, Box.Y, Box.YAW]])[:, 0]
+    dz = p[:, 2] - bx[:, Box.Z]
+    inside = (
+        (np.abs(local[:, 0]) < bx[:, Box.L] / 2)
+        & (np.abs(local[:, 1]) < bx[:, Box.W] / 2)
+        & (dz > 0)
+        & (dz < bx[:, Box.H])
+    )
     return np.bincount(owner[inside], minlength=len(boxes3d))
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from mpa.errors import InputError
+from mpa.geometry import Box
 from mpa.render.splats import GaussianCloud, covariances
 from mpa.scene.model import Scene
 from mpa_viz.frames import Frame
@@ -112,9 +113,9 @@ def update_boxes(server, frame: Frame) -> None:
         server.scene.add_box(
             name,
             color=color,
-            dimensions=(box[4], box[3], box[5]),
-            position=(box[0], box[1], box[5] / 2),
-            wxyz=yaw_wxyz(box[6]),
+            dimensions=(box[Box.L], box[Box.W], box[Box.H]),
+            position=(box[Box.X], box[Box.Y], box[Box.H] / 2),
+            wxyz=yaw_wxyz(box[Box.YAW]),
         )
 
 

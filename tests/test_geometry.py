@@ -71,3 +71,16 @@ def test_cell_occupancy_matches_brute_force():
                 want = ((xb[a] < lx) & (lx < xb[a + 1]) & (yb[b] < ly) & (ly < yb[b + 1])).any()
                 assert occ[i, a * 2 + b] == want
     assert 0 < occ.mean() < 1
+
+
+def test_the_two_box_layouts_are_named_once():
+    """HUGSIM's (x, y, z, w, l, h, yaw) and the planar (x, y, yaw, l, w), converted by name."""
+    from mpa.geometry import Box, PlanarBox, hugsim_boxes, planar_boxes, planar_of
+
+    b7 = hugsim_boxes(1.0, 2.0, 0.0, 1.6, 3.0, 1.5, 0.3)
+    np.testing.assert_array_equal(b7, [1.0, 2.0, 0.0, 1.6, 3.0, 1.5, 0.3])
+    np.testing.assert_array_equal(planar_of(b7), [1.0, 2.0, 0.3, 3.0, 1.6])
+    np.testing.assert_array_equal(planar_of(b7), planar_boxes(1.0, 2.0, 0.3, 3.0, 1.6))
+    assert (Box.W, Box.L, Box.YAW) == (3, 4, 6) and (PlanarBox.YAW, PlanarBox.L, PlanarBox.W) == (2, 3, 4)
+    many = hugsim_boxes(np.arange(3)[:, None], 0.0, 0.0, 2.0, 4.0, 1.0, np.zeros((3, 2)))  # broadcasting
+    assert many.shape == (3, 2, 7) and planar_of(many).shape == (3, 2, 5)

@@ -16,10 +16,10 @@ import numpy as np
 
 from mpa._points_kernel import PointGrid, cell_occupancy, count_in_boxes
 from mpa.errors import FormatError
-from mpa.geometry import sat_overlap, world_to_ego
+from mpa.geometry import Box, planar_boxes, planar_of, sat_overlap, world_to_ego
 from mpa.metrics.episode import ScoringEpisode
 
-OBJ_X, OBJ_Y, OBJ_Z, OBJ_W, OBJ_L, OBJ_H, OBJ_YAW = range(7)
+OBJ_X, OBJ_Y, OBJ_Z, OBJ_W, OBJ_L, OBJ_H, OBJ_YAW = Box  # HUGSIM's box columns (mpa.geometry.Box)
 
 
 class SubMetric(enum.IntEnum):
@@ -143,9 +143,9 @@ def _collides(pf: PreparedFrames, traj: np.ndarray, cfg: ScoreConfig) -> np.ndar
     fi, pi, ni = np.nonzero(cars & (dx * dx + dy * dy <= (r_ego + r_obj) ** 2 + 1e-9))
     hit_car = np.zeros((f, p), bool)
     if len(fi):
-        e5 = np.stack([traj[fi, pi, 0], traj[fi, pi, 1], traj[fi, pi, 2], ego[fi, OBJ_L], ego[fi, OBJ_W]], -1)
+        e5 = planar_boxes(traj[fi, pi, 0], traj[fi, pi, 1], traj[fi, pi, 2], ego[fi, OBJ_L], ego[fi, OBJ_W])
         o = obj[pf.obs_frame[fi, pi], ni]
-        o5 = np.stack([o[:, OBJ_X], o[:, OBJ_Y], o[:, OBJ_YAW], o[:, OBJ_L], o[:, OBJ_W]], -1)
+        o5 = planar_of(o)
         exact = sat_overlap(e5, o5)
         hit_car[fi[exact], pi[exact]] = True
     boxes3d = np.stack(

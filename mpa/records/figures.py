@@ -7,7 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mpa.geometry import box_corners, ego_to_world
+from mpa.geometry import box_corners, ego_to_world, planar_of
 from mpa.records.episode import EpisodeRecord
 from mpa.render.canvas import canvas, write_png
 from mpa.scene.model import Scene
@@ -60,13 +60,13 @@ def render_episode_png(
             b = a["agent_boxes"][last, j]
             cv2.fillPoly(
                 img,
-                [px(box_corners(np.array([b[0], b[1], b[6], b[4], b[3]])))],
+                [px(box_corners(planar_of(b)))],
                 PED if name == "pedestrian" else CAR,
                 cv2.LINE_AA,
             )
     eb = a["ego_box"][last]
     colour = COLLIDE if a["collision"][last] else EGO
-    cv2.fillPoly(img, [px(box_corners(np.array([eb[0], eb[1], eb[6], eb[4], eb[3]])))], colour, cv2.LINE_AA)
+    cv2.fillPoly(img, [px(box_corners(planar_of(eb)))], colour, cv2.LINE_AA)
     m = record.meta.get("metrics", {})
     lines = [
         f"{scene.id}  agent={record.meta.get('agent')}  seed={record.meta.get('seed')}"

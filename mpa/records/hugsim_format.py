@@ -19,6 +19,7 @@ import numpy as np
 from plyfile import PlyData, PlyElement
 
 from mpa.errors import FormatError
+from mpa.geometry import Box
 from mpa.metrics.episode import ScoringEpisode
 from mpa.storage.atomic import atomic_path, write_bytes
 
@@ -188,9 +189,9 @@ def _check_boxes(path: Path, field: str, boxes: np.ndarray, ego: bool) -> None:
     """[x, y, z, w, l, h, yaw] rows: bounded positions, sides in (0, MAX_SIZE] (ego) / [0, MAX_SIZE]."""
     if not len(boxes):
         return
-    if np.abs(boxes[:, [0, 1, 2, 6]]).max() > MAX_COORD:
+    if np.abs(boxes[:, [Box.X, Box.Y, Box.Z, Box.YAW]]).max() > MAX_COORD:
         raise FormatError(path, field, f"a position or yaw beyond {MAX_COORD:g}")
-    sides = boxes[:, 3:6]
+    sides = boxes[:, [Box.W, Box.L, Box.H]]
     if (np.any(sides <= 0) if ego else np.any(sides < 0)) or np.any(sides > MAX_SIZE):
         rule = "in (0, " if ego else "in [0, "
         raise FormatError(path, field, f"box sides w, l, h must lie {rule}{MAX_SIZE:g}] m, got {sides.tolist()[:1]}")

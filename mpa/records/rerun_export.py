@@ -21,7 +21,7 @@ def write_rrd(
 ) -> Path:
     import rerun as rr
 
-    from mpa.geometry import ego_to_world
+    from mpa.geometry import Box, ego_to_world
 
     out = Path(out)
     rec = rr.RecordingStream(f"mpa_{record.meta.get('scene', 'episode')}")
@@ -52,9 +52,9 @@ def write_rrd(
         rec.log(
             "world/ego",
             rr.Boxes3D(
-                centers=[[e[0], e[1], e[5] / 2]],
-                half_sizes=[[e[4] / 2, e[3] / 2, e[5] / 2]],
-                quaternions=_quat_z(np.array([e[6]])),
+                centers=[[e[Box.X], e[Box.Y], e[Box.H] / 2]],
+                half_sizes=[[e[Box.L] / 2, e[Box.W] / 2, e[Box.H] / 2]],
+                quaternions=_quat_z(np.array([e[Box.YAW]])),
                 colors=[240, 120, 20],
             ),
         )
@@ -64,9 +64,9 @@ def write_rrd(
             rec.log(
                 "world/agents",
                 rr.Boxes3D(
-                    centers=np.c_[b[:, :2], b[:, 5] / 2],
-                    half_sizes=np.c_[b[:, 4] / 2, b[:, 3] / 2, b[:, 5] / 2],
-                    quaternions=_quat_z(b[:, 6]),
+                    centers=np.c_[b[:, [Box.X, Box.Y]], b[:, Box.H] / 2],
+                    half_sizes=np.c_[b[:, Box.L] / 2, b[:, Box.W] / 2, b[:, Box.H] / 2],
+                    quaternions=_quat_z(b[:, Box.YAW]),
                     labels=[n for n, v in zip(names, valid) if v],
                 ),
             )
@@ -91,7 +91,7 @@ def write_rrd(
         if renderer is not None:
             outs = renderer.render(
                 a["ego_state"][t],
-                np.c_[a["agent_boxes"][t][:, :2], a["agent_boxes"][t][:, 6], np.zeros(len(names))],
+                np.c_[a["agent_boxes"][t][:, [Box.X, Box.Y]], a["agent_boxes"][t][:, Box.YAW], np.zeros(len(names))],
                 valid,
                 *camera_hw,
             )

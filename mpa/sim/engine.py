@@ -17,7 +17,7 @@ import shapely
 from mpa._points_kernel import PointGrid, count_in_boxes
 from mpa.config import SimConfig
 from mpa.errors import InputError
-from mpa.geometry import boxes_overlap, cumulative_length, polyline_interp, polyline_project
+from mpa.geometry import boxes_overlap, cumulative_length, planar_boxes, polyline_interp, polyline_project
 from mpa.scene.model import Scene
 from mpa.sim.agents import PATH_SPACING, AgentContext, build_agent_context, step_agents
 from mpa.sim.dynamics import KinematicBicycle
@@ -194,22 +194,14 @@ class Engine:
 
     # ------------------------------------------------------------------ boxes
     def ego_box5(self, ego: np.ndarray) -> np.ndarray:
+        """(B, 5) the ego's planar boxes (``mpa.geometry.PlanarBox``)."""
         vp = self.config.vehicle
-        return np.stack(
-            [ego[:, 0], ego[:, 1], ego[:, 2], np.full(len(ego), vp.length), np.full(len(ego), vp.width)], -1
-        )
+        return planar_boxes(ego[:, 0], ego[:, 1], ego[:, 2], vp.length, vp.width)
 
     def agent_box5(self, agents: np.ndarray) -> np.ndarray:
-        b, a = agents.shape[:2]
+        """(B, A, 5) the agents' planar boxes."""
         c = self.ctx.agents
-        return np.concatenate(
-            [
-                agents[..., :3],
-                np.broadcast_to(c.length, (b, a))[..., None],
-                np.broadcast_to(c.width, (b, a))[..., None],
-            ],
-            -1,
-        )
+        return planar_boxes(agents[..., 0], agents[..., 1], agents[..., 2], c.length, c.width)
 
     def static_collision(self, ego: np.ndarray) -> np.ndarray:
         """> N static obstacle points strictly inside the ego box (HUGSIM bg_collision_det)."""
