@@ -11,9 +11,8 @@ from pathlib import Path
 import typer
 from typer.core import TyperGroup
 
+from mpa.checks import MAX_SEED
 from mpa.errors import MPAError
-
-MAX_SEED = 2**32 - 1  # numpy's SeedSequence takes any non-negative int; torch's manual_seed 64 bits
 
 
 def expand_lists(command, ctx, args: list[str]) -> list[str]:

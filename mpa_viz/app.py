@@ -21,7 +21,6 @@ updated:
 
 from __future__ import annotations
 
-import json
 import logging
 import re
 import threading
@@ -576,8 +575,7 @@ class ViewerApp:
         in ``out_dir/SCENE_seedN``: built in a temp folder and moved into place; an existing folder
         is replaced only when it is one of our exports holding nothing but our files."""
         from mpa.episodes.writer import EPISODE_FILES, write_episode
-        from mpa.storage.atomic import write_text
-        from mpa.storage.outputs import MARKER, staged_folder
+        from mpa.storage.outputs import MARKER, owned_by, staged_folder, write_marker
 
         meta = record.meta if isinstance(record.meta, dict) else {}
         stem = check_name(_safe_name(f"{meta.get('scene', 'episode')}_seed{meta.get('seed', 0)}"), "export name")
@@ -585,15 +583,9 @@ class ViewerApp:
         if self.out_dir not in folder.parents:
             raise InputError(f"export path {folder} leaves the output folder {self.out_dir}")
 
-        def is_ours(path: Path) -> bool:
-            try:
-                return json.loads((path / MARKER).read_text()).get("kind") == EXPORT_KIND
-            except (OSError, ValueError, AttributeError):
-                return False
-
         ours = lambda rel: rel in EPISODE_FILES or rel == MARKER  # noqa: E731
-        with staged_folder(folder, is_ours, ours, "a viewer export") as tmp:
-            write_text(tmp / MARKER, json.dumps({"kind": EXPORT_KIND}))
+        with staged_folder(folder, lambda f: owned_by(f, EXPORT_KIND), ours, "a viewer export") as tmp:
+            write_marker(tmp, EXPORT_KIND)
             write_episode(tmp, record)  # the same episode folder as `mpa sim run` and `mpa eval`
         paths = {"json": folder / "metrics.json", "csv": folder / "frames.csv", "pkl": folder / "hugsim" / "data.pkl"}
         if client is not None:

@@ -50,6 +50,19 @@ def _marker_kind(folder: Path) -> str | None:
     return data["kind"]
 
 
+def owned_by(folder: str | os.PathLike, kind: str) -> bool:
+    """``folder`` carries the output marker of the command ``kind`` (a damaged marker: no)."""
+    try:
+        return _marker_kind(Path(folder)) == kind
+    except FormatError:
+        return False
+
+
+def write_marker(folder: str | os.PathLike, kind: str) -> None:
+    """Mark ``folder`` as the output of the command ``kind``."""
+    write_text(Path(folder) / MARKER, json.dumps({"kind": kind}))
+
+
 def claim_output(folder: str | os.PathLike, kind: str, legacy: tuple[str, ...] = ()) -> Path:
     """Take ``folder`` as the output of the command ``kind`` (e.g. ``"mpa eval"``) or refuse.
 
@@ -88,7 +101,7 @@ def claim_output(folder: str | os.PathLike, kind: str, legacy: tuple[str, ...] =
                 f"{folder}: the folder exists and holds files that `{kind}` did not write ({shown}); "
                 "refusing to write into it: choose a new or empty --out"
             )
-    write_text(folder / MARKER, json.dumps({"kind": kind}))
+    write_marker(folder, kind)
     return folder
 
 
