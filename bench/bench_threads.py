@@ -102,7 +102,9 @@ def main(
     max_steps: int = typer.Option(20, help="episode length"),
     repeats: int = typer.Option(2, help="episodes per (setup, condition)"),
     busy: int = typer.Option(2, help="busy processes beside the episode"),
-    setups: list[str] = typer.Option(["old", "new", "new-workqueue", "new-1thread"], "--setup", help=f"setups among {list(SETUPS)}"),
+    setups: list[str] = typer.Option(
+        ["old", "new", "new-workqueue", "new-1thread"], "--setup", help=f"setups among {list(SETUPS)}"
+    ),
     timeout: float = typer.Option(900.0, help="seconds one episode may take"),
     out: Path = REPO / "bench" / "results_threads.json",
 ) -> None:

@@ -23,6 +23,7 @@ MAX_RASTER = 128  # BEV raster side [px]
 MAX_CHANNELS = 64
 MAX_CAMERAS = 16
 MAX_QUERIES = 256
+MAX_BATCH = 64  # episodes run as the worlds of one engine (each agent keeps its models once)
 MAX_DIFFUSION_STEPS = 10_000
 MAX_SEED = 2**32 - 1
 

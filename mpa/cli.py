@@ -11,8 +11,9 @@ from pathlib import Path
 import typer
 from typer.core import TyperGroup
 
-from mpa.checks import MAX_SEED
+from mpa.checks import MAX_BATCH, MAX_SEED
 from mpa.errors import MPAError
+from mpa.evaluation.run import DEFAULT_BATCH as EVAL_BATCH
 
 
 def expand_lists(command, ctx, args: list[str]) -> list[str]:
@@ -814,6 +815,9 @@ def eval_cmd(
     ),
     max_steps: int = typer.Option(200, min=1, max=100_000, help="episode step limit"),
     workers: int = typer.Option(1, min=1, max=256, help="local worker processes"),
+    batch: int = typer.Option(
+        EVAL_BATCH, min=1, max=MAX_BATCH, help="episodes of one scene run as the worlds of one engine"
+    ),
     ray: str = typer.Option(None, help="'auto', an address, or 'local' (a local Ray with --workers CPUs)"),
     models: list[Path] = typer.Option(
         None, "--models", help="checkpoint folders searched before assets/ (one or more)"
@@ -853,6 +857,7 @@ def eval_cmd(
                 max_steps,
                 progress=lambda r: bar.advance(task),
                 models=tuple(models or ()),
+                batch=batch,
             )
         summary = write_tables(out, rows, list(agents))
     except MPAError as exc:
@@ -898,6 +903,9 @@ def benchmark_cmd(
     train_scenes: int = typer.Option(0, min=0, help="studies: at most this many train scenes for new data (0: all)"),
     max_steps: int = typer.Option(200, min=1, max=100_000, help="episode step limit"),
     workers: int = typer.Option(1, min=1, max=256, help="local worker processes"),
+    batch: int = typer.Option(
+        EVAL_BATCH, min=1, max=MAX_BATCH, help="episodes of one scene run as the worlds of one engine"
+    ),
     ray: str = typer.Option(None, help="'auto', an address, or 'local' (a local Ray with --workers CPUs)"),
 ) -> None:
     """The paper's tables, ablations and scaling studies in one resumable run; OUT/report.md."""
@@ -919,6 +927,7 @@ def benchmark_cmd(
             parts=tuple(parts or PARTS),
             quick=quick,
             workers=workers,
+            batch=batch,
             ray_address=ray,
             max_steps=max_steps,
             train_scenes=train_scenes,

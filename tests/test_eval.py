@@ -63,6 +63,21 @@ def test_pool_and_ray_give_the_same_tables(results, tmp_path):
     assert summarize(on_ray) == summarize(rows)
 
 
+def test_batched_and_one_by_one_give_the_same_episodes(results, tmp_path):
+    """batch=1 runs every episode alone; the default batch runs each scene's 4 episodes as the
+    worlds of one engine: same rows and byte-identical records."""
+    out, rows = results
+    alone = evaluate(AGENTS, SCENES, [0, 1], tmp_path / "one", max_steps=12, batch=1)
+    strip = lambda r: {k: v for k, v in r.items() if k not in ("seconds", "wall_seconds")}  # noqa: E731
+    assert [strip(r) for r in alone] == [strip(r) for r in rows]
+    for job in plan_jobs(AGENTS, SCENES, [0, 1], 12):
+        for name in ("record.json", "record.safetensors", "frames.csv"):
+            a, b = episode_dir(out, job) / name, episode_dir(tmp_path / "one", job) / name
+            assert a.read_bytes() == b.read_bytes(), (job, name)
+    with pytest.raises(InputError, match="batch must be"):
+        evaluate(AGENTS, SCENES, [0], tmp_path / "bad", batch=0)
+
+
 def test_bad_input_fails_before_any_episode(tmp_path):
     with pytest.raises(InputError, match="unknown agent"):
         evaluate(["nope"], SCENES, [0], tmp_path / "a")

@@ -2,9 +2,18 @@
 call, and what every driver implements (route follower, base policies, baselines, MPA, oracle).
 
 An agent is reset at the start of an episode (``reset``) and then asked for a batched decision
-over the B worlds of a state (``act``). Its per-episode state (a policy's pose history, the
-renderer bound to the scene) is set by ``reset`` and nowhere else: no agent guesses an episode
-change from the state or the engine's identity. The decision is typed (:class:`Decision`): the
+over the B worlds of a state (``act``). Its per-episode state (a policy's pose history per
+world, the renderer bound to the scene, each world's episode seed) is set by ``reset`` and
+nowhere else: no agent guesses an episode change from the state or the engine's identity. When
+some worlds of a batch finish, the runner drops them from the state and tells the agent which
+worlds stay (``keep_worlds``), so world b of the next ``act`` is the world b of the kept list.
+
+A batch of B worlds gives every world the numbers it gets alone, bit for bit (the batched-episode
+tests check records): randomness is drawn per world from its own episode seed, and neural work
+that is per world (a policy's or Q model's scene encoding, the small MLPs on one world's
+features) runs one world at a time, because BLAS picks another kernel for one row than for
+many and the last bits then differ; work over candidates (the adapter's denoising chains, Q of
+the candidates) is batched across worlds. The decision is typed (:class:`Decision`): the
 plan to drive and, for agents that select among candidates, the candidates, their per-principle
 values and the chosen index, so the runner never probes an agent for abilities."""
 
@@ -103,12 +112,24 @@ class Decision:
         return Decision(plan, self.base_plan, self.candidates, self.q, totals, chosen, q_true)
 
 
+def episode_seeds(seeds, own_seed: int, batch_size: int) -> np.ndarray:
+    """(B,) the worlds' episode seeds given to ``reset`` (``own_seed`` in every world when None)."""
+    if seeds is None:
+        return np.full(batch_size, int(own_seed), np.int64)
+    seeds = np.asarray(seeds, np.int64).reshape(-1)
+    if len(seeds) != batch_size:
+        raise InputError(f"reset with {len(seeds)} seeds for {batch_size} worlds")
+    return seeds
+
+
 class Agent(abc.ABC):
     """A driver of the engine's worlds.
 
-    ``reset(engine, state, history)`` starts an episode (or plans from a state that is not this
-    episode's, such as a counterfactual beam: ``history`` then gives the ego's past poses
-    [x, y, yaw, v] before ``state``, oldest first). ``act(engine, state, weights, enabled)``
+    ``reset(engine, state, history, seeds)`` starts an episode in every world of ``state`` (or
+    plans from a state that is not this episode's, such as a counterfactual beam: ``history``
+    then gives the ego's past poses [x, y, yaw, v] before ``state``, oldest first, for a state of
+    one world). ``seeds`` (B,) are the worlds' episode seeds, which seed an agent's own
+    randomness (None: the seed the agent was made with, for every world). ``act(engine, state, weights, enabled)``
     decides for every world of ``state``; ``weights`` / ``enabled`` (4,) are the caller's
     principle weights and switches, which a selecting agent multiplies with / restricts by its
     own (``weight_scale``, ``enabled``)."""
@@ -117,8 +138,11 @@ class Agent(abc.ABC):
     #: candidates with the simulator only when asked, and never re-ranks them for the agent)
     selects: bool = False
 
-    def reset(self, engine, state, history: list[np.ndarray] | None = None) -> None:  # noqa: B027
+    def reset(self, engine, state, history: list[np.ndarray] | None = None, seeds=None) -> None:  # noqa: B027
         """Start an episode in ``engine`` at ``state`` (stateless agents need nothing)."""
+
+    def keep_worlds(self, index: np.ndarray) -> None:  # noqa: B027
+        """Only the worlds ``index`` (into the last state's worlds) go on (the rest finished)."""
 
     @abc.abstractmethod
     def act(self, engine, state, weights=None, enabled=None) -> Decision:

@@ -20,9 +20,8 @@ import zlib
 
 import numpy as np
 
-from mpa.agents.base import Agent, Decision
+from mpa.agents.base import Agent, Decision, episode_seeds
 from mpa.counterfactual.augment import augment
-from mpa.errors import InputError
 from mpa.sim.engine import Engine
 from mpa.sim.rewards import PrincipleWeights
 from mpa.sim.state import WorldState
@@ -35,7 +34,12 @@ def oracle_q(
     executed open loop for ``horizon`` steps from world ``world`` of ``state``."""
     forks = state.fork(world, len(plans))
     _, rewards = engine.rollout_plans(forks, plans, steps=horizon)  # (T, K, 4)
-    discount = gamma ** np.arange(horizon)
+    return discounted(rewards, gamma)
+
+
+def discounted(rewards: np.ndarray, gamma: float) -> np.ndarray:
+    """(K, 4) discounted sums over time of rewards (T, K, 4)."""
+    discount = gamma ** np.arange(len(rewards))
     return np.einsum("t,tkp->kp", discount, rewards)
 
 
@@ -59,28 +63,40 @@ class OracleAgent(Agent):
     def weight_scale(self) -> np.ndarray:
         return self.inner.weight_scale
 
-    def reset(self, engine, state, history=None) -> None:
-        self.inner.reset(engine, state, history)
+    def reset(self, engine, state, history=None, seeds=None) -> None:
+        self.inner.reset(engine, state, history, seeds)
+        self._seeds = episode_seeds(seeds, self.seed, state.batch_size)
 
-    def rng(self, engine, state) -> np.random.Generator:
-        """The augmentation stream of this step (see the module doc)."""
-        return np.random.default_rng([self.seed, int(state.step[0]), zlib.crc32(engine.scene.id.encode())])
+    def keep_worlds(self, index: np.ndarray) -> None:
+        self.inner.keep_worlds(index)
+        self._seeds = self._seeds[np.asarray(index)]
+
+    def rng(self, engine, state, world: int = 0) -> np.random.Generator:
+        """The augmentation stream of this step in one world (see the module doc)."""
+        seed = self._seeds[world] if getattr(self, "_seeds", None) is not None else self.seed
+        return np.random.default_rng([int(seed), int(state.step[world]), zlib.crc32(engine.scene.id.encode())])
 
     def act(self, engine, state, weights=None, enabled=None) -> Decision:
-        if state.batch_size != 1:
-            raise InputError("the oracle scores the candidates of one world at a time")
+        """The B worlds' candidates are rolled out as one batch of forks."""
+        b = state.batch_size
         d = self.inner.act(engine, state, weights, enabled)
         own = d.num_candidates > 0  # a selecting agent's own candidates (MPA, or an oracle)
-        cands = d.candidates[0] if own else augment(d.plan[0], rng=self.rng(engine, state)).plans
-        q_true = oracle_q(engine, state, cands, self.horizon, self.gamma)
+        cands = (
+            d.candidates
+            if own
+            else np.stack([augment(d.plan[i], rng=self.rng(engine, state, i)).plans for i in range(b)])
+        )
+        k = cands.shape[1]
+        forks = state.take(np.repeat(np.arange(b), k))
+        _, rewards = engine.rollout_plans(forks, cands.reshape(b * k, *cands.shape[2:]), steps=self.horizon)
+        q_true = discounted(rewards, self.gamma).reshape(b, k, 4)
         w = PrincipleWeights().as_array() if weights is None else np.asarray(weights, float)
         on = np.ones(4, bool) if enabled is None else np.asarray(enabled, bool)
-        totals = rank(q_true, w * self.weight_scale, on & self.enabled)
+        totals = np.stack([rank(q_true[i], w * self.weight_scale, on & self.enabled) for i in range(b)])
         if own and not self.execute:  # the agent's own ranking and choice, the simulator's values beside them
-            return Decision(d.plan, d.base_plan, d.candidates, d.q, d.totals, d.chosen, q_true[None])
-        chosen = int(np.argmax(totals)) if self.execute else -1
-        q = d.q[0] if own else q_true
-        plan = cands[chosen] if self.execute else d.plan[0]
-        return Decision(
-            plan[None], d.base_plan, cands[None], q[None], totals[None], np.array([chosen], np.int64), q_true[None]
-        )
+            return Decision(d.plan, d.base_plan, d.candidates, d.q, d.totals, d.chosen, q_true)
+        rows = np.arange(b)
+        chosen = np.argmax(totals, 1).astype(np.int64) if self.execute else np.full(b, -1, np.int64)
+        q = d.q if own else q_true
+        plan = cands[rows, chosen] if self.execute else d.plan
+        return Decision(plan, d.base_plan, cands, q, totals, chosen, q_true)

@@ -32,33 +32,46 @@ class EpisodeRecorder:
         self.chosen: list[int] = []
         self.termination = "running"
 
-    def add(self, state: WorldState, plan: np.ndarray, out, candidates=None, q=None, q_true=None, chosen=-1) -> None:
-        ego_box, agent_boxes = boxes7(self.engine, state)
-        r = self.rows
-        r["timestamps"].append(float(state.step[0]) * self.engine.config.dt)
-        r["ego_state"].append(state.ego[0])
-        r["ego_box"].append(ego_box[0])
-        r["agent_boxes"].append(agent_boxes[0])
-        r["agent_valid"].append(state.agent_valid[0])
+    def add(
+        self,
+        state: WorldState,
+        plan: np.ndarray,
+        out,
+        candidates=None,
+        q=None,
+        q_true=None,
+        chosen=-1,
+        world=0,
+        boxes=None,
+    ) -> None:
+        """One step of world ``world`` of a batch: its pre-step ``state``, the executed plan, the
+        step's output; ``boxes``: ``boxes7`` of ``state`` when the caller has them."""
+        ego_box, agent_boxes = boxes7(self.engine, state) if boxes is None else boxes
+        r, i = self.rows, world
+        r["timestamps"].append(float(state.step[i]) * self.engine.config.dt)
+        r["ego_state"].append(state.ego[i])
+        r["ego_box"].append(ego_box[i])
+        r["agent_boxes"].append(agent_boxes[i])
+        r["agent_valid"].append(state.agent_valid[i])
         r["plan"].append(plan)
-        r["control"].append(out.control[0])
-        r["rewards"].append(out.rewards[0])
-        r["collision"].append(bool(out.collision[0]))
-        r["rc"].append(float(out.rc[0]))
+        r["control"].append(out.control[i])
+        r["rewards"].append(out.rewards[i])
+        r["collision"].append(bool(out.collision[i]))
+        r["rc"].append(float(out.rc[i]))
         h = self.engine.config.plan_horizon
         self.candidates.append(np.zeros((0, h, 2)) if candidates is None else candidates)
         self.candidate_q.append(np.zeros((0, 4)) if q is None else q)
         self.candidate_q_true.append(np.zeros((0, 4)) if q_true is None else q_true)
         self.chosen.append(chosen)
-        if out.collision_agent[0]:
+        if out.collision_agent[i]:
             self.termination = "collision_agent"
-        elif out.collision_static[0]:
+        elif out.collision_static[i]:
             self.termination = "collision_static"
-        elif out.off_route[0]:
+        elif out.off_route[i]:
             self.termination = "off_route"
-        elif out.route_complete[0]:
+        elif out.route_complete[i]:
             self.termination = "route_complete"
-        elif out.truncated[0]:
+        elif out.truncated[i]:
             self.termination = "step_limit"
 
     def finish(self, meta: dict) -> EpisodeRecord:
@@ -205,22 +218,30 @@ class EpisodeDriver:
         return self.last
 
     def finish(self) -> EpisodeRecord:
-        meta = {
-            "scene": self.engine.scene.id,
-            "agent": self.agent_name,
-            "seed": self.seed,
-            "steps": len(self.recorder.chosen),
-            "selection": {
-                "mode": self.selection.mode,
-                "weights": list(self.selection.weights),
-                "enabled": list(self.selection.enabled),
-                "horizon": self.selection.horizon,
-                "gamma": self.selection.gamma,
-                # an MPA agent's own multipliers of these weights (its default drops progress)
-                "agent_weight_scale": self.agent_weight_scale.tolist(),
-            },
-        }
-        return self.recorder.finish(meta)
+        return self.recorder.finish(
+            episode_meta(
+                self.engine, self.agent_name, self.seed, self.recorder, self.selection, self.agent_weight_scale
+            )
+        )
+
+
+def episode_meta(engine, agent_name: str, seed: int, recorder: EpisodeRecorder, selection, weight_scale) -> dict:
+    """The record's meta of an episode (before its termination and metrics)."""
+    return {
+        "scene": engine.scene.id,
+        "agent": agent_name,
+        "seed": seed,
+        "steps": len(recorder.chosen),
+        "selection": {
+            "mode": selection.mode,
+            "weights": list(selection.weights),
+            "enabled": list(selection.enabled),
+            "horizon": selection.horizon,
+            "gamma": selection.gamma,
+            # an MPA agent's own multipliers of these weights (its default drops progress)
+            "agent_weight_scale": np.broadcast_to(np.asarray(weight_scale, float), 4).tolist(),
+        },
+    }
 
 
 def run_episode(

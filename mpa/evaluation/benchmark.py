@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mpa.errors import InputError
+from mpa.evaluation.run import DEFAULT_BATCH
 
 PARTS = ("main", "ablations", "samples", "guidance", "modes", "steps")
 
@@ -29,6 +30,7 @@ class BenchmarkConfig:
     parts: tuple[str, ...] = PARTS
     quick: bool = False
     workers: int = 1
+    batch: int = DEFAULT_BATCH  # episodes of one scene per batch of worlds
     ray_address: str | None = None
     max_steps: int = 200
     study_base: str = "ltf"
@@ -79,7 +81,9 @@ def run_benchmark(out: Path, scenes: list[tuple[str, str, str]], cfg: BenchmarkC
             raise InputError(f"benchmark part {part!r}: no scenes of the splits {', '.join(p['splits'])}")
         seeds = list(cfg.seeds if part == "main" else cfg.ablation_seeds)
         say(f"{part}: {len(agents)} agents x {len(chosen)} scenes x {len(seeds)} seeds")
-        rows = evaluate(agents, chosen, seeds, out / part, cfg.workers, cfg.ray_address, cfg.max_steps, progress)
+        rows = evaluate(
+            agents, chosen, seeds, out / part, cfg.workers, cfg.ray_address, cfg.max_steps, progress, batch=cfg.batch
+        )
         write_tables(out / part, rows, agents)
         sections.append(_table_section(out / part, part))
     study_scenes = _split_scenes(scenes, ("unseen", "safety_critical"), cfg.study_limit)

@@ -27,6 +27,7 @@ from mpa.storage.outputs import claim_output
 from mpa.storage.settings import check_settings
 
 FORMAT = "mpa-eval/1"
+DEFAULT_BATCH = 8  # episodes of one scene per batch of worlds (docs/benchmarks.md: episodes per hour)
 METRICS = ("rc", "nc", "dac", "ttc", "com", "hdscore")
 
 
@@ -59,27 +60,56 @@ def _settings(max_steps: int, models: tuple[str, ...]) -> dict:
 
 def run_job(job: EvalJob, out: str) -> dict:
     """One episode (or its stored metrics when already done)."""
+    return run_jobs([job], out)[0]
+
+
+def run_jobs(jobs: list[EvalJob], out: str) -> list[dict]:
+    """Episodes of one scene as one batch of worlds (``mpa.episodes.batch``): the ones without
+    stored metrics run together, each agent deciding for its own seeds in one call; rows come
+    back in the order of ``jobs``."""
     from mpa.config import SimConfig
-    from mpa.episodes.runner import run_episode
+    from mpa.episodes.batch import WorldGroup, run_batch
     from mpa.episodes.writer import write_episode
     from mpa.registry import make_agent
     from mpa.scene.io import load_scene
     from mpa.threads import configure
 
-    folder = episode_dir(Path(out), job)
-    done = folder / "metrics.json"
-    if done.is_file():
-        return _stored_row(done, job)
-    configure()  # this process's share of the cores (a pool worker: set by its pool), short OpenMP spins
-    scene = load_scene(job.path)
-    rec = run_episode(
-        scene,
-        make_agent(job.agent, seed=job.seed, models=job.models),
-        job.seed,
-        SimConfig(max_steps=job.max_steps),
-        job.agent,
-    )
-    return write_episode(folder, rec, extra={**asdict(job), "models": list(job.models)})
+    if len({(j.scene, j.path, j.max_steps, j.models) for j in jobs}) != 1:
+        raise InputError("a batch of episodes shares one scene, step limit and model folders")
+    rows: list[dict | None] = []
+    todo: dict[str, list[int]] = {}  # agent -> positions in ``jobs`` still to run
+    for i, job in enumerate(jobs):
+        done = episode_dir(Path(out), job) / "metrics.json"
+        rows.append(_stored_row(done, job) if done.is_file() else None)
+        if rows[-1] is None:
+            todo.setdefault(job.agent, []).append(i)
+    if todo:
+        configure()  # this process's share of the cores (a pool worker: set by its pool), short OpenMP spins
+        first = jobs[0]
+        scene = load_scene(first.path)
+        groups = [
+            WorldGroup(
+                name, make_agent(name, seed=jobs[at[0]].seed, models=first.models), tuple(jobs[i].seed for i in at)
+            )
+            for name, at in todo.items()
+        ]
+        records = run_batch(scene, groups, SimConfig(max_steps=first.max_steps))
+        for i, rec in zip([i for at in todo.values() for i in at], records):
+            job = jobs[i]
+            rows[i] = write_episode(episode_dir(Path(out), job), rec, extra={**asdict(job), "models": list(job.models)})
+    return rows
+
+
+def batch_jobs(jobs: list[EvalJob], batch: int) -> list[list[EvalJob]]:
+    """Jobs grouped by scene (and settings), in job order, at most ``batch`` worlds a group."""
+    from mpa.checks import MAX_BATCH
+
+    if not 1 <= batch <= MAX_BATCH:
+        raise InputError(f"batch must be 1..{MAX_BATCH} episodes, got {batch}")
+    by_scene: dict[tuple, list[EvalJob]] = {}
+    for j in jobs:
+        by_scene.setdefault((j.scene, j.path, j.max_steps, j.models), []).append(j)
+    return [group[i : i + batch] for group in by_scene.values() for i in range(0, len(group), batch)]
 
 
 def _stored_row(path: Path, job: EvalJob) -> dict:
@@ -128,9 +158,11 @@ def evaluate(
     max_steps: int = 200,
     progress: Callable[[dict], None] | None = None,
     models: tuple = (),
+    batch: int = DEFAULT_BATCH,
 ) -> list[dict]:
     """All episodes; returns their metric rows in job order. ``models``: checkpoint folders
-    searched before assets/ (agent options ``adapter=NAME`` / ``value=NAME``)."""
+    searched before assets/ (agent options ``adapter=NAME`` / ``value=NAME``). ``batch``: at most
+    this many episodes of one scene run as the worlds of one engine (records as when run alone)."""
     from mpa.storage.atomic import write_text
 
     if not agents or not scenes or not seeds:
@@ -169,5 +201,14 @@ def evaluate(
     jobs = plan_jobs(agents, scenes, seeds, max_steps, models)
     from mpa.parallel import run_tasks
 
-    rows = run_tasks(run_job, jobs, str(out), workers=workers, ray_address=ray_address, progress=progress)
-    return rows
+    batches = batch_jobs(jobs, batch)
+
+    def each_row(rows: list[dict]) -> None:
+        for r in rows:
+            progress(r)
+
+    done = run_tasks(
+        run_jobs, batches, str(out), workers=workers, ray_address=ray_address, progress=each_row if progress else None
+    )
+    by_job = {id(j): r for b, rows in zip(batches, done) for j, r in zip(b, rows)}
+    return [by_job[id(j)] for j in jobs]

@@ -86,11 +86,18 @@ class ResidualAdapter(nn.Module):
         inference_steps: int | None = None,
     ) -> torch.Tensor:
         """(B, K, 6, 2) candidate plans = base plan + sampled residuals (ceil(K / N) noise draws
-        of every mode; the first K are kept). ``plan_score`` (plans (C, 6, 2) -> (C,)) turns on
+        of every mode; the first K are kept). ``generator``: one, or one per world (B).
+        ``plan_score`` (plans (C, 6, 2) -> (C,)) turns on
         gradient guidance during sampling (batch size 1)."""
         n = self.cfg.diffusion.modes
         draws = -(-k // n)
-        cond = self.condition(latent, ego.float(), base_plan.float())
+        # one world at a time: a world's condition must not depend on the batch (BLAS rows)
+        cond = torch.cat(
+            [
+                self.condition(latent[i : i + 1], ego[i : i + 1].float(), base_plan[i : i + 1].float())
+                for i in range(len(latent))
+            ]
+        )
         base = base_plan[:, None].float()
         guidance = None
         if plan_score is not None:

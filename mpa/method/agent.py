@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mpa.agents.base import Agent, Decision
+from mpa.agents.base import Agent, Decision, episode_seeds
 from mpa.errors import InputError
 from mpa.policies.agent import PolicyAgent
 from mpa.policies.models import POLICY_NAMES
@@ -161,8 +161,13 @@ class MPAAgent(Agent):
                 " training steps"
             )
 
-    def reset(self, engine, state, history=None) -> None:
-        self.base.reset(engine, state, history)
+    def reset(self, engine, state, history=None, seeds=None) -> None:
+        self.base.reset(engine, state, history, seeds)
+        self._seeds = episode_seeds(seeds, self.cfg.seed, state.batch_size)
+
+    def keep_worlds(self, index: np.ndarray) -> None:
+        self.base.keep_worlds(index)
+        self._seeds = self._seeds[np.asarray(index)]
 
     @property
     def enabled(self) -> np.ndarray:
@@ -204,59 +209,72 @@ class MPAAgent(Agent):
 
     @torch.no_grad()
     def act(self, engine, state, weights=None, enabled=None) -> Decision:
-        """weights / enabled (4,) from the caller multiply / restrict the agent's own."""
+        """weights / enabled (4,) from the caller multiply / restrict the agent's own. The B worlds'
+        candidates are sampled and scored as one batch; what is per world (the base policy, the
+        Q model's scene encoding, each world's random stream) runs per world."""
         from mpa.counterfactual.augment import augment
         from mpa.counterfactual.oracle import rank
 
-        if state.batch_size != 1:
-            raise InputError("the MPA agent decides for one world at a time")
+        b = state.batch_size
+        if len(getattr(self, "_seeds", ())) != b:
+            raise InputError(
+                f"MPAAgent: reset with {len(getattr(self, '_seeds', ()))} worlds, asked to act in {b}"
+                " (reset(engine, state) before act())"
+            )
         # the Q model sees the cameras even for an ego-only base
         images, feats = self.base.observe(engine, state, images=self.value is not None)
-        step = int(state.step[0])
-        seed = [self.cfg.seed, step, zlib.crc32(engine.scene.id.encode())]
+        step, crc = int(state.step[0]), zlib.crc32(engine.scene.id.encode())
+        streams = [[int(s), step, crc] for s in self._seeds]  # each world's random stream this step
         pol = self.base.policy
-        out = pol.forward(torch.as_tensor(images), torch.as_tensor(feats))
-        base_plan = out["waypoints"][0].double().numpy()
+        outs = [pol.forward(torch.as_tensor(images[i : i + 1]), torch.as_tensor(feats[i : i + 1])) for i in range(b)]
+        waypoints = torch.cat([o["waypoints"] for o in outs])
+        latent = torch.cat([o["latent"] for o in outs])
+        base_plan = waypoints.double().numpy()  # (B, H, 2)
         w = self.weight_scale * (1.0 if weights is None else np.asarray(weights, float))
         on = self.enabled & (True if enabled is None else np.asarray(enabled, bool))
         scene = self.value.scene(torch.as_tensor(images)) if self.value is not None else None
+        ego = torch.as_tensor(feats)
         if self.adapter is not None:
-            gen = torch.Generator().manual_seed(int(np.random.SeedSequence(seed).generate_state(1)[0]))
-            score = None
-            if self.cfg.guidance and self.value is not None:
+            gens = [torch.Generator().manual_seed(int(np.random.SeedSequence(s).generate_state(1)[0])) for s in streams]
+            sample = dict(scheduler=self.cfg.scheduler, inference_steps=self.cfg.inference_steps)
+            if self.cfg.guidance and self.value is not None:  # guided sampling: one world at a time
                 wt = torch.as_tensor(w * on, dtype=torch.float32)
-                f = torch.as_tensor(feats)
-
-                def score(plans):  # weighted Q of every chain's predicted plan
-                    return self.value(*scene, f, plans[None])[0] @ wt
-
-            cands = self.adapter.sample(
-                out["latent"],
-                torch.as_tensor(feats),
-                out["waypoints"],
-                self.cfg.samples,
-                gen,
-                score,
-                self.cfg.guidance,
-                scheduler=self.cfg.scheduler,
-                inference_steps=self.cfg.inference_steps,
-            )
-            cands = cands[0].double().numpy()
+                cands = np.concatenate(
+                    [self._guided(i, scene, ego, latent, waypoints, gens[i], wt, sample) for i in range(b)]
+                )
+            else:
+                cands = self.adapter.sample(latent, ego, waypoints, self.cfg.samples, gens, **sample).double().numpy()
         else:
-            cands = augment(base_plan, rng=np.random.default_rng(seed)).plans
+            cands = np.stack([augment(base_plan[i], rng=np.random.default_rng(s)).plans for i, s in enumerate(streams)])
         keep_base = self.value is not None and self.cfg.margin is not None
         if keep_base:
-            cands = np.concatenate([base_plan[None], cands])
+            cands = np.concatenate([base_plan[:, None], cands], 1)
+        rows = np.arange(b)
         if self.value is not None:
-            q = self.value(*scene, torch.as_tensor(feats), torch.as_tensor(cands[None]))[0].double().numpy()
-            totals = rank(q, w, on)
+            q = self.value(*scene, ego, torch.as_tensor(cands)).double().numpy()  # (B, K, 4)
+            totals = np.stack([rank(q[i], w, on) for i in rows])
             if keep_base:  # candidate 0 is the base plan: a sample must beat it by the margin
-                best = 1 + int(np.argmax(totals[1:]))
-                chosen = best if totals[best] > totals[0] + self.cfg.margin else 0
+                best = 1 + np.argmax(totals[:, 1:], 1)
+                chosen = np.where(totals[rows, best] > totals[:, 0] + self.cfg.margin, best, 0)
             else:
-                chosen = int(np.argmax(totals))
+                chosen = np.argmax(totals, 1)
         else:  # no value model: the sample nearest the mean of the samples
-            q = np.zeros((len(cands), 4))
-            totals = -np.abs(cands - cands.mean(0)).sum((1, 2))
-            chosen = int(np.argmax(totals))
-        return Decision.of_candidates(base_plan, cands, q, totals, chosen)
+            q = np.zeros((*cands.shape[:2], 4))
+            totals = np.stack([-np.abs(cands[i] - cands[i].mean(0)).sum((1, 2)) for i in rows])
+            chosen = np.argmax(totals, 1)
+        chosen = chosen.astype(np.int64)
+        return Decision(cands[rows, chosen], base_plan, cands, q, totals, chosen)
+
+    def _guided(self, i, scene, ego, latent, waypoints, gen, wt, sample) -> np.ndarray:
+        """(1, K, H, 2) candidates of world i sampled with gradient guidance on its weighted Q."""
+        tokens, bev = scene[0][i : i + 1], scene[1][i : i + 1]
+        f = ego[i : i + 1]
+
+        def score(plans):  # weighted Q of every chain's predicted plan
+            return self.value(tokens, bev, f, plans[None])[0] @ wt
+
+        one = slice(i, i + 1)
+        cands = self.adapter.sample(
+            latent[one], f, waypoints[one], self.cfg.samples, gen, score, self.cfg.guidance, **sample
+        )
+        return cands.double().numpy()

@@ -86,6 +86,16 @@ class DiffusionPlanner(nn.Module):
         loss, _ = self.denoiser.loss(x0, self.condition(batch["images"], batch["ego"]))
         return {"loss": loss, "denoise": loss.detach()}
 
+    def for_seed(self, seed: int) -> DiffusionPlanner:
+        """A copy sharing the weights, with this sampling seed and its own call count (one per world)."""
+        import copy
+        import dataclasses
+
+        twin = copy.copy(self)
+        twin.cfg = dataclasses.replace(self.cfg, seed=int(seed))
+        twin._calls = 0
+        return twin
+
     @torch.no_grad()
     def predict(self, images: np.ndarray, ego: np.ndarray) -> np.ndarray:
         """One DDIM sample per world; the noise is seeded by (config seed, call count), so an

@@ -114,6 +114,8 @@ class MultiModeDenoiser(nn.Module):
         DDIM swap here, the trained model is the same).
 
         All B * draws * N chains run as one batch; chain j of mode n follows output n.
+        ``generator``: one generator, or a list of B (one per world): each world's noise is then
+        drawn from its own stream, exactly as a batch of that world alone draws it.
         ``guidance`` (chains' predicted clean samples (C, L, 2) -> (C,) scores, differentiable)
         steers sampling up the score's gradient (classifier guidance: the predicted noise is
         shifted by -scale * sqrt(1 - alpha_bar_t) * the score's gradient in x_t, normalized to unit
@@ -123,7 +125,20 @@ class MultiModeDenoiser(nn.Module):
         chains = b * draws * n
         sched = make_scheduler(scheduler or self.cfg.scheduler, self.cfg)
         sched.set_timesteps(inference_steps or self.cfg.inference_steps)
-        x = torch.randn((chains, self.cfg.horizon, 2), generator=generator, device=cond.device)
+        from diffusers import DDIMScheduler
+
+        per_world = isinstance(generator, (list, tuple))
+        if per_world and len(generator) != b:
+            raise ValueError(f"{len(generator)} generators for {b} worlds")
+        shape = (draws * n, self.cfg.horizon, 2)
+        x = (
+            torch.cat([torch.randn(shape, generator=g, device=cond.device) for g in generator])
+            if per_world
+            else torch.randn((chains, self.cfg.horizon, 2), generator=generator, device=cond.device)
+        )
+        # a scheduler that draws noise in its step (DDPM) steps each world with its own stream
+        stochastic = per_world and b > 1 and not isinstance(sched, DDIMScheduler)
+        world_rows = draws * n
         c = cond.repeat_interleave(draws * n, 0)
         mode = torch.arange(n, device=cond.device).repeat(b * draws)
         rows = torch.arange(chains, device=cond.device)
@@ -143,5 +158,13 @@ class MultiModeDenoiser(nn.Module):
                 eps = eps.detach() - guidance_scale * (1 - a_bar).sqrt() * grad
             else:
                 eps = self.predict_noise(x, tt, c)[rows, mode]
-            x = sched.step(eps, t, x, generator=generator).prev_sample
+            if stochastic:  # a few elementwise ops per world
+                x = torch.cat(
+                    [
+                        sched.step(eps[i : i + world_rows], t, x[i : i + world_rows], generator=g).prev_sample
+                        for i, g in zip(range(0, chains, world_rows), generator)
+                    ]
+                )
+            else:  # deterministic steps (DDIM) or one world: one call
+                x = sched.step(eps, t, x, generator=generator[0] if per_world else generator).prev_sample
         return x.view(b, draws * n, self.cfg.horizon, 2)

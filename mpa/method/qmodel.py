@@ -122,7 +122,9 @@ class QModel(nn.Module):
     def scene(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Frozen encoding of (B, 6, H, W, 3) uint8 images: tokens (B, T, C) and the predicted
         BEV raster as probabilities (B, 6, S, S)."""
-        tokens, logits = self.encoder(images)
+        # one world at a time: a world's encoding must not depend on the batch (BLAS rows)
+        parts = [self.encoder(images[i : i + 1]) for i in range(len(images))]
+        tokens, logits = torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
         return tokens, torch.sigmoid(logits)
 
     def lookup(self, bev: torch.Tensor, plans: torch.Tensor) -> torch.Tensor:
@@ -142,21 +144,26 @@ class QModel(nn.Module):
         val = torch.nn.functional.grid_sample(bev.float(), grid, align_corners=False, padding_mode="zeros")
         return val.view(b, cfg.bev_channels, k, -1).permute(0, 2, 3, 1).flatten(2)
 
-    def _normalized(self, tokens, bev, ego, plans) -> torch.Tensor:
+    def _normalized(self, tokens, bev, ego, plans, rowwise: bool = False) -> torch.Tensor:
         """tokens (B, T, C), bev (B, 6, S, S), ego (B, D), plans (B, K, H, 2) -> normalized Q (B, K, 4)."""
         b, k = plans.shape[:2]
         p = plans.float() / self.plan_scale
         steps = torch.diff(torch.cat([torch.zeros_like(p[:, :, :1]), p], 2), dim=2)[:, :, 1:]
         q = self.action(torch.cat([p.flatten(2), steps.flatten(2), self.lookup(bev, plans)], -1))  # (B, K, h)
-        hist = self.history((ego.float() - self.ego_mean) / self.ego_std)[:, None].expand(-1, k, -1)
+        e = (ego.float() - self.ego_mean) / self.ego_std
+        # inference: one world at a time, so a world's Q does not depend on the batch (BLAS rows)
+        hist = torch.cat([self.history(e[i : i + 1]) for i in range(b)]) if rowwise else self.history(e)
+        hist = hist[:, None].expand(-1, k, -1)
         mem = self.token_proj(tokens) + self.token_pos
         att, _ = self.attn(q + hist, mem, mem)
         z = torch.cat([q, att, hist], -1)
+        if rowwise:  # the heads' last layer has one output: BLAS's matrix-vector kernel, not batch-invariant
+            return torch.cat([torch.cat([head(z[i : i + 1]) for head in self.heads], -1) for i in range(b)])
         return torch.cat([head(z) for head in self.heads], -1)
 
     def forward(self, tokens, bev, ego, plans) -> torch.Tensor:
         """Per-principle Q in return units, (B, K, 4)."""
-        return self._normalized(tokens, bev, ego, plans) * self.ret_std + self.ret_mean
+        return self._normalized(tokens, bev, ego, plans, rowwise=True) * self.ret_std + self.ret_mean
 
     def losses(self, batch: dict) -> dict[str, torch.Tensor]:
         pred = self._normalized(batch["tokens"], batch["bev"], batch["ego"], batch["plan"][:, None])[:, 0]

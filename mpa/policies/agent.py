@@ -23,15 +23,17 @@ def policy_assets() -> Path:
 
 class PolicyAgent(Agent):
     """Feeds a policy the same features as the dataset: six cameras rendered from the splats
-    and ego features from the current state and its own pose history. The history is the
-    agent's episode state: ``reset`` starts it (empty, or the given past poses), every ``act``
-    appends the current pose."""
+    and ego features from the current state and its own pose history. The histories (one per
+    world) are the agent's episode state: ``reset`` starts them (empty, or the given past poses),
+    every ``act`` appends each world's current pose. A policy with randomness of its own (the
+    diffusion planner) gets one copy per world seeded by that world's episode seed."""
 
     def __init__(self, policy: BasePolicy):
         self.policy = policy
         self._engine = None
         self._renderer = None
-        self._history: list[np.ndarray] = []
+        self._histories: list[list[np.ndarray]] = []
+        self._policies: list[BasePolicy] = []
 
     @staticmethod
     def from_name(name: str, assets: Path | None = None) -> PolicyAgent:
@@ -40,43 +42,60 @@ class PolicyAgent(Agent):
             raise InputError(f"no checkpoint for {name!r} in {folder}; train it with `mpa train base {name}`")
         return PolicyAgent(load_policy(folder))
 
-    def reset(self, engine, state, history: list[np.ndarray] | None = None) -> None:
+    def reset(self, engine, state, history: list[np.ndarray] | None = None, seeds=None) -> None:
         if self._renderer is not None and self._renderer.scene is not engine.scene:
             self._renderer = None  # rendered from the splats of another scene
+        b = state.batch_size
+        if history and b != 1:
+            raise InputError("PolicyAgent: a past pose history is given for a state of one world")
         self._engine = engine
-        self._history = [np.asarray(p, float)[:4].copy() for p in history or ()]
+        self._histories = [[np.asarray(p, float)[:4].copy() for p in history or ()] for _ in range(b)]
+        # no seeds: the policy as made (its own seed and call count, as one episode after another)
+        self._policies = [self.policy] * b if seeds is None else [self.policy.for_seed(int(s)) for s in seeds]
+
+    def keep_worlds(self, index: np.ndarray) -> None:
+        self._histories = [self._histories[i] for i in np.asarray(index)]
+        self._policies = [self._policies[i] for i in np.asarray(index)]
 
     def observe(self, engine, state, images: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        """(1, 6, h, w, 3) camera images and (1, F) ego features of the one world of ``state``;
-        appends its pose to the history. The cameras are rendered when the policy uses them or
-        ``images`` asks for them (an MPA agent's Q model sees them even for an ego-only base)."""
+        """(B, 6, h, w, 3) camera images and (B, F) ego features of the worlds of ``state``;
+        appends each world's pose to its history. The cameras are rendered when the policy uses
+        them or ``images`` asks for them (an MPA agent's Q model sees them even for an ego-only
+        base)."""
         if engine is not self._engine:
             raise InputError("PolicyAgent: reset(engine, state) before act() on this engine")
-        if state.batch_size != 1:
-            raise InputError("PolicyAgent drives one world at a time (its pose history is per episode)")
-        ego = state.ego[0]
-        self._history.append(ego[:4].copy())
-        hist = self._history
-        past = np.stack([hist[max(len(hist) - 1 - 2 * k, 0)][:3] for k in range(F.HISTORY, 0, -1)] + [ego[:3]])
-        prev = hist[-2] if len(hist) > 1 else hist[-1]
+        if state.batch_size != len(self._histories):
+            raise InputError(
+                f"PolicyAgent: reset with {len(self._histories)} worlds, asked to act in {state.batch_size}"
+            )
         dt = engine.config.dt
-        a = (ego[3] - prev[3]) / dt
-        yr = np.angle(np.exp(1j * (ego[2] - prev[2]))) / dt
-        feats = F.ego_features(past, ego[3], a, yr, engine.scene.speed_limit, engine.ctx.route, engine.ctx.route_cum)
+        feats = []
+        for b, hist in enumerate(self._histories):  # a few vector ops per world
+            ego = state.ego[b]
+            hist.append(ego[:4].copy())
+            past = np.stack([hist[max(len(hist) - 1 - 2 * k, 0)][:3] for k in range(F.HISTORY, 0, -1)] + [ego[:3]])
+            prev = hist[-2] if len(hist) > 1 else hist[-1]
+            a = (ego[3] - prev[3]) / dt
+            yr = np.angle(np.exp(1j * (ego[2] - prev[2]))) / dt
+            feats.append(
+                F.ego_features(past, ego[3], a, yr, engine.scene.speed_limit, engine.ctx.route, engine.ctx.route_cum)
+            )
+        h, w = self.policy.cfg.image_hw
         if self.policy.uses_images or images:
             if self._renderer is None:
                 from mpa.render.observer import SceneRenderer
 
                 self._renderer = SceneRenderer(engine.scene)
-            outs = self._renderer.render(ego, state.agents[0], state.agent_valid[0], *self.policy.cfg.image_hw)
-            rgb = np.stack([outs[c.name].rgb for c in NUSCENES_RIG])[None]
+            rgb = self._renderer.render_worlds(state, h, w)
         else:
-            rgb = np.zeros((1, 6, *self.policy.cfg.image_hw, 3), np.uint8)
-        return rgb, feats[None]
+            rgb = np.zeros((state.batch_size, 6, h, w, 3), np.uint8)
+        return rgb, np.stack(feats)
 
     def act(self, engine, state, weights=None, enabled=None) -> Decision:
         images, feats = self.observe(engine, state)
-        return Decision.of_plans(self.policy.predict(images, feats))
+        # one world at a time: a policy's output for a world must not depend on the batch
+        plans = [p.predict(images[b : b + 1], feats[b : b + 1]) for b, p in enumerate(self._policies)]
+        return Decision.of_plans(np.concatenate(plans))
 
 
 class HugsimObsPolicy:

@@ -89,6 +89,11 @@ class BasePolicy(nn.Module):
     def forward(self, images: torch.Tensor, ego: torch.Tensor) -> dict[str, torch.Tensor]:
         raise NotImplementedError
 
+    def for_seed(self, seed: int) -> BasePolicy:
+        """The policy for an episode with this seed: itself (only a policy with randomness of its
+        own returns a seeded copy sharing the weights)."""
+        return self
+
     def encode(self, images: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
         return self.forward(images, ego)["latent"]
 

@@ -32,6 +32,14 @@ class SceneRenderer:
         ]
         return GaussianCloud.concat(parts)
 
+    def render_worlds(self, state, height: int, width: int, rig=NUSCENES_RIG) -> np.ndarray:
+        """(B, cameras, H, W, 3) uint8 RGB of every world of an engine state, cameras in rig order."""
+        out = np.empty((state.batch_size, len(rig), height, width, 3), np.uint8)
+        for b in range(state.batch_size):  # each world's cameras are one batch of the compiled kernels
+            views = self.render(state.ego[b], state.agents[b], state.agent_valid[b], height, width, rig)
+            out[b] = np.stack([views[c.name].rgb for c in rig])
+        return out
+
     def render(self, ego_pose, agents, valid, height: int, width: int, rig=NUSCENES_RIG):
         return self.renderer.render_rig(
             np.asarray(ego_pose[:3], float), self.dynamic(agents, valid), height, width, rig

@@ -162,6 +162,10 @@ class Engine:
             last_control=np.zeros((batch_size, 2)),
         )
 
+    def reset_worlds(self, seeds) -> WorldState:
+        """One world per seed, each as ``reset(1, seed)`` makes it (a batch of episodes)."""
+        return WorldState.concat([self.reset(1, seed=int(s)) for s in seeds])
+
     # ------------------------------------------------------------- route helpers
     def _route_progress(self, xy: np.ndarray, s_prev: np.ndarray | None = None):
         """Arc length along the route and distance to it. With ``s_prev`` only a window of
