@@ -114,3 +114,30 @@ def test_malformed_ply_is_named(tmp_path):
     with pytest.raises(FormatError) as err:
         read_ply(tmp_path / "xyz.ply")
     assert err.value.field == "vertex.f_dc_0"
+
+
+def test_a_frame_does_not_depend_on_the_frames_before():
+    """The renderer keeps its kernel inputs in buffers across frames (static rows, then the
+    frame's dynamic rows): a frame after one with more or fewer dynamic splats renders exactly
+    as on a fresh renderer."""
+    from mpa.render.cameras import NUSCENES_RIG
+
+    rng = np.random.default_rng(4)
+    static = random_cloud(rng, 80)
+    many, few = random_cloud(rng, 300), random_cloud(rng, 5)
+    pose = np.array([0.0, 0.0, 0.3])
+
+    def rgb(renderer, dynamic):
+        out = renderer.render_rig(pose, dynamic, 24, 40, NUSCENES_RIG)
+        return np.stack([o.rgb for o in out.values()]), np.stack([o.depth for o in out.values()])
+
+    used = SplatRenderer(static)
+    rgb(used, many)  # grows the buffers
+    for dynamic in (few, None, many):
+        got, want = rgb(used, dynamic), rgb(SplatRenderer(static), dynamic)
+        assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+        assert (got[1] > 0).mean() > 0.05  # splats in view, not an empty sky
+    assert np.array_equal(
+        used.render(rig_cameras(pose, 24, 40)[0], few).rgb,
+        SplatRenderer(static).render(rig_cameras(pose, 24, 40)[0], few).rgb,
+    )

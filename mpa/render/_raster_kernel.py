@@ -48,6 +48,15 @@ def project(means, cov3d, R, t, fx, fy, cx, cy, width, height, near):
         t11 = j11 * R[1, 1] + j12 * R[2, 1]
         t12 = j11 * R[1, 2] + j12 * R[2, 2]
         sxx, sxy, sxz, syy, syz, szz = cov3d[i, 0], cov3d[i, 1], cov3d[i, 2], cov3d[i, 3], cov3d[i, 4], cov3d[i, 5]
+        # cheap exact cull first (most splats lie outside this camera): the radius below is at
+        # most 3 sqrt(a + c + 0.32) with a + c <= |T|_F^2 trace(S) + 2 LOW_PASS (S is PSD);
+        # two pixels of slack cover the ceil and rounding: only splats the full test culls are skipped
+        u = fx * px / pz + cx
+        v = fy * py / pz + cy
+        tn = t00 * t00 + t01 * t01 + t02 * t02 + t10 * t10 + t11 * t11 + t12 * t12
+        r_max = 3.0 * math.sqrt(tn * max(sxx + syy + szz, 0.0) + 2.0 * LOW_PASS + 0.32) + 2.0
+        if u + r_max < 0 or u - r_max > width or v + r_max < 0 or v - r_max > height:
+            continue
         u0 = t00 * sxx + t01 * sxy + t02 * sxz
         u1 = t00 * sxy + t01 * syy + t02 * syz
         u2 = t00 * sxz + t01 * syz + t02 * szz
@@ -63,8 +72,6 @@ def project(means, cov3d, R, t, fx, fy, cx, cy, width, height, near):
         mid = 0.5 * (a + c)
         lam = mid + math.sqrt(max(0.1, mid * mid - det))
         r = int(math.ceil(3.0 * math.sqrt(lam)))
-        u = fx * px / pz + cx
-        v = fy * py / pz + cy
         if u + r < 0 or u - r > width or v + r < 0 or v - r > height:
             continue
         uv[i, 0], uv[i, 1] = u, v

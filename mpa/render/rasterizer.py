@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,25 +34,60 @@ def packed_covariances(cloud: GaussianCloud) -> np.ndarray:
 
 
 class SplatRenderer:
-    """Static splats (covariances precomputed once) plus per-frame dynamic splats."""
+    """Static splats (covariances and kernel inputs prepared once) plus per-frame dynamic splats.
+
+    The kernels' input arrays hold the static rows first and the frame's dynamic rows after
+    them, in buffers kept across frames: a frame writes only its few hundred dynamic rows
+    instead of concatenating the scene's ~10^5 static ones (a lock keeps one frame in the
+    buffers at a time)."""
 
     def __init__(self, static: GaussianCloud, background: np.ndarray = SKY_RGB):
         self.static = static
-        self.static_cov = packed_covariances(static)
         self.background = np.asarray(background, float)
+        self._n = len(static)
+        self._buffers = self._arrays(static, packed_covariances(static), 0)
+        self._lock = threading.Lock()
 
-    def _scene(self, dynamic: GaussianCloud | None):
-        if dynamic is None or len(dynamic) == 0:
-            return self.static, self.static_cov
-        return GaussianCloud.concat([self.static, dynamic]), np.concatenate(
-            [self.static_cov, packed_covariances(dynamic)]
+    @staticmethod
+    def _arrays(cloud: GaussianCloud, cov: np.ndarray, spare: int) -> tuple[np.ndarray, ...]:
+        """(means, cov, opacity, colors, semantic) in the kernels' dtypes, with ``spare`` empty rows."""
+        n = len(cloud)
+        out = (
+            np.empty((n + spare, 3)),
+            np.empty((n + spare, 6)),
+            np.empty(n + spare),
+            np.empty((n + spare, 3)),
+            np.empty(n + spare, np.uint8),
         )
+        for buf, value in zip(out, (cloud.means, cov, cloud.opacity, cloud.colors, cloud.semantic)):
+            buf[:n] = value
+        return out
+
+    def _scene(self, dynamic: GaussianCloud | None) -> tuple[np.ndarray, ...]:
+        """The kernel inputs of the static + dynamic splats (static rows first); call under the lock."""
+        n, m = self._n, 0 if dynamic is None else len(dynamic)
+        if n + m > len(self._buffers[0]):  # grow (rarely: more agents in view than ever before)
+            grown = self._arrays(self.static, self._buffers[1][:n], max(m, 2 * (len(self._buffers[0]) - n), 64))
+            self._buffers = grown
+        if m:
+            cov = packed_covariances(dynamic)
+            for buf, value in zip(
+                self._buffers, (dynamic.means, cov, dynamic.opacity, dynamic.colors, dynamic.semantic)
+            ):
+                buf[n : n + m] = value
+        return tuple(buf[: n + m] for buf in self._buffers)
 
     def render(self, camera: Camera, dynamic: GaussianCloud | None = None, _prepared=None) -> RenderOutput:
+        if _prepared is None:
+            with self._lock:
+                return self._render(camera, self._scene(dynamic))
+        return self._render(camera, _prepared)
+
+    def _render(self, camera: Camera, prepared) -> RenderOutput:
         from mpa.render import _raster_kernel as K
 
-        cloud, cov = _prepared if _prepared is not None else self._scene(dynamic)
-        if len(cloud) == 0:
+        means, cov, opacity, colors, semantic = prepared
+        if len(means) == 0:
             h, w = camera.height, camera.width
             return RenderOutput(
                 np.broadcast_to((self.background * 255).astype(np.uint8), (h, w, 3)).copy(),
@@ -59,7 +95,6 @@ class SplatRenderer:
                 np.full((h, w), NUM_CLASSES - 1, np.uint8),
                 np.zeros((h, w), np.float32),
             )
-        means = np.ascontiguousarray(cloud.means, dtype=np.float64)
         uv, depth, conic, radius = K.project(
             means,
             cov,
@@ -76,16 +111,7 @@ class SplatRenderer:
         visible = np.flatnonzero(radius > 0)
         order = visible[np.argsort(depth[visible], kind="stable")]
         start, lists = K.bin_tiles(order, uv, radius, camera.width, camera.height)
-        packed, packed_sem = K.pack(
-            lists,
-            uv,
-            depth,
-            conic,
-            radius,
-            np.ascontiguousarray(cloud.opacity, dtype=np.float64),
-            np.ascontiguousarray(cloud.colors, dtype=np.float64),
-            np.ascontiguousarray(cloud.semantic, dtype=np.uint8),
-        )
+        packed, packed_sem = K.pack(lists, uv, depth, conic, radius, opacity, colors, semantic)
         rgb, dep, sem, alpha = K.rasterize(
             start, packed, packed_sem, NUM_CLASSES, camera.width, camera.height, self.background
         )
@@ -101,5 +127,6 @@ class SplatRenderer:
     ) -> dict[str, RenderOutput]:
         if not np.all(np.isfinite(ego_pose)):
             raise InputError("ego pose holds NaN or inf")
-        prepared = self._scene(dynamic)  # static + posed agents, covariances, once for all cameras
-        return {cam.name: self.render(cam, _prepared=prepared) for cam in rig_cameras(ego_pose, height, width, rig)}
+        with self._lock:
+            prepared = self._scene(dynamic)  # static + posed agents, once for all cameras
+            return {cam.name: self._render(cam, prepared) for cam in rig_cameras(ego_pose, height, width, rig)}
