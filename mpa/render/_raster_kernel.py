@@ -1,5 +1,7 @@
 """Compiled tile rasterizer for 3D gaussians (numba): EWA projection, frustum culling, tile
-binning in depth order, front-to-back compositing with early termination.
+binning in depth order, front-to-back compositing with early termination, for the C cameras of
+a rig in each call (each gaussian read once for all cameras; the tiles of all cameras shared
+among the threads).
 
 ``mpa.render.reference`` is the simple per-pixel NumPy version the tests compare against.
 """
@@ -16,101 +18,114 @@ ALPHA_MAX = 0.99
 T_MIN = 1e-4
 LOW_PASS = 0.3  # pixel^2 added to the 2D covariance (3DGS anti-aliasing)
 TILE = 16
+SLACK = 1e-6  # [log alpha] margin of the exact skips over rounding (powers are sums of terms < 1e4)
+
+
+@njit(cache=True, inline="always")
+def _project_one(means, cov3d, R, t, fx, fy, cx, cy, width, height, near, i, uv, depth, conic, radius):
+    px = R[0, 0] * means[i, 0] + R[0, 1] * means[i, 1] + R[0, 2] * means[i, 2] + t[0]
+    py = R[1, 0] * means[i, 0] + R[1, 1] * means[i, 1] + R[1, 2] * means[i, 2] + t[1]
+    pz = R[2, 0] * means[i, 0] + R[2, 1] * means[i, 1] + R[2, 2] * means[i, 2] + t[2]
+    if pz < near:
+        return
+    # clamp the Jacobian's lateral terms like 3DGS (stabilises far-off-axis splats)
+    lim_x = 1.3 * (0.5 * width / fx)
+    lim_y = 1.3 * (0.5 * height / fy)
+    tx = min(lim_x, max(-lim_x, px / pz)) * pz
+    ty = min(lim_y, max(-lim_y, py / pz)) * pz
+    j00, j02 = fx / pz, -fx * tx / (pz * pz)
+    j11, j12 = fy / pz, -fy * ty / (pz * pz)
+    # T = J W (2 x 3), then the 2D covariance T S T^T, in scalars (no per-gaussian arrays)
+    t00 = j00 * R[0, 0] + j02 * R[2, 0]
+    t01 = j00 * R[0, 1] + j02 * R[2, 1]
+    t02 = j00 * R[0, 2] + j02 * R[2, 2]
+    t10 = j11 * R[1, 0] + j12 * R[2, 0]
+    t11 = j11 * R[1, 1] + j12 * R[2, 1]
+    t12 = j11 * R[1, 2] + j12 * R[2, 2]
+    sxx, sxy, sxz, syy, syz, szz = cov3d[i, 0], cov3d[i, 1], cov3d[i, 2], cov3d[i, 3], cov3d[i, 4], cov3d[i, 5]
+    # cheap exact cull first (most splats lie outside this camera): the radius below is at
+    # most 3 sqrt(a + c + 0.32) with a + c <= |T|_F^2 trace(S) + 2 LOW_PASS (S is PSD);
+    # two pixels of slack cover the ceil and rounding: only splats the full test culls are skipped
+    u = fx * px / pz + cx
+    v = fy * py / pz + cy
+    tn = t00 * t00 + t01 * t01 + t02 * t02 + t10 * t10 + t11 * t11 + t12 * t12
+    r_max = 3.0 * math.sqrt(tn * max(sxx + syy + szz, 0.0) + 2.0 * LOW_PASS + 0.32) + 2.0
+    if u + r_max < 0 or u - r_max > width or v + r_max < 0 or v - r_max > height:
+        return
+    u0 = t00 * sxx + t01 * sxy + t02 * sxz
+    u1 = t00 * sxy + t01 * syy + t02 * syz
+    u2 = t00 * sxz + t01 * syz + t02 * szz
+    w0 = t10 * sxx + t11 * sxy + t12 * sxz
+    w1 = t10 * sxy + t11 * syy + t12 * syz
+    w2 = t10 * sxz + t11 * syz + t12 * szz
+    a = u0 * t00 + u1 * t01 + u2 * t02 + LOW_PASS
+    b = u0 * t10 + u1 * t11 + u2 * t12
+    c = w0 * t10 + w1 * t11 + w2 * t12 + LOW_PASS
+    det = a * c - b * b
+    if det <= 0.0:
+        return
+    mid = 0.5 * (a + c)
+    lam = mid + math.sqrt(max(0.1, mid * mid - det))
+    r = int(math.ceil(3.0 * math.sqrt(lam)))
+    if u + r < 0 or u - r > width or v + r < 0 or v - r > height:
+        return
+    uv[i, 0], uv[i, 1] = u, v
+    depth[i] = pz
+    conic[i, 0], conic[i, 1], conic[i, 2] = c / det, -b / det, a / det
+    radius[i] = r
 
 
 @njit(cache=True, parallel=True)
 def project(means, cov3d, R, t, fx, fy, cx, cy, width, height, near):
-    """Per gaussian: pixel centre (u, v), depth z, conic (a, b, c) of the inverse 2D covariance,
-    and radius in pixels (0 = culled). cov3d holds (xx, xy, xz, yy, yz, zz)."""
+    """Per gaussian of one camera: pixel centre (u, v), depth z, conic (a, b, c) of the inverse
+    2D covariance, and radius in pixels (0 = culled). cov3d holds (xx, xy, xz, yy, yz, zz)."""
     n = means.shape[0]
     uv = np.zeros((n, 2))
     depth = np.zeros(n)
     conic = np.zeros((n, 3))
     radius = np.zeros(n, np.int64)
     for i in prange(n):
-        px = R[0, 0] * means[i, 0] + R[0, 1] * means[i, 1] + R[0, 2] * means[i, 2] + t[0]
-        py = R[1, 0] * means[i, 0] + R[1, 1] * means[i, 1] + R[1, 2] * means[i, 2] + t[1]
-        pz = R[2, 0] * means[i, 0] + R[2, 1] * means[i, 1] + R[2, 2] * means[i, 2] + t[2]
-        if pz < near:
-            continue
-        # clamp the Jacobian's lateral terms like 3DGS (stabilises far-off-axis splats)
-        lim_x = 1.3 * (0.5 * width / fx)
-        lim_y = 1.3 * (0.5 * height / fy)
-        tx = min(lim_x, max(-lim_x, px / pz)) * pz
-        ty = min(lim_y, max(-lim_y, py / pz)) * pz
-        j00, j02 = fx / pz, -fx * tx / (pz * pz)
-        j11, j12 = fy / pz, -fy * ty / (pz * pz)
-        # T = J W (2 x 3), then the 2D covariance T S T^T, in scalars (no per-gaussian arrays)
-        t00 = j00 * R[0, 0] + j02 * R[2, 0]
-        t01 = j00 * R[0, 1] + j02 * R[2, 1]
-        t02 = j00 * R[0, 2] + j02 * R[2, 2]
-        t10 = j11 * R[1, 0] + j12 * R[2, 0]
-        t11 = j11 * R[1, 1] + j12 * R[2, 1]
-        t12 = j11 * R[1, 2] + j12 * R[2, 2]
-        sxx, sxy, sxz, syy, syz, szz = cov3d[i, 0], cov3d[i, 1], cov3d[i, 2], cov3d[i, 3], cov3d[i, 4], cov3d[i, 5]
-        # cheap exact cull first (most splats lie outside this camera): the radius below is at
-        # most 3 sqrt(a + c + 0.32) with a + c <= |T|_F^2 trace(S) + 2 LOW_PASS (S is PSD);
-        # two pixels of slack cover the ceil and rounding: only splats the full test culls are skipped
-        u = fx * px / pz + cx
-        v = fy * py / pz + cy
-        tn = t00 * t00 + t01 * t01 + t02 * t02 + t10 * t10 + t11 * t11 + t12 * t12
-        r_max = 3.0 * math.sqrt(tn * max(sxx + syy + szz, 0.0) + 2.0 * LOW_PASS + 0.32) + 2.0
-        if u + r_max < 0 or u - r_max > width or v + r_max < 0 or v - r_max > height:
-            continue
-        u0 = t00 * sxx + t01 * sxy + t02 * sxz
-        u1 = t00 * sxy + t01 * syy + t02 * syz
-        u2 = t00 * sxz + t01 * syz + t02 * szz
-        w0 = t10 * sxx + t11 * sxy + t12 * sxz
-        w1 = t10 * sxy + t11 * syy + t12 * syz
-        w2 = t10 * sxz + t11 * syz + t12 * szz
-        a = u0 * t00 + u1 * t01 + u2 * t02 + LOW_PASS
-        b = u0 * t10 + u1 * t11 + u2 * t12
-        c = w0 * t10 + w1 * t11 + w2 * t12 + LOW_PASS
-        det = a * c - b * b
-        if det <= 0.0:
-            continue
-        mid = 0.5 * (a + c)
-        lam = mid + math.sqrt(max(0.1, mid * mid - det))
-        r = int(math.ceil(3.0 * math.sqrt(lam)))
-        if u + r < 0 or u - r > width or v + r < 0 or v - r > height:
-            continue
-        uv[i, 0], uv[i, 1] = u, v
-        depth[i] = pz
-        conic[i, 0], conic[i, 1], conic[i, 2] = c / det, -b / det, a / det
-        radius[i] = r
+        _project_one(means, cov3d, R, t, fx, fy, cx, cy, width, height, near, i, uv, depth, conic, radius)
     return uv, depth, conic, radius
 
 
-@njit(cache=True)
-def bin_tiles(order, uv, radius, width, height):
-    """Per-tile lists of gaussian indices in depth order (``order`` sorts by depth)."""
+@njit(cache=True, parallel=True)
+def bin_tiles(view_start, uv, radius, width, height):
+    """Per-tile lists of splats in depth order for C cameras at once. Rows
+    ``view_start[c]:view_start[c + 1]`` of uv / radius are camera c's visible splats, sorted by
+    depth. Tile k of camera c is global tile c * tiles + k; an entry is a row index. Returns
+    (global start offsets, entries)."""
+    n_cam = len(view_start) - 1
     tx, ty = (width + TILE - 1) // TILE, (height + TILE - 1) // TILE
-    counts = np.zeros(tx * ty + 1, np.int64)
-    for g in order:
-        r = radius[g]
-        x0, x1 = max(int((uv[g, 0] - r) // TILE), 0), min(int((uv[g, 0] + r) // TILE), tx - 1)
-        y0, y1 = max(int((uv[g, 1] - r) // TILE), 0), min(int((uv[g, 1] + r) // TILE), ty - 1)
-        for yy in range(y0, y1 + 1):
-            for xx in range(x0, x1 + 1):
-                counts[yy * tx + xx + 1] += 1
+    tiles = tx * ty
+    counts = np.zeros(n_cam * tiles + 1, np.int64)
+    for c in prange(n_cam):  # each camera counts into its own tiles
+        for g in range(view_start[c], view_start[c + 1]):
+            r = radius[g]
+            x0, x1 = max(int((uv[g, 0] - r) // TILE), 0), min(int((uv[g, 0] + r) // TILE), tx - 1)
+            y0, y1 = max(int((uv[g, 1] - r) // TILE), 0), min(int((uv[g, 1] + r) // TILE), ty - 1)
+            for yy in range(y0, y1 + 1):
+                for xx in range(x0, x1 + 1):
+                    counts[c * tiles + yy * tx + xx + 1] += 1
     start = np.cumsum(counts)
     fill = start[:-1].copy()
     lists = np.empty(start[-1], np.int64)
-    for g in order:
-        r = radius[g]
-        x0, x1 = max(int((uv[g, 0] - r) // TILE), 0), min(int((uv[g, 0] + r) // TILE), tx - 1)
-        y0, y1 = max(int((uv[g, 1] - r) // TILE), 0), min(int((uv[g, 1] + r) // TILE), ty - 1)
-        for yy in range(y0, y1 + 1):
-            for xx in range(x0, x1 + 1):
-                k = yy * tx + xx
-                lists[fill[k]] = g
-                fill[k] += 1
+    for c in prange(n_cam):
+        for g in range(view_start[c], view_start[c + 1]):
+            r = radius[g]
+            x0, x1 = max(int((uv[g, 0] - r) // TILE), 0), min(int((uv[g, 0] + r) // TILE), tx - 1)
+            y0, y1 = max(int((uv[g, 1] - r) // TILE), 0), min(int((uv[g, 1] + r) // TILE), ty - 1)
+            for yy in range(y0, y1 + 1):
+                for xx in range(x0, x1 + 1):
+                    k = c * tiles + yy * tx + xx
+                    lists[fill[k]] = g
+                    fill[k] += 1
     return start, lists
 
 
 @njit(cache=True, parallel=True)
 def pack(lists, uv, depth, conic, radius, opacity, colors, semantic):
-    """Per-entry copies of the gaussian data in tile-list order (sequential reads later)."""
+    """Per-entry copies of the splat data in tile-list order (sequential reads later)."""
     m = lists.shape[0]
     f = np.empty((m, 11))
     sem = np.empty(m, np.int64)
@@ -127,17 +142,30 @@ def pack(lists, uv, depth, conic, radius, opacity, colors, semantic):
 
 
 @njit(cache=True, parallel=True)
-def rasterize(start, packed, packed_sem, n_classes, width, height, background):
-    """Per tile, gaussians in depth order; each one visits only the pixels of its 3-sigma
-    square inside the tile, so small far-away splats cost a few pixels, not the whole tile.
-    Per-pixel state (transmittance, sums, done flag) keeps the exact front-to-back result."""
+def rasterize(start, packed, packed_sem, n_cam, n_classes, width, height, background):
+    """Per tile of each of the C cameras, gaussians in depth order; each one visits only the
+    pixels of its 3-sigma square inside the tile, so small far-away splats cost a few pixels,
+    not the whole tile. Per-pixel state (transmittance, sums, done flag) keeps the exact
+    front-to-back result. Returns (C, H, W) images.
+
+    Two exact shortcuts: a pixel where alpha = op * exp(power) cannot reach ALPHA_MIN, and a
+    row whose largest power (the peak of the row's parabola in dx) cannot, are skipped without
+    computing exp: their test ``power < log(ALPHA_MIN / op) - SLACK`` implies ``alpha <
+    ALPHA_MIN`` with a margin far above rounding, so they are the pixels the full test skips."""
     tx = (width + TILE - 1) // TILE
     ty = (height + TILE - 1) // TILE
-    rgb = np.zeros((height, width, 3), np.float32)
-    dep = np.zeros((height, width), np.float32)
-    sem = np.zeros((height, width), np.uint8)
-    alpha_out = np.zeros((height, width), np.float32)
-    for tile in prange(tx * ty):
+    tiles = tx * ty
+    rgb = np.zeros((n_cam, height, width, 3), np.float32)
+    dep = np.zeros((n_cam, height, width), np.float32)
+    sem = np.zeros((n_cam, height, width), np.uint8)
+    alpha_out = np.zeros((n_cam, height, width), np.float32)
+    n_all = n_cam * tiles
+    half = (n_all + 1) // 2
+    for j in prange(n_all):
+        # interleaved: prange hands each thread a contiguous run of j, and a run of every other
+        # tile mixes sky and road rows (a run of the image's top or bottom half would not)
+        gt = 2 * j if j < half else 2 * (j - half) + 1
+        cam, tile = gt // tiles, gt % tiles
         tyi, txi = tile // tx, tile % tx
         x0, y0 = txi * TILE, tyi * TILE
         x1, y1 = min(x0 + TILE, width), min(y0 + TILE, height)
@@ -146,11 +174,15 @@ def rasterize(start, packed, packed_sem, n_classes, width, height, background):
         weights = np.zeros((TILE, TILE, n_classes))
         done = np.zeros((TILE, TILE), np.bool_)
         active = (x1 - x0) * (y1 - y0)
-        for q in range(start[tile], start[tile + 1]):
+        for q in range(start[gt], start[gt + 1]):
             if active == 0:
                 break
             u, v, rg = packed[q, 0], packed[q, 1], packed[q, 6]
             ca, cb, cc, op = packed[q, 2], packed[q, 3], packed[q, 4], packed[q, 5]
+            if op < ALPHA_MIN:  # op * exp(power <= 0) < ALPHA_MIN everywhere
+                continue
+            level = math.log(ALPHA_MIN / op) - SLACK
+            flat = cc - cb * cb / ca  # the row's peak power is -dy^2 flat / 2
             # pixels whose centre lies within the gaussian's square: |px + 0.5 - u| <= r
             px0 = max(x0, int(math.ceil(u - rg - 0.5)))
             px1 = min(x1 - 1, int(math.floor(u + rg - 0.5)))
@@ -158,13 +190,15 @@ def rasterize(start, packed, packed_sem, n_classes, width, height, background):
             py1 = min(y1 - 1, int(math.floor(v + rg - 0.5)))
             for py in range(py0, py1 + 1):
                 dy = py + 0.5 - v
+                if -0.5 * dy * dy * flat < level:
+                    continue
                 for px in range(px0, px1 + 1):
                     ly, lx = py - y0, px - x0
                     if done[ly, lx]:
                         continue
                     dx = px + 0.5 - u
                     power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy
-                    if power > 0.0:
+                    if power > 0.0 or power < level:
                         continue
                     alpha = min(ALPHA_MAX, op * math.exp(power))
                     if alpha < ALPHA_MIN:
@@ -187,15 +221,15 @@ def rasterize(start, packed, packed_sem, n_classes, width, height, background):
             for px in range(x0, x1):
                 ly, lx = py - y0, px - x0
                 t_end = T[ly, lx]
-                rgb[py, px, 0] = acc[ly, lx, 0] + t_end * background[0]
-                rgb[py, px, 1] = acc[ly, lx, 1] + t_end * background[1]
-                rgb[py, px, 2] = acc[ly, lx, 2] + t_end * background[2]
+                rgb[cam, py, px, 0] = acc[ly, lx, 0] + t_end * background[0]
+                rgb[cam, py, px, 1] = acc[ly, lx, 1] + t_end * background[1]
+                rgb[cam, py, px, 2] = acc[ly, lx, 2] + t_end * background[2]
                 a = 1.0 - t_end
-                alpha_out[py, px] = a
-                dep[py, px] = acc[ly, lx, 3] / a if a > 1e-6 else 0.0
+                alpha_out[cam, py, px] = a
+                dep[cam, py, px] = acc[ly, lx, 3] / a if a > 1e-6 else 0.0
                 best, kbest = t_end, n_classes - 1  # the sky / background class wins ties
                 for k in range(n_classes):
                     if weights[ly, lx, k] > best:
                         best, kbest = weights[ly, lx, k], k
-                sem[py, px] = kbest
+                sem[cam, py, px] = kbest
     return rgb, dep, sem, alpha_out

@@ -77,45 +77,51 @@ class SplatRenderer:
                 buf[n : n + m] = value
         return tuple(buf[: n + m] for buf in self._buffers)
 
-    def render(self, camera: Camera, dynamic: GaussianCloud | None = None, _prepared=None) -> RenderOutput:
-        if _prepared is None:
-            with self._lock:
-                return self._render(camera, self._scene(dynamic))
-        return self._render(camera, _prepared)
+    def render(self, camera: Camera, dynamic: GaussianCloud | None = None) -> RenderOutput:
+        with self._lock:
+            return self._render_views([camera], self._scene(dynamic))[0]
 
-    def _render(self, camera: Camera, prepared) -> RenderOutput:
+    def _render_views(self, cameras: list[Camera], prepared) -> list[RenderOutput]:
+        """The images of cameras of one size, rendered together by the compiled kernels."""
         from mpa.render import _raster_kernel as K
 
         means, cov, opacity, colors, semantic = prepared
+        h, w = cameras[0].height, cameras[0].width
+        if any((c.height, c.width) != (h, w) for c in cameras):
+            raise InputError("cameras rendered together must have one image size")
         if len(means) == 0:
-            h, w = camera.height, camera.width
-            return RenderOutput(
+            empty = RenderOutput(
                 np.broadcast_to((self.background * 255).astype(np.uint8), (h, w, 3)).copy(),
                 np.zeros((h, w), np.float32),
                 np.full((h, w), NUM_CLASSES - 1, np.uint8),
                 np.zeros((h, w), np.float32),
             )
-        uv, depth, conic, radius = K.project(
-            means,
-            cov,
-            np.ascontiguousarray(camera.R),
-            np.ascontiguousarray(camera.t),
-            camera.fx,
-            camera.fy,
-            camera.cx,
-            camera.cy,
-            camera.width,
-            camera.height,
-            NEAR,
-        )
-        visible = np.flatnonzero(radius > 0)
-        order = visible[np.argsort(depth[visible], kind="stable")]
-        start, lists = K.bin_tiles(order, uv, radius, camera.width, camera.height)
-        packed, packed_sem = K.pack(lists, uv, depth, conic, radius, opacity, colors, semantic)
-        rgb, dep, sem, alpha = K.rasterize(
-            start, packed, packed_sem, NUM_CLASSES, camera.width, camera.height, self.background
-        )
-        return RenderOutput(np.clip(rgb * 255.0 + 0.5, 0, 255).astype(np.uint8), dep, sem, alpha)
+            return [empty for _ in cameras]
+        views = []
+        for cam in cameras:  # project, cull and depth-sort per camera; keep only the visible splats
+            uv, depth, conic, radius = K.project(
+                means,
+                cov,
+                np.ascontiguousarray(cam.R, dtype=np.float64),
+                np.ascontiguousarray(cam.t, dtype=np.float64),
+                cam.fx,
+                cam.fy,
+                cam.cx,
+                cam.cy,
+                w,
+                h,
+                NEAR,
+            )
+            visible = np.flatnonzero(radius > 0)
+            order = visible[np.argsort(depth[visible], kind="stable")]
+            views.append((uv[order], depth[order], conic[order], radius[order], order))
+        view_start = np.cumsum([0] + [len(v[4]) for v in views])
+        uv, depth, conic, radius, order = (np.concatenate([v[k] for v in views]) for k in range(5))
+        start, lists = K.bin_tiles(view_start, uv, radius, w, h)
+        packed, packed_sem = K.pack(lists, uv, depth, conic, radius, opacity[order], colors[order], semantic[order])
+        rgb, dep, sem, alpha = K.rasterize(start, packed, packed_sem, len(cameras), NUM_CLASSES, w, h, self.background)
+        rgb8 = np.clip(rgb * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        return [RenderOutput(rgb8[c], dep[c], sem[c], alpha[c]) for c in range(len(cameras))]
 
     def render_rig(
         self,
@@ -127,6 +133,7 @@ class SplatRenderer:
     ) -> dict[str, RenderOutput]:
         if not np.all(np.isfinite(ego_pose)):
             raise InputError("ego pose holds NaN or inf")
+        cameras = rig_cameras(ego_pose, height, width, rig)
         with self._lock:
-            prepared = self._scene(dynamic)  # static + posed agents, once for all cameras
-            return {cam.name: self._render(cam, prepared) for cam in rig_cameras(ego_pose, height, width, rig)}
+            views = self._render_views(cameras, self._scene(dynamic))  # static + posed agents, all cameras at once
+        return {cam.name: view for cam, view in zip(cameras, views)}
