@@ -141,3 +141,20 @@ def test_a_frame_does_not_depend_on_the_frames_before():
         used.render(rig_cameras(pose, 24, 40)[0], few).rgb,
         SplatRenderer(static).render(rig_cameras(pose, 24, 40)[0], few).rgb,
     )
+
+
+def test_frames_rendered_together_equal_frames_rendered_alone():
+    """render_rigs draws every camera of several frames in one kernel call (the batched
+    episodes' cameras): each frame's images are those of its own render_rig call."""
+    rng = np.random.default_rng(5)
+    static = random_cloud(rng, 120)
+    frames = [(np.array([0.0, 0.0, 0.0]), random_cloud(rng, 40)), (np.array([1.0, -0.5, 2.0]), None)]
+    frames.append((np.array([-2.0, 1.0, -1.0]), random_cloud(rng, 7)))
+    together = SplatRenderer(static).render_rigs(frames, 24, 40)
+    for (pose, dynamic), views in zip(frames, together):
+        alone = SplatRenderer(static).render_rig(pose, dynamic, 24, 40)
+        assert list(alone) == list(views)
+        for name, view in views.items():
+            for field in ("rgb", "depth", "semantic", "alpha"):
+                assert np.array_equal(getattr(view, field), getattr(alone[name], field)), (name, field)
+    assert any((v.depth > 0).any() for views in together for v in views.values())

@@ -33,12 +33,13 @@ class SceneRenderer:
         return GaussianCloud.concat(parts)
 
     def render_worlds(self, state, height: int, width: int, rig=NUSCENES_RIG) -> np.ndarray:
-        """(B, cameras, H, W, 3) uint8 RGB of every world of an engine state, cameras in rig order."""
-        out = np.empty((state.batch_size, len(rig), height, width, 3), np.uint8)
-        for b in range(state.batch_size):  # each world's cameras are one batch of the compiled kernels
-            views = self.render(state.ego[b], state.agents[b], state.agent_valid[b], height, width, rig)
-            out[b] = np.stack([views[c.name].rgb for c in rig])
-        return out
+        """(B, cameras, H, W, 3) uint8 RGB of every world of an engine state, cameras in rig
+        order; all worlds' cameras are rendered by one call of the compiled kernels."""
+        frames = [
+            (state.ego[b, :3], self.dynamic(state.agents[b], state.agent_valid[b])) for b in range(state.batch_size)
+        ]
+        views = self.renderer.render_rigs(frames, height, width, rig)
+        return np.stack([np.stack([v[c.name].rgb for c in rig]) for v in views]).astype(np.uint8, copy=False)
 
     def render(self, ego_pose, agents, valid, height: int, width: int, rig=NUSCENES_RIG):
         return self.renderer.render_rig(

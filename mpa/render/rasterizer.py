@@ -78,50 +78,59 @@ class SplatRenderer:
         return tuple(buf[: n + m] for buf in self._buffers)
 
     def render(self, camera: Camera, dynamic: GaussianCloud | None = None) -> RenderOutput:
-        with self._lock:
-            return self._render_views([camera], self._scene(dynamic))[0]
+        return self.render_views([([camera], dynamic)])[0][0]
 
-    def _render_views(self, cameras: list[Camera], prepared) -> list[RenderOutput]:
-        """The images of cameras of one size, rendered together by the compiled kernels."""
+    def render_views(self, frames: list[tuple[list[Camera], GaussianCloud | None]]) -> list[list[RenderOutput]]:
+        """The images of several frames (each: cameras and the frame's dynamic splats; one image
+        size for all), rendered together: per camera the visible splats are projected, culled
+        and depth-sorted, then one binning, packing and compositing call covers every camera
+        of every frame (the threads share all their tiles)."""
         from mpa.render import _raster_kernel as K
 
-        means, cov, opacity, colors, semantic = prepared
+        cameras = [c for cams, _ in frames for c in cams]
         h, w = cameras[0].height, cameras[0].width
         if any((c.height, c.width) != (h, w) for c in cameras):
             raise InputError("cameras rendered together must have one image size")
-        if len(means) == 0:
-            empty = RenderOutput(
-                np.broadcast_to((self.background * 255).astype(np.uint8), (h, w, 3)).copy(),
-                np.zeros((h, w), np.float32),
-                np.full((h, w), NUM_CLASSES - 1, np.uint8),
-                np.zeros((h, w), np.float32),
-            )
-            return [empty for _ in cameras]
         views = []
-        for cam in cameras:  # project, cull and depth-sort per camera; keep only the visible splats
-            uv, depth, conic, radius = K.project(
-                means,
-                cov,
-                np.ascontiguousarray(cam.R, dtype=np.float64),
-                np.ascontiguousarray(cam.t, dtype=np.float64),
-                cam.fx,
-                cam.fy,
-                cam.cx,
-                cam.cy,
-                w,
-                h,
-                NEAR,
-            )
-            visible = np.flatnonzero(radius > 0)
-            order = visible[np.argsort(depth[visible], kind="stable")]
-            views.append((uv[order], depth[order], conic[order], radius[order], order))
-        view_start = np.cumsum([0] + [len(v[4]) for v in views])
-        uv, depth, conic, radius, order = (np.concatenate([v[k] for v in views]) for k in range(5))
+        with self._lock:
+            for cams, dynamic in frames:
+                means, cov, opacity, colors, semantic = self._scene(dynamic)
+                for cam in cams:  # only the visible splats leave this loop (copies: the buffers are reused)
+                    uv, depth, conic, radius = K.project(
+                        means,
+                        cov,
+                        np.ascontiguousarray(cam.R, dtype=np.float64),
+                        np.ascontiguousarray(cam.t, dtype=np.float64),
+                        cam.fx,
+                        cam.fy,
+                        cam.cx,
+                        cam.cy,
+                        w,
+                        h,
+                        NEAR,
+                    )
+                    visible = np.flatnonzero(radius > 0)
+                    order = visible[np.argsort(depth[visible], kind="stable")]
+                    views.append(
+                        (
+                            uv[order],
+                            depth[order],
+                            conic[order],
+                            radius[order],
+                            opacity[order],
+                            colors[order],
+                            semantic[order],
+                        )
+                    )
+        view_start = np.cumsum([0] + [len(v[0]) for v in views])
+        uv, depth, conic, radius, opacity, colors, semantic = (np.concatenate([v[k] for v in views]) for k in range(7))
         start, lists = K.bin_tiles(view_start, uv, radius, w, h)
-        packed, packed_sem = K.pack(lists, uv, depth, conic, radius, opacity[order], colors[order], semantic[order])
+        packed, packed_sem = K.pack(lists, uv, depth, conic, radius, opacity, colors, semantic)
         rgb, dep, sem, alpha = K.rasterize(start, packed, packed_sem, len(cameras), NUM_CLASSES, w, h, self.background)
         rgb8 = np.clip(rgb * 255.0 + 0.5, 0, 255).astype(np.uint8)
-        return [RenderOutput(rgb8[c], dep[c], sem[c], alpha[c]) for c in range(len(cameras))]
+        out = [RenderOutput(rgb8[c], dep[c], sem[c], alpha[c]) for c in range(len(cameras))]
+        at = np.cumsum([0] + [len(cams) for cams, _ in frames])
+        return [out[at[i] : at[i + 1]] for i in range(len(frames))]
 
     def render_rig(
         self,
@@ -131,9 +140,16 @@ class SplatRenderer:
         width: int = 200,
         rig=NUSCENES_RIG,
     ) -> dict[str, RenderOutput]:
-        if not np.all(np.isfinite(ego_pose)):
-            raise InputError("ego pose holds NaN or inf")
-        cameras = rig_cameras(ego_pose, height, width, rig)
-        with self._lock:
-            views = self._render_views(cameras, self._scene(dynamic))  # static + posed agents, all cameras at once
-        return {cam.name: view for cam, view in zip(cameras, views)}
+        return self.render_rigs([(ego_pose, dynamic)], height, width, rig)[0]
+
+    def render_rigs(
+        self, poses, height: int = 112, width: int = 200, rig=NUSCENES_RIG
+    ) -> list[dict[str, RenderOutput]]:
+        """The rig's images at several (ego pose, dynamic splats) frames, rendered together."""
+        frames = []
+        for ego_pose, dynamic in poses:
+            if not np.all(np.isfinite(ego_pose)):
+                raise InputError("ego pose holds NaN or inf")
+            frames.append((rig_cameras(np.asarray(ego_pose[:3], float), height, width, rig), dynamic))
+        views = self.render_views(frames)
+        return [{cam.name: v for cam, v in zip(cams, vs)} for (cams, _), vs in zip(frames, views)]
