@@ -44,11 +44,11 @@ def _episode(args):
     for t in range(rec.num_steps):
         # the expert's time at the point of its drive nearest to where the policy is now (kept
         # monotonic), so that the comparison is about the plan, not about being late or early
-        d = np.linalg.norm(log[t_star:n_drive, :2] - a["ego_state"][t, :2], axis=1)
+        d = np.linalg.norm(log[t_star:n_drive, :2] - a.ego_state[t, :2], axis=1)
         t_star = t_star + int(np.argmin(d)) if len(d) else t_star
         ks = np.minimum(t_star + 2 * np.arange(1, 7), len(log) - 1)
-        expert = world_to_ego(log[None, ks, :2], a["ego_state"][t, :3][None])[0]
-        e = np.linalg.norm(a["plan"][t] - expert, axis=-1)
+        expert = world_to_ego(log[None, ks, :2], a.ego_state[t, :3][None])[0]
+        e = np.linalg.norm(a.plan[t] - expert, axis=-1)
         errs.append(float(e[-1]))
         by_h.append(e[[1, 3, 5]])
     return name, scene.id, rec.meta["metrics"], errs, np.mean(by_h, axis=0).tolist()

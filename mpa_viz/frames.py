@@ -10,7 +10,7 @@ import numpy as np
 from mpa.errors import FormatError
 from mpa.geometry import ego_to_world
 from mpa.metrics.running import prefix_results
-from mpa.records.episode import RECORD_ARRAYS, RECORD_JSON, EpisodeRecord
+from mpa.records.episode import RECORD_ARRAYS, RECORD_JSON, EpisodeRecord, RecordArrays
 from mpa.sim.rewards import PRINCIPLE_NAMES, PrincipleWeights
 
 
@@ -116,13 +116,13 @@ def check_record(record: EpisodeRecord, folder: str | Path | None = None) -> Non
     ):
         raise FormatError(jpath, "selection.agent_weight_scale", "must be 4 finite numbers")
     arrays = record.arrays
-    if not isinstance(arrays, dict):
+    if not isinstance(arrays, RecordArrays):
         raise FormatError(apath, None, "no arrays")
     sizes: dict[str, int] = {}
     for key, (shape, finite) in _SHAPES.items():
-        a = arrays.get(key)
+        a = getattr(arrays, key)
         if not isinstance(a, np.ndarray):
-            raise FormatError(apath, key, "missing")
+            raise FormatError(apath, key, f"expected an array, got {type(a).__name__}")
         if not (np.issubdtype(a.dtype, np.number) or a.dtype == bool):
             raise FormatError(apath, key, f"must be numeric, not {a.dtype}")
         if a.ndim != len(shape):
@@ -138,17 +138,16 @@ def check_record(record: EpisodeRecord, folder: str | Path | None = None) -> Non
             raise FormatError(apath, key, "holds NaN or infinite values")
     if sizes["T"] < 1:
         raise FormatError(apath, "timestamps", "no steps")
-    valid = arrays["agent_valid"].astype(bool)
-    if not np.isfinite(arrays["agent_boxes"][valid]).all():
+    valid = arrays.agent_valid.astype(bool)
+    if not np.isfinite(arrays.agent_boxes[valid]).all():
         raise FormatError(apath, "agent_boxes", "NaN or infinite boxes of valid agents")
-    chosen = arrays["chosen"]
+    chosen = arrays.chosen
     if (chosen != np.round(chosen)).any() or (chosen < -1).any() or (chosen >= sizes["K"]).any():
         raise FormatError(apath, "chosen", f"must be candidate indices in -1..{sizes['K'] - 1}")
-    if "candidate_q_true" in arrays:
-        qt = arrays["candidate_q_true"]
-        if not isinstance(qt, np.ndarray) or qt.shape != arrays["candidate_q"].shape:
-            want = arrays["candidate_q"].shape
-            raise FormatError(apath, "candidate_q_true", f"must have the shape of candidate_q {want}")
+    qt = arrays.candidate_q_true
+    if not isinstance(qt, np.ndarray) or qt.shape != arrays.candidate_q.shape:
+        want = arrays.candidate_q.shape
+        raise FormatError(apath, "candidate_q_true", f"must have the shape of candidate_q {want}")
     names = record.agent_names
     if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
         raise FormatError(jpath, "agent_names", "must be a list of strings")
@@ -165,8 +164,8 @@ class ReplayIndex:
         self.record = record
         a = record.arrays
         self.n = record.num_steps
-        self.pose = a["ego_state"][:, :3].astype(float)
-        self.times = a["timestamps"].astype(float)
+        self.pose = a.ego_state[:, :3].astype(float)
+        self.times = a.timestamps.astype(float)
         # the running metrics shown at frame i: ``mpa score`` of the first i + 1 frames (HUGSIM's
         # scores of that prefix, where the last plans' look-ahead stops at frame i), in one pass
         self.running = prefix_results(record.to_scoring())
@@ -184,27 +183,27 @@ class ReplayIndex:
         if not 0 <= i < self.n:
             raise IndexError(f"frame {i} outside 0..{self.n - 1}")
         a = self.record.arrays
-        q = a["candidate_q"][i].astype(float)
-        cand = a["candidates"][i].astype(float)
+        q = a.candidate_q[i].astype(float)
+        cand = a.candidates[i].astype(float)
         valid_k = np.isfinite(q).all(-1) & np.isfinite(cand).all((-1, -2)) & (np.abs(cand).sum((-1, -2)) > 0)
         q = q[valid_k]
-        chosen = int(a["chosen"][i])  # an index of all K candidates -> of the valid ones drawn
+        chosen = int(a.chosen[i])  # an index of all K candidates -> of the valid ones drawn
         chosen = int(valid_k[:chosen].sum()) if chosen >= 0 and valid_k[chosen] else -1
         w = PrincipleWeights().as_array() if weights is None else np.asarray(weights, float)
         w = w * self.weight_scale
         e = np.ones(4) if enabled is None else np.asarray(enabled, float)
-        q_true = a["candidate_q_true"][i][valid_k].astype(float) if "candidate_q_true" in a else np.zeros((0, 4))
+        q_true = a.candidate_q_true[i][valid_k].astype(float)
         learned = len(q_true) and np.isfinite(q_true).all() and not np.allclose(q_true, q)
         q_true = q_true if learned else None
         metrics = dict(self.running[i])
         return Frame(
             step=i,
             time=float(self.times[i]),
-            ego_box=a["ego_box"][i],
-            agent_boxes=a["agent_boxes"][i],
-            agent_valid=a["agent_valid"][i].astype(bool),
+            ego_box=a.ego_box[i],
+            agent_boxes=a.agent_boxes[i],
+            agent_valid=a.agent_valid[i].astype(bool),
             agent_names=self.record.agent_names,
-            base_world=world_plan(a["plan"][i], self.pose[i]),
+            base_world=world_plan(a.plan[i], self.pose[i]),
             candidates_world=world_plan(cand[valid_k], self.pose[i]),
             q=q,
             totals=q @ (w * e),

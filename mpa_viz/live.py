@@ -9,7 +9,7 @@ import numpy as np
 from mpa.config import SimConfig
 from mpa.episodes.runner import EpisodeDriver, SelectionConfig
 from mpa.metrics.running import RunningScore
-from mpa.records.episode import EpisodeRecord
+from mpa.records.episode import EpisodeRecord, hugsim_plan
 from mpa.registry import make_agent
 from mpa.scene.model import Scene
 from mpa.sim.boxes import boxes7
@@ -144,9 +144,7 @@ class LiveSession:
         reads it (the stored plan turned into HUGSIM's world-frame plan the same way)."""
         rec = self.driver.recorder
         r = rec.rows
-        plan = EpisodeRecord(
-            {}, {"ego_state": np.asarray(r["ego_state"][-1])[None], "plan": np.asarray(r["plan"][-1])[None]}
-        ).hugsim_plan()[0]
+        plan = hugsim_plan(np.asarray(r["ego_state"][-1])[None], np.asarray(r["plan"][-1])[None])[0]
         names = list(self.driver.engine.ctx.agents.names)
         self.scorer.add(
             r["timestamps"][-1],

@@ -90,19 +90,19 @@ def test_select_oracle_is_the_oracle_agent(scene):
     for base in ("route-follower", "ad-mlp"):
         selected = run_episode(scene, make_agent(base), 3, cfg, base, selection=SelectionConfig(mode="oracle"))
         named = run_episode(scene, make_agent(f"oracle:{base}", seed=3), 3, cfg, f"oracle:{base}")
-        assert selected.arrays.keys() == named.arrays.keys()
-        for k in selected.arrays:
-            np.testing.assert_array_equal(selected.arrays[k], named.arrays[k], err_msg=k)
-        assert (selected.arrays["chosen"] >= 0).all() and selected.arrays["candidates"].shape[1] == 21
+        theirs = named.arrays.as_dict()
+        for k, v in selected.arrays.as_dict().items():
+            np.testing.assert_array_equal(v, theirs[k], err_msg=k)
+        assert (selected.arrays.chosen >= 0).all() and selected.arrays.candidates.shape[1] == 21
 
 
 def test_candidates_are_recorded_without_changing_the_drive(scene):
     cfg = SimConfig(max_steps=10)
     plain = run_episode(scene, make_agent("ad-mlp"), 0, cfg)
     shown = run_episode(scene, make_agent("ad-mlp"), 0, cfg, selection=SelectionConfig(candidates=True))
-    np.testing.assert_array_equal(plain.arrays["ego_state"], shown.arrays["ego_state"])
-    assert shown.arrays["candidates"].shape[1] == 21 and (shown.arrays["chosen"] == NO_CANDIDATE).all()
-    assert np.isfinite(shown.arrays["candidate_q_true"]).all()
+    np.testing.assert_array_equal(plain.arrays.ego_state, shown.arrays.ego_state)
+    assert shown.arrays.candidates.shape[1] == 21 and (shown.arrays.chosen == NO_CANDIDATE).all()
+    assert np.isfinite(shown.arrays.candidate_q_true).all()
 
 
 def test_the_oracle_reranks_an_mpa_agents_own_candidates(scene):

@@ -21,9 +21,9 @@ SEEDS = (0, 1, 2)
 def assert_same_record(alone, batched) -> None:
     assert alone.meta == batched.meta
     assert alone.agent_names == batched.agent_names
-    assert sorted(alone.arrays) == sorted(batched.arrays)
-    for key, value in alone.arrays.items():
-        other = batched.arrays[key]
+    others = batched.arrays.as_dict()
+    for key, value in alone.arrays.as_dict().items():
+        other = others[key]
         assert value.dtype == other.dtype and value.shape == other.shape, key
         assert np.array_equal(value, other, equal_nan=True), key
 
@@ -51,6 +51,15 @@ def test_batch_equals_alone(straight, names):
     assert [(r.meta["agent"], r.meta["seed"]) for r in records] == [(n, s) for n in names for s in SEEDS]
     for rec in records:
         assert_same_record(_alone(straight, rec.meta["agent"], rec.meta["seed"], cfg), rec)
+
+
+def test_a_batch_of_eight_equals_alone(straight):
+    """8 worlds: the default batch of ``mpa eval`` (160 adapter chains in one denoising batch)."""
+    cfg = SimConfig(max_steps=3)
+    seeds = tuple(range(8))
+    records = run_batch(straight, [WorldGroup("mpa:ltf", make_agent("mpa:ltf"), seeds)], cfg)
+    for rec in records:
+        assert_same_record(_alone(straight, "mpa:ltf", rec.meta["seed"], cfg), rec)
 
 
 @pytest.mark.slow

@@ -43,9 +43,9 @@ def test_imported_scene_round_trips_and_drives(tmp_path, us101):
     loaded = load_scene(folder)
     assert len(loaded.splats) == len(us101.splats) and len(loaded.ground_points) > 1000
     rec = run_episode(loaded, make_agent("route-follower"), seed=0)
-    assert rec.meta["termination"] == "route_complete" and not rec.arrays["collision"].any()
+    assert rec.meta["termination"] == "route_complete" and not rec.arrays.collision.any()
     # recordings end after ~3 s; the agents go on with IDM and stay on the road
-    assert rec.arrays["agent_valid"][-1].sum() > 0
+    assert rec.arrays.agent_valid[-1].sum() > 0
 
 
 def test_recorded_vehicle_as_ego():

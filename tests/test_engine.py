@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -117,8 +119,8 @@ def test_idm_follows_leader_without_collision():
     rows[0, 0] = [30.0, 0.0, 0.0, 2.0]
     scene = straight_scene([car("lead", "idm", lanes=["l0"], v0=3.0)], rows, steps=200)
     rec = run_episode(scene, make_agent("route-follower"), seed=0, config=SimConfig(max_steps=120))
-    assert not rec.arrays["collision"].any()
-    gaps = rec.arrays["agent_boxes"][:, 0, 0] - rec.arrays["ego_box"][:, 0]
+    assert not rec.arrays.collision.any()
+    gaps = rec.arrays.agent_boxes[:, 0, 0] - rec.arrays.ego_box[:, 0]
     assert gaps.min() > 3.75  # half lengths 2.25 + 1.5 plus some room
 
 
@@ -131,9 +133,9 @@ def test_same_seed_same_numbers_and_seed_matters():
     a = run_episode(scene, make_agent("route-follower"), seed=5, config=cfg)
     b = run_episode(scene, make_agent("route-follower"), seed=5, config=cfg)
     c = run_episode(scene, make_agent("route-follower"), seed=6, config=cfg)
-    for k in a.arrays:
-        np.testing.assert_array_equal(a.arrays[k], b.arrays[k])
-    assert not np.array_equal(a.arrays["agent_boxes"], c.arrays["agent_boxes"])
+    for f in dataclasses.fields(a.arrays):
+        np.testing.assert_array_equal(getattr(a.arrays, f.name), getattr(b.arrays, f.name), err_msg=f.name)
+    assert not np.array_equal(a.arrays.agent_boxes, c.arrays.agent_boxes)
 
 
 def test_attacker_closes_in_on_the_ego():

@@ -39,7 +39,7 @@ def test_each_layout_builds_with_splat_derived_geometry(layout, tmp_path):
     assert len(loaded.ground_points) > 1000 and len(loaded.obstacle_points) > 1000
     assert loaded.meta["layout"] == layout
     rec = run_episode(loaded, make_agent("route-follower"), seed=0)
-    assert rec.meta["termination"] == "route_complete" and not rec.arrays["collision"].any()
+    assert rec.meta["termination"] == "route_complete" and not rec.arrays.collision.any()
 
 
 def test_ego_driving_into_a_building_is_a_static_collision():
@@ -107,7 +107,7 @@ def test_default_suite_matches_the_manifest_and_is_feasible(default_suite):
         scene = load_scene(out / r["id"])
         rec = run_episode(scene, make_agent("route-follower"), seed=0)
         assert rec.meta["termination"] == "route_complete", r["id"]
-        assert rec.meta["metrics"]["rc"] == 100.0 and not rec.arrays["collision"].any(), r["id"]
+        assert rec.meta["metrics"]["rc"] == 100.0 and not rec.arrays.collision.any(), r["id"]
         if r["split"] == "safety_critical":
             naive = run_episode(scene, RouteFollower(ignore_agents=True), seed=0)
             assert naive.meta["termination"] == "collision_agent", r["id"]

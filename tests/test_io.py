@@ -90,9 +90,7 @@ def test_record_round_trip_and_hugsim_export_import_scores(tmp_path, episode):
     loaded = EpisodeRecord.load(tmp_path / "rec")
     ours = score_episode(loaded.to_scoring()).as_dict()
     assert ours == pytest.approx(episode.meta["metrics"])
-    write_hugsim(
-        tmp_path / "h", loaded.hugsim_frames(), loaded.arrays["ground_points"], loaded.arrays["obstacle_points"]
-    )
+    write_hugsim(tmp_path / "h", loaded.hugsim_frames(), loaded.arrays.ground_points, loaded.arrays.obstacle_points)
     theirs = score_episode(episode_from_hugsim(tmp_path / "h")).as_dict()
     for k in ours:
         assert theirs[k] == pytest.approx(ours[k], abs=1e-6), k

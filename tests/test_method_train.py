@@ -64,9 +64,9 @@ def test_mpa_agent_drives_and_records_learned_and_oracle_q(trained):
         assert view.chosen == (best if view.totals[best] > view.totals[0] + 1.0 else 0)
         np.testing.assert_allclose(view.candidates[0], view.base_plan)
     rec = d.finish()
-    assert rec.arrays["candidate_q"].shape == (4, 9, 4)
-    assert np.isfinite(rec.arrays["candidate_q_true"]).all()  # the oracle's Q beside the learned one
-    assert not np.allclose(rec.arrays["candidate_q"], rec.arrays["candidate_q_true"])
+    assert rec.arrays.candidate_q.shape == (4, 9, 4)
+    assert np.isfinite(rec.arrays.candidate_q_true).all()  # the oracle's Q beside the learned one
+    assert not np.allclose(rec.arrays.candidate_q, rec.arrays.candidate_q_true)
     with pytest.raises(InputError, match="adapter checkpoint"):
         MPAAgent.from_name("mpa:ltf", assets=trained / "mpa")
 

@@ -93,7 +93,7 @@ def test_policy_agent_drives_closed_loop(tiny_data, tmp_path):
     agent = PolicyAgent(load_policy(tmp_path / "m"))
     rec = run_episode(load_scene(resolve_scene("straight_lead")), agent, seed=0, config=SimConfig(max_steps=20))
     assert rec.num_steps == 20 or rec.meta["termination"] != "running"
-    assert rec.arrays["ego_state"][-1, 0] > rec.arrays["ego_state"][0, 0] + 5.0  # it drives forward
+    assert rec.arrays.ego_state[-1, 0] > rec.arrays.ego_state[0, 0] + 5.0  # it drives forward
 
 
 def test_constant_training_features_do_not_explode_at_deployment():

@@ -189,7 +189,7 @@ def test_live_panel_equals_mpa_score_of_the_same_steps(demo):
     assert all(same(a, b) for a, b in zip(shown, prefix_results(ep)))
     assert same(shown[-1], rec.meta["metrics"])
     assert live.frames[-1].trail.shape == (len(shown), 2)
-    np.testing.assert_array_equal(live.frames[3].trail, rec.arrays["ego_box"][:4, :2])
+    np.testing.assert_array_equal(live.frames[3].trail, rec.arrays.ego_box[:4, :2])
 
 
 def test_live_panel_of_a_colliding_drive_equals_its_partial_records(demo, monkeypatch):

@@ -132,8 +132,9 @@ def test_viewer_driven_episode_equals_the_cli_episode(tmp_path, demo):
 
     cli = EpisodeRecord.load(out)
     assert cli.num_steps == viewer.num_steps
-    for key in viewer.arrays:
-        np.testing.assert_array_equal(cli.arrays[key], viewer.arrays[key], err_msg=key)
+    shown = viewer.arrays.as_dict()
+    for key, value in cli.arrays.as_dict().items():
+        np.testing.assert_array_equal(value, shown[key], err_msg=key)
 
 
 def test_changing_weights_reranks_the_current_candidates(demo):
@@ -312,8 +313,8 @@ def test_mpa_agent_in_the_viewer_shows_learned_and_oracle_q(tmp_path, demo):
 
     # ranked as the agent ranks: without the progress term (its default multiplier 0)
     w_agent = PrincipleWeights().as_array() * [0, 1, 1, 1]
-    oracle_choice = np.argmax(a["candidate_q_true"] @ w_agent, -1)
-    expected = [i for i in range(rec.num_steps) if oracle_choice[i] != a["chosen"][i]]
+    oracle_choice = np.argmax(a.candidate_q_true @ w_agent, -1)
+    expected = [i for i in range(rec.num_steps) if oracle_choice[i] != a.chosen[i]]
     assert live.disagreements() == expected
     rec.save(tmp_path / "rec")
     from mpa.records.episode import EpisodeRecord
@@ -322,4 +323,4 @@ def test_mpa_agent_in_the_viewer_shows_learned_and_oracle_q(tmp_path, demo):
     assert replay.disagreements() == expected
     f0 = replay.frame(0)
     w = w_agent
-    assert f0.oracle_breakdown(f0.chosen)["total"] == pytest.approx(a["candidate_q_true"][0, a["chosen"][0]] @ w)
+    assert f0.oracle_breakdown(f0.chosen)["total"] == pytest.approx(a.candidate_q_true[0, a.chosen[0]] @ w)

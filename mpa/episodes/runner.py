@@ -12,7 +12,7 @@ from mpa.config import SimConfig
 from mpa.counterfactual.oracle import OracleAgent, rank
 from mpa.errors import InputError
 from mpa.metrics.hugsim import score_episode
-from mpa.records.episode import STEP_KEYS, EpisodeRecord
+from mpa.records.episode import STEP_KEYS, EpisodeRecord, RecordArrays
 from mpa.scene.model import Scene
 from mpa.sim.boxes import boxes7
 from mpa.sim.engine import Engine
@@ -78,10 +78,10 @@ class EpisodeRecorder:
         eng = self.engine
         a = eng.scene.num_agents
         h = eng.config.plan_horizon
-        arrays = {k: np.asarray(v) for k, v in self.rows.items()}
-        arrays["agent_boxes"] = arrays["agent_boxes"].reshape(-1, a, 7)
-        arrays["agent_valid"] = arrays["agent_valid"].reshape(-1, a).astype(np.uint8)
-        arrays["collision"] = arrays["collision"].astype(np.uint8)
+        rows = {k: np.asarray(v) for k, v in self.rows.items()}
+        rows["agent_boxes"] = rows["agent_boxes"].reshape(-1, a, 7)
+        rows["agent_valid"] = rows["agent_valid"].reshape(-1, a).astype(np.uint8)
+        rows["collision"] = rows["collision"].astype(np.uint8)
         k = max((len(c) for c in self.candidates), default=0)
         t = len(self.candidates)
         cand = np.zeros((t, k, h, 2))
@@ -92,7 +92,8 @@ class EpisodeRecorder:
             cand[i, :n], q[i, :n] = self.candidates[i], self.candidate_q[i]
             if len(self.candidate_q_true[i]):
                 qt[i, :n] = self.candidate_q_true[i]
-        arrays.update(
+        arrays = RecordArrays(
+            **rows,
             candidates=cand,
             candidate_q=q,
             candidate_q_true=qt,
@@ -110,7 +111,7 @@ class EpisodeRecorder:
         fm = np.zeros((t, 5))
         fm[score.frame_index, :4] = score.frame_metrics
         fm[score.frame_index, 4] = score.frame_score
-        rec.arrays["frame_metrics"] = fm
+        rec.arrays = rec.arrays.replace(frame_metrics=fm)
         rec.meta["metrics"] = score.as_dict()
         return rec
 

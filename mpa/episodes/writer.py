@@ -71,11 +71,11 @@ def frames_csv(record: EpisodeRecord) -> str:
         w.writerow(
             [
                 i,
-                a["timestamps"][i],
-                *a["frame_metrics"][i].round(6),
-                a["rc"][i],
-                int(a["collision"][i]),
-                *a["rewards"][i].round(6),
+                a.timestamps[i],
+                *a.frame_metrics[i].round(6),
+                a.rc[i],
+                int(a.collision[i]),
+                *a.rewards[i].round(6),
             ]
         )
     return buf.getvalue()
@@ -95,7 +95,7 @@ def write_episode(
     write_text(folder / FRAMES_CSV, frames_csv(record))
     if hugsim:
         a = record.arrays
-        write_hugsim(folder / HUGSIM_DIR, record.hugsim_frames(), a["ground_points"], a["obstacle_points"])
+        write_hugsim(folder / HUGSIM_DIR, record.hugsim_frames(), a.ground_points, a.obstacle_points)
     if scene is not None:
         from mpa.records.figures import render_episode_png
 

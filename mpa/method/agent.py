@@ -226,9 +226,8 @@ class MPAAgent(Agent):
         step, crc = int(state.step[0]), zlib.crc32(engine.scene.id.encode())
         streams = [[int(s), step, crc] for s in self._seeds]  # each world's random stream this step
         pol = self.base.policy
-        outs = [pol.forward(torch.as_tensor(images[i : i + 1]), torch.as_tensor(feats[i : i + 1])) for i in range(b)]
-        waypoints = torch.cat([o["waypoints"] for o in outs])
-        latent = torch.cat([o["latent"] for o in outs])
+        out = pol.forward_worlds(torch.as_tensor(images), torch.as_tensor(feats))
+        waypoints, latent = out["waypoints"], out["latent"]
         base_plan = waypoints.double().numpy()  # (B, H, 2)
         w = self.weight_scale * (1.0 if weights is None else np.asarray(weights, float))
         on = self.enabled & (True if enabled is None else np.asarray(enabled, bool))

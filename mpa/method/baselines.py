@@ -96,6 +96,10 @@ class DiffusionPlanner(nn.Module):
         twin._calls = 0
         return twin
 
+    def predict_worlds(self, images: np.ndarray, ego: np.ndarray) -> np.ndarray:
+        """One ``predict`` call per world (each a draw of its own, as B calls one after another)."""
+        return np.concatenate([self.predict(images[i : i + 1], ego[i : i + 1]) for i in range(len(ego))])
+
     @torch.no_grad()
     def predict(self, images: np.ndarray, ego: np.ndarray) -> np.ndarray:
         """One DDIM sample per world; the noise is seeded by (config seed, call count), so an

@@ -122,7 +122,8 @@ class QModel(nn.Module):
     def scene(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Frozen encoding of (B, 6, H, W, 3) uint8 images: tokens (B, T, C) and the predicted
         BEV raster as probabilities (B, 6, S, S)."""
-        # one world at a time: a world's encoding must not depend on the batch (BLAS rows)
+        # one world at a time: a world's encoding must not depend on the batch (the BEV lift's
+        # attention and the BEV head's convolutions differ in the last bits between 1 and B)
         parts = [self.encoder(images[i : i + 1]) for i in range(len(images))]
         tokens, logits = torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
         return tokens, torch.sigmoid(logits)

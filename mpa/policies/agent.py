@@ -93,7 +93,9 @@ class PolicyAgent(Agent):
 
     def act(self, engine, state, weights=None, enabled=None) -> Decision:
         images, feats = self.observe(engine, state)
-        # one world at a time: a policy's output for a world must not depend on the batch
+        if all(p is self.policy for p in self._policies):  # one policy for all worlds
+            return Decision.of_plans(self.policy.predict_worlds(images, feats))
+        # a seeded copy per world: each predicts its own world
         plans = [p.predict(images[b : b + 1], feats[b : b + 1]) for b, p in enumerate(self._policies)]
         return Decision.of_plans(np.concatenate(plans))
 

@@ -94,6 +94,25 @@ class BasePolicy(nn.Module):
         own returns a seeded copy sharing the weights)."""
         return self
 
+    def forward_worlds(self, images: torch.Tensor, ego: torch.Tensor) -> dict[str, torch.Tensor]:
+        """``forward`` for the B worlds of a batched episode, each world's outputs bit-identical to
+        its own ``forward``: one world at a time. BLAS computes one row with another kernel than
+        many (the small MLPs), and the attention kernels' blocking depends on the batch (the Q
+        model's BEV lift differs in the last bits between one world and three), so no part of a
+        world's forward pass is batched with other worlds'."""
+        outs = [self.forward(images[i : i + 1], ego[i : i + 1]) for i in range(len(ego))]
+        return {k: torch.cat([o[k] for o in outs]) for k in outs[0]}
+
+    @torch.no_grad()
+    def predict_worlds(self, images: np.ndarray, ego: np.ndarray) -> np.ndarray:
+        """``predict`` for B worlds through ``forward_worlds`` (each world as alone)."""
+        if ego.ndim != 2 or ego.shape[1] != self.cfg.ego_dim:
+            raise InputError(f"ego features must be (B, {self.cfg.ego_dim}), got {ego.shape}")
+        dev = self.ego_mean.device
+        images = torch.as_tensor(images, device=dev)
+        out = self.forward_worlds(images, torch.as_tensor(ego, device=dev, dtype=torch.float32))
+        return out["waypoints"].cpu().numpy().astype(np.float64)
+
     def encode(self, images: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
         return self.forward(images, ego)["latent"]
 

@@ -32,7 +32,7 @@ def render_episode_png(
     record: EpisodeRecord, scene: Scene, path: str | Path, px_per_m: float = 4.0, margin: float = 15.0
 ) -> Path:
     a = record.arrays
-    ego = a["ego_state"]
+    ego = a.ego_state
     pts = [scene.route, ego[:, :2]]
     lo = np.min([p.min(0) for p in pts], 0) - margin
     hi = np.max([p.max(0) for p in pts], 0) + margin
@@ -44,28 +44,28 @@ def render_episode_png(
     for lane in scene.lanes:
         cv2.polylines(img, [px(lane.centerline)], False, LANE, 1, cv2.LINE_AA)
     cv2.polylines(img, [px(scene.route)], False, ROUTE, 3, cv2.LINE_AA)
-    valid = a["agent_valid"].astype(bool)
+    valid = a.agent_valid.astype(bool)
     for j, name in enumerate(record.agent_names):
-        tr = a["agent_boxes"][valid[:, j], j, :2]
+        tr = a.agent_boxes[valid[:, j], j, :2]
         if len(tr) > 1:
             cv2.polylines(img, [px(tr)], False, PED if name == "pedestrian" else CAR, 1, cv2.LINE_AA)
     step = max(len(ego) // 12, 1)
     for t in range(0, len(ego), step):
-        world = ego_to_world(a["plan"][t][None], ego[t, :3][None])[0]
+        world = ego_to_world(a.plan[t][None], ego[t, :3][None])[0]
         cv2.polylines(img, [px(np.vstack([ego[t, :2], world]))], False, PLAN, 1, cv2.LINE_AA)
     cv2.polylines(img, [px(ego[:, :2])], False, EGO, 2, cv2.LINE_AA)
     last = len(ego) - 1
     for j, name in enumerate(record.agent_names):
         if valid[last, j]:
-            b = a["agent_boxes"][last, j]
+            b = a.agent_boxes[last, j]
             cv2.fillPoly(
                 img,
                 [px(box_corners(planar_of(b)))],
                 PED if name == "pedestrian" else CAR,
                 cv2.LINE_AA,
             )
-    eb = a["ego_box"][last]
-    colour = COLLIDE if a["collision"][last] else EGO
+    eb = a.ego_box[last]
+    colour = COLLIDE if a.collision[last] else EGO
     cv2.fillPoly(img, [px(box_corners(planar_of(eb)))], colour, cv2.LINE_AA)
     m = record.meta.get("metrics", {})
     lines = [

@@ -44,11 +44,11 @@ def write_rrd(
             static=True,
         )
     names = record.agent_names
-    fm = a["frame_metrics"]
+    fm = a.frame_metrics
     for t in range(record.num_steps):
         rec.set_time("step", sequence=t)
-        rec.set_time("time", duration=float(a["timestamps"][t]))
-        e = a["ego_box"][t]
+        rec.set_time("time", duration=float(a.timestamps[t]))
+        e = a.ego_box[t]
         rec.log(
             "world/ego",
             rr.Boxes3D(
@@ -58,8 +58,8 @@ def write_rrd(
                 colors=[240, 120, 20],
             ),
         )
-        valid = a["agent_valid"][t].astype(bool)
-        b = a["agent_boxes"][t][valid]
+        valid = a.agent_valid[t].astype(bool)
+        b = a.agent_boxes[t][valid]
         if len(b):
             rec.log(
                 "world/agents",
@@ -70,15 +70,15 @@ def write_rrd(
                     labels=[n for n, v in zip(names, valid) if v],
                 ),
             )
-        pose = a["ego_state"][t, :3]
-        plan = ego_to_world(a["plan"][t][None], pose[None])[0]
+        pose = a.ego_state[t, :3]
+        plan = ego_to_world(a.plan[t][None], pose[None])[0]
         rec.log(
             "world/plan",
             rr.LineStrips3D([np.c_[np.vstack([pose[:2], plan]), np.full(len(plan) + 1, 0.3)]], colors=[255, 255, 255]),
         )
-        cands = a["candidates"][t]
+        cands = a.candidates[t]
         if len(cands) and np.abs(cands).sum() > 0:
-            q = np.nan_to_num(a["candidate_q"][t]).sum(-1)
+            q = np.nan_to_num(a.candidate_q[t]).sum(-1)
             x = (q - q.min()) / max(np.ptp(q), 1e-9)
             colors = np.stack([255 * (1 - x), 255 * x, np.full_like(x, 40)], -1).astype(np.uint8)
             world = ego_to_world(cands, np.broadcast_to(pose, (len(cands), 3)))
@@ -87,11 +87,11 @@ def write_rrd(
             )
         for i, k in enumerate(("nc", "dac", "ttc", "com", "score")):
             rec.log(f"metrics/{k}", rr.Scalars(float(fm[t, i])))
-        rec.log("metrics/rc", rr.Scalars(float(a["rc"][t])))
+        rec.log("metrics/rc", rr.Scalars(float(a.rc[t])))
         if renderer is not None:
             outs = renderer.render(
-                a["ego_state"][t],
-                np.c_[a["agent_boxes"][t][:, [Box.X, Box.Y]], a["agent_boxes"][t][:, Box.YAW], np.zeros(len(names))],
+                a.ego_state[t],
+                np.c_[a.agent_boxes[t][:, [Box.X, Box.Y]], a.agent_boxes[t][:, Box.YAW], np.zeros(len(names))],
                 valid,
                 *camera_hw,
             )
