@@ -5,8 +5,8 @@ paid as a user pays them), results in bench/results_eval.json:
 
 * ``decision``: the mean decision time (the agent's ``act``) per world-step of ``mpa:ltf`` and
   ``ltf`` with B = 1 and B = 8 worlds of the straight demo scene (steps 2..N, after warm-up).
-* ``cli``: ``mpa eval`` of 4 episodes (the 2 demo scenes x 2 seeds) against 4 separate
-  ``mpa sim run`` calls of the same episodes; wall time of the commands.
+* ``cli``: ``mpa eval`` of 4 episodes (the straight demo scene, 4 seeds: one batch of 4 worlds)
+  against 4 separate ``mpa sim run`` calls of the same episodes; wall time of the commands.
 * ``throughput``: episodes per hour of ``mpa eval`` (2 demo scenes x 8 seeds) for each agent,
   batch 1 / 8, 1 / 2 workers, on a quiet machine and beside one busy process (a Python loop
   burning a core), and the projected wall time of the full benchmark (every split of the suite,
@@ -92,20 +92,23 @@ def decision(agents: list[str], steps: int, seed: int) -> list[dict]:
 
 
 def cli(agent: str, steps: int, seed: int) -> dict:
-    """4 episodes (the 2 demo scenes x 2 seeds): 4 ``mpa sim run`` calls against one ``mpa eval``."""
+    """4 episodes of the straight demo scene (seeds seed..seed+3): 4 ``mpa sim run`` calls against
+    one ``mpa eval`` (which runs them as one batch of 4 worlds)."""
+    import shutil
+
     mpa = [sys.executable, "-m", "mpa.cli"]
-    seeds = [seed, seed + 1]
+    seeds = [str(s) for s in range(seed, seed + 4)]
     with tempfile.TemporaryDirectory() as tmp:
+        shutil.copytree(REPO / "scenes" / "demo" / DEMO[0], f"{tmp}/scenes/{DEMO[0]}")
         separate = sum(
             _run(
-                [*mpa, "sim", "run", "--agent", agent, "--scene", scene, "--seed", str(s), "--max-steps", str(steps)]
-                + ["--out", f"{tmp}/{scene}{s}"]
+                [*mpa, "sim", "run", "--agent", agent, "--scene", DEMO[0], "--seed", s, "--max-steps", str(steps)]
+                + ["--out", f"{tmp}/run{s}"]
             )
-            for scene in DEMO
             for s in seeds
         )
         batched = _run(
-            [*mpa, "eval", "--agents", agent, "--scenes", str(REPO / "scenes" / "demo"), "--seeds", *map(str, seeds)]
+            [*mpa, "eval", "--agents", agent, "--scenes", f"{tmp}/scenes", "--seeds", *seeds]
             + ["--max-steps", str(steps), "--out", f"{tmp}/eval"]
         )
     row = {"agent": agent, "episodes": 4, "steps": steps, "separate_s": separate, "eval_s": batched}
@@ -114,34 +117,45 @@ def cli(agent: str, steps: int, seed: int) -> dict:
     return row
 
 
-def throughput(agents: list[str], steps: int, seed: int) -> list[dict]:
+#: (agent, busy, workers, batch) of the throughput table: every setting quiet for mpa:ltf and
+#: ltf, and beside a busy process for the batched settings
+SETTINGS = [
+    *[(a, 0, w, b) for a in ("mpa:ltf", "ltf") for w in (1, 2) for b in (1, 8)],
+    *[(a, 1, w, 8) for a in ("mpa:ltf", "ltf") for w in (1, 2)],
+    ("mpa:ltf", 1, 1, 1),
+]
+
+
+def throughput(steps: int, seed: int, done: list[dict], save) -> list[dict]:
+    """The settings not in ``done`` yet, each saved as it finishes (the run resumes)."""
     mpa = [sys.executable, "-m", "mpa.cli"]
     seeds = [str(s) for s in range(seed, seed + 8)]
-    rows = []
-    for agent in agents:
-        for busy in (0, 1):
-            for workers in (1, 2):
-                for batch in (1, 8):
-                    with tempfile.TemporaryDirectory() as tmp:
-                        cmd = [*mpa, "eval", "--agents", agent, "--scenes", str(REPO / "scenes" / "demo")]
-                        cmd += ["--seeds", *seeds, "--max-steps", str(steps), "--out", f"{tmp}/e"]
-                        cmd += ["--workers", str(workers), "--batch", str(batch)]
-                        wall = _run(cmd, busy)
-                        rows_done = [json.loads(p.read_text()) for p in Path(tmp).glob("e/episodes/*/*/*/metrics.json")]
-                    world_steps = sum(int(r["steps"]) for r in rows_done)
-                    row = {
-                        "agent": agent,
-                        "busy": busy,
-                        "workers": workers,
-                        "batch": batch,
-                        "episodes": len(rows_done),
-                        "world_steps": world_steps,
-                        "wall_s": wall,
-                        "episodes_per_hour": 3600 * len(rows_done) / wall,
-                        "world_steps_per_hour": 3600 * world_steps / wall,
-                    }
-                    rows.append(row)
-                    print(json.dumps(row), file=sys.stderr)
+    rows = list(done)
+    have = {(r["agent"], r["busy"], r["workers"], r["batch"]) for r in rows}
+    for agent, busy, workers, batch in SETTINGS:
+        if (agent, busy, workers, batch) in have:
+            continue
+        with tempfile.TemporaryDirectory() as tmp:
+            cmd = [*mpa, "eval", "--agents", agent, "--scenes", str(REPO / "scenes" / "demo")]
+            cmd += ["--seeds", *seeds, "--max-steps", str(steps), "--out", f"{tmp}/e"]
+            cmd += ["--workers", str(workers), "--batch", str(batch)]
+            wall = _run(cmd, busy)
+            rows_done = [json.loads(p.read_text()) for p in Path(tmp).glob("e/episodes/*/*/*/metrics.json")]
+        world_steps = sum(int(r["steps"]) for r in rows_done)
+        row = {
+            "agent": agent,
+            "busy": busy,
+            "workers": workers,
+            "batch": batch,
+            "episodes": len(rows_done),
+            "world_steps": world_steps,
+            "wall_s": wall,
+            "episodes_per_hour": 3600 * len(rows_done) / wall,
+            "world_steps_per_hour": 3600 * world_steps / wall,
+        }
+        rows.append(row)
+        save(rows)
+        print(json.dumps(row), file=sys.stderr)
     return rows
 
 
@@ -165,6 +179,8 @@ def projection(rows: list[dict]) -> dict:
             rate[key] = r["world_steps_per_hour"]
     out = {}
     for workers, batch in ((1, 1), (2, 1), (2, 8)):
+        if ("mpa", workers, batch) not in rate or ("policy", workers, batch) not in rate:
+            continue
         hours = 0.0
         for part, seeds in (("main", cfg.seeds), ("ablations", cfg.ablation_seeds)):
             p = PRESETS[part]
@@ -194,11 +210,18 @@ def main(
         results["decision"] = {"steps": steps, "rows": decision(agents, max(steps, 6), seed)}
     if "cli" in part:
         results["cli"] = cli("mpa:ltf", steps, seed)
-    if "throughput" in part:
-        rows = throughput(agents, steps, seed)
-        results["throughput"] = {"steps": steps, "rows": rows, "projection": projection(rows)}
     results["command"] = "python -m bench.bench_eval " + " ".join(sys.argv[1:])
-    RESULTS.write_text(json.dumps(results, indent=1) + "\n")
+
+    def save(rows=None) -> None:
+        if rows is not None:
+            results["throughput"] = {"steps": steps, "rows": rows, "projection": projection(rows)}
+        RESULTS.write_text(json.dumps(results, indent=1) + "\n")
+
+    if "throughput" in part:
+        old = results.get("throughput", {})
+        done = old.get("rows", []) if old.get("steps") == steps else []
+        save(throughput(steps, seed, done, save))
+    save()
     print(json.dumps(results, indent=1))
 
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 import time
 from pathlib import Path
 
@@ -91,11 +90,10 @@ def counterfactual_generate(
     seed: int = typer.Option(0, min=0, max=MAX_SEED, help="random seed (augmentation noise)"),
 ) -> None:
     """Beam-search counterfactual branches of the base agent and store transitions (zarr)."""
-    from rich.progress import Progress
-
     from mpa.counterfactual.generate import GenerateConfig, generate
+    from mpa.progress import ProgressReport
     from mpa.registry import make_agent
-    from mpa.scene.catalog import list_scenes
+    from mpa.scene.catalog import list_scenes, unbuilt
 
     try:
         if (split is None) == (scenes is None):
@@ -105,7 +103,10 @@ def counterfactual_generate(
         if out.exists() and not out.is_dir():
             raise MPAError(f"--out {out}: is a file, expected a folder")
         if split is not None:
-            folders = [Path(e["path"]) for e in list_scenes() if e["split"] == split]
+            entries = list_scenes()
+            if unbuilt(entries, split):
+                raise MPAError(unbuilt(entries, split))
+            folders = [Path(e["path"]) for e in entries if e["split"] == split]
         elif not scenes.exists():
             raise MPAError(f"--scenes {scenes}: no such folder")
         elif not scenes.is_dir():
@@ -118,15 +119,14 @@ def counterfactual_generate(
         if not folders:
             raise MPAError(f"no built scenes in {'split ' + split if split else scenes}")
         make_agent(base)  # fail early on a checkpoint that does not load
-        with Progress(disable=not sys.stderr.isatty()) as bar:
-            task = bar.add_task("counterfactual shards", total=len(folders))
+        with ProgressReport("counterfactual shards", total=len(folders)) as bar:
             manifest = generate(
                 folders,
                 out,
                 cfg,
                 workers=workers,
                 ray_address=ray,
-                progress=lambda: bar.advance(task),
+                progress=lambda: bar.advance(),
                 make_agent=make_agent,
             )
     except (MPAError, KeyError) as exc:
@@ -183,10 +183,9 @@ def dataset_build(
     seed: int = typer.Option(0, min=0, max=MAX_SEED, help="random seed (recorded; the build is deterministic)"),
 ) -> None:
     """Render the expert dataset of a split: cameras, ego features, waypoints, auxiliary GT."""
-    from rich.progress import Progress
-
     from mpa.policies.dataset import build_dataset, check_build_options, check_target
-    from mpa.scene.catalog import list_scenes
+    from mpa.progress import ProgressReport
+    from mpa.scene.catalog import list_scenes, unbuilt
     from mpa.storage.outputs import claim_output
 
     try:
@@ -200,20 +199,18 @@ def dataset_build(
         folders = [Path(e["path"]) for e in list_scenes() if e["split"] == split]
         if not folders:
             raise MPAError(f"no scenes in split {split!r}")
-        missing = [f for f in folders if not (f / "scene.json").is_file()]
-        if missing:
-            raise MPAError(f"{len(missing)} scenes of split {split!r} are not built; run `mpa scenes build --seed 0`")
+        if unbuilt(list_scenes(), split):
+            raise MPAError(unbuilt(list_scenes(), split))
         if holdout >= len(folders):
             raise MPAError(f"--holdout {holdout} leaves no training scenes (split {split!r} has {len(folders)})")
         train, val = folders[: len(folders) - holdout], folders[len(folders) - holdout :]
         claim_output(out, "mpa dataset build", legacy=("train.zarr", "val.zarr"))
         check_target(out / "train.zarr")  # a foreign folder there is refused before any rendering
         check_target(out / "val.zarr")
-        with Progress(disable=not sys.stderr.isatty()) as bar:
-            task = bar.add_task("rendering expert frames", total=len(folders))
-            build_dataset(train, out / "train.zarr", hw, stride, seed, split, progress=lambda: bar.advance(task))
+        with ProgressReport("rendering expert frames", total=len(folders)) as bar:
+            build_dataset(train, out / "train.zarr", hw, stride, seed, split, progress=lambda: bar.advance())
             if val:
-                build_dataset(val, out / "val.zarr", hw, stride, seed, split, progress=lambda: bar.advance(task))
+                build_dataset(val, out / "val.zarr", hw, stride, seed, split, progress=lambda: bar.advance())
     except (MPAError, ValueError) as exc:
         _fail(exc)
     typer.echo(json.dumps({"train": str(out / "train.zarr"), "val": str(out / "val.zarr"), "scenes": len(folders)}))
@@ -225,12 +222,11 @@ app.add_typer(train_app, name="train")
 
 def _train_run(label: str, epochs: int, fn) -> dict:
     """Run a training function under a progress bar (one tick per epoch); MPA errors exit 2."""
-    from rich.progress import Progress
+    from mpa.progress import ProgressReport
 
     try:
-        with Progress(disable=not sys.stderr.isatty()) as bar:
-            task = bar.add_task(label, total=epochs)
-            return fn(lambda row: bar.advance(task))
+        with ProgressReport(label, total=epochs, unit="epochs") as bar:
+            return fn(lambda row: bar.advance())
     except MPAError as exc:
         _fail(exc)
 
@@ -378,25 +374,23 @@ def train_base(
     seed: int = typer.Option(0, min=0, max=MAX_SEED, help="random seed"),
 ) -> None:
     """Train a base policy open loop (imitation of the expert waypoints)."""
-    from rich.progress import Progress
-
     from mpa.policies.models import POLICY_NAMES
     from mpa.policies.train import TrainConfig, train_policy
+    from mpa.progress import ProgressReport
 
     if name not in POLICY_NAMES:
         _fail(MPAError(f"unknown policy {name!r}; known: {', '.join(POLICY_NAMES)}"))
     try:
         target = _checkpoint_out(out or _policy_assets() / name)
         _positive(lr, "--lr")
-        with Progress(disable=not sys.stderr.isatty()) as bar:
-            task = bar.add_task(f"training {name}", total=epochs)
+        with ProgressReport(f"training {name}", total=epochs, unit="epochs") as bar:
             info = train_policy(
                 name,
                 data / "train.zarr",
                 target,
                 TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed),
                 data / "val.zarr",
-                progress=lambda row: bar.advance(task),
+                progress=lambda row: bar.advance(),
             )
     except MPAError as exc:
         _fail(exc)
@@ -478,11 +472,10 @@ def sim_run(
     ),
 ) -> None:
     """Run one closed-loop episode; write the record, OUT/metrics.json and OUT/episode.png."""
-    from rich.progress import Progress
-
     from mpa.config import SimConfig
     from mpa.episodes.runner import run_episode
     from mpa.episodes.writer import write_episode
+    from mpa.progress import ProgressReport
     from mpa.registry import make_agent
     from mpa.scene.catalog import resolve_scene
     from mpa.scene.io import load_scene
@@ -506,19 +499,20 @@ def sim_run(
         from mpa.episodes.runner import SelectionConfig
 
         selection = SelectionConfig(mode=select, weights=w, candidates=candidates)
-        with Progress(transient=True, disable=not sys.stderr.isatty()) as bar:
-            task = bar.add_task(f"{sc.id} / {agent}", total=max_steps)
+        t0 = time.perf_counter()
+        with ProgressReport(f"{sc.id} / {agent}", total=max_steps, unit="steps", transient=True) as bar:
             rec = run_episode(
                 sc,
                 driver,
                 seed=seed,
                 config=cfg,
                 agent_name=agent,
-                progress=lambda n: bar.advance(task, n),
+                progress=lambda n: bar.advance(n),
                 selection=selection,
             )
         rec.meta["path"] = str(out)
-        row = write_episode(out, rec, scene=sc, hugsim=export_hugsim)
+        wall = time.perf_counter() - t0  # the episode's wall time (not in the record: it is not reproducible)
+        row = write_episode(out, rec, scene=sc, hugsim=export_hugsim, extra={"wall_seconds": round(wall, 3)})
     except MPAError as exc:
         _fail(exc)
     typer.echo(json.dumps(row))
@@ -611,7 +605,7 @@ def score(
             ep = EpisodeRecord.load(folder).to_scoring()
         t0 = time.perf_counter()
         result = score_episode(ep, strict=True).as_dict()
-        result["seconds"] = time.perf_counter() - t0
+        result["scoring_seconds"] = time.perf_counter() - t0
         bad = [k for k, v in result.items() if not math.isfinite(v)]
         if bad:  # cannot happen after check_scorable; kept so NaN can never be printed
             raise MPAError(f"{ep.source}: metrics {', '.join(bad)} are undefined for this episode")
@@ -631,8 +625,8 @@ def scenes_list(
         0, min=0, max=MAX_SEED, help="listing is deterministic; accepted so every command takes --seed"
     ),
 ) -> None:
-    """List the bundled scenes."""
-    from mpa.scene.catalog import list_scenes
+    """List the bundled scenes: id, split, whether it is built, folder."""
+    from mpa.scene.catalog import list_scenes, unbuilt
 
     try:
         entries = list_scenes()
@@ -642,7 +636,9 @@ def scenes_list(
         typer.echo(json.dumps(entries))
     else:
         for e in entries:
-            typer.echo(f"{e['id']:<24} {e['split']:<8} {e['path']}")
+            typer.echo(f"{e['id']:<32} {e['split']:<16} {'built' if e['built'] else 'not built':<10} {e['path']}")
+    if unbuilt(entries):
+        typer.echo(unbuilt(entries), err=True)
 
 
 @scenes_app.command("build")
@@ -658,8 +654,7 @@ def scenes_build(
     workers: int = typer.Option(2, min=1, max=256, help="worker processes"),
 ) -> None:
     """Build procedural scenes (deterministic from the seed) and their manifest."""
-    from rich.progress import Progress
-
+    from mpa.progress import ProgressReport
     from mpa.scene.catalog import scenes_root
     from mpa.suite import build as suite
 
@@ -675,9 +670,8 @@ def scenes_build(
         from mpa.storage.outputs import claim_output
 
         target = claim_output(out or scenes_root() / "suite", "mpa scenes build", legacy=("manifest.json",))
-        with Progress(disable=not sys.stderr.isatty()) as bar:
-            task = bar.add_task("building scenes", total=len(jobs))
-            results = suite.build_jobs(jobs, target, workers, progress=lambda: bar.advance(task))
+        with ProgressReport("building scenes", total=len(jobs), unit="scenes") as bar:
+            results = suite.build_jobs(jobs, target, workers, progress=lambda: bar.advance())
         in_domain = 0 if count is not None else suite.PRESETS[preset]["in_domain"]
         entries = suite.manifest_entries(results, in_domain)
         suite.write_manifest(target / "manifest.json", entries, preset=preset if count is None else "custom", seed=seed)
@@ -763,7 +757,7 @@ def scenes_build_demo(
 def _eval_scenes(splits, scenes: Path | None, limit: int) -> list[tuple[str, str, str]]:
     """(id, path, split) of the named splits (at most ``limit`` per split, spread over its
     layouts) or of a folder of scene folders."""
-    from mpa.scene.catalog import list_scenes, spread
+    from mpa.scene.catalog import list_scenes, spread, unbuilt
 
     chosen: list[tuple[str, str, str]] = []
     if splits:
@@ -775,9 +769,8 @@ def _eval_scenes(splits, scenes: Path | None, limit: int) -> list[tuple[str, str
             rows = [e for e in entries if e["split"] == s]
             if limit and len(rows) > limit:
                 rows = spread(rows, limit)
-            missing = [e["id"] for e in rows if not (Path(e["path"]) / "scene.json").is_file()]
-            if missing:
-                raise MPAError(f"{len(missing)} scenes of split {s!r} are not built; run `mpa scenes build --seed 0`")
+            if unbuilt(rows, s):
+                raise MPAError(unbuilt(rows, s))
             chosen += [(e["id"], e["path"], s) for e in rows]
     else:
         if not scenes.is_dir():
@@ -824,10 +817,9 @@ def eval_cmd(
     ),
 ) -> None:
     """Closed-loop evaluation of agents on scene splits over seeds: records, tables, summary.json."""
-    from rich.progress import Progress
-
     from mpa.evaluation.run import evaluate
     from mpa.evaluation.tables import write_tables
+    from mpa.progress import ProgressReport
 
     try:
         if preset is not None:
@@ -845,8 +837,7 @@ def eval_cmd(
             raise MPAError("give --splits or --scenes (one of them)")
         chosen = _eval_scenes(splits, scenes, limit)
         total = len(agents) * len(chosen) * len(seeds)
-        with Progress(disable=not sys.stderr.isatty()) as bar:
-            task = bar.add_task("episodes", total=total)
+        with ProgressReport("mpa eval", total=total, unit="episodes") as bar:
             rows = evaluate(
                 list(agents),
                 chosen,
@@ -855,7 +846,7 @@ def eval_cmd(
                 workers,
                 ray,
                 max_steps,
-                progress=lambda r: bar.advance(task),
+                progress=lambda r: bar.advance(),
                 models=tuple(models or ()),
                 batch=batch,
             )
@@ -909,9 +900,8 @@ def benchmark_cmd(
     ray: str = typer.Option(None, help="'auto', an address, or 'local' (a local Ray with --workers CPUs)"),
 ) -> None:
     """The paper's tables, ablations and scaling studies in one resumable run; OUT/report.md."""
-    from rich.progress import Progress
-
     from mpa.evaluation.benchmark import PARTS, BenchmarkConfig, run_benchmark
+    from mpa.progress import ProgressReport
 
     try:
         limits = _split_limits(split_limit)
@@ -941,14 +931,13 @@ def benchmark_cmd(
         chosen = []
         for split in ("in_domain", "unseen", "safety_critical"):
             chosen += _eval_scenes([split], None, limits.get(split, limit))
-        with Progress(disable=not sys.stderr.isatty()) as bar:
-            task = bar.add_task("benchmark", total=None)
+        with ProgressReport("benchmark", total=None) as bar:
             run_benchmark(
                 out,
                 chosen,
                 cfg,
-                progress=lambda r: bar.advance(task),
-                say=lambda msg: bar.update(task, description=msg),
+                progress=lambda r: bar.advance(),
+                say=lambda msg: bar.describe(msg),
             )
     except MPAError as exc:
         _fail(exc)
@@ -980,9 +969,8 @@ def study_cmd(
     workers: int = typer.Option(1, min=1, max=256, help="local worker processes"),
 ) -> None:
     """A scaling study: prepares each point's data and checkpoints, evaluates, plots study.png."""
-    from rich.progress import Progress
-
     from mpa.evaluation.studies import STUDIES, StudyConfig, markdown, quick_training, run_study, study_values
+    from mpa.progress import ProgressReport
 
     try:
         if quick:
@@ -1008,8 +996,7 @@ def study_cmd(
 
         out = claim_output(out or Path("out/studies") / name, "mpa study", legacy=("study.json", "eval"))
         chosen = _eval_scenes(splits, None, limit)
-        with Progress(disable=not sys.stderr.isatty()) as bar:
-            task = bar.add_task(f"study {name}", total=None)
+        with ProgressReport(f"study {name}", total=None) as bar:
             result = run_study(
                 name,
                 out,
@@ -1017,8 +1004,8 @@ def study_cmd(
                 chosen,
                 list(seeds),
                 max_steps,
-                progress=lambda r: bar.advance(task),
-                say=lambda msg: bar.update(task, description=f"study {name}: {msg}"),
+                progress=lambda r: bar.advance(),
+                say=lambda msg: bar.describe(f"study {name}: {msg}"),
             )
     except MPAError as exc:
         _fail(exc)

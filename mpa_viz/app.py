@@ -31,8 +31,9 @@ import numpy as np
 import viser
 
 from mpa.errors import InputError, MPAError
+from mpa.geometry import Box
 from mpa.records.episode import EpisodeRecord
-from mpa.scene.catalog import list_scenes, resolve_scene
+from mpa.scene.catalog import list_scenes, resolve_scene, unbuilt
 from mpa.scene.io import load_scene
 from mpa.sim.rewards import PRINCIPLE_NAMES
 from mpa.storage.names import check_name, is_safe_name
@@ -44,7 +45,20 @@ from mpa_viz.live import LiveSession
 log = logging.getLogger("mpa_viz")
 CAMERA_HW = (90, 160)
 EXPORT_KIND = "mpa viz export"
+VIEW_MODES = ("chase", "top-down", "free")
 MAX_MESSAGE = 400
+
+
+def _zip_folder(folder: Path) -> bytes:
+    """The files of ``folder`` (paths relative to its parent) as a zip archive, in name order."""
+    import io
+    import zipfile
+
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
+        for path in sorted(p for p in folder.rglob("*") if p.is_file()):
+            z.write(path, path.relative_to(folder.parent).as_posix())
+    return buf.getvalue()
 
 
 def _safe_name(text: str) -> str:
@@ -90,6 +104,7 @@ class ViewerApp:
         self.playing = False
         self.scene = None
         self.renderer = None
+        self.unbuilt_note: str | None = None  # set by _entries: how many catalog scenes are not built
         self.guard = ClientGuard(server, self._report_rejection)
         self._build_gui()
         server.on_client_connect(self._place_camera)
@@ -99,13 +114,8 @@ class ViewerApp:
         """The catalog's scenes that exist on disk ([] with a message when the catalog is bad)."""
         try:
             entries = list_scenes()
-            return [
-                e
-                for e in entries
-                if isinstance(e.get("id"), str)
-                and isinstance(e.get("split"), str)
-                and (Path(e["path"]) / "scene.json").is_file()
-            ]
+            self.unbuilt_note = unbuilt(entries)  # the suite of a fresh clone: listed, not built
+            return [e for e in entries if e["built"]]
         except Exception as exc:
             self._error(exc)
             return []
@@ -124,6 +134,8 @@ class ViewerApp:
         with tabs.add_tab("Live"):
             splits = sorted({e["split"] for e in entries}) or ["demo"]
             self.split = gui.add_dropdown("Split", splits, initial_value="demo" if "demo" in splits else splits[0])
+            if self.unbuilt_note:
+                gui.add_markdown(f"Only built scenes are listed. {self.unbuilt_note}.")
             self.scene_dd = gui.add_dropdown("Scene", self._scene_ids(self.split.value, entries) or ["-"])
             self.agent_dd = gui.add_dropdown("Agent", agents)
             self.mode_dd = gui.add_dropdown(
@@ -133,6 +145,12 @@ class ViewerApp:
             self.step_btn = gui.add_button("Step", icon=viser.Icon.PLAYER_TRACK_NEXT)
             self.reset_btn = gui.add_button("Reset", icon=viser.Icon.REFRESH)
             self.cameras_cb = gui.add_checkbox("Cameras", True)
+        self.view_dd = gui.add_dropdown(
+            "View",
+            list(VIEW_MODES),
+            initial_value="chase",
+            hint="chase / top-down follow the ego at your zoom; free: yours",
+        )
         with tabs.add_tab("Replay"):
             self.record_path = gui.add_text("Record folder", "")
             self.open_btn = gui.add_button("Open record")
@@ -518,11 +536,43 @@ class ViewerApp:
             text += f" (oracle's choice: {f.oracle_best})"
         self.metrics_md.content = text
         self._draw_chart(f)
-        if self.cameras_cb.value and self.renderer is not None and self.live is not None:
-            st = self.live.driver.state
-            outs = self.renderer.render(st.ego[0], st.agents[0], st.agent_valid[0], *CAMERA_HW)
-            for name, o in outs.items():
-                self.cam_images[name].image = o.rgb
+        self._follow(f)
+        if self.cameras_cb.value and self.renderer is not None:
+            # live and replay alike: the six views rendered from the splats at the frame's poses
+            ego = np.asarray(f.ego_box, float)[[Box.X, Box.Y, Box.YAW]]
+            agents = np.asarray(f.agent_boxes, float).reshape(-1, 7)[:, [Box.X, Box.Y, Box.YAW]]
+            valid = np.asarray(f.agent_valid, bool).reshape(-1)
+            if len(agents) == len(self.renderer.assets) and np.isfinite(ego).all():
+                outs = self.renderer.render(ego, np.nan_to_num(agents), valid, *CAMERA_HW)
+                for name, o in outs.items():
+                    self.cam_images[name].image = o.rgb
+
+    def _follow(self, f: Frame) -> None:
+        """Move every client's camera with the ego (``View``: chase behind it, top-down above it;
+        free: left alone), keeping the distance the user zoomed to."""
+        mode = self._choice(self.view_dd) if self.view_dd.value in VIEW_MODES else "free"
+        if mode == "free":
+            return
+        x, y, yaw = (float(v) for v in np.asarray(f.ego_box, float)[[Box.X, Box.Y, Box.YAW]])
+        if not np.isfinite([x, y, yaw]).all():
+            return
+        for client in self.server.get_clients().values():
+            try:
+                cam = client.camera
+                dist = float(np.linalg.norm(np.asarray(cam.position) - np.asarray(cam.look_at)))
+                dist = float(np.clip(dist if np.isfinite(dist) else 30.0, 5.0, 400.0))
+                c, s = np.cos(yaw), np.sin(yaw)
+                with client.atomic():
+                    if mode == "chase":  # behind and above, looking ahead along the heading
+                        cam.up_direction = (0.0, 0.0, 1.0)
+                        cam.look_at = (x + 8 * c, y + 8 * s, 0.0)
+                        cam.position = (x + 8 * c - 0.8 * dist * c, y + 8 * s - 0.8 * dist * s, 0.6 * dist)
+                    else:  # top-down, the heading pointing up the screen
+                        cam.up_direction = (c, s, 0.0)
+                        cam.look_at = (x, y, 0.0)
+                        cam.position = (x, y, dist)
+            except Exception:  # a camera is a nicety: never fail a frame for it
+                log.exception("could not move the camera")
 
     def _draw_chart(self, f: Frame) -> None:
         import plotly.graph_objects as go
@@ -572,26 +622,34 @@ class ViewerApp:
 
     def export_record(self, record: EpisodeRecord, client=None) -> dict[str, Path]:
         """The episode folder (``mpa.episodes.writer``: record, metrics.json, frames.csv, hugsim/)
-        in ``out_dir/SCENE_seedN``: built in a temp folder and moved into place; an existing folder
-        is replaced only when it is one of our exports holding nothing but our files."""
-        from mpa.episodes.writer import EPISODE_FILES, write_episode
-        from mpa.storage.outputs import MARKER, owned_by, staged_folder, write_marker
+        in a new folder ``out_dir/AGENT_SCENE_seedN_KKK`` (KKK: the first counter whose folder does
+        not exist: an export never replaces anything); the client gets all its files as one zip."""
+        from mpa.episodes.writer import write_episode
+        from mpa.storage.outputs import staged_folder, write_marker
 
         meta = record.meta if isinstance(record.meta, dict) else {}
-        stem = check_name(_safe_name(f"{meta.get('scene', 'episode')}_seed{meta.get('seed', 0)}"), "export name")
-        folder = (self.out_dir / stem).resolve()
-        if self.out_dir not in folder.parents:
-            raise InputError(f"export path {folder} leaves the output folder {self.out_dir}")
-
-        ours = lambda rel: rel in EPISODE_FILES or rel == MARKER  # noqa: E731
-        with staged_folder(folder, lambda f: owned_by(f, EXPORT_KIND), ours, "a viewer export") as tmp:
-            write_marker(tmp, EXPORT_KIND)
-            write_episode(tmp, record)  # the same episode folder as `mpa sim run` and `mpa eval`
+        stem = f"{meta.get('agent', 'agent')}_{meta.get('scene', 'episode')}_seed{meta.get('seed', 0)}"
+        stem = check_name(_safe_name(stem), "export name")
+        with self.lock:  # one export picks a counter at a time
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            n = 1
+            while (self.out_dir / f"{stem}_{n:03d}").exists() or (self.out_dir / f"{stem}_{n:03d}.zip").exists():
+                n += 1
+            folder = (self.out_dir / f"{stem}_{n:03d}").resolve()
+            if self.out_dir not in folder.parents:
+                raise InputError(f"export path {folder} leaves the output folder {self.out_dir}")
+            with staged_folder(folder, lambda f: False, lambda rel: False, "a new viewer export") as tmp:
+                write_marker(tmp, EXPORT_KIND)
+                write_episode(tmp, record)  # the same episode folder as `mpa sim run` and `mpa eval`
         paths = {"json": folder / "metrics.json", "csv": folder / "frames.csv", "pkl": folder / "hugsim" / "data.pkl"}
+        paths["zip"] = folder.parent / f"{folder.name}.zip"
+        data = _zip_folder(folder)
+        from mpa.storage.atomic import write_bytes
+
+        write_bytes(paths["zip"], data)
         if client is not None:
-            for key in ("json", "csv", "pkl"):
-                client.send_file_download(paths[key].name, paths[key].read_bytes())
-        self.status.content = f"**Exported** to {_md(folder)}"
+            client.send_file_download(paths["zip"].name, data)
+        self.status.content = f"**Exported** to {_md(folder)} (and {_md(paths['zip'].name)})"
         return paths
 
     def open_splats(self, path: str | Path) -> None:

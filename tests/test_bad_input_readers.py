@@ -650,10 +650,28 @@ def test_suite_manifest_and_built_flag(tmp_path):
         tmp_path, {"scenes": [GOOD_ENTRY, {"id": "A_straight_0000", "split": "train", "path": "suite/A_straight_0000"}]}
     )
     rows = list_scenes(root)
-    assert [set(r) for r in rows] == [{"id", "split", "path"}] * 2  # what callers have always received
-    assert [r["built"] for r in list_scenes(root, built=True)] == [True, False]
+    assert [set(r) for r in rows] == [{"id", "split", "path", "built"}] * 2
+    assert [r["built"] for r in rows] == [True, False]
     suite = root / "suite"
     suite.mkdir()
     (suite / "manifest.json").write_text(json.dumps({"scenes": [{**GOOD_ENTRY, "path": "../demo/straight_lead"}]}))
     with pytest.raises(FormatError, match=r"suite/manifest.json: field 'scenes\[0\].path'"):
         list_scenes(suite)
+
+
+def test_an_unbuilt_suite_scene_says_how_to_build_it(tmp_path, monkeypatch):
+    """A fresh clone lists the procedural suite without its folders: listing marks them, and a
+    command that meets one says to build the suite (exit 2, no traceback)."""
+    from mpa.scene import catalog
+
+    entry = {"id": "A_straight_0000", "split": "train", "path": "suite/A_straight_0000"}
+    monkeypatch.setattr(catalog, "REPO_SCENES", _manifest_root(tmp_path, {"scenes": [GOOD_ENTRY, entry]}))
+    listed = run("scenes", "list", "--json")
+    assert listed.exit_code == 0
+    assert [e["built"] for e in json.loads(listed.stdout.splitlines()[0])] == [True, False]
+    assert "1 of 2 scenes are not built" in listed.output and "mpa scenes build --seed 0" in listed.output
+    res = run("sim", "run", "--scene", "A_straight_0000", "--max-steps", 2, "--out", tmp_path / "ep")
+    assert_refused(res, "'A_straight_0000' (train split) is listed but not built", "mpa scenes build --seed 0")
+    res = run("eval", "--agents", "route-follower", "--splits", "train", "--out", tmp_path / "ev")
+    assert_refused(res, "1 of 1 scenes of split 'train' are not built", "mpa scenes build --seed 0")
+    assert not (tmp_path / "ep").exists() and not (tmp_path / "ev").exists()

@@ -63,7 +63,7 @@ def test_cli_contract(tmp_path):
     assert res.returncode == 0, res.stderr
     scenes = json.loads(res.stdout)
     assert {"straight_lead", "intersection_left"} <= {s["id"] for s in scenes}
-    assert all(set(s) == {"id", "split", "path"} for s in scenes)
+    assert all(set(s) == {"id", "split", "path", "built"} for s in scenes)
     out = tmp_path / "ep"
     res = run_cli(
         "sim",
@@ -82,14 +82,22 @@ def test_cli_contract(tmp_path):
     )
     assert res.returncode == 0, res.stderr
     metrics = json.loads((out / "metrics.json").read_text())
-    keys = {"rc", "nc", "dac", "ttc", "com", "hdscore", "seconds"}
-    assert set(metrics) == keys - {"seconds"} | {"scene", "agent", "seed", "steps", "termination"}
+    keys = {"rc", "nc", "dac", "ttc", "com", "hdscore", "scoring_seconds"}
+    assert set(metrics) == keys - {"scoring_seconds"} | {
+        "scene",
+        "agent",
+        "seed",
+        "steps",
+        "termination",
+        "wall_seconds",
+    }
+    assert 0 < metrics["wall_seconds"] < 600
     assert json.loads(res.stdout) == metrics and metrics["seed"] == 3 and metrics["agent"] == "route-follower"
     assert (out / "frames.csv").is_file() and (out / "episode.png").is_file()
     ours = json.loads(run_cli("score", str(out), "--json").stdout)
     theirs = json.loads(run_cli("score", "--hugsim", str(out / "hugsim"), "--json").stdout)
     assert set(ours) == keys
-    for k in keys - {"seconds"}:
+    for k in keys - {"scoring_seconds"}:
         assert ours[k] == pytest.approx(metrics[k]) and theirs[k] == pytest.approx(metrics[k])
 
 

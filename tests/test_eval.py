@@ -68,8 +68,9 @@ def test_batched_and_one_by_one_give_the_same_episodes(results, tmp_path):
     worlds of one engine: same rows and byte-identical records."""
     out, rows = results
     alone = evaluate(AGENTS, SCENES, [0, 1], tmp_path / "one", max_steps=12, batch=1)
-    strip = lambda r: {k: v for k, v in r.items() if k not in ("seconds", "wall_seconds")}  # noqa: E731
+    strip = lambda r: {k: v for k, v in r.items() if k not in ("wall_seconds", "batch_worlds")}  # noqa: E731
     assert [strip(r) for r in alone] == [strip(r) for r in rows]
+    assert {r["batch_worlds"] for r in alone} == {1} and {r["batch_worlds"] for r in rows} == {4}
     for job in plan_jobs(AGENTS, SCENES, [0, 1], 12):
         for name in ("record.json", "record.safetensors", "frames.csv"):
             a, b = episode_dir(out, job) / name, episode_dir(tmp_path / "one", job) / name
@@ -142,7 +143,26 @@ def test_list_options_take_several_values_after_one_flag(tmp_path):
     rep = [*common, "--agents", AGENTS[0], "--agents", AGENTS[1], "--seeds", "0", "--seeds", "1"]
     two = CliRunner().invoke(app, [*rep, "--out", str(tmp_path / "b")])
     assert one.exit_code == 0 and two.exit_code == 0, (one.output, two.output)
-    assert json.loads(one.output)["episodes"] == 4 == json.loads(two.output)["episodes"]
+    assert json.loads(one.stdout)["episodes"] == 4 == json.loads(two.stdout)["episodes"]
     a = json.loads((tmp_path / "a" / "summary.json").read_text())["agents"]
     b = json.loads((tmp_path / "b" / "summary.json").read_text())["agents"]
     assert a == b and set(a) == set(AGENTS)
+
+
+def test_progress_lines_when_not_a_terminal():
+    """Not a terminal: one line every few seconds and one at the end (done / total, rate, ETA)."""
+    import io
+
+    from mpa.progress import ProgressReport
+
+    out = io.StringIO()
+    with ProgressReport("mpa eval", total=4, unit="episodes", every=0.0, stream=out, interactive=False) as p:
+        for _ in range(4):
+            p.advance()
+    lines = out.getvalue().splitlines()
+    assert lines[0].startswith("mpa eval: 1/4 episodes (") and "ETA" in lines[0]
+    assert lines[-1].startswith("mpa eval: 4/4 episodes (") and "done in" in lines[-1]
+    quiet = io.StringIO()
+    with ProgressReport("x", total=3, every=3600.0, stream=quiet, interactive=False) as p:
+        p.advance(3)
+    assert quiet.getvalue().count("\n") == 1  # only the final line within the interval

@@ -110,7 +110,7 @@ def _episode(tmp: Path, agent: str, **extra: str) -> tuple[bytes, dict]:
     cmd += ["--max-steps", "12", "--seed", "0", "--out", str(out)]
     subprocess.run(cmd, env=_env(**extra), cwd=REPO, capture_output=True, text=True, check=True, timeout=600)
     metrics = json.loads((out / "metrics.json").read_text())
-    metrics.pop("seconds", None)  # scoring time (where the writer stores it)
+    metrics.pop("wall_seconds")  # the episode's wall time: the one field that is not reproducible
     return (out / "record.safetensors").read_bytes(), metrics
 
 

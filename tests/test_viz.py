@@ -193,6 +193,83 @@ def test_export_stays_in_the_output_folder_and_scores_like_hugsim(tmp_path, demo
         server.stop()
 
 
+def test_replay_shows_the_cameras_of_the_scrubbed_frame(tmp_path, demo):
+    """Replay renders the six views from the splats at the frame's poses, the same images as
+    live at that step."""
+    import viser
+
+    from mpa.geometry import Box
+    from mpa_viz.app import CAMERA_HW, ViewerApp
+
+    server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
+    try:
+        app = ViewerApp(server, tmp_path / "exports")
+        app.load_live("straight_lead")
+        for _ in range(6):
+            app.step()
+        live_views = {name: np.asarray(h.image).copy() for name, h in app.cam_images.items()}
+        paths = app.export()
+        app.open_record(paths["json"].parent)
+        app.show_replay(6)  # the step the live view above showed (frame 0 is the start)
+        f = app.frame
+        ego = f.ego_box[[Box.X, Box.Y, Box.YAW]]
+        agents = f.agent_boxes[:, [Box.X, Box.Y, Box.YAW]]
+        want = app.renderer.render(ego, agents, f.agent_valid.astype(bool), *CAMERA_HW)
+        for name, handle in app.cam_images.items():
+            got = np.asarray(handle.image)
+            assert got.std() > 5  # a rendered view, not black
+            np.testing.assert_array_equal(got, want[name].rgb)
+            np.testing.assert_array_equal(got, live_views[name])
+        app.show_replay(0)
+        assert not np.array_equal(np.asarray(app.cam_images["CAM_FRONT"].image), want["CAM_FRONT"].rgb)
+    finally:
+        server.stop()
+
+
+def test_the_view_follows_the_ego_at_the_users_zoom(tmp_path, monkeypatch):
+    """Chase and top-down move a client's camera with the ego and keep its distance; free leaves it."""
+    from mpa_viz.app import ViewerApp
+
+    class Camera:
+        def __init__(self):
+            self.position, self.look_at, self.up_direction = (0.0, 0.0, 50.0), (0.0, 0.0, 0.0), (0.0, 0.0, 1.0)
+
+    class Client:
+        def __init__(self):
+            self.camera = Camera()
+
+        def atomic(self):
+            import contextlib
+
+            return contextlib.nullcontext()
+
+    import viser
+
+    server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
+    try:
+        app = ViewerApp(server, tmp_path / "exports")
+        client = Client()
+        monkeypatch.setattr(server, "get_clients", lambda: {0: client})
+        app.load_live("straight_lead")
+        cam = client.camera
+        cam.position, cam.look_at = (0.0, 0.0, 50.0), (0.0, 0.0, 0.0)  # the user zooms out to 50 m
+        for _ in range(3):
+            app.step()
+        f = app.frame
+        x, y = f.ego_box[0], f.ego_box[1]
+        assert np.linalg.norm(np.subtract(cam.position, cam.look_at)) == pytest.approx(50.0)
+        assert np.hypot(cam.look_at[0] - x, cam.look_at[1] - y) < 9.0  # looking at (just ahead of) the ego
+        app.view_dd.value = "top-down"
+        app.draw()
+        assert cam.look_at == pytest.approx((x, y, 0.0)) and cam.position == pytest.approx((x, y, 50.0))
+        app.view_dd.value = "free"
+        before = cam.position
+        app.step()
+        assert cam.position == before
+    finally:
+        server.stop()
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -200,6 +277,14 @@ def _free_port() -> int:
 
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+
+WAIT_MS = 180_000  # [ms] deadline of a state wait in the browser test (normal: about a second)
+
+
+def _wait_until(condition, seconds: float = WAIT_MS / 1000) -> None:
+    deadline = time.time() + seconds
+    while not condition() and time.time() < deadline:
+        time.sleep(0.05)
 
 
 @pytest.mark.skipif(
@@ -232,20 +317,18 @@ def test_browser_step_and_slider_rerank(tmp_path):
             )
             page = browser.new_page(viewport={"width": 1280, "height": 800})
             page.goto(f"http://127.0.0.1:{port}")
-            page.wait_for_selector("canvas", timeout=60_000)
-            page.get_by_role("button", name="Step").click()
-            deadline = time.time() + 30
-            while app.frame.step == first_step and time.time() < deadline:
-                time.sleep(0.1)
+            page.wait_for_selector("canvas", timeout=WAIT_MS)
+            # waits are on state (the step counter, the weight), with deadlines far above the
+            # normal time, so the test also passes beside other work on the machine
+            page.get_by_role("button", name="Step").click(timeout=WAIT_MS)
+            _wait_until(lambda: app.frame.step != first_step)
             assert app.frame.step == first_step + 1
             frame = app.frame
             old_totals = frame.totals.copy()
             slider = page.get_by_role("slider").first  # "w route"
             slider.focus()
             slider.press("Home")  # route weight -> 0
-            deadline = time.time() + 30
-            while app.weights[0] != 0.0 and time.time() < deadline:
-                time.sleep(0.1)
+            _wait_until(lambda: app.weights[0] == 0.0)
             assert app.weights[0] == 0.0
             np.testing.assert_allclose(frame.totals, frame.q @ (app.weights * app.enabled))
             assert not np.allclose(frame.totals, old_totals)  # the ranking was recomputed

@@ -495,15 +495,29 @@ def test_bad_splats_show_an_error(viewer, tmp_path):
     _steps_work(app, b)
 
 
-def test_export_never_replaces_a_folder_it_did_not_write(viewer):
+def test_exports_never_replace_anything(viewer):
+    """Each export is a new folder AGENT_SCENE_seedN_KKK (and its zip): a second export, a
+    folder or zip someone else made under the next name, all survive."""
+    import zipfile
+
     app, a, b, root = viewer
+    exports = root / "exports"
     assert app.guarded(lambda: app.load_live("straight_lead"))
-    assert app.guarded(app.export)  # ours: written, then replaced by a second export
     assert app.guarded(app.export)
-    folder = root / "exports" / "straight_lead_seed0"
-    (folder / "notes.txt").write_text("mine")
-    assert not app.guarded(app.export)
-    assert "notes.txt" in _status(app) and (folder / "notes.txt").read_text() == "mine"
+    first = exports / "route-follower_straight_lead_seed0_001"
+    (first / "notes.txt").write_text("mine")
+    (exports / "route-follower_straight_lead_seed0_002.zip").write_text("someone's zip")
+    (exports / "route-follower_straight_lead_seed0_003").mkdir()
+    assert app.guarded(app.export)
+    made = exports / "route-follower_straight_lead_seed0_004"
+    assert (made / "record.json").is_file() and (first / "record.json").is_file()
+    assert (first / "notes.txt").read_text() == "mine"
+    assert (exports / "route-follower_straight_lead_seed0_002.zip").read_text() == "someone's zip"
+    assert not any((exports / "route-follower_straight_lead_seed0_003").iterdir())
+    with zipfile.ZipFile(exports / f"{made.name}.zip") as z:  # the one download: every file of the folder
+        names = set(z.namelist())
+        assert names == {p.relative_to(exports).as_posix() for p in made.rglob("*") if p.is_file()}
+        assert z.read(f"{made.name}/metrics.json") == (made / "metrics.json").read_bytes()
     _steps_work(app, a)
 
 

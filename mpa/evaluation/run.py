@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -93,10 +94,16 @@ def run_jobs(jobs: list[EvalJob], out: str) -> list[dict]:
             )
             for name, at in todo.items()
         ]
+        t0 = time.perf_counter()
         records = run_batch(scene, groups, SimConfig(max_steps=first.max_steps))
+        wall = time.perf_counter() - t0
+        world_steps = sum(r.num_steps for r in records)
         for i, rec in zip([i for at in todo.values() for i in at], records):
             job = jobs[i]
-            rows[i] = write_episode(episode_dir(Path(out), job), rec, extra={**asdict(job), "models": list(job.models)})
+            # the batch's wall time shared by steps (not in the record: it is not reproducible)
+            timing = {"wall_seconds": round(wall * rec.num_steps / world_steps, 3), "batch_worlds": len(records)}
+            extra = {**asdict(job), "models": list(job.models), **timing}
+            rows[i] = write_episode(episode_dir(Path(out), job), rec, extra=extra)
     return rows
 
 

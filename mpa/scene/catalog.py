@@ -32,10 +32,14 @@ def _relative_path(value: object, manifest: Path, field: str) -> PurePosixPath:
     return rel
 
 
-def list_scenes(root: Path | None = None, built: bool = False) -> list[dict]:
-    """Entries ``{"id", "split", "path"}`` of ROOT/manifest.json (``path`` resolved under
-    ROOT), validated: ids and splits safe names, paths relative and inside ROOT. With
-    ``built``, each entry also says whether its scene folder exists (``"built": bool``)."""
+BUILD_HINT = "build the suite with `mpa scenes build --seed 0` (about 2 minutes on 2 cores)"
+
+
+def list_scenes(root: Path | None = None) -> list[dict]:
+    """Entries ``{"id", "split", "path", "built"}`` of ROOT/manifest.json (``path`` resolved
+    under ROOT), validated: ids and splits safe names, paths relative and inside ROOT.
+    ``built``: whether the scene folder exists (a fresh clone lists the procedural suite, which
+    ``mpa scenes build`` makes, with ``built: false``)."""
     from mpa.storage.names import check_name
 
     root = Path(root or scenes_root())
@@ -58,8 +62,7 @@ def list_scenes(root: Path | None = None, built: bool = False) -> list[dict]:
         check_name(e["split"], "split", manifest, f"{where}.split")
         rel = _relative_path(e["path"], manifest, f"{where}.path")
         row = {"id": e["id"], "split": e["split"], "path": str((root / rel).resolve())}
-        if built:
-            row["built"] = (Path(row["path"]) / "scene.json").is_file()
+        row["built"] = (Path(row["path"]) / "scene.json").is_file()
         out.append(row)
     return out
 
@@ -75,8 +78,21 @@ def resolve_scene(name_or_path: str | os.PathLike) -> Path:
         return p
     for e in list_scenes():
         if e["id"] == name_or_path:
+            if not e["built"]:
+                raise InputError(f"scene {name_or_path!r} ({e['split']} split) is listed but not built: {BUILD_HINT}")
             return Path(e["path"])
     raise FormatError(name_or_path, None, "no such scene folder or bundled scene id")
+
+
+def unbuilt(entries: list[dict], split: str | None = None) -> str | None:
+    """A message naming how many scenes (of ``split``) are listed but not built, with the hint;
+    None when all are built."""
+    rows = [e for e in entries if split is None or e["split"] == split]
+    missing = sum(not e["built"] for e in rows)
+    if not missing:
+        return None
+    where = f"of split {split!r} " if split else ""
+    return f"{missing} of {len(rows)} scenes {where}are not built: {BUILD_HINT}"
 
 
 def spread(rows: list, limit: int, key=lambda r: r["id"]) -> list:
