@@ -417,10 +417,13 @@ class ViewerApp:
             self.timeline.value = 0
             self.timeline.max = max(len(replay) - 1, 1)
             self.timeline.disabled = False
+            self.record_path.value = str(folder)  # the box names what is open (--record, a result, typed)
         finally:
             self._quiet = False
         termination = record.meta.get("termination")
-        self.status.content = f"**Replay:** {_md(folder.name)} ({len(replay)} frames, {_md(termination)})" + (
+        meta = record.meta
+        name = f"{meta.get('agent', '?')} / {meta.get('scene', '?')} / seed {meta.get('seed', '?')}"
+        self.status.content = f"**Replay:** {_md(name)} ({len(replay)} frames, {_md(termination)})" + (
             f"  \n{_md(note)}" if note else ""
         )
         self.draw()
@@ -557,20 +560,25 @@ class ViewerApp:
         if not np.isfinite([x, y, yaw]).all():
             return
         for client in self.server.get_clients().values():
+            cam = client.camera
             try:
-                cam = client.camera
-                dist = float(np.linalg.norm(np.asarray(cam.position) - np.asarray(cam.look_at)))
+                here = np.asarray(cam.position) - np.asarray(cam.look_at)
+            except AssertionError:  # viser: this client has not reported its camera yet
+                continue
+            try:
+                dist = float(np.linalg.norm(here))
                 dist = float(np.clip(dist if np.isfinite(dist) else 30.0, 5.0, 400.0))
                 c, s = np.cos(yaw), np.sin(yaw)
                 with client.atomic():
+                    # position first: viser moves look_at with the position, so look_at is set after
                     if mode == "chase":  # behind and above, looking ahead along the heading
                         cam.up_direction = (0.0, 0.0, 1.0)
-                        cam.look_at = (x + 8 * c, y + 8 * s, 0.0)
                         cam.position = (x + 8 * c - 0.8 * dist * c, y + 8 * s - 0.8 * dist * s, 0.6 * dist)
+                        cam.look_at = (x + 8 * c, y + 8 * s, 0.0)
                     else:  # top-down, the heading pointing up the screen
                         cam.up_direction = (c, s, 0.0)
-                        cam.look_at = (x, y, 0.0)
                         cam.position = (x, y, dist)
+                        cam.look_at = (x, y, 0.0)
             except Exception:  # a camera is a nicety: never fail a frame for it
                 log.exception("could not move the camera")
 

@@ -23,7 +23,7 @@ def test_manifest_lists_demo_scenes_and_the_suite_splits():
     entries = list_scenes()
     splits = {e["split"] for e in entries}
     assert {"demo", "train", "in_domain", "unseen", "safety_critical"} <= splits
-    assert all(set(e) == {"id", "split", "path"} for e in entries)
+    assert all(set(e) == {"id", "split", "path", "built"} for e in entries)
     for e in entries:
         if e["split"] == "demo":  # committed; the suite is built by `mpa scenes build`
             assert load_scene(e["path"]).id == e["id"]

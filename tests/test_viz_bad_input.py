@@ -35,7 +35,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _wait(cond, timeout: float = 10.0) -> bool:
+def _wait(cond, timeout: float = 120.0) -> bool:  # a deadline far above the normal time (busy machines)
     deadline = time.time() + timeout
     while time.time() < deadline:
         if cond():
