@@ -155,7 +155,8 @@ class ViewerApp:
             self.record_path = gui.add_text("Record folder", "")
             self.open_btn = gui.add_button("Open record")
             self.timeline = gui.add_slider("Frame", 0, 1, 1, 0, disabled=True)
-            self.speed = gui.add_slider("Speed", 0.25, 4.0, 0.25, 1.0)
+            self.replay_play_btn = gui.add_button("Play / Pause replay", icon=viser.Icon.PLAYER_PLAY)
+            self.speed = gui.add_slider("Speed", 0.25, 4.0, 0.25, 1.0, hint="frames per 0.25 s")
         with tabs.add_tab("Results"):
             self.results_path = gui.add_text("Results folder", "out/results")
             self.results_btn = gui.add_button("Open results")
@@ -197,6 +198,7 @@ class ViewerApp:
         on(self.mode_dd, self.load_live)
         on(self.agent_dd, self.load_live)
         on(self.play_btn, self._toggle_play)
+        on(self.replay_play_btn, self._toggle_play)
         on(self.step_btn, self.step)
         on(self.reset_btn, self.load_live)
         on(self.cameras_cb, lambda: None)
@@ -423,7 +425,8 @@ class ViewerApp:
         termination = record.meta.get("termination")
         meta = record.meta
         name = f"{meta.get('agent', '?')} / {meta.get('scene', '?')} / seed {meta.get('seed', '?')}"
-        self.status.content = f"**Replay:** {_md(name)} ({len(replay)} frames, {_md(termination)})" + (
+        ended = f"{termination} at frame {len(replay) - 1}" if termination not in (None, "running") else termination
+        self.status.content = f"**Replay:** {_md(name)} ({len(replay)} frames, {_md(ended)})" + (
             f"  \n{_md(note)}" if note else ""
         )
         self.draw()

@@ -212,6 +212,10 @@ def test_replay_shows_the_cameras_of_the_scrubbed_frame(tmp_path, demo):
         app.open_record(paths["json"].parent)
         assert app.record_path.value == str(paths["json"].parent)  # the box names what is open
         assert r"route-follower / straight\_lead / seed 0" in app.status.content  # markdown-escaped
+        playing = app.playing
+        app._toggle_play()  # the Replay tab's Play / Pause drives the same play loop
+        assert app.playing != playing
+        app._toggle_play()
         app.show_replay(6)  # the step the live view above showed (frame 0 is the start)
         f = app.frame
         ego = f.ego_box[[Box.X, Box.Y, Box.YAW]]

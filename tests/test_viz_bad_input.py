@@ -560,3 +560,14 @@ def test_a_broken_scene_catalog_leaves_a_working_viewer(tmp_path, monkeypatch):
         assert not app.guarded(app.step) and "no live episode" in _status(app)
     finally:
         server.stop()
+
+
+def test_the_replay_tab_plays_and_pauses(viewer, good_record):
+    """The Replay tab has its own Play / Pause (a client's click toggles the play loop)."""
+    app, a, b, _ = viewer
+    assert app.guarded(lambda: app.open_record(good_record))
+    assert not app.playing
+    a.click(app.replay_play_btn)
+    assert _wait(lambda: app.playing)
+    b.click(app.replay_play_btn)
+    assert _wait(lambda: not app.playing)

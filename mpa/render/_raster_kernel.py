@@ -89,6 +89,14 @@ def project(means, cov3d, R, t, fx, fy, cx, cy, width, height, near):
     return uv, depth, conic, radius
 
 
+@njit(cache=True, inline="always")
+def _tile_span(u, v, r, tx, ty):
+    """The tiles (first and last column, first and last row) a splat's square of radius r touches."""
+    x0, x1 = max(int((u - r) // TILE), 0), min(int((u + r) // TILE), tx - 1)
+    y0, y1 = max(int((v - r) // TILE), 0), min(int((v + r) // TILE), ty - 1)
+    return x0, x1, y0, y1
+
+
 @njit(cache=True, parallel=True)
 def bin_tiles(view_start, uv, radius, width, height):
     """Per-tile lists of splats in depth order for C cameras at once. Rows
@@ -101,9 +109,7 @@ def bin_tiles(view_start, uv, radius, width, height):
     counts = np.zeros(n_cam * tiles + 1, np.int64)
     for c in prange(n_cam):  # each camera counts into its own tiles
         for g in range(view_start[c], view_start[c + 1]):
-            r = radius[g]
-            x0, x1 = max(int((uv[g, 0] - r) // TILE), 0), min(int((uv[g, 0] + r) // TILE), tx - 1)
-            y0, y1 = max(int((uv[g, 1] - r) // TILE), 0), min(int((uv[g, 1] + r) // TILE), ty - 1)
+            x0, x1, y0, y1 = _tile_span(uv[g, 0], uv[g, 1], radius[g], tx, ty)
             for yy in range(y0, y1 + 1):
                 for xx in range(x0, x1 + 1):
                     counts[c * tiles + yy * tx + xx + 1] += 1
@@ -112,9 +118,7 @@ def bin_tiles(view_start, uv, radius, width, height):
     lists = np.empty(start[-1], np.int64)
     for c in prange(n_cam):
         for g in range(view_start[c], view_start[c + 1]):
-            r = radius[g]
-            x0, x1 = max(int((uv[g, 0] - r) // TILE), 0), min(int((uv[g, 0] + r) // TILE), tx - 1)
-            y0, y1 = max(int((uv[g, 1] - r) // TILE), 0), min(int((uv[g, 1] + r) // TILE), ty - 1)
+            x0, x1, y0, y1 = _tile_span(uv[g, 0], uv[g, 1], radius[g], tx, ty)
             for yy in range(y0, y1 + 1):
                 for xx in range(x0, x1 + 1):
                     k = c * tiles + yy * tx + xx
