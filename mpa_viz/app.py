@@ -145,6 +145,12 @@ class ViewerApp:
             self.step_btn = gui.add_button("Step", icon=viser.Icon.PLAYER_TRACK_NEXT)
             self.reset_btn = gui.add_button("Reset", icon=viser.Icon.REFRESH)
             self.cameras_cb = gui.add_checkbox("Cameras", True)
+        self.splats_dd = gui.add_dropdown(
+            "Splats",
+            list(layers.SPLAT_LEVELS),
+            initial_value="preview",
+            hint="the browser draws every splat each frame: preview keeps software WebGL interactive",
+        )
         self.view_dd = gui.add_dropdown(
             "View",
             list(VIEW_MODES),
@@ -199,6 +205,7 @@ class ViewerApp:
         on(self.agent_dd, self.load_live)
         on(self.play_btn, self._toggle_play)
         on(self.replay_play_btn, self._toggle_play)
+        on(self.splats_dd, self._redraw_scene)
         on(self.step_btn, self.step)
         on(self.reset_btn, self.load_live)
         on(self.cameras_cb, lambda: None)
@@ -319,18 +326,29 @@ class ViewerApp:
         try:
             self.server.scene.reset()
             if scene is not None:
-                layers.add_static_scene(self.server, scene)
+                layers.add_static_scene(self.server, scene, splats=self._splat_level())
         except Exception:
             try:
                 self.server.scene.reset()
                 if previous is not None:
-                    layers.add_static_scene(self.server, previous)
+                    layers.add_static_scene(self.server, previous, splats=self._splat_level())
             except Exception:  # pragma: no cover - the previous scene drew before
                 log.exception("could not redraw the previous scene")
             raise
         self.scene, self.renderer = scene, renderer
         for client in self.server.get_clients().values():
             self._place_camera(client)
+
+    def _splat_level(self) -> str:
+        handle = getattr(self, "splats_dd", None)
+        return self._choice(handle) if handle is not None and handle.value in layers.SPLAT_LEVELS else "preview"
+
+    def _redraw_scene(self) -> None:
+        """The static layers again (another splat level), then the current frame."""
+        if self.scene is not None:
+            self.server.scene.reset()
+            layers.add_static_scene(self.server, self.scene, splats=self._splat_level())
+            self.draw()
 
     def _place_camera(self, client) -> None:
         """Chase view: behind and above the ego's start, looking down the road."""

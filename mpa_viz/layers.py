@@ -77,10 +77,28 @@ def add_splats(server, cloud: GaussianCloud, name: str = "/world/splats", source
     server.scene.add_gaussian_splats(name, **splat_arrays(cloud, source))
 
 
-def add_static_scene(server, scene: Scene, show_splats: bool = True) -> None:
-    """Splats (or ground points), lanes and the route of a scene."""
-    if show_splats and scene.splats is not None:
-        add_splats(server, scene.splats)
+#: how many of a scene's splats the browser draws: the browser renders every splat every frame,
+#: and in software WebGL (no GPU) 90k splats made a Step take 16 s to show, 4k about 1.5 s
+#: (docs/benchmarks.md); "full" is for a browser with a GPU
+SPLAT_LEVELS = {"preview": 4_000, "full": None, "off": 0}
+
+
+def preview_splats(cloud: GaussianCloud, count: int | None) -> GaussianCloud:
+    """The ``count`` splats that cover most of the view (opacity x largest scale), in their
+    original order; the whole cloud when ``count`` is None or not smaller."""
+    if count is None or len(cloud) <= count:
+        return cloud
+    size = np.asarray(cloud.opacity, float).reshape(-1) * np.abs(np.asarray(cloud.scales, float)).max(-1)
+    keep = np.sort(np.argsort(-size, kind="stable")[:count])
+    return cloud.select(keep)
+
+
+def add_static_scene(server, scene: Scene, show_splats: bool = True, splats: str = "preview") -> None:
+    """Splats (a preview subset, all, or none: ``splats``; ground points without them), lanes and
+    the route of a scene."""
+    count = SPLAT_LEVELS[splats]
+    if show_splats and scene.splats is not None and count != 0:
+        add_splats(server, preview_splats(scene.splats, count))
     elif len(scene.ground_points):
         server.scene.add_point_cloud(
             "/world/ground", scene.ground_points[::4].astype(np.float32), (190, 190, 190), point_size=0.15

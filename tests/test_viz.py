@@ -66,7 +66,15 @@ def test_layer_builders_name_their_nodes(demo):
     layers.add_static_scene(srv, demo)
     assert {"/world/splats", "/world/lanes", "/world/route"} <= set(srv.scene.nodes)
     method, _, kw = srv.scene.nodes["/world/splats"]
-    assert method == "add_gaussian_splats" and kw["covariances"].shape == (len(demo.splats), 3, 3)
+    preview = layers.SPLAT_LEVELS["preview"]
+    assert method == "add_gaussian_splats" and kw["covariances"].shape == (preview, 3, 3) and len(demo.splats) > preview
+    layers.add_static_scene(srv, demo, splats="full")
+    assert srv.scene.nodes["/world/splats"][2]["covariances"].shape == (len(demo.splats), 3, 3)
+    kept = layers.preview_splats(demo.splats, 10)  # the largest footprints, in their order
+    size = demo.splats.opacity.reshape(-1) * np.abs(demo.splats.scales).max(-1)
+    assert sorted(np.round(kept.opacity.reshape(-1) * np.abs(kept.scales).max(-1), 12)) == sorted(
+        np.round(np.sort(size)[-10:], 12)
+    )
     live = LiveSession(demo)
     frame = live.step()
     layers.draw_frame(srv, frame)
