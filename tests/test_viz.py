@@ -1,6 +1,7 @@
 """Viewer: scene-layer builders, replay index, live/CLI equivalence, rerun export, and a
 headless-Chromium test of the running app."""
 
+import contextlib
 import json
 import os
 import shutil
@@ -176,18 +177,28 @@ def test_rerun_export_verifies(tmp_path, demo):
         assert entity in printed
 
 
-def test_export_stays_in_the_output_folder_and_scores_like_hugsim(tmp_path, demo):
+@contextlib.contextmanager
+def _live_app(tmp_path, steps: int):
+    """A viewer on a real viser server, live on straight_lead after ``steps`` steps."""
     import viser
 
-    from mpa.records.hugsim_format import episode_from_hugsim
     from mpa_viz.app import ViewerApp
 
     server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
     try:
         app = ViewerApp(server, tmp_path / "exports")
         app.load_live("straight_lead")
-        for _ in range(5):
+        for _ in range(steps):
             app.step()
+        yield app
+    finally:
+        server.stop()
+
+
+def test_export_stays_in_the_output_folder_and_scores_like_hugsim(tmp_path, demo):
+    from mpa.records.hugsim_format import episode_from_hugsim
+
+    with _live_app(tmp_path, steps=5) as app:
         paths = app.export()
         assert all((tmp_path / "exports") in p.resolve().parents for p in paths.values())
         row = json.loads(paths["json"].read_text())
@@ -197,24 +208,15 @@ def test_export_stays_in_the_output_folder_and_scores_like_hugsim(tmp_path, demo
         assert paths["csv"].read_text().count("\n") == 1 + 6  # header + the first step and 5 more
         app.guarded(lambda: app.open_record(str(tmp_path / "missing")))
         assert "Error" in app.status.content  # a message, not a dead server
-    finally:
-        server.stop()
 
 
 def test_replay_shows_the_cameras_of_the_scrubbed_frame(tmp_path, demo):
     """Replay renders the six views from the splats at the frame's poses, the same images as
     live at that step."""
-    import viser
-
     from mpa.geometry import Box
-    from mpa_viz.app import CAMERA_HW, ViewerApp
+    from mpa_viz.app import CAMERA_HW
 
-    server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
-    try:
-        app = ViewerApp(server, tmp_path / "exports")
-        app.load_live("straight_lead")
-        for _ in range(6):
-            app.step()
+    with _live_app(tmp_path, steps=6) as app:
         live_views = {name: np.asarray(h.image).copy() for name, h in app.cam_images.items()}
         paths = app.export()
         app.open_record(paths["json"].parent)
@@ -236,8 +238,6 @@ def test_replay_shows_the_cameras_of_the_scrubbed_frame(tmp_path, demo):
             np.testing.assert_array_equal(got, live_views[name])
         app.show_replay(0)
         assert not np.array_equal(np.asarray(app.cam_images["CAM_FRONT"].image), want["CAM_FRONT"].rgb)
-    finally:
-        server.stop()
 
 
 def test_the_view_follows_the_ego_at_the_users_zoom(tmp_path, monkeypatch):
