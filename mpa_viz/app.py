@@ -340,8 +340,7 @@ class ViewerApp:
             self._place_camera(client)
 
     def _splat_level(self) -> str:
-        handle = getattr(self, "splats_dd", None)
-        return self._choice(handle) if handle is not None and handle.value in layers.SPLAT_LEVELS else "preview"
+        return self._choice(self.splats_dd)
 
     def _redraw_scene(self) -> None:
         """The static layers again (another splat level), then the current frame."""

@@ -54,6 +54,7 @@ class OracleAgent(Agent):
 
     def __init__(self, inner: Agent, horizon: int = 5, gamma: float = 0.9, seed: int = 0, execute: bool = True):
         self.inner, self.horizon, self.gamma, self.seed, self.execute = inner, horizon, gamma, seed, execute
+        self._seeds: np.ndarray | None = None  # the worlds' episode seeds, set by reset (None: ``seed``)
 
     @property
     def enabled(self) -> np.ndarray:
@@ -73,7 +74,7 @@ class OracleAgent(Agent):
 
     def rng(self, engine, state, world: int = 0) -> np.random.Generator:
         """The augmentation stream of this step in one world (see the module doc)."""
-        seed = self._seeds[world] if getattr(self, "_seeds", None) is not None else self.seed
+        seed = self._seeds[world] if self._seeds is not None else self.seed
         return np.random.default_rng([int(seed), int(state.step[world]), zlib.crc32(engine.scene.id.encode())])
 
     def act(self, engine, state, weights=None, enabled=None) -> Decision:

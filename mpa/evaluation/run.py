@@ -59,11 +59,6 @@ def _settings(max_steps: int, models: tuple[str, ...]) -> dict:
     return {"format": FORMAT, "max_steps": int(max_steps), "models": [str(Path(m).resolve()) for m in models]}
 
 
-def run_job(job: EvalJob, out: str) -> dict:
-    """One episode (or its stored metrics when already done)."""
-    return run_jobs([job], out)[0]
-
-
 def run_jobs(jobs: list[EvalJob], out: str) -> list[dict]:
     """Episodes of one scene as one batch of worlds (``mpa.episodes.batch``): the ones without
     stored metrics run together, each agent deciding for its own seeds in one call; rows come

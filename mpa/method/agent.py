@@ -155,6 +155,7 @@ class MPAAgent(Agent):
 
     def __init__(self, base_agent: PolicyAgent, adapter, value, cfg: MPAConfig):
         self.base, self.adapter, self.value, self.cfg = base_agent, adapter, value, cfg
+        self._seeds = np.zeros(0, np.int64)  # the worlds' episode seeds, set by reset
         if adapter is not None and cfg.inference_steps and cfg.inference_steps > adapter.cfg.diffusion.train_steps:
             raise InputError(
                 f"MPA denoising steps {cfg.inference_steps} exceed the adapter's {adapter.cfg.diffusion.train_steps}"
@@ -216,9 +217,9 @@ class MPAAgent(Agent):
         from mpa.counterfactual.oracle import rank
 
         b = state.batch_size
-        if len(getattr(self, "_seeds", ())) != b:
+        if len(self._seeds) != b:
             raise InputError(
-                f"MPAAgent: reset with {len(getattr(self, '_seeds', ()))} worlds, asked to act in {b}"
+                f"MPAAgent: reset with {len(self._seeds)} worlds, asked to act in {b}"
                 " (reset(engine, state) before act())"
             )
         # the Q model sees the cameras even for an ego-only base

@@ -39,7 +39,7 @@ class SceneRenderer:
             (state.ego[b, :3], self.dynamic(state.agents[b], state.agent_valid[b])) for b in range(state.batch_size)
         ]
         views = self.renderer.render_rigs(frames, height, width, rig)
-        return np.stack([np.stack([v[c.name].rgb for c in rig]) for v in views]).astype(np.uint8, copy=False)
+        return np.stack([np.stack([v[c.name].rgb for c in rig]) for v in views])
 
     def render(self, ego_pose, agents, valid, height: int, width: int, rig=NUSCENES_RIG):
         return self.renderer.render_rig(
