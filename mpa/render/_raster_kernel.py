@@ -19,6 +19,7 @@ T_MIN = 1e-4
 LOW_PASS = 0.3  # pixel^2 added to the 2D covariance (3DGS anti-aliasing)
 TILE = 16
 SLACK = 1e-6  # [log alpha] margin of the exact skips over rounding (powers are sums of terms < 1e4)
+ROW = 13  # columns of the row table (gather_view)
 
 
 @njit(cache=True, inline="always")
@@ -76,17 +77,35 @@ def _project_one(means, cov3d, R, t, fx, fy, cx, cy, width, height, near, i, uv,
 
 
 @njit(cache=True, parallel=True)
-def project(means, cov3d, R, t, fx, fy, cx, cy, width, height, near):
-    """Per gaussian of one camera: pixel centre (u, v), depth z, conic (a, b, c) of the inverse
-    2D covariance, and radius in pixels (0 = culled). cov3d holds (xx, xy, xz, yy, yz, zz)."""
-    n = means.shape[0]
-    uv = np.zeros((n, 2))
-    depth = np.zeros(n)
-    conic = np.zeros((n, 3))
-    radius = np.zeros(n, np.int64)
-    for i in prange(n):
+def project(means, cov3d, R, t, fx, fy, cx, cy, width, height, near, uv, depth, conic, radius):
+    """Per gaussian of one camera, into the given (n, ...) arrays: pixel centre (u, v), depth z,
+    conic (a, b, c) of the inverse 2D covariance, and radius in pixels (0 = culled; only the
+    radius of a culled row is written). cov3d holds (xx, xy, xz, yy, yz, zz)."""
+    for i in prange(means.shape[0]):
+        radius[i] = 0
         _project_one(means, cov3d, R, t, fx, fy, cx, cy, width, height, near, i, uv, depth, conic, radius)
-    return uv, depth, conic, radius
+
+
+@njit(cache=True, parallel=True)
+def gather_view(order, uv, depth, conic, radius, opacity, colors, semantic, rows, rows_sem, at):
+    """Write the splats ``order`` (one camera's visible ones, in depth order) as rows
+    ``at:at + len(order)`` of the (m, ROW) row table (u, v, conic a, b, c, opacity, radius, depth,
+    r, g, b, alpha level, row flatness) and its semantic column: the layout the compositing
+    reads. The last two are the per-splat terms of ``rasterize``'s exact skips, computed once
+    here instead of once per tile entry."""
+    for k in prange(order.shape[0]):
+        g, q = order[k], at + k
+        rows[q, 0], rows[q, 1] = uv[g, 0], uv[g, 1]
+        rows[q, 2], rows[q, 3], rows[q, 4] = conic[g, 0], conic[g, 1], conic[g, 2]
+        rows[q, 5] = opacity[g]
+        rows[q, 6] = radius[g]
+        rows[q, 7] = depth[g]
+        rows[q, 8], rows[q, 9], rows[q, 10] = colors[g, 0], colors[g, 1], colors[g, 2]
+        op = opacity[g]
+        # log(ALPHA_MIN / op) is only read where op >= ALPHA_MIN (rasterize skips the others)
+        rows[q, 11] = math.log(ALPHA_MIN / op) - SLACK if op >= ALPHA_MIN else 0.0
+        rows[q, 12] = conic[g, 2] - conic[g, 1] * conic[g, 1] / conic[g, 0]
+        rows_sem[q] = semantic[g]
 
 
 @njit(cache=True, inline="always")
@@ -98,10 +117,10 @@ def _tile_span(u, v, r, tx, ty):
 
 
 @njit(cache=True, parallel=True)
-def bin_tiles(view_start, uv, radius, width, height):
+def bin_tiles(view_start, rows, width, height):
     """Per-tile lists of splats in depth order for C cameras at once. Rows
-    ``view_start[c]:view_start[c + 1]`` of uv / radius are camera c's visible splats, sorted by
-    depth. Tile k of camera c is global tile c * tiles + k; an entry is a row index. Returns
+    ``view_start[c]:view_start[c + 1]`` of the row table (``gather_view``) are camera c's
+    visible splats, sorted by depth. Tile k of camera c is global tile c * tiles + k; an entry is a row index. Returns
     (global start offsets, entries)."""
     n_cam = len(view_start) - 1
     tx, ty = (width + TILE - 1) // TILE, (height + TILE - 1) // TILE
@@ -109,7 +128,7 @@ def bin_tiles(view_start, uv, radius, width, height):
     counts = np.zeros(n_cam * tiles + 1, np.int64)
     for c in prange(n_cam):  # each camera counts into its own tiles
         for g in range(view_start[c], view_start[c + 1]):
-            x0, x1, y0, y1 = _tile_span(uv[g, 0], uv[g, 1], radius[g], tx, ty)
+            x0, x1, y0, y1 = _tile_span(rows[g, 0], rows[g, 1], rows[g, 6], tx, ty)
             for yy in range(y0, y1 + 1):
                 for xx in range(x0, x1 + 1):
                     counts[c * tiles + yy * tx + xx + 1] += 1
@@ -118,7 +137,7 @@ def bin_tiles(view_start, uv, radius, width, height):
     lists = np.empty(start[-1], np.int64)
     for c in prange(n_cam):
         for g in range(view_start[c], view_start[c + 1]):
-            x0, x1, y0, y1 = _tile_span(uv[g, 0], uv[g, 1], radius[g], tx, ty)
+            x0, x1, y0, y1 = _tile_span(rows[g, 0], rows[g, 1], rows[g, 6], tx, ty)
             for yy in range(y0, y1 + 1):
                 for xx in range(x0, x1 + 1):
                     k = c * tiles + yy * tx + xx
@@ -128,21 +147,14 @@ def bin_tiles(view_start, uv, radius, width, height):
 
 
 @njit(cache=True, parallel=True)
-def pack(lists, uv, depth, conic, radius, opacity, colors, semantic):
-    """Per-entry copies of the splat data in tile-list order (sequential reads later)."""
-    m = lists.shape[0]
-    f = np.empty((m, 11))
-    sem = np.empty(m, np.int64)
-    for q in prange(m):
+def pack(lists, rows, rows_sem, packed, packed_sem):
+    """Per-entry copies of the row table in tile-list order, into ``packed`` / ``packed_sem``
+    (sequential reads later)."""
+    for q in prange(lists.shape[0]):
         g = lists[q]
-        f[q, 0], f[q, 1] = uv[g, 0], uv[g, 1]
-        f[q, 2], f[q, 3], f[q, 4] = conic[g, 0], conic[g, 1], conic[g, 2]
-        f[q, 5] = opacity[g]
-        f[q, 6] = radius[g]
-        f[q, 7] = depth[g]
-        f[q, 8], f[q, 9], f[q, 10] = colors[g, 0], colors[g, 1], colors[g, 2]
-        sem[q] = semantic[g]
-    return f, sem
+        for k in range(ROW):
+            packed[q, k] = rows[g, k]
+        packed_sem[q] = rows_sem[g]
 
 
 @njit(cache=True, parallel=True)
@@ -185,8 +197,8 @@ def rasterize(start, packed, packed_sem, n_cam, n_classes, width, height, backgr
             ca, cb, cc, op = packed[q, 2], packed[q, 3], packed[q, 4], packed[q, 5]
             if op < ALPHA_MIN:  # op * exp(power <= 0) < ALPHA_MIN everywhere
                 continue
-            level = math.log(ALPHA_MIN / op) - SLACK
-            flat = cc - cb * cb / ca  # the row's peak power is -dy^2 flat / 2
+            level = packed[q, 11]  # log(ALPHA_MIN / op) - SLACK
+            flat = packed[q, 12]  # cc - cb^2 / ca: the row's peak power is -dy^2 flat / 2
             # pixels whose centre lies within the gaussian's square: |px + 0.5 - u| <= r
             px0 = max(x0, int(math.ceil(u - rg - 0.5)))
             px1 = min(x1 - 1, int(math.floor(u + rg - 0.5)))

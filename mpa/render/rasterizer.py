@@ -33,6 +33,24 @@ def packed_covariances(cloud: GaussianCloud) -> np.ndarray:
     )
 
 
+class _Workspace:
+    """Named scratch arrays kept across frames and grown geometrically, so a frame does not
+    allocate (and page-fault in) tens of megabytes of fresh memory for its kernels."""
+
+    def __init__(self):
+        self._arrays: dict[str, np.ndarray] = {}
+
+    def array(self, name: str, shape: tuple[int, ...], dtype, keep: bool = False) -> np.ndarray:
+        """A (shape) view of the named buffer; ``keep`` preserves its rows when it grows."""
+        buf = self._arrays.get(name)
+        if buf is None or buf.shape[0] < shape[0] or buf.shape[1:] != shape[1:]:
+            grown = np.empty((max(shape[0], 64, 0 if buf is None else buf.shape[0] * 3 // 2), *shape[1:]), dtype)
+            if keep and buf is not None and buf.shape[1:] == shape[1:]:
+                grown[: buf.shape[0]] = buf
+            self._arrays[name] = buf = grown
+        return buf[: shape[0]]
+
+
 class SplatRenderer:
     """Static splats (covariances and kernel inputs prepared once) plus per-frame dynamic splats.
 
@@ -47,6 +65,7 @@ class SplatRenderer:
         self._n = len(static)
         self._buffers = self._arrays(static, packed_covariances(static), 0)
         self._lock = threading.Lock()
+        self._work = _Workspace()
 
     @staticmethod
     def _arrays(cloud: GaussianCloud, cov: np.ndarray, spare: int) -> tuple[np.ndarray, ...]:
@@ -77,6 +96,36 @@ class SplatRenderer:
                 buf[n : n + m] = value
         return tuple(buf[: n + m] for buf in self._buffers)
 
+    def _visible_rows(self, frames, w: int, h: int):
+        """Every camera's visible splats in depth order, one camera after another, as the
+        kernels' row table (in the workspace; call under the lock). Returns (rows, rows_sem,
+        view_start): camera c's rows are view_start[c]:view_start[c + 1]."""
+        from mpa.render import _raster_kernel as K
+
+        view_start, at = [0], 0
+        for cams, dynamic in frames:
+            means, cov, opacity, colors, semantic = self._scene(dynamic)
+            n = len(means)
+            uv = self._work.array("uv", (n, 2), np.float64)
+            depth = self._work.array("depth", (n,), np.float64)
+            conic = self._work.array("conic", (n, 3), np.float64)
+            radius = self._work.array("radius", (n,), np.int64)
+            for cam in cams:
+                R = np.ascontiguousarray(cam.R, dtype=np.float64)
+                t = np.ascontiguousarray(cam.t, dtype=np.float64)
+                K.project(means, cov, R, t, cam.fx, cam.fy, cam.cx, cam.cy, w, h, NEAR, uv, depth, conic, radius)
+                visible = np.flatnonzero(radius > 0)
+                order = visible[np.argsort(depth[visible], kind="stable")]
+                # the projection arrays are reused by the next camera: gather this one's rows now
+                rows = self._work.array("rows", (at + len(order), K.ROW), np.float64, keep=True)
+                rows_sem = self._work.array("rows_sem", (at + len(order),), np.uint8, keep=True)
+                K.gather_view(order, uv, depth, conic, radius, opacity, colors, semantic, rows, rows_sem, at)
+                at += len(order)
+                view_start.append(at)
+        rows = self._work.array("rows", (at, K.ROW), np.float64, keep=True)
+        rows_sem = self._work.array("rows_sem", (at,), np.uint8, keep=True)
+        return rows, rows_sem, np.array(view_start, np.int64)
+
     def render(self, camera: Camera, dynamic: GaussianCloud | None = None) -> RenderOutput:
         return self.render_views([([camera], dynamic)])[0][0]
 
@@ -91,42 +140,15 @@ class SplatRenderer:
         h, w = cameras[0].height, cameras[0].width
         if any((c.height, c.width) != (h, w) for c in cameras):
             raise InputError("cameras rendered together must have one image size")
-        views = []
         with self._lock:
-            for cams, dynamic in frames:
-                means, cov, opacity, colors, semantic = self._scene(dynamic)
-                for cam in cams:  # only the visible splats leave this loop (copies: the buffers are reused)
-                    uv, depth, conic, radius = K.project(
-                        means,
-                        cov,
-                        np.ascontiguousarray(cam.R, dtype=np.float64),
-                        np.ascontiguousarray(cam.t, dtype=np.float64),
-                        cam.fx,
-                        cam.fy,
-                        cam.cx,
-                        cam.cy,
-                        w,
-                        h,
-                        NEAR,
-                    )
-                    visible = np.flatnonzero(radius > 0)
-                    order = visible[np.argsort(depth[visible], kind="stable")]
-                    views.append(
-                        (
-                            uv[order],
-                            depth[order],
-                            conic[order],
-                            radius[order],
-                            opacity[order],
-                            colors[order],
-                            semantic[order],
-                        )
-                    )
-        view_start = np.cumsum([0] + [len(v[0]) for v in views])
-        uv, depth, conic, radius, opacity, colors, semantic = (np.concatenate([v[k] for v in views]) for k in range(7))
-        start, lists = K.bin_tiles(view_start, uv, radius, w, h)
-        packed, packed_sem = K.pack(lists, uv, depth, conic, radius, opacity, colors, semantic)
-        rgb, dep, sem, alpha = K.rasterize(start, packed, packed_sem, len(cameras), NUM_CLASSES, w, h, self.background)
+            rows, rows_sem, view_start = self._visible_rows(frames, w, h)
+            start, lists = K.bin_tiles(view_start, rows, w, h)
+            packed = self._work.array("packed", (len(lists), K.ROW), np.float64)
+            packed_sem = self._work.array("packed_sem", (len(lists),), np.int64)
+            K.pack(lists, rows, rows_sem, packed, packed_sem)
+            rgb, dep, sem, alpha = K.rasterize(
+                start, packed, packed_sem, len(cameras), NUM_CLASSES, w, h, self.background
+            )
         rgb8 = np.clip(rgb * 255.0 + 0.5, 0, 255).astype(np.uint8)
         out = [RenderOutput(rgb8[c], dep[c], sem[c], alpha[c]) for c in range(len(cameras))]
         at = np.cumsum([0] + [len(cams) for cams, _ in frames])
