@@ -47,6 +47,9 @@ CAMERA_HW = (90, 160)
 EXPORT_KIND = "mpa viz export"
 VIEW_MODES = ("chase", "top-down", "free")
 MAX_MESSAGE = 400
+# what one unit of each principle's Q is: the discounted sum over the look-ahead of its reward
+PRINCIPLE_UNITS = {"route": "m progress", "dist": "m off route", "collision": "colliding steps", "speed": "m/s over"}
+PRINCIPLE_COLORS = {"route": "#4c78a8", "dist": "#72b7b2", "collision": "#e45756", "speed": "#b279a2"}
 
 
 def _zip_folder(folder: Path) -> bytes:
@@ -101,7 +104,9 @@ class ViewerApp:
         self._quiet = False  # set while the app itself changes a dropdown
         self.replay: ReplayIndex | None = None
         self.frame: Frame | None = None
-        self.playing = False
+        self._playing = False
+        self.previous_choice: tuple[int, int] | None = None  # (step, best before the last weight change)
+        self.ended: tuple[np.ndarray, str] | None = None  # (ego box, why) where the episode ended
         self.scene = None
         self.renderer = None
         self.unbuilt_note: str | None = None  # set by _entries: how many catalog scenes are not built
@@ -123,6 +128,7 @@ class ViewerApp:
     def _build_gui(self) -> None:
         gui = self.server.gui
         self.status = gui.add_markdown("**MPA viewer** - choose a scene")
+        self.busy_md = gui.add_markdown("")  # names a long action while it runs
         tabs = gui.add_tab_group()
         entries = self._entries()
         startup_error = self.status.content if entries == [] else None
@@ -141,7 +147,7 @@ class ViewerApp:
             self.mode_dd = gui.add_dropdown(
                 "Execute", ["base", "oracle"], hint="base: the agent's plan; oracle: the best weighted candidate"
             )
-            self.play_btn = gui.add_button("Play / Pause", icon=viser.Icon.PLAYER_PLAY)
+            self.play_btn = gui.add_button("Play", icon=viser.Icon.PLAYER_PLAY, hint="space: play / pause")
             self.step_btn = gui.add_button("Step", icon=viser.Icon.PLAYER_TRACK_NEXT)
             self.reset_btn = gui.add_button("Reset", icon=viser.Icon.REFRESH)
             self.cameras_cb = gui.add_checkbox("Cameras", True)
@@ -161,7 +167,7 @@ class ViewerApp:
             self.record_path = gui.add_text("Record folder", "")
             self.open_btn = gui.add_button("Open record")
             self.timeline = gui.add_slider("Frame", 0, 1, 1, 0, disabled=True)
-            self.replay_play_btn = gui.add_button("Play / Pause replay", icon=viser.Icon.PLAYER_PLAY)
+            self.replay_play_btn = gui.add_button("Play replay", icon=viser.Icon.PLAYER_PLAY)
             self.speed = gui.add_slider("Speed", 0.25, 4.0, 0.25, 1.0, hint="frames per 0.25 s")
         with tabs.add_tab("Results"):
             self.results_path = gui.add_text("Results folder", "out/results")
@@ -170,6 +176,7 @@ class ViewerApp:
             self.results_dd = gui.add_dropdown("Episode", ["-"], hint="HDScore | agent | scene | seed")
             self.results_rows: list[dict] = []
         with gui.add_folder("Principles"):
+            self.principles_md = gui.add_markdown("")
             self.enable_cb = [gui.add_checkbox(f"use {n}", True) for n in PRINCIPLE_NAMES]
             from mpa.sim.rewards import PrincipleWeights
 
@@ -177,7 +184,11 @@ class ViewerApp:
             self.weight_sl = [
                 gui.add_slider(f"w {n}", 0.0, 50.0, 0.5, float(w)) for n, w in zip(PRINCIPLE_NAMES, defaults)
             ]
-            gui.add_image(layers.colorbar_image(), label="candidate score: low -> high")
+            gui.add_image(layers.colorbar_image(), label="candidates by rank: worst -> best")
+            gui.add_markdown(
+                "green: best under these weights; cyan: best before the last change; "
+                "orange: what the agent executed (where different); white: base plan; yellow: inspected"
+            )
             self.inspect = gui.add_slider(
                 "Inspect candidate", -1, 20, 1, -1, hint="-1: none; its breakdown joins the chart, drawn in yellow"
             )
@@ -200,17 +211,21 @@ class ViewerApp:
             self.export_btn = gui.add_button("Export JSON / CSV / HUGSIM")
         on = self._on
         on(self.split, self._on_split, quiet=True)
-        on(self.scene_dd, self.load_live, quiet=True)
-        on(self.mode_dd, self.load_live)
-        on(self.agent_dd, self.load_live)
+        on(self.scene_dd, self.load_live, quiet=True, busy="loading the episode")
+        on(self.mode_dd, self.load_live, busy="loading the episode")
+        on(self.agent_dd, self.load_live, busy="loading the agent")
         on(self.play_btn, self._toggle_play)
         on(self.replay_play_btn, self._toggle_play)
         on(self.splats_dd, self._redraw_scene)
         on(self.step_btn, self.step)
-        on(self.reset_btn, self.load_live)
+        on(self.reset_btn, self.load_live, busy="restarting the episode")
         on(self.cameras_cb, lambda: None)
         on(self.record_path, lambda: None)
-        on(self.open_btn, lambda: self.open_record(self.user_folder(self.record_path.value, "record folder")))
+        on(
+            self.open_btn,
+            lambda: self.open_record(self.user_folder(self.record_path.value, "record folder")),
+            busy="opening the record",
+        )
         on(self.timeline, lambda: self.show_replay(int(self.timeline.value)), quiet=True)
         on(self.speed, lambda: None)
         on(self.inspect, self.draw)
@@ -221,18 +236,21 @@ class ViewerApp:
         on(self.jump_dd, self.jump_to_disagreement, quiet=True)
         for h in self.enable_cb + self.weight_sl:
             on(h, self.on_weights)
-        self.guard.on_update(self.export_btn, lambda event: self.guarded(lambda: self.export(event.client)))
+        self.guard.on_update(
+            self.export_btn, lambda event: self.guarded(lambda: self.export(event.client), busy="exporting")
+        )
         if startup_error is not None:
             self.status.content = startup_error
 
-    def _on(self, handle, action, quiet: bool = False) -> None:
+    def _on(self, handle, action, quiet: bool = False, busy: str | None = None) -> None:
         """Run ``action`` when a client changes ``handle`` (its value checked by the guard);
-        with ``quiet``, not when the app itself changes it inside a quiet section."""
+        with ``quiet``, not when the app itself changes it inside a quiet section; with ``busy``,
+        the status line says so while it runs."""
 
         def run(event) -> None:
             if quiet and self._quiet and event.client_id is None:
                 return
-            self.guarded(action)
+            self.guarded(action, busy=busy)
 
         self.guard.on_update(handle, run)
 
@@ -255,16 +273,28 @@ class ViewerApp:
             log.error("unexpected error", exc_info=exc)
             self.status.content = f"**Error:** {_md(f'{type(exc).__name__}: {exc}')} (details in the log)"
 
-    def guarded(self, fn) -> bool:
+    def guarded(self, fn, busy: str | None = None) -> bool:
         """Run a GUI action; bad input shows a message and a log line, never kills the server.
-        True when the action succeeded."""
-        try:
-            with self.lock:
+        True when the action succeeded. With ``busy`` (a long action: loading, opening,
+        exporting) the busy line names it and the action buttons are disabled while it runs."""
+        with self.lock:  # one action at a time: the buttons' disabled states are restored in order
+            buttons = [self.step_btn, self.play_btn, self.reset_btn, self.open_btn, self.export_btn] if busy else []
+            was = [b.disabled for b in buttons]
+            try:
+                if busy:
+                    self.busy_md.content = f"**Working:** {_md(busy)} ..."
+                    for b in buttons:
+                        b.disabled = True
                 fn()
-            return True
-        except Exception as exc:
-            self._error(exc)
-            return False
+                return True
+            except Exception as exc:
+                self._error(exc)
+                return False
+            finally:
+                for b, d in zip(buttons, was):
+                    b.disabled = d
+                if busy:
+                    self.busy_md.content = ""
 
     def _report_rejection(self, client, text: str) -> None:
         """A client's update was rejected: tell that client and show it in the status line."""
@@ -386,6 +416,9 @@ class ViewerApp:
             self.timeline.disabled = True
         finally:
             self._quiet = False
+        self._sync_principles(live.principles_off)
+        self.previous_choice, self.ended = None, None
+        self._mark_timeline({})
         note = live.weight_note
         self.status.content = f"**Live:** {_md(scene.id)} - {_md(scene.description)}" + (
             f" ({_md(note)})" if note else ""
@@ -403,6 +436,12 @@ class ViewerApp:
             return self.frame
         self.frame = self.live.step()
         self.draw()
+        if self.live.done:  # say where and why it ended, in the status and in the scene
+            self.playing = False
+            ended = f"{self.live.driver.recorder.termination} at step {self.frame.step}"
+            self.status.content = f"**Episode over:** {_md(ended)}"
+            self.ended = (self.frame.ego_box, ended)
+            layers.mark_termination(self.server, *self.ended)
         if self.live.learned:
             self._update_disagreements()
         return self.frame
@@ -439,10 +478,22 @@ class ViewerApp:
             self.record_path.value = str(folder)  # the box names what is open (--record, a result, typed)
         finally:
             self._quiet = False
+        self._sync_principles(
+            {
+                n: f"{record.meta.get('agent', 'the agent')} multiplied the {n} weight by 0"
+                for n, v in zip(PRINCIPLE_NAMES, replay.weight_scale)
+                if v == 0
+            }
+        )
+        self.previous_choice = None
         termination = record.meta.get("termination")
         meta = record.meta
         name = f"{meta.get('agent', '?')} / {meta.get('scene', '?')} / seed {meta.get('seed', '?')}"
-        ended = f"{termination} at frame {len(replay) - 1}" if termination not in (None, "running") else termination
+        last = len(replay) - 1
+        ended = f"{termination} at frame {last}" if termination not in (None, "running") else termination
+        ended_here = termination not in (None, "running")
+        self._mark_timeline({0: "0", last: f"{termination} {last}" if ended_here else str(last)})
+        self.ended = (replay.frame(last).ego_box, f"{termination} (frame {last})") if ended_here else None
         self.status.content = f"**Replay:** {_md(name)} ({len(replay)} frames, {_md(ended)})" + (
             f"  \n{_md(note)}" if note else ""
         )
@@ -472,6 +523,9 @@ class ViewerApp:
         self.show_replay(nxt)  # here, so that a failure reaches the play loop (which stops)
 
     def on_weights(self) -> None:
+        """Re-rank the shown candidates; where the best one moves, the old one is kept as the
+        previous choice (drawn cyan) until the frame changes."""
+        before = (self.frame.step, self.frame.best) if self.frame is not None else None
         if self.live is not None:
             self.live.set_weights(self.weights, self.enabled)
             if self.live.frames:
@@ -479,6 +533,8 @@ class ViewerApp:
         elif self.replay is not None and self.frame is not None:
             self.frame = self.replay.frame(self.frame.step, self.weights, self.enabled)
         if self.frame is not None:
+            if before is not None and before[0] == self.frame.step and before[1] != self.frame.best:
+                self.previous_choice = before
             self.draw()
 
     def open_results(self, path: str | Path) -> None:
@@ -541,22 +597,62 @@ class ViewerApp:
         elif self.live is not None and 0 <= i < len(self.live.frames):
             self.frame = self.live.frames[i]
             self.draw()
+        self._quiet = True
+        try:  # back to "-": choosing the same step again is a change the dropdown reports
+            self.jump_dd.value = "-"
+        finally:
+            self._quiet = False
+
+    def _mark_timeline(self, marks: dict[int, str]) -> None:
+        """Labelled ticks on the replay's Frame slider (start, end and how the episode ended).
+        viser takes marks at creation only; its slider keeps them as the ``_marks`` prop."""
+        from viser._messages import GuiSliderMark
+
+        try:
+            self.timeline._marks = tuple(GuiSliderMark(value=float(k), label=v) for k, v in sorted(marks.items()))
+        except Exception:  # a tick label is a nicety: never fail an open for it
+            log.exception("could not mark the timeline")
 
     def _toggle_play(self) -> None:
         self.playing = not self.playing
+
+    @property
+    def playing(self) -> bool:
+        return self._playing
+
+    @playing.setter
+    def playing(self, value: bool) -> None:
+        """Play or pause; the play buttons say what a click will do."""
+        self._playing = bool(value)
+        icon = viser.Icon.PLAYER_PAUSE if self._playing else viser.Icon.PLAYER_PLAY
+        for button, label in ((self.play_btn, "Play"), (self.replay_play_btn, "Play replay")):
+            button.label = label.replace("Play", "Pause") if self._playing else label
+            button.icon = icon
+
+    def _sync_principles(self, off: dict[str, str]) -> None:
+        """Disable the slider and switch of each principle the agent ignores (name -> why), say
+        why, and enable the others."""
+        for name, slider, box in zip(PRINCIPLE_NAMES, self.weight_sl, self.enable_cb):
+            slider.disabled = box.disabled = name in off
+        self.principles_md.content = "  \n".join(f"**{_md(n)} off:** {_md(why)}" for n, why in off.items())
 
     # ------------------------------------------------------------------ draw
     def draw(self) -> None:
         f = self.frame
         if f is None:
             return
-        layers.draw_frame(self.server, f, inspected=int(self.inspect.value))
+        previous = self._previous(f)
+        layers.draw_frame(self.server, f, inspected=int(self.inspect.value), previous=previous)
+        layers.mark_termination(self.server, *(self.ended or (None,)))
         m = f.metrics
         line = " | ".join(f"{k.upper()} {m[k]:.1f}" for k in ("rc", "nc", "dac", "ttc", "com", "hdscore") if k in m)
-        best = f.chosen if f.chosen >= 0 else f.best
-        text = f"step {f.step} t={f.time:.2f} s  \n{line}  \nbest candidate: {best}"
+        text = f"step {f.step} t={f.time:.2f} s  \n{line}  \nbest under these weights: #{f.best}"
+        if previous >= 0:
+            text += f" (was #{previous} before the last change)"
+        if f.chosen >= 0 and f.chosen != f.best:
+            text += f"; executed: #{f.chosen}"
         if f.q_true is not None:
-            text += f" (oracle's choice: {f.oracle_best})"
+            text += f"; the oracle's choice: #{f.oracle_best}"
         self.metrics_md.content = text
         self._draw_chart(f)
         self._follow(f)
@@ -569,6 +665,11 @@ class ViewerApp:
                 outs = self.renderer.render(ego, np.nan_to_num(agents), valid, *CAMERA_HW)
                 for name, o in outs.items():
                     self.cam_images[name].image = o.rgb
+
+    def _previous(self, f: Frame) -> int:
+        """The best candidate of this frame before the last weight change moved it (-1: none)."""
+        p = self.previous_choice
+        return p[1] if p is not None and p[0] == f.step and p[1] != f.best else -1
 
     def _follow(self, f: Frame) -> None:
         """Move every client's camera with the ego (``View``: chase behind it, top-down above it;
@@ -603,30 +704,53 @@ class ViewerApp:
                 log.exception("could not move the camera")
 
     def _draw_chart(self, f: Frame) -> None:
+        """Stacked weighted terms w_i * Q_i of the candidates that matter at this step (best,
+        previous best, executed, base plan, inspected; for MPA also the simulator's Q of the
+        best), with each total marked: a weight change shows as bars growing and the best
+        one changing."""
         import plotly.graph_objects as go
 
-        best = f.chosen if f.chosen >= 0 else f.best
-        base_k = self._base_candidate(f)
-        names = [*PRINCIPLE_NAMES, "total"]
-        fig = go.Figure()
-        picks = [("chosen" if f.chosen >= 0 else "best", best), ("base plan", base_k)]
+        picks = [("best", f.best), ("previous", self._previous(f))]
+        if f.chosen >= 0 and f.chosen != f.best:
+            picks.append(("executed", f.chosen))
+        picks.append(("base plan", self._base_candidate(f)))
         if 0 <= int(self.inspect.value) < len(f.q):
-            picks.append((f"candidate {int(self.inspect.value)}", int(self.inspect.value)))
-        learned = f.q_true is not None
+            picks.append(("inspected", int(self.inspect.value)))
+        bars = []  # (label, candidate, oracle?)
         for label, k in picks:
-            b = f.breakdown(k)
-            if b:
-                fig.add_bar(name=f"{label} (learned Q)" if learned else label, x=names, y=[b[n] for n in names])
-            if learned and label != "base plan":  # the simulator's Q of the same candidate beside it
-                o = f.oracle_breakdown(k)
-                if o:
-                    fig.add_bar(name=f"{label} (oracle Q)", x=names, y=[o[n] for n in names])
+            if 0 <= k < len(f.q):
+                bars.append((f"{label} #{k}", k, False))
+        if f.q_true is not None and 0 <= f.best < len(f.q_true):
+            bars.append((f"best #{f.best}, oracle Q", f.best, True))
+        fig = go.Figure()
+        x = [b[0] for b in bars]
+        for i, name in enumerate(PRINCIPLE_NAMES):
+            terms = [f.contributions(k, oracle).get(name, 0.0) for _, k, oracle in bars]
+            raw = [(f.q_true if oracle else f.q)[k, i] for _, k, oracle in bars]
+            unit = PRINCIPLE_UNITS[name]
+            fig.add_bar(
+                name=f"{name} [{unit}]",
+                x=x,
+                y=terms,
+                customdata=raw,
+                hovertemplate=f"{name}: w*Q = %{{y:.2f}} (Q = %{{customdata:.2f}} {unit})<extra></extra>",
+                marker_color=PRINCIPLE_COLORS[name],
+            )
+        totals = [float((f.oracle_totals if oracle else f.totals)[k]) for _, k, oracle in bars]
+        fig.add_scatter(
+            name="total", x=x, y=totals, mode="markers", marker=dict(symbol="diamond", size=11, color="black")
+        )
         fig.update_layout(
-            barmode="group", height=220, margin=dict(l=10, r=10, t=10, b=10), legend=dict(orientation="h")
+            barmode="relative",
+            height=260,
+            margin=dict(l=10, r=10, t=10, b=10),
+            legend=dict(orientation="h"),
+            yaxis_title="weighted score w * Q",
+            xaxis_title="candidate",
         )
         if self.chart is None:
             with self.server.gui.add_folder("Principle breakdown"):
-                self.chart = self.server.gui.add_plotly(fig, aspect=1.6)
+                self.chart = self.server.gui.add_plotly(fig, aspect=1.4)
         else:
             self.chart.figure = fig
 

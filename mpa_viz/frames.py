@@ -18,9 +18,10 @@ from mpa.sim.rewards import PRINCIPLE_NAMES, PrincipleWeights
 class Frame:
     """One step. Boxes are [x, y, z, w, l, h, yaw]; plans in the world frame with the ego
     position first: base (H+1, 2), candidates (K, H+1, 2); q (K, 4) per principle; totals (K,)
-    weighted; chosen: index of the executed candidate (-1 = the base plan). For a learned selector
-    (MPA) q is the learned Q and q_true (K, 4) the simulator's (oracle) Q of the same candidates,
-    when computed; oracle_totals weighs q_true like totals."""
+    weighted with ``weights`` (4,: the sliders' weights times the agent's own multipliers and
+    switches, so totals = q @ weights); chosen: index of the executed candidate (-1 = the base
+    plan). For a learned selector (MPA) q is the learned Q and q_true (K, 4) the simulator's
+    (oracle) Q of the same candidates, when computed; oracle_totals weighs q_true like totals."""
 
     step: int
     time: float
@@ -37,6 +38,15 @@ class Frame:
     metrics: dict[str, float] = field(default_factory=dict)
     q_true: np.ndarray | None = None
     oracle_totals: np.ndarray | None = None
+    weights: np.ndarray | None = None
+
+    def contributions(self, index: int, oracle: bool = False) -> dict[str, float]:
+        """Candidate ``index``'s weighted principle terms w_i * Q_i (they sum to its total);
+        {} without weights or such a candidate."""
+        q = self.q_true if oracle else self.q
+        if self.weights is None or q is None or not 0 <= index < len(q):
+            return {}
+        return {name: float(v) for name, v in zip(PRINCIPLE_NAMES, q[index] * self.weights)}
 
     @property
     def best(self) -> int:
@@ -196,6 +206,7 @@ class ReplayIndex:
         learned = len(q_true) and np.isfinite(q_true).all() and not np.allclose(q_true, q)
         q_true = q_true if learned else None
         metrics = dict(self.running[i])
+        weights = w * e
         return Frame(
             step=i,
             time=float(self.times[i]),
@@ -206,12 +217,13 @@ class ReplayIndex:
             base_world=world_plan(a.plan[i], self.pose[i]),
             candidates_world=world_plan(cand[valid_k], self.pose[i]),
             q=q,
-            totals=q @ (w * e),
+            totals=q @ weights,
             chosen=chosen,
             trail=self.pose[: i + 1, :2],
             metrics=metrics,
             q_true=q_true,
-            oracle_totals=None if q_true is None else q_true @ (w * e),
+            oracle_totals=None if q_true is None else q_true @ weights,
+            weights=weights,
         )
 
     def disagreements(self, weights=None, enabled=None) -> list[int]:

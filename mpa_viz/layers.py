@@ -22,20 +22,37 @@ EGO_COLOR = (240, 120, 20)
 ROUTE_COLOR = (220, 30, 30)
 LANE_COLOR = (150, 150, 160)
 BASE_COLOR = (255, 255, 255)
-CHOSEN_COLOR = (0, 230, 120)
+CHOSEN_COLOR = (0, 230, 120)  # the best candidate under the current weights
+PREVIOUS_COLOR = (0, 200, 255)  # the best one before the last weight change moved it
+EXECUTED_COLOR = EGO_COLOR  # what the agent drove at this step, where the choice differs
 MAX_SPLATS = 400_000
 
 
-def score_colors(totals: np.ndarray) -> np.ndarray:
-    """(K, 3) uint8 colours from low (red) through yellow to high (green) weighted scores."""
-    if len(totals) == 0:
-        return np.zeros((0, 3), np.uint8)
+# candidate ramp, worst -> best: navy, violet, pink (none of the marker colours: white base,
+# green choice, cyan previous choice, orange executed, yellow inspected)
+RANK_RAMP = np.array([(40, 50, 120), (150, 60, 190), (255, 90, 170)], float)
+
+
+def rank_colors(totals: np.ndarray) -> np.ndarray:
+    """(K, 3) uint8 colours of candidates by their rank among this step's totals (worst navy,
+    best pink; equal totals share a colour). By rank, not value: one candidate far below the
+    rest cannot squeeze the others into one colour, and any change of order shows."""
     t = np.asarray(totals, float)
-    span = t.max() - t.min()
-    x = (t - t.min()) / span if span > 1e-12 else np.full(len(t), 0.5)
-    r = np.where(x < 0.5, 1.0, 2.0 * (1.0 - x))
-    g = np.where(x < 0.5, 2.0 * x, 1.0)
-    return (np.stack([r, g, np.full_like(x, 0.15)], -1) * 255).astype(np.uint8)
+    if len(t) == 0:
+        return np.zeros((0, 3), np.uint8)
+    order = np.sort(t)
+    # the mean rank of equal values (ties share a colour), scaled to [0, 1]
+    lo, hi = np.searchsorted(order, t, "left"), np.searchsorted(order, t, "right") - 1
+    x = (lo + hi) / 2 / max(len(t) - 1, 1) if len(t) > 1 else np.full(1, 1.0)
+    return ramp_colors(x)
+
+
+def ramp_colors(x: np.ndarray) -> np.ndarray:
+    """(N, 3) uint8 colours of positions x in [0, 1] along RANK_RAMP."""
+    x = np.clip(np.asarray(x, float), 0.0, 1.0) * (len(RANK_RAMP) - 1)
+    i = np.minimum(x.astype(int), len(RANK_RAMP) - 2)
+    f = (x - i)[:, None]
+    return np.round(RANK_RAMP[i] * (1 - f) + RANK_RAMP[i + 1] * f).astype(np.uint8)
 
 
 def yaw_wxyz(yaw: float) -> tuple[float, float, float, float]:
@@ -138,54 +155,71 @@ def update_boxes(server, frame: Frame) -> None:
 
 
 INSPECT_COLOR = (255, 220, 0)
+PLAN_Z = 0.3
 
 
-def update_plans(server, frame: Frame, shown: int | None = None, inspected: int = -1) -> None:
-    """Base plan (white), candidates coloured by weighted score, the executed / best one
-    highlighted, and the ego's trail."""
-    z = 0.3
+def _marker(server, name: str, frame: Frame, index: int, color, thickness: float, dz: float) -> None:
+    """One candidate drawn over the others (hidden when ``index`` names none)."""
+    if 0 <= index < len(frame.candidates_world):
+        segs, visible = polyline_segments(frame.candidates_world[index], PLAN_Z + dz), True
+    else:
+        segs, visible, thickness = np.zeros((1, 2, 3)), False, 0.01
+    server.scene.add_line_segments(name, segs.astype(np.float32), color, thickness=thickness, visible=visible)
+
+
+def update_plans(server, frame: Frame, shown: int | None = None, inspected: int = -1, previous: int = -1) -> None:
+    """Base plan (white), candidates coloured by rank under the current weights, the best one
+    (green; ``shown`` overrides), the best one before the last weight change (``previous``,
+    cyan), the executed one where it is not the best (orange), the inspected one (yellow), and
+    the ego's trail."""
     server.scene.add_line_segments(
-        "/episode/plans/base", polyline_segments(frame.base_world, z).astype(np.float32), BASE_COLOR, thickness=0.12
+        "/episode/plans/base",
+        polyline_segments(frame.base_world, PLAN_Z).astype(np.float32),
+        BASE_COLOR,
+        thickness=0.12,
     )
+    best = frame.best if shown is None else shown
     if len(frame.candidates_world):
-        colors = score_colors(frame.totals)
-        segs = np.concatenate([polyline_segments(c, z - 0.05) for c in frame.candidates_world])
+        colors = rank_colors(frame.totals)
+        segs = np.concatenate([polyline_segments(c, PLAN_Z - 0.05) for c in frame.candidates_world])
         seg_colors = np.repeat(colors, frame.candidates_world.shape[1] - 1, axis=0)[:, None].repeat(2, 1)
         server.scene.add_line_segments("/episode/plans/candidates", segs.astype(np.float32), seg_colors, thickness=0.07)
-        best = frame.chosen if frame.chosen >= 0 else frame.best
-        if shown is not None and 0 <= shown < len(frame.candidates_world):
-            best = shown
-        server.scene.add_line_segments(
-            "/episode/plans/chosen",
-            polyline_segments(frame.candidates_world[best], z + 0.05).astype(np.float32),
-            CHOSEN_COLOR,
-            thickness=0.2,
-        )
-    if 0 <= inspected < len(frame.candidates_world):
-        server.scene.add_line_segments(
-            "/episode/plans/inspected",
-            polyline_segments(frame.candidates_world[inspected], z + 0.1).astype(np.float32),
-            INSPECT_COLOR,
-            thickness=0.18,
-        )
-    else:
-        server.scene.add_line_segments(
-            "/episode/plans/inspected", np.zeros((1, 2, 3), np.float32), INSPECT_COLOR, thickness=0.01, visible=False
-        )
+    executed = frame.chosen if frame.chosen != best else -1
+    _marker(server, "/episode/plans/chosen", frame, best, CHOSEN_COLOR, 0.2, 0.05)
+    _marker(server, "/episode/plans/previous", frame, previous if previous != best else -1, PREVIOUS_COLOR, 0.16, 0.03)
+    _marker(server, "/episode/plans/executed", frame, executed, EXECUTED_COLOR, 0.14, 0.02)
+    _marker(server, "/episode/plans/inspected", frame, inspected, INSPECT_COLOR, 0.18, 0.1)
     if len(frame.trail) > 1:
         server.scene.add_line_segments(
             "/episode/trail", polyline_segments(frame.trail, 0.1).astype(np.float32), EGO_COLOR, thickness=0.1
         )
 
 
-def draw_frame(server, frame: Frame, shown: int | None = None, inspected: int = -1) -> None:
+def draw_frame(server, frame: Frame, shown: int | None = None, inspected: int = -1, previous: int = -1) -> None:
     """All per-step layers in one atomic update (no half-drawn frames in the browser)."""
     with server.atomic():
         update_boxes(server, frame)
-        update_plans(server, frame, shown, inspected)
+        update_plans(server, frame, shown, inspected, previous)
+
+
+TERMINATION_COLOR = (230, 30, 30)
+
+
+def mark_termination(server, ego_box: np.ndarray | None, text: str = "") -> None:
+    """Where the episode ended (a red sphere and a label at the ego's last box), or hide the
+    marker for ``None``."""
+    if ego_box is None or not np.isfinite(np.asarray(ego_box[:2], float)).all():
+        server.scene.add_icosphere("/episode/termination", radius=0.01, visible=False)
+        server.scene.add_label("/episode/termination/label", "", visible=False)
+        return
+    x, y = float(ego_box[Box.X]), float(ego_box[Box.Y])
+    server.scene.add_icosphere(
+        "/episode/termination", radius=2.0, color=TERMINATION_COLOR, opacity=0.45, position=(x, y, 1.0)
+    )
+    server.scene.add_label("/episode/termination/label", text, position=(0.0, 0.0, 2.5), anchor="bottom-center")
 
 
 def colorbar_image(height: int = 16, width: int = 256) -> np.ndarray:
-    """The candidates' colour scale (low -> high) as an image for the GUI."""
-    row = score_colors(np.linspace(0, 1, width))
+    """The candidates' colour scale (worst -> best rank) as an image for the GUI."""
+    row = ramp_colors(np.linspace(0, 1, width))
     return np.repeat(row[None], height, axis=0)

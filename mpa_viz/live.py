@@ -58,6 +58,21 @@ class LiveSession:
         return self.driver.driven.selects
 
     @property
+    def principles_off(self) -> dict[str, str]:
+        """Principle -> why its slider and switch do nothing for this agent (its own multiplier
+        is 0, or the agent is an ablation without it)."""
+        from mpa.sim.rewards import PRINCIPLE_NAMES
+
+        scale, on = self.driver.agent_weight_scale, np.asarray(self.driver.agent.enabled, bool)
+        out = {}
+        for i, name in enumerate(PRINCIPLE_NAMES):
+            if not on[i]:
+                out[name] = f"{self.agent_name} is an ablation without {name}"
+            elif scale[i] == 0:
+                out[name] = f"{self.agent_name} multiplies the {name} weight by 0"
+        return out
+
+    @property
     def weight_note(self) -> str:
         """The agent's own multipliers of the sliders' weights, in words ("" when it has none):
         the default MPA selection drops progress, so its route slider does nothing."""
@@ -91,7 +106,9 @@ class LiveSession:
                 gamma=d.selection.gamma,
                 candidates=True,
             )
+            weights = d.effective_weights()
             for f in self.frames:  # re-rank what was shown (and the disagreement list)
+                f.weights = weights
                 f.totals = d.score(f.q)
                 if f.q_true is not None:
                     f.oracle_totals = d.score(f.q_true)
@@ -122,6 +139,7 @@ class LiveSession:
                 chosen=view.chosen,
                 trail=trail,
                 metrics=self.running_metrics(),
+                weights=self.driver.effective_weights(),
             )
             if self.learned and view.q_true is not None and len(view.q_true):
                 frame.q_true = view.q_true

@@ -20,6 +20,7 @@ from mpa.metrics.hugsim import score_episode
 from mpa.registry import make_agent
 from mpa.scene.catalog import resolve_scene
 from mpa.scene.io import load_scene
+from mpa.sim.rewards import PRINCIPLE_NAMES
 from mpa_viz import layers
 from mpa_viz.frames import ReplayIndex
 from mpa_viz.live import LiveSession
@@ -56,10 +57,19 @@ def demo():
     return load_scene(resolve_scene("straight_lead"))
 
 
-def test_score_colors_run_red_to_green():
-    c = layers.score_colors(np.array([0.0, 0.5, 1.0]))
-    assert tuple(c[0]) == (255, 0, 38) and c[2][1] == 255 and c[2][0] == 0
-    assert layers.score_colors(np.array([2.0, 2.0])).shape == (2, 3)
+def test_candidates_are_coloured_by_rank():
+    c = layers.rank_colors(np.array([3.0, -1e6, 1.0, 2.0]))
+    # by rank, not value: the outlier does not squeeze the others into one colour
+    np.testing.assert_array_equal(c, layers.rank_colors(np.array([4.0, 1.0, 2.0, 3.0])))
+    np.testing.assert_array_equal(c[1], layers.RANK_RAMP[0].astype(np.uint8))  # worst: the ramp's start
+    np.testing.assert_array_equal(c[0], layers.RANK_RAMP[-1].astype(np.uint8))  # best: its end
+    assert len({tuple(x) for x in c}) == 4
+    tied = layers.rank_colors(np.array([1.0, 5.0, 5.0]))
+    np.testing.assert_array_equal(tied[1], tied[2])  # equal totals, one colour
+    assert layers.rank_colors(np.array([])).shape == (0, 3)
+    bar = layers.colorbar_image()
+    np.testing.assert_array_equal(bar[0, 0], layers.RANK_RAMP[0])
+    np.testing.assert_array_equal(bar[0, -1], layers.RANK_RAMP[-1])
 
 
 def test_layer_builders_name_their_nodes(demo):
@@ -240,6 +250,119 @@ def test_replay_shows_the_cameras_of_the_scrubbed_frame(tmp_path, demo):
         assert not np.array_equal(np.asarray(app.cam_images["CAM_FRONT"].image), want["CAM_FRONT"].rgb)
 
 
+def test_a_weight_change_moves_the_choice_visibly(tmp_path):
+    """The ablation shows: candidates re-coloured by rank, the best one moves, the old best is
+    drawn as the previous choice, and the chart stacks w * Q terms that sum to each total."""
+    with _live_app(tmp_path, steps=2) as app:
+        nodes = {}
+        app.server.scene.add_line_segments = lambda name, *a, **kw: nodes.__setitem__(name, (a, kw))
+
+        def set_weights(w):
+            for slider, v in zip(app.weight_sl, w):
+                slider.value = v
+            app.on_weights()
+
+        f = app.frame
+        # the route-follower's candidates all stay near the route: give the dist column one
+        # clear winner (#4) so the two weightings below must prefer different plans
+        f.q = f.q.copy()
+        f.q[:, 1] = -np.abs(np.arange(len(f.q)) - 4.0)
+        set_weights([50.0, 0.0, 0.0, 0.0])  # progress only
+        first, colors = f.best, nodes["/episode/plans/candidates"][0][1].copy()
+        np.testing.assert_allclose(f.totals, f.q @ np.array([50.0, 0, 0, 0]))
+        app.weight_sl[1].value = 50.0  # one slider: staying on the route now weighs as much
+        app.on_weights()
+        assert f.best == 4 != first
+        assert app._previous(f) == first
+        previous = nodes["/episode/plans/previous"]
+        assert previous[1]["visible"] and previous[0][1] == layers.PREVIOUS_COLOR
+        np.testing.assert_allclose(
+            previous[0][0][:, 0, :2], f.candidates_world[first][:-1]
+        )  # drawn where the old best lies
+        chosen = nodes["/episode/plans/chosen"][0][0]
+        np.testing.assert_allclose(chosen[:, 0, :2], f.candidates_world[f.best][:-1])
+        assert (nodes["/episode/plans/candidates"][0][1] != colors).any(axis=-1).mean() > 0.2
+        fig = app.chart.figure
+        bars = [t for t in fig.data if t.type == "bar"]
+        total = next(t for t in fig.data if t.type == "scatter")
+        np.testing.assert_allclose(np.sum([b.y for b in bars], 0), total.y, atol=1e-9)
+        assert list(total.x[:2]) == [f"best #{f.best}", f"previous #{first}"]
+        assert "m progress" in bars[0].name and fig.layout.yaxis.title.text
+        assert f"was #{first}" in app.metrics_md.content
+        app.step()  # a new frame: the previous choice belongs to the last one
+        assert app._previous(app.frame) == -1 and not nodes["/episode/plans/previous"][1]["visible"]
+
+
+def test_principles_an_agent_ignores_are_disabled_with_the_reason(tmp_path):
+    with _live_app(tmp_path, steps=0) as app:
+        assert not any(s.disabled for s in app.weight_sl)
+        app.agent_dd.value = "mpa:ltf"
+        app.load_live("straight_lead")
+        route = PRINCIPLE_NAMES.index("route")
+        assert app.weight_sl[route].disabled and app.enable_cb[route].disabled
+        assert not any(s.disabled for i, s in enumerate(app.weight_sl) if i != route)
+        assert "route off" in app.principles_md.content and "by 0" in app.principles_md.content
+        app.agent_dd.value = "route-follower"
+        app.load_live("straight_lead")
+        assert not any(s.disabled for s in app.weight_sl) and app.principles_md.content == ""
+
+
+def test_long_actions_show_a_busy_line_and_play_says_pause(tmp_path):
+    with _live_app(tmp_path, steps=0) as app:
+        seen = []
+        app.guarded(lambda: seen.append((app.busy_md.content, app.step_btn.disabled)), busy="loading the agent")
+        assert seen == [("**Working:** loading the agent ...", True)]
+        assert app.busy_md.content == "" and not app.step_btn.disabled
+        app.guarded(lambda: 1 / 0, busy="exporting")  # a failure clears it too
+        assert app.busy_md.content == "" and not app.step_btn.disabled and "Error" in app.status.content
+        app.playing = True
+        assert app.play_btn.label == "Pause" and app.replay_play_btn.label == "Pause replay"
+        app.playing = False
+        assert app.play_btn.label == "Play"
+
+
+def test_replay_marks_where_the_episode_ended_and_jumps_can_repeat(tmp_path, demo):
+    """The end (how and at which frame) is a labelled tick on the timeline and a marker in the
+    scene; choosing the same step of the jump list twice jumps twice."""
+    import dataclasses
+
+    rec = run_episode(
+        demo,
+        make_agent("route-follower"),
+        seed=0,
+        config=SimConfig(max_steps=8),
+        selection=SelectionConfig(candidates=True),
+    )
+    a = rec.arrays
+    # a learned selector's record, made by hand: its choices differ from the oracle's at steps 2 and 5
+    q_true = a.candidate_q.copy()
+    chosen = np.argmax(a.candidate_q @ np.array([1.0, 1.0, 20.0, 1.0]), axis=1)
+    for t in (2, 5):
+        q_true[t, chosen[t], 0] -= 100.0
+    rec = dataclasses.replace(rec, arrays=a.replace(candidate_q_true=q_true, chosen=chosen.astype(a.chosen.dtype)))
+    folder = rec.save(tmp_path / "rec")
+    with _live_app(tmp_path, steps=0) as app:
+        nodes = {}
+        real = app.server.scene.add_icosphere
+        app.server.scene.add_icosphere = lambda name, **kw: (nodes.__setitem__(name, kw), real(name, **kw))
+        app.open_record(folder)
+        last = len(app.replay) - 1
+        assert rec.meta["termination"] == "step_limit" and last == 7
+        marks = {m.value: m.label for m in app.timeline._marks}
+        assert marks == {0.0: "0", 7.0: "step_limit 7"}
+        ball = nodes["/episode/termination"]
+        assert ball.get("visible", True) and ball["position"][:2] == pytest.approx(a.ego_box[7, :2])
+        assert app.jump_dd.options == ("-", "2", "5")
+        for _ in range(2):
+            app.show_replay(0)
+            app.jump_dd.value = "5"
+            app.jump_to_disagreement()  # (also run by the dropdown's callback: idempotent)
+            assert app.frame.step == 5 and app.timeline.value == 5
+            assert app.jump_dd.value == "-"  # ready to be chosen again
+        app.load_live("straight_lead")
+        assert nodes["/episode/termination"]["visible"] is False and app.timeline._marks == ()
+
+
 def test_the_view_follows_the_ego_at_the_users_zoom(tmp_path, monkeypatch):
     """Chase and top-down move a client's camera with the ego and keep its distance; free leaves it."""
     from mpa_viz.app import ViewerApp
@@ -346,6 +469,17 @@ def test_browser_step_and_slider_rerank(tmp_path):
             assert app.weights[0] == 0.0
             np.testing.assert_allclose(frame.totals, frame.q @ (app.weights * app.enabled))
             assert not np.allclose(frame.totals, old_totals)  # the ranking was recomputed
+            slider.press("ArrowRight")  # the keyboard moves a focused slider by its step
+            _wait_until(lambda: app.weights[0] == 0.5)
+            assert app.weights[0] == 0.5
+            play = page.get_by_role("button", name="Play")
+            play.focus()
+            play.press("Space")  # space presses the focused Play button
+            _wait_until(lambda: app.playing)
+            assert app.playing
+            page.get_by_role("button", name="Pause").press("Space")
+            _wait_until(lambda: not app.playing)
+            assert not app.playing
             page.wait_for_timeout(4000)
             shot = tmp_path / "viewer.png"
             page.screenshot(path=str(shot))

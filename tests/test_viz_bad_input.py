@@ -156,6 +156,7 @@ def _reset_works(app, client) -> None:
     live = app.live
     client.click(app.reset_btn)
     assert _wait(lambda: app.live is not live and app.frame is not None and app.frame.step == 0), _status(app)
+    assert _wait(lambda: not app.step_btn.disabled)  # the busy state of the reload has ended
 
 
 # (widget attribute, value a client sends): each must be rejected
@@ -288,6 +289,7 @@ def _typed(app, client, box, button, text: str, fragments: list[str]) -> None:
     client.set(box, text)
     assert _wait(lambda: box.value == text)
     app.status.content = "-"
+    assert _wait(lambda: not button.disabled)  # not inside the busy state of the last click
     client.click(button)
     assert _wait(lambda: all(f in _status(app) for f in fragments)), (text, _status(app))
 

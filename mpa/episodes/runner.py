@@ -195,9 +195,14 @@ class EpisodeDriver:
     def score(self, q: np.ndarray, weights=None, enabled=None) -> np.ndarray:
         """Weighted totals of per-principle values; an agent's own disabled principles (the
         MPA ablations) stay disabled and its own weight multipliers apply."""
+        return rank(q, self.effective_weights(weights, enabled))
+
+    def effective_weights(self, weights=None, enabled=None) -> np.ndarray:
+        """(4,) the weights ``score`` applies: the selection's (or the given) weights times the
+        agent's multipliers, zero where the caller or the agent switches a principle off."""
         on = np.asarray(self.selection.enabled if enabled is None else enabled, bool) & self.agent.enabled
         w = np.asarray(self.selection.weights if weights is None else weights, float)
-        return rank(q, w * self.agent_weight_scale, on)
+        return w * self.agent_weight_scale * on
 
     @property
     def agent_weight_scale(self) -> np.ndarray:
