@@ -37,7 +37,7 @@ from mpa.scene.catalog import list_scenes, resolve_scene, unbuilt
 from mpa.scene.io import load_scene
 from mpa.sim.rewards import PRINCIPLE_NAMES
 from mpa.storage.names import check_name, is_safe_name
-from mpa_viz import layers
+from mpa_viz import chart, layers
 from mpa_viz.frames import Frame, ReplayIndex
 from mpa_viz.guard import ClientGuard
 from mpa_viz.live import LiveSession
@@ -47,9 +47,6 @@ CAMERA_HW = (90, 160)
 EXPORT_KIND = "mpa viz export"
 VIEW_MODES = ("chase", "top-down", "free")
 MAX_MESSAGE = 400
-# what one unit of each principle's Q is: the discounted sum over the look-ahead of its reward
-PRINCIPLE_UNITS = {"route": "m progress", "dist": "m off route", "collision": "colliding steps", "speed": "m/s over"}
-PRINCIPLE_COLORS = {"route": "#4c78a8", "dist": "#72b7b2", "collision": "#e45756", "speed": "#b279a2"}
 
 
 def _zip_folder(folder: Path) -> bytes:
@@ -199,7 +196,12 @@ class ViewerApp:
             )
         with gui.add_folder("Scores"):
             self.metrics_md = gui.add_markdown("")
-            self.chart = None
+        with gui.add_folder("Principle breakdown"):
+            w, h = chart.SIZE
+            self.chart_image = gui.add_image(
+                np.full((h, w, 3), 255, np.uint8), label="w * Q of the marked candidates", format="png"
+            )
+            self.chart_md = gui.add_markdown("")
         with gui.add_folder("Cameras", expand_by_default=False):
             blank = np.zeros((*CAMERA_HW, 3), np.uint8)
             self.cam_images = {}
@@ -703,56 +705,33 @@ class ViewerApp:
             except Exception:  # a camera is a nicety: never fail a frame for it
                 log.exception("could not move the camera")
 
-    def _draw_chart(self, f: Frame) -> None:
-        """Stacked weighted terms w_i * Q_i of the candidates that matter at this step (best,
-        previous best, executed, base plan, inspected; for MPA also the simulator's Q of the
-        best), with each total marked: a weight change shows as bars growing and the best
-        one changing."""
-        import plotly.graph_objects as go
-
+    def chart_bars(self, f: Frame) -> list[chart.Bar]:
+        """The candidates that matter at this step (best, previous best, executed, base plan,
+        inspected; for MPA also the simulator's Q of the best), with their weighted terms."""
         picks = [("best", f.best), ("previous", self._previous(f))]
         if f.chosen >= 0 and f.chosen != f.best:
             picks.append(("executed", f.chosen))
         picks.append(("base plan", self._base_candidate(f)))
         if 0 <= int(self.inspect.value) < len(f.q):
             picks.append(("inspected", int(self.inspect.value)))
-        bars = []  # (label, candidate, oracle?)
-        for label, k in picks:
-            if 0 <= k < len(f.q):
-                bars.append((f"{label} #{k}", k, False))
+        columns = [(f"{label} #{k}", k, False) for label, k in picks if 0 <= k < len(f.q)]
         if f.q_true is not None and 0 <= f.best < len(f.q_true):
-            bars.append((f"best #{f.best}, oracle Q", f.best, True))
-        fig = go.Figure()
-        x = [b[0] for b in bars]
-        for i, name in enumerate(PRINCIPLE_NAMES):
-            terms = [f.contributions(k, oracle).get(name, 0.0) for _, k, oracle in bars]
-            raw = [(f.q_true if oracle else f.q)[k, i] for _, k, oracle in bars]
-            unit = PRINCIPLE_UNITS[name]
-            fig.add_bar(
-                name=f"{name} [{unit}]",
-                x=x,
-                y=terms,
-                customdata=raw,
-                hovertemplate=f"{name}: w*Q = %{{y:.2f}} (Q = %{{customdata:.2f}} {unit})<extra></extra>",
-                marker_color=PRINCIPLE_COLORS[name],
-            )
-        totals = [float((f.oracle_totals if oracle else f.totals)[k]) for _, k, oracle in bars]
-        fig.add_scatter(
-            name="total", x=x, y=totals, mode="markers", marker=dict(symbol="diamond", size=11, color="black")
-        )
-        fig.update_layout(
-            barmode="relative",
-            height=260,
-            margin=dict(l=10, r=10, t=10, b=10),
-            legend=dict(orientation="h"),
-            yaxis_title="weighted score w * Q",
-            xaxis_title="candidate",
-        )
-        if self.chart is None:
-            with self.server.gui.add_folder("Principle breakdown"):
-                self.chart = self.server.gui.add_plotly(fig, aspect=1.4)
-        else:
-            self.chart.figure = fig
+            columns.append((f"best #{f.best} (oracle Q)", f.best, True))
+        bars = []
+        for label, k, oracle in columns:
+            terms = f.contributions(k, oracle)
+            if terms:
+                q = (f.q_true if oracle else f.q)[k]
+                total = (f.oracle_totals if oracle else f.totals)[k]
+                bars.append(chart.Bar(label, np.asarray(q, float), np.array(list(terms.values())), float(total)))
+        return bars
+
+    def _draw_chart(self, f: Frame) -> None:
+        """Stacked w * Q terms with each total marked (an image: see mpa_viz.chart) and the
+        numbers below it: a weight change shows as bars growing and the best one changing."""
+        bars = self.chart_bars(f)
+        self.chart_image.image = chart.breakdown_image(bars)
+        self.chart_md.content = chart.breakdown_table(bars)
 
     @staticmethod
     def _base_candidate(f: Frame) -> int:

@@ -21,7 +21,7 @@ from mpa.registry import make_agent
 from mpa.scene.catalog import resolve_scene
 from mpa.scene.io import load_scene
 from mpa.sim.rewards import PRINCIPLE_NAMES
-from mpa_viz import layers
+from mpa_viz import chart, layers
 from mpa_viz.frames import ReplayIndex
 from mpa_viz.live import LiveSession
 
@@ -282,12 +282,14 @@ def test_a_weight_change_moves_the_choice_visibly(tmp_path):
         chosen = nodes["/episode/plans/chosen"][0][0]
         np.testing.assert_allclose(chosen[:, 0, :2], f.candidates_world[f.best][:-1])
         assert (nodes["/episode/plans/candidates"][0][1] != colors).any(axis=-1).mean() > 0.2
-        fig = app.chart.figure
-        bars = [t for t in fig.data if t.type == "bar"]
-        total = next(t for t in fig.data if t.type == "scatter")
-        np.testing.assert_allclose(np.sum([b.y for b in bars], 0), total.y, atol=1e-9)
-        assert list(total.x[:2]) == [f"best #{f.best}", f"previous #{first}"]
-        assert "m progress" in bars[0].name and fig.layout.yaxis.title.text
+        bars = app.chart_bars(f)
+        assert [b.label for b in bars[:2]] == [f"best #{f.best}", f"previous #{first}"]
+        for b, k in zip(bars, (f.best, first)):
+            np.testing.assert_allclose(b.terms, f.q[k] * np.array([50.0, 50.0, 0, 0]))
+            assert b.terms.sum() == pytest.approx(b.total) and b.total == pytest.approx(f.totals[k])
+        image = np.asarray(app.chart_image.image)
+        assert image.shape == (*reversed(chart.SIZE), 3) and image.std() > 10  # drawn, not blank
+        assert "m progress" in app.chart_md.content and f"**{bars[0].total:.2f}**" in app.chart_md.content
         assert f"was #{first}" in app.metrics_md.content
         app.step()  # a new frame: the previous choice belongs to the last one
         assert app._previous(app.frame) == -1 and not nodes["/episode/plans/previous"][1]["visible"]
