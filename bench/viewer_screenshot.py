@@ -2,6 +2,14 @@
 
     python -m bench.viewer_screenshot --agent mpa:ltf --scene A_straight_sc_cut_in_200001 --steps 12 \
         --out docs/figures/viewer_mpa.png --seed 0
+    python -m bench.viewer_screenshot --agent route-follower --scene intersection_left --steps 14 \
+        --weight dist=50 --out docs/figures/viewer_live.png --seed 0
+    python -m bench.viewer_screenshot --record out/screenshot_record --frame 30 --inspect 3 \
+        --out docs/figures/viewer_replay.png --seed 0
+
+``--weight NAME=VALUE`` moves one slider after the steps (the choice moving shows as the cyan
+previous best); ``--record`` replays a record folder at ``--frame`` instead of driving live
+(made first, when missing, by ``mpa sim run`` of ``--agent`` on ``--scene``).
 """
 
 from __future__ import annotations
@@ -27,6 +35,9 @@ def main(
     steps: int = typer.Option(12, help="live steps before the shot"),
     out: Path = typer.Option(Path("docs/figures/viewer_mpa.png"), help="PNG path"),
     inspect: int = typer.Option(-1, help="candidate to inspect (-1: none)"),
+    weight: list[str] = typer.Option([], help="NAME=VALUE: a principle weight set after the steps"),
+    record: Path = typer.Option(None, help="replay this record folder instead of driving live"),
+    frame: int = typer.Option(0, help="with --record: the frame shown"),
     seed: int = typer.Option(0, help="seed"),
 ) -> None:
     import viser
@@ -40,10 +51,26 @@ def main(
     server = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
     try:
         app = ViewerApp(server, Path("out/viz"), seed=seed)
-        app.agent_dd.value = agent
-        app.load_live(scene)
-        for _ in range(steps - 1):
-            app.step()
+        if record is not None:
+            if not (record / "record.json").is_file():
+                import subprocess
+
+                cmd = ["mpa", "sim", "run", "--scene", scene, "--agent", agent, "--seed", str(seed)]
+                subprocess.run([*cmd, "--candidates", "--out", str(record)], check=True)
+            app.open_record(record)
+            app.timeline.value = frame
+            app.show_replay(frame)
+        else:
+            app.agent_dd.value = agent
+            app.load_live(scene)
+            for _ in range(steps - 1):
+                app.step()
+        from mpa.sim.rewards import PRINCIPLE_NAMES
+
+        for item in weight:  # one slider at a time, as a user moves them
+            name, value = item.split("=")
+            app.weight_sl[PRINCIPLE_NAMES.index(name)].value = float(value)
+            app.on_weights()
         app.inspect.value = inspect
         app.draw()
         with sync_playwright() as p:

@@ -1,62 +1,148 @@
-"""Result figures: grouped bars of a metric per agent and split, with the std over seeds."""
+"""Result figures: a metric per agent, one panel per split, with the std over seeds.
+
+Agents are told apart by family before name: each base policy has a hue, its MPA agent the
+dark shade of that hue beside it (the comparison the tables are about); the trained baselines
+are greys and the privileged oracle is hatched."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from mpa.render.canvas import write_png
+from mpa.registry import BASE_POLICIES, MPA_PREFIX
 
-COLORS = [
-    (66, 133, 244),
-    (219, 68, 55),
-    (244, 180, 0),
-    (15, 157, 88),
-    (171, 71, 188),
-    (0, 172, 193),
-    (255, 112, 67),
-    (121, 85, 72),
-    (96, 125, 139),
-    (233, 30, 99),
-    (139, 195, 74),
-    (63, 81, 181),
-]
+BASE_HUES = {"ltf": ("#9ecae1", "#08519c"), "vad": ("#fdae6b", "#a63603"), "ad-mlp": ("#a1d99b", "#006d2c")}
+OTHER_HUES = ("#c6dbef", "#2171b5")  # a base without a hue of its own
+BASELINE_GREYS = ("#bdbdbd", "#969696", "#737373", "#525252")
+SPLIT_TITLES = {"in_domain": "in-domain", "unseen": "unseen town", "safety_critical": "safety-critical"}
+
+
+def family(agent: str) -> tuple[str, str]:
+    """(family, base): "base", "mpa", "oracle" or "baseline", and the base policy it builds on
+    ("" for a baseline)."""
+    if agent in BASE_POLICIES:
+        return "base", agent
+    if agent.startswith(MPA_PREFIX):
+        return "mpa", agent[len(MPA_PREFIX) :].split("+")[0]
+    if agent.startswith("oracle:"):
+        return "oracle", agent.split(":", 1)[1].split("+")[0]
+    return "baseline", ""
+
+
+def order_agents(agents: list[str]) -> list[str]:
+    """Each base next to its MPA agent(s), then the baselines, then the oracle (stable within)."""
+    rank = {"base": 0, "mpa": 1, "baseline": 2, "oracle": 3}
+    bases = [b for b in BASE_POLICIES] + sorted({family(a)[1] for a in agents} - set(BASE_POLICIES) - {""})
+
+    def key(a: str) -> tuple:
+        fam, base = family(a)
+        group = bases.index(base) if fam in ("base", "mpa") and base in bases else len(bases) + rank[fam]
+        return (group, rank[fam], agents.index(a))
+
+    return sorted(agents, key=key)
+
+
+def agent_style(agent: str, baseline_index: int = 0) -> dict:
+    """matplotlib bar keywords: colour by family and base, hatching for the oracle."""
+    fam, base = family(agent)
+    light, dark = BASE_HUES.get(base, OTHER_HUES)
+    if fam == "base":
+        return {"color": light, "edgecolor": dark}
+    if fam == "mpa":  # the default agent dark; a variant (``mpa:ltf+no-q``) a mid shade, edged dark
+        return {"color": dark if "+" not in agent else _blend(light, dark), "edgecolor": dark}
+    if fam == "oracle":
+        return {"color": "white", "edgecolor": "black", "hatch": "///"}
+    return {"color": BASELINE_GREYS[baseline_index % len(BASELINE_GREYS)], "edgecolor": "#252525"}
+
+
+def _blend(a: str, b: str) -> str:
+    """The hex colour halfway between two hex colours."""
+    x, y = (np.array([int(c[i : i + 2], 16) for i in (1, 3, 5)]) for c in (a, b))
+    return "#" + "".join(f"{int(v):02x}" for v in (x + y) // 2)
+
+
+def _legend_entries(members: list[str], styles: dict) -> list[tuple[str, dict]]:
+    """(label, style) per distinct style: agents sharing one (an MPA agent's variants) are one
+    entry, so a figure of 24 ablation rows keeps a short legend (the ticks name every bar)."""
+    out: dict[tuple, tuple[str, dict, int]] = {}
+    for a in members:
+        key = tuple(sorted(styles[a].items()))
+        first, style, n = out.get(key, (a, styles[a], 0))
+        out[key] = (first, style, n + 1)
+    return [
+        (first if n == 1 else f"{first.split('+')[0]}+... ({n} variants)", style) for first, style, n in out.values()
+    ]
+
+
+def _patch(style: dict) -> dict:
+    """A legend patch's keywords from a bar style (``color`` is the face colour)."""
+    out = {k: v for k, v in style.items() if k != "color"}
+    out["facecolor"] = style["color"]
+    return out
 
 
 def metric_bars(summary: dict, agents: list[str], path: Path, metric: str = "hdscore", title: str = "") -> Path:
-    splits = sorted({s for a in agents for s in summary.get(a, {})})
-    w, h, m, top = 120 + 95 * len(agents) * max(len(splits), 1), 360, 50, 40
-    img = np.full((h, w, 3), 255, np.uint8)
-    font = cv2.FONT_HERSHEY_SIMPLEX
-    y0, y1 = h - m - 40, top
-    cv2.line(img, (m, y0), (w - 10, y0), (0, 0, 0), 1)
-    for v in (0, 25, 50, 75, 100):
-        y = int(y0 - (y0 - y1) * v / 100)
-        cv2.line(img, (m - 4, y), (w - 10, y), (225, 225, 225), 1)
-        cv2.putText(img, str(v), (8, y + 4), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-    group_w = (w - m - 20) / max(len(splits), 1)
-    bar_w = group_w / (len(agents) + 1)
-    for gi, split in enumerate(splits):
-        gx = m + 10 + gi * group_w
-        cv2.putText(img, split, (int(gx), h - 22), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
-        for ai, agent in enumerate(agents):
-            e = summary.get(agent, {}).get(split)
+    """One panel per split: a bar per agent (mean over seeds of the split's scene mean) with
+    the std over seeds, its value on top; a legend grouped into base policies, MPA, baselines
+    and reference. Written atomically as PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch
+
+    from mpa.storage.atomic import atomic_path
+
+    agents = order_agents([a for a in agents if a in summary])
+    splits = sorted(
+        {s for a in agents for s in summary[a]},
+        key=lambda s: (list(SPLIT_TITLES).index(s) if s in SPLIT_TITLES else 9, s),
+    )
+    baselines = [a for a in agents if family(a)[0] == "baseline"]
+    styles = {a: agent_style(a, baselines.index(a) if a in baselines else 0) for a in agents}
+    n = max(len(splits), 1)
+    fig, axes = plt.subplots(1, n, figsize=(max(0.42 * len(agents), 3.0) * n + 1.6, 4.2), sharey=True, squeeze=False)
+    label = "HDScore" if metric == "hdscore" else metric.upper()
+    for ax, split in zip(axes[0], splits):
+        x = np.arange(len(agents))
+        for i, a in enumerate(agents):
+            e = summary[a].get(split)
             if e is None:
                 continue
-            mean, std = e[metric]["mean"], e[metric]["std"]
-            x = int(gx + ai * bar_w)
-            y = int(y0 - (y0 - y1) * mean / 100)
-            cv2.rectangle(img, (x, y), (int(x + bar_w * 0.85), y0), COLORS[ai % len(COLORS)][::-1], -1)
-            ys = [int(y0 - (y0 - y1) * v / 100) for v in (mean - std, mean + std)]
-            xc = int(x + bar_w * 0.42)
-            cv2.line(img, (xc, ys[0]), (xc, ys[1]), (0, 0, 0), 1)
-            cv2.putText(img, f"{mean:.0f}", (x, y - 4), font, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
-    for ai, agent in enumerate(agents):  # legend
-        x = m + 10 + (ai % 5) * 150
-        y = 14 + 14 * (ai // 5)
-        cv2.rectangle(img, (x, y - 8), (x + 10, y), COLORS[ai % len(COLORS)][::-1], -1)
-        cv2.putText(img, agent, (x + 14, y), font, 0.38, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(img, title or f"{metric} (mean +- std over seeds)", (m, h - 6), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-    return write_png(path, img[..., ::-1])
+            mean, std = float(e[metric]["mean"]), float(e[metric]["std"])
+            ax.bar(i, mean, 0.8, yerr=std, capsize=2, error_kw={"lw": 0.8}, linewidth=0.8, **styles[a])
+            ax.text(i, min(mean + std, 100) + 1.5, f"{mean:.0f}", ha="center", va="bottom", fontsize=7)
+        ax.set_title(SPLIT_TITLES.get(split, split.replace("_", " ")), fontsize=10)
+        ax.set_xticks(x, agents, rotation=60, ha="right", fontsize=7)
+        ax.set_ylim(0, 108)
+        ax.grid(axis="y", alpha=0.3)
+        ax.set_axisbelow(True)
+    axes[0][0].set_ylabel(f"{label} (x100), mean ± std over seeds", fontsize=9)
+    groups = [
+        ("base policies", [a for a in agents if family(a)[0] == "base"]),
+        ("MPA", [a for a in agents if family(a)[0] == "mpa"]),
+        ("baselines", baselines),
+        ("reference", [a for a in agents if family(a)[0] == "oracle"]),
+    ]
+    columns = []  # one legend column per group: its name, then its agents
+    for name, members in groups:
+        if members:
+            columns.append(
+                [Patch(facecolor="none", edgecolor="none", label=f"{name}:")]
+                + [Patch(label=label, **_patch(style)) for label, style in _legend_entries(members, styles)]
+            )
+    rows = max((len(c) for c in columns), default=0)
+    blank = Patch(facecolor="none", edgecolor="none", label="")
+    handles = [h for c in columns for h in c + [blank] * (rows - len(c))]
+    ncol = max(len(columns), 1)
+    if len(columns) == 1:  # one group (an ablation figure): its entries in one row
+        handles, ncol = columns[0], len(columns[0])
+    fig.legend(handles=handles, loc="upper center", ncol=ncol, fontsize=7, frameon=False)
+    if title:
+        fig.suptitle(title, y=0.02, fontsize=9)
+    fig.tight_layout(rect=(0, 0.03 if title else 0, 1, 0.86))
+    with atomic_path(Path(path)) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+    return Path(path)
