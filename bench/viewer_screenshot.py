@@ -75,9 +75,11 @@ def main(
         app.draw()
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path="/usr/bin/chromium", headless=True, args=ARGS)
-            page = browser.new_page(viewport={"width": 1600, "height": 1000})
+            page = browser.new_page(viewport={"width": 1600, "height": 1500})
             page.goto(f"http://127.0.0.1:{port}")
             page.wait_for_selector("canvas", timeout=60_000)
+            page.wait_for_timeout(3000)  # the client reports its camera: the view can follow the ego now
+            app.draw()
             page.wait_for_timeout(20000)  # splats sort and upload on SwiftShader
             close = page.locator("button.mantine-Notification-closeButton")
             if close.count():  # the SwiftShader notice
@@ -86,6 +88,9 @@ def main(
                 except Exception:  # a notice that will not close is only cosmetic
                     pass
                 page.wait_for_timeout(500)
+            if record is not None:  # show the Replay tab's controls (timeline with its end mark)
+                page.get_by_role("tab", name="Replay").click()
+                page.wait_for_timeout(1000)
             page.screenshot(path=str(out))
             browser.close()
         time.sleep(0.2)

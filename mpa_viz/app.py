@@ -124,6 +124,7 @@ class ViewerApp:
 
     def _build_gui(self) -> None:
         gui = self.server.gui
+        gui.configure_theme(control_width="large")  # room for the breakdown chart and its table
         self.status = gui.add_markdown("**MPA viewer** - choose a scene")
         self.busy_md = gui.add_markdown("")  # names a long action while it runs
         tabs = gui.add_tab_group()

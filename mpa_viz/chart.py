@@ -15,7 +15,7 @@ from mpa.sim.rewards import PRINCIPLE_NAMES
 # what one unit of each principle's Q is: the discounted sum over the look-ahead of its reward
 PRINCIPLE_UNITS = {"route": "m progress", "dist": "m off route", "collision": "colliding steps", "speed": "m/s over"}
 PRINCIPLE_COLORS = {"route": "#4c78a8", "dist": "#72b7b2", "collision": "#e45756", "speed": "#b279a2"}
-SIZE = (520, 300)  # [px] width, height
+SIZE = (440, 300)  # [px] width, height (shown about this size in the wide panel)
 
 
 @dataclass(frozen=True)
@@ -54,10 +54,10 @@ def breakdown_image(bars: list[Bar], size: tuple[int, int] = SIZE) -> np.ndarray
             up, down = up + np.maximum(v, 0), down + np.minimum(v, 0)
         ax.scatter(x, [b.total for b in bars], marker="D", s=36, color="black", zorder=3, label="total")
         ax.axhline(0.0, color="0.3", lw=0.8)
-        ax.set_xticks(x, [b.label for b in bars], fontsize=8)
-        ax.set_ylabel("weighted score w * Q", fontsize=8)
-        ax.tick_params(axis="y", labelsize=8)
-        ax.legend(fontsize=7, ncol=3, loc="upper center", bbox_to_anchor=(0.45, -0.14), frameon=False)
+        ax.set_xticks(x, [b.label for b in bars], fontsize=9)
+        ax.set_ylabel("weighted score w * Q", fontsize=9)
+        ax.tick_params(axis="y", labelsize=9)
+        ax.legend(fontsize=8, ncol=2, loc="upper center", bbox_to_anchor=(0.45, -0.13), frameon=False)
         canvas.draw()
         return np.asarray(canvas.buffer_rgba())[..., :3].copy()
 
