@@ -76,7 +76,8 @@ REBUILD = {
 
 
 def save_checkpoint(model: torch.nn.Module, folder: str | Path, kind: str, training: dict | None = None) -> Path:
-    """Write ``model`` (its ``cfg`` dataclass and weights) as a ``kind`` checkpoint in ``folder``."""
+    """Write ``model`` (its ``cfg`` dataclass and weights) as a ``kind`` checkpoint in ``folder``;
+    ``training`` (the trainer's summary) gains ``provenance`` (``mpa.provenance``) unless it has one."""
     import dataclasses
     import json
 
@@ -86,8 +87,15 @@ def save_checkpoint(model: torch.nn.Module, folder: str | Path, kind: str, train
     folder.mkdir(parents=True, exist_ok=True)
     save_weights(model, folder / WEIGHTS_FILE)
     meta = {"format": CHECKPOINT_FORMAT, "kind": kind, "config": dataclasses.asdict(model.cfg)}
-    if training:
-        meta["training"] = training
+    training = dict(training or {})
+    if "provenance" not in training:  # code, command, data hashes, seed: how this model was made
+        from mpa.provenance import provenance
+
+        data = training.get("data", [])
+        trainer = training.get("config")
+        seed = trainer.get("seed") if isinstance(trainer, dict) else getattr(model.cfg, "seed", None)
+        training["provenance"] = provenance(data if isinstance(data, (list, tuple)) else [data], seed)
+    meta["training"] = training
     write_text(folder / CONFIG_FILE, json.dumps(meta, indent=1, default=list))
     return folder
 

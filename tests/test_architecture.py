@@ -21,7 +21,7 @@ MPA = REPO / "mpa"
 
 # low -> high; a package may import only packages of lower layers (never one of its own layer)
 LAYERS: tuple[tuple[str, ...], ...] = (
-    ("errors", "geometry", "threads", "resources", "progress", "_points_kernel"),
+    ("errors", "geometry", "threads", "resources", "progress", "provenance", "_points_kernel"),
     ("config", "checks", "storage", "parallel"),
     ("training", "weights"),
     ("metrics",),

@@ -36,7 +36,11 @@ def test_quick_benchmark_writes_every_table_and_study(tmp_path):
         assert study["title"] in report
     # the report quotes the tables' means
     e = main["mpa:ltf"]["unseen"]["hdscore"]
-    assert "| mpa:ltf | " in report and f"{e['mean']:.1f} ± {e['std']:.1f}" in report
+    rows = [line for line in report.splitlines() if line.startswith("| mpa:ltf | ")]
+    assert any(line.endswith(f"| {e['mean']:.1f} |") for line in rows)  # one seed, one scene: the mean alone
+    episodes = (tmp_path / "main" / "episodes.csv").read_text().splitlines()
+    assert len(episodes) == 1 + len(main_agents()) * len(SCENES)  # every episode, one line each
+    assert "mpa:ltf+paper" in main and "mpa:ltf - ltf" in report  # the paired difference to the base
     assert (tmp_path / "report.md").read_text() == report
 
 

@@ -55,7 +55,8 @@ def test_every_kind_round_trips(tmp_path, name):
     assert list(meta) == ["format", "kind", "config", "training"]
     assert meta["format"] == CHECKPOINT_FORMAT and meta["kind"] == kind
     assert meta["config"] == json.loads(json.dumps(dataclasses.asdict(model.cfg)))
-    assert meta["training"] == {"note": "test", "epochs_run": 3}
+    assert {k: v for k, v in meta["training"].items() if k != "provenance"} == {"note": "test", "epochs_run": 3}
+    assert meta["training"]["provenance"]["code"]["package"]  # added to every summary
     back = _load(kind, tmp_path / name)
     assert type(back) is type(model) and back.cfg == model.cfg
     own, got = model.state_dict(), back.state_dict()
@@ -64,10 +65,33 @@ def test_every_kind_round_trips(tmp_path, name):
         torch.testing.assert_close(got[k], own[k].cpu(), rtol=0, atol=0)
 
 
-def test_no_training_summary_is_left_out(tmp_path):
+def test_a_model_saved_without_a_training_summary_still_records_its_provenance(tmp_path):
     save_model(QModel(QConfig(token_dim=16, bev_grid=2, hidden=16)), tmp_path / "q")
-    assert "training" not in json.loads((tmp_path / "q" / "config.json").read_text())
+    training = json.loads((tmp_path / "q" / "config.json").read_text())["training"]
+    assert set(training) == {"provenance"} and training["provenance"]["data"] == []
     load_model(tmp_path / "q", "value", device="cpu")
+
+
+def test_every_checkpoint_records_how_it_was_made(tmp_path):
+    import hashlib
+    import subprocess
+
+    data = tmp_path / "cf"
+    data.mkdir()
+    (data / "manifest.json").write_text('{"format": "x", "shards": {}}')
+    summary = {"data": [str(data), str(tmp_path / "no-manifest")], "config": {"seed": 7, "epochs": 1}, "minutes": 0.1}
+    save_model(QModel(QConfig(token_dim=16, bev_grid=2, hidden=16)), tmp_path / "q", summary)
+    prov = json.loads((tmp_path / "q" / "config.json").read_text())["training"]["provenance"]
+    want = hashlib.sha256((data / "manifest.json").read_bytes()).hexdigest()
+    assert prov["data"] == [
+        {"path": str(data), "manifest_sha256": want},
+        {"path": str(tmp_path / "no-manifest"), "manifest_sha256": None},
+    ]
+    assert prov["seed"] == 7 and prov["versions"]["torch"] == torch.__version__ and prov["command"]
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True)
+    if head.returncode == 0:  # a git checkout (CI's clean clone is one): the commit the code runs from
+        assert prov["code"]["commit"] == head.stdout.strip() and isinstance(prov["code"]["dirty"], bool)
+    load_model(tmp_path / "q", "value", device="cpu")  # the reader accepts it
 
 
 def _old_policy_layout(meta: dict) -> dict:  # the flat PolicyConfig fields + "training"

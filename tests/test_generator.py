@@ -108,7 +108,7 @@ def test_default_suite_matches_the_manifest_and_is_feasible(default_suite):
         rec = run_episode(scene, make_agent("route-follower"), seed=0)
         assert rec.meta["termination"] == "route_complete", r["id"]
         assert rec.meta["metrics"]["rc"] == 100.0 and not rec.arrays.collision.any(), r["id"]
-        if r["split"] == "safety_critical":
+        if r["safety"]:  # safety-critical and adversarial validation scenes: a real conflict
             naive = run_episode(scene, RouteFollower(ignore_agents=True), seed=0)
             assert naive.meta["termination"] == "collision_agent", r["id"]
 
@@ -121,7 +121,43 @@ def test_presets_have_the_paper_split_sizes():
         counts = {s: sum(j.split == s for j in jobs) for s in ("train", "unseen", "safety_critical")}
         assert counts == {k: sizes[k] for k in counts}
         assert {j.town for j in jobs if j.split == "safety_critical"} == {"A", "B"}
-    assert PRESETS["paper"] == {"train": 290, "in_domain": 70, "unseen": 70, "safety_critical": 10}
+    assert {k: PRESETS["paper"][k] for k in ("train", "in_domain", "unseen", "safety_critical")} == {
+        "train": 290,
+        "in_domain": 70,
+        "unseen": 70,
+        "safety_critical": 10,
+    }
+
+
+def test_the_validation_split_is_in_the_training_town_and_disjoint_from_every_other_split():
+    from mpa.suite.build import PRESETS, suite_jobs
+    from mpa.suite.generator import LAYOUTS, SAFETY_KINDS
+
+    for name, sizes in PRESETS.items():
+        jobs = suite_jobs(name, 0)
+        val = [j for j in jobs if j.split == "validation"]
+        assert len(val) == sizes["validation"] + sizes["validation_adversarial"]
+        assert {j.town for j in val} == {"A"}  # the town the models train in
+        nominal, adversarial = [j for j in val if j.safety is None], [j for j in val if j.safety]
+        assert {j.layout for j in nominal} == set(LAYOUTS[: len(nominal)])  # every layout (default: 6 of 6)
+        assert {j.safety for j in adversarial} == set(SAFETY_KINDS[: len(adversarial)])
+        others = {j.seed for j in jobs if j.split != "validation"}
+        assert not others & {j.seed for j in val} and len({j.seed for j in jobs}) == len(jobs)
+        # growing the validation split leaves every other split's scenes as they were
+        bigger = dict(sizes, validation=sizes["validation"] + 3)
+        PRESETS["_grown"] = bigger
+        try:
+            grown = suite_jobs("_grown", 0)
+        finally:
+            del PRESETS["_grown"]
+        assert [j for j in grown if j.split != "validation"] == [j for j in jobs if j.split != "validation"]
+    manifest = json.loads((REPO / "scenes" / "manifest.json").read_text())
+    listed = {}
+    for e in manifest["scenes"]:
+        listed.setdefault(e["split"], set()).add(e["id"])
+    assert listed["validation"] and not listed["validation"] & set().union(
+        *(ids for split, ids in listed.items() if split != "validation")
+    )
 
 
 def test_cli_build_count_writes_scenes_and_a_manifest(tmp_path):

@@ -157,6 +157,12 @@ def test_parse_agent_names():
     assert (c.base, c.adapter, c.samples, c.inference_steps, c.scheduler, c.seed) == ("vad", False, 8, 5, "ddpm", 3)
     assert c.enabled == (True, True, False, True)
     assert MPAConfig.parse("mpa:ltf+value=value-sc").value_name == "value-sc"
+    # the paper's configuration: every principle at the caller's weights, argmax over 20 samples
+    paper = MPAConfig.parse("mpa:ltf+paper")
+    assert (paper.weights, paper.margin, paper.samples, paper.enabled) == ((1.0,) * 4, None, 20, (True,) * 4)
+    assert paper == MPAConfig.parse("mpa:ltf+no-base+route=1+k=20")
+    assert MPAConfig.parse("mpa:ltf+paper+k=40").samples == 40  # later options still apply
+    assert MPAConfig.parse("mpa:ltf").weights[0] == 0.0 and MPAConfig.parse("mpa:ltf").margin == 1.0
     for bad in ("mpa:uniad", "mpa:ltf+fast", "ltf", "mpa:ltf+no-adapter+no-q", "mpa:ltf+value=../q"):
         with pytest.raises(InputError):
             MPAConfig.parse(bad)

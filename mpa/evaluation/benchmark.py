@@ -133,14 +133,21 @@ def _table_section(folder: Path, part: str) -> str:
         [
             f"## {TITLES[part]}",
             "",
-            f"{len(agents)} agents x {len(meta['scenes'])} scenes x seeds {meta['seeds']}, mean ± std over seeds.",
+            f"{len(agents)} agents x {len(meta['scenes'])} scenes x seeds {meta['seeds']}. Cells: mean "
+            "[95 % bootstrap interval over scenes, each scene averaged over its seeds] ± std over seeds. "
+            f"Every episode: [{part}/episodes.csv]({part}/episodes.csv).",
             "",
             # the split titles name the main tables; elsewhere the split alone
             markdown(summary, agents) if part == "main" else re.sub(r" \(Table [^)]*\)", "", markdown(summary, agents)),
             f"![HDScore]({part}/hdscore.png)",
             "",
+            differences if (differences := _read(folder / "differences.md")) else "",
         ]
     )
+
+
+def _read(path: Path) -> str:
+    return path.read_text() if path.is_file() else ""
 
 
 def _study_section(result: dict, figure: str) -> str:

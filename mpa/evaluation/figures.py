@@ -1,4 +1,5 @@
-"""Result figures: a metric per agent, one panel per split, with the std over seeds.
+"""Result figures: a metric per agent, one panel per split, with its 95 % interval over scenes
+(the std over seeds where there is no interval).
 
 Agents are told apart by family before name: each base policy has a hue, its MPA agent the
 dark shade of that hue beside it (the comparison the tables are about); the trained baselines
@@ -15,7 +16,12 @@ from mpa.registry import BASE_POLICIES, MPA_PREFIX
 BASE_HUES = {"ltf": ("#9ecae1", "#08519c"), "vad": ("#fdae6b", "#a63603"), "ad-mlp": ("#a1d99b", "#006d2c")}
 OTHER_HUES = ("#c6dbef", "#2171b5")  # a base without a hue of its own
 BASELINE_GREYS = ("#bdbdbd", "#969696", "#737373", "#525252")
-SPLIT_TITLES = {"in_domain": "in-domain", "unseen": "unseen town", "safety_critical": "safety-critical"}
+SPLIT_TITLES = {
+    "validation": "validation",
+    "in_domain": "in-domain",
+    "unseen": "unseen town",
+    "safety_critical": "safety-critical",
+}
 
 
 def family(agent: str) -> tuple[str, str]:
@@ -110,15 +116,21 @@ def metric_bars(summary: dict, agents: list[str], path: Path, metric: str = "hds
             e = summary[a].get(split)
             if e is None:
                 continue
-            mean, std = float(e[metric]["mean"]), float(e[metric]["std"])
-            ax.bar(i, mean, 0.8, yerr=std, capsize=2, error_kw={"lw": 0.8}, linewidth=0.8, **styles[a])
-            ax.text(i, min(mean + std, 100) + 1.5, f"{mean:.0f}", ha="center", va="bottom", fontsize=7)
+            mean = float(e[metric]["mean"])
+            low, high = e[metric].get("ci", (np.nan, np.nan))
+            if not np.isfinite(low):  # no interval over scenes (one scene): the std over seeds
+                low, high = mean - float(e[metric]["std"]), mean + float(e[metric]["std"])
+            yerr = [[max(mean - low, 0.0)], [max(high - mean, 0.0)]]
+            ax.bar(i, mean, 0.8, yerr=yerr, capsize=2, error_kw={"lw": 0.8}, linewidth=0.8, **styles[a])
+            ax.text(i, min(high, 100) + 1.5, f"{mean:.0f}", ha="center", va="bottom", fontsize=7)
         ax.set_title(SPLIT_TITLES.get(split, split.replace("_", " ")), fontsize=10)
         ax.set_xticks(x, agents, rotation=60, ha="right", fontsize=7)
         ax.set_ylim(0, 108)
         ax.grid(axis="y", alpha=0.3)
         ax.set_axisbelow(True)
-    axes[0][0].set_ylabel(f"{label} (x100), mean ± std over seeds", fontsize=9)
+    with_ci = any(np.isfinite(summary[a][s][metric].get("ci", (np.nan,))[0]) for a in agents for s in summary[a])
+    spread = "95 % CI over scenes" if with_ci else "± std over seeds"
+    axes[0][0].set_ylabel(f"{label} (x100), mean, {spread}", fontsize=9)
     groups = [
         ("base policies", [a for a in agents if family(a)[0] == "base"]),
         ("MPA", [a for a in agents if family(a)[0] == "mpa"]),

@@ -13,7 +13,9 @@ ABLATION_OPTIONS = ("", "+no-adapter", "+no-q", "+no-base", "+route=1", "+no-dis
 
 
 def main_agents() -> list[str]:
-    return [*BASES, *(f"mpa:{b}" for b in BASES), *BASELINES, "oracle:ltf"]
+    """The base policies, MPA in its validated default and in the paper's configuration
+    (``+paper``: both rows are reported), the baselines, and the privileged reference."""
+    return [*BASES, *(f"mpa:{b}" for b in BASES), *(f"mpa:{b}+paper" for b in BASES), *BASELINES, "oracle:ltf"]
 
 
 def ablation_agents(bases=BASES) -> list[str]:

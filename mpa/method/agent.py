@@ -10,7 +10,9 @@ guidance on the weighted Q during sampling, scale S; selection stays argmax-Q), 
 folders first, then assets/mpa; the scaling studies use them), ``margin=M`` (the base plan
 competes with the samples and is kept unless the best sample's weighted Q beats it by M),
 ``no-base`` (samples only, plain argmax), ``PRINCIPLE=W`` (e.g. ``route=1``: that principle's
-weight multiplier).
+weight multiplier), ``paper`` (the paper's configuration: all four principles with the caller's
+weights unscaled, plain argmax over K = 20 adapter samples, no base-plan fallback; later
+options still apply, e.g. ``paper+k=40``).
 
 Default selection (chosen on train-town validation scenes that are in no evaluation split,
 docs/results.md): route multiplier 0 and margin 1. The learned route head rewards the adapter's
@@ -47,6 +49,7 @@ MAX_SAMPLES = 1000  # each sample is a denoising chain: bounds memory and time o
 MAX_INFERENCE_STEPS = 1000
 MAX_GUIDANCE = 1000.0
 WEIGHT_SCALE = (0.0, 1.0, 1.0, 1.0)  # the agent's multipliers of the caller's weights: no progress term
+PAPER_SAMPLES = 20  # K of the paper's configuration
 
 
 @dataclass(frozen=True)
@@ -91,7 +94,10 @@ class MPAConfig:
         weights = list(WEIGHT_SCALE)
         for o in opts:
             key, _, val = o.partition("=")
-            if o == "no-adapter":
+            if o == "paper":
+                kw.update(samples=PAPER_SAMPLES, margin=None)
+                weights = [1.0] * 4
+            elif o == "no-adapter":
                 kw["adapter"] = False
             elif o == "no-q":
                 kw["value"] = False
@@ -122,7 +128,7 @@ class MPAConfig:
                     weights[PRINCIPLE_NAMES.index(key)] = number
             else:
                 raise InputError(
-                    f"unknown MPA option {o!r} in {name!r}; known: no-adapter, no-q, no-base, "
+                    f"unknown MPA option {o!r} in {name!r}; known: paper, no-adapter, no-q, no-base, "
                     + ", ".join(f"no-{p}" for p in PRINCIPLE_NAMES)
                     + ", k=N, steps=N, ddpm, ddim, guide=S, value=NAME, adapter=NAME, margin=M, "
                     + ", ".join(f"{p}=W" for p in PRINCIPLE_NAMES)

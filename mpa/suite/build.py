@@ -2,7 +2,11 @@
 
 Splits: ``train`` (town A), ``in_domain`` (every third train scene, evaluated in the town it
 trained in), ``unseen`` (town B), ``safety_critical`` (both towns, the five adversary kinds in
-turn). Building is deterministic from the seed; each scene folder appears atomically.
+turn), ``validation`` (town A: nominal scenes of every layout and adversarial scenes of every
+kind, for choosing weights, margins, checkpoints and epochs; no model trains on them and no
+evaluation split holds them). Each split draws its scene seeds from its own range, so the splits
+are disjoint and growing one leaves the others unchanged. Building is deterministic from the
+seed; each scene folder appears atomically.
 """
 
 from __future__ import annotations
@@ -19,8 +23,32 @@ from mpa.storage.names import check_name, inside
 from mpa.suite.generator import LAYOUTS, SAFETY_KINDS, build_scene
 
 PRESETS = {
-    "default": {"train": 60, "in_domain": 20, "unseen": 30, "safety_critical": 10},
-    "paper": {"train": 290, "in_domain": 70, "unseen": 70, "safety_critical": 10},
+    "default": {
+        "train": 60,
+        "in_domain": 20,
+        "unseen": 30,
+        "safety_critical": 10,
+        "validation": 6,
+        "validation_adversarial": 5,
+    },
+    "paper": {
+        "train": 290,
+        "in_domain": 70,
+        "unseen": 70,
+        "safety_critical": 10,
+        "validation": 20,
+        "validation_adversarial": 10,
+    },
+}
+# first scene seed of each split (plus seed * 1_000_000); custom scenes start at 500_000.
+# Adversarial validation starts at 410_000: from 400_000 the town-A oncoming turn (400_002) has no
+# feasible draw in the generator's 12 tries
+SEED_OFFSETS = {
+    "train": 0,
+    "unseen": 100_000,
+    "safety_critical": 200_000,
+    "validation": 300_000,
+    "validation_adversarial": 410_000,
 }
 
 
@@ -37,18 +65,26 @@ def suite_jobs(preset: str, seed: int) -> list[SceneJob]:
     if preset not in PRESETS:
         raise InputError(f"unknown preset {preset!r}; known: {', '.join(PRESETS)}")
     n = PRESETS[preset]
-    base = seed * 1_000_000
-    jobs = [SceneJob(base + i, "A", LAYOUTS[i % len(LAYOUTS)], None, "train") for i in range(n["train"])]
-    jobs += [SceneJob(base + 100_000 + i, "B", LAYOUTS[i % len(LAYOUTS)], None, "unseen") for i in range(n["unseen"])]
+    first = {split: seed * 1_000_000 + offset for split, offset in SEED_OFFSETS.items()}
+    jobs = [SceneJob(first["train"] + i, "A", LAYOUTS[i % len(LAYOUTS)], None, "train") for i in range(n["train"])]
+    jobs += [SceneJob(first["unseen"] + i, "B", LAYOUTS[i % len(LAYOUTS)], None, "unseen") for i in range(n["unseen"])]
     jobs += [
         SceneJob(
-            base + 200_000 + i,
+            first["safety_critical"] + i,
             "AB"[(i // len(SAFETY_KINDS)) % 2],
             None,
             SAFETY_KINDS[i % len(SAFETY_KINDS)],
             "safety_critical",
         )
         for i in range(n["safety_critical"])
+    ]
+    jobs += [
+        SceneJob(first["validation"] + i, "A", LAYOUTS[i % len(LAYOUTS)], None, "validation")
+        for i in range(n["validation"])
+    ]
+    jobs += [
+        SceneJob(first["validation_adversarial"] + i, "A", None, SAFETY_KINDS[i % len(SAFETY_KINDS)], "validation")
+        for i in range(n["validation_adversarial"])
     ]
     return jobs
 
