@@ -944,6 +944,72 @@ def benchmark_cmd(
     typer.echo(json.dumps({"out": str(out), "report": str(out / "report.md")}))
 
 
+@app.command("reproduce")
+def reproduce_cmd(
+    out: Path = typer.Option(Path("out/reproduce"), help="output folder (resumable)"),
+    quick: bool = typer.Option(False, "--quick", help="the whole pipeline small: 2 train / validation scenes, 1 epoch"),
+    bases: list[str] = typer.Option(None, "--bases", help="base policies (one or more; default all)"),
+    train_scenes: int = typer.Option(
+        30, min=1, help="training-split scenes whose counterfactual data trains the models"
+    ),
+    adapter_epochs: int = typer.Option(60, min=1, max=100_000, help="adapter epochs"),
+    value_epochs: int = typer.Option(8, min=1, max=100_000, help="Q model epochs"),
+    baseline_epochs: int = typer.Option(20, min=1, max=100_000, help="baseline epochs"),
+    limit: int = typer.Option(0, min=0, help="benchmark: at most this many scenes per split (0: all)"),
+    seeds: list[int] = typer.Option([0, 1, 2], "--seeds", min=0, max=MAX_SEED, help="episode seeds of the tables"),
+    seed: int = typer.Option(0, min=0, max=MAX_SEED, help="seed of data generation and training"),
+    max_steps: int = typer.Option(200, min=1, max=100_000, help="episode step limit"),
+    workers: int = typer.Option(1, min=1, max=256, help="local worker processes"),
+) -> None:
+    """Every model from today's code and every table: counterfactual data of each base, adapters,
+    Q model, baselines, the selection on the validation split (OUT/selection.json), then the
+    benchmark on the evaluation splits with those models (resumable)."""
+    from mpa.evaluation.benchmark import BenchmarkConfig
+    from mpa.evaluation.reproduce import ReproduceConfig, quick_config, reproduce
+    from mpa.progress import ProgressReport
+
+    try:
+        chosen_bases = tuple(bases) if bases else None
+        if quick:
+            cfg = quick_config(seed=seed, workers=workers)
+            limit = 2
+        else:
+            bench = BenchmarkConfig(seeds=tuple(seeds), workers=workers, max_steps=max_steps, seed=seed)
+            cfg = ReproduceConfig(
+                train_scenes=train_scenes,
+                adapter_epochs=adapter_epochs,
+                value_epochs=value_epochs,
+                baseline_epochs=baseline_epochs,
+                max_steps=max_steps,
+                benchmark=bench,
+                workers=workers,
+                seed=seed,
+            )
+        if chosen_bases:
+            import dataclasses
+
+            cfg = dataclasses.replace(cfg, bases=chosen_bases)
+        from mpa.storage.outputs import claim_output
+
+        claim_output(out, "mpa reproduce", legacy=("reproduce.json",))  # before any work
+        scenes = []
+        for split in ("in_domain", "unseen", "safety_critical"):
+            scenes += _eval_scenes([split], None, limit)
+        with ProgressReport("reproduce", total=None) as bar:
+            result = reproduce(out, cfg, scenes, say=lambda msg: bar.describe(msg), progress=lambda r: bar.advance())
+    except MPAError as exc:
+        _fail(exc)
+    typer.echo(
+        json.dumps(
+            {
+                "out": str(out),
+                "selection": result["selection"]["chosen"],
+                "report": str(out / "benchmark" / "report.md"),
+            }
+        )
+    )
+
+
 @app.command("study")
 def study_cmd(
     name: str = typer.Argument(..., help="steps (T, Figure 7), modes (N, Figure 8), samples (K) or guidance"),

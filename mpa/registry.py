@@ -47,10 +47,17 @@ def _route_follower(name: str, seed: int, models: tuple) -> Agent:
     return RouteFollower()
 
 
+def _in_models(name: str, models: tuple) -> Path | None:
+    """The first of the caller's model folders holding a checkpoint folder ``name``."""
+    return next((Path(m) for m in models if (Path(m) / name / "config.json").is_file()), None)
+
+
 def _policy(name: str, seed: int, models: tuple) -> Agent:
     from mpa.policies.agent import PolicyAgent
 
-    return PolicyAgent.from_name(name)
+    # a baseline trained by `mpa reproduce` is found in its model folders first; base policies
+    # are the shipped ones (reproduce does not retrain them)
+    return PolicyAgent.from_name(name, _in_models(name, models) if name in POLICY_BASELINES else None)
 
 
 def _diffusion(name: str, seed: int, models: tuple) -> Agent:
@@ -59,7 +66,7 @@ def _diffusion(name: str, seed: int, models: tuple) -> Agent:
     from mpa.method.checkpoint import load_model
     from mpa.policies.agent import PolicyAgent, policy_assets
 
-    folder = policy_assets() / name
+    folder = (_in_models(name, models) or policy_assets()) / name
     if not (folder / "config.json").is_file():
         raise InputError(f"no checkpoint for {name!r} in {folder}; train it with `mpa train baseline {name}`")
     model = load_model(folder, "diffusion-planner", device="cpu")
@@ -110,7 +117,7 @@ def entry(name: str) -> AgentEntry:
 
 def make_agent(name: str, seed: int = 0, models: tuple = ()) -> Agent:
     """A fresh agent by name (its checkpoints loaded; ``models``: folders searched for the MPA
-    checkpoints before assets/mpa)."""
+    and baseline checkpoints before assets/)."""
     return entry(name).make(name, seed, tuple(models))
 
 

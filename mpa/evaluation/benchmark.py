@@ -18,6 +18,7 @@ from pathlib import Path
 
 from mpa.errors import InputError
 from mpa.evaluation.run import DEFAULT_BATCH
+from mpa.registry import BASE_POLICIES as BASES
 
 PARTS = ("main", "ablations", "samples", "guidance", "modes", "steps")
 
@@ -38,6 +39,8 @@ class BenchmarkConfig:
     study_limit: int = 0  # and for the studies
     train_scene_dirs: tuple[str, ...] = ()  # studies' data from these scenes instead of the train split
     train_scenes: int = 0
+    models: tuple[str, ...] = ()  # checkpoint folders searched before assets/ (`mpa reproduce`'s)
+    selection: str = ""  # the validated MPA options: the main table's default rows are mpa:BASE+this
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -76,13 +79,24 @@ def run_benchmark(out: Path, scenes: list[tuple[str, str, str]], cfg: BenchmarkC
             continue
         p = PRESETS[part]
         agents = list(p["agents"]())
+        if part == "main" and cfg.selection:  # the validated variant replaces the code's default row
+            agents = list(dict.fromkeys(a + cfg.selection if a in (f"mpa:{b}" for b in BASES) else a for a in agents))
         chosen = _split_scenes(scenes, p["splits"], cfg.ablation_limit if part == "ablations" else 0)
         if not chosen:
             raise InputError(f"benchmark part {part!r}: no scenes of the splits {', '.join(p['splits'])}")
         seeds = list(cfg.seeds if part == "main" else cfg.ablation_seeds)
         say(f"{part}: {len(agents)} agents x {len(chosen)} scenes x {len(seeds)} seeds")
         rows = evaluate(
-            agents, chosen, seeds, out / part, cfg.workers, cfg.ray_address, cfg.max_steps, progress, batch=cfg.batch
+            agents,
+            chosen,
+            seeds,
+            out / part,
+            cfg.workers,
+            cfg.ray_address,
+            cfg.max_steps,
+            progress,
+            models=tuple(cfg.models),
+            batch=cfg.batch,
         )
         write_tables(out / part, rows, agents)
         sections.append(_table_section(out / part, part))
