@@ -66,3 +66,25 @@ def discounted_returns(rewards: np.ndarray, gamma: float, horizon: int) -> np.nd
         shifted[: len(rewards) - k] = rewards[k:]
         out += gamma**k * shifted
     return out
+
+
+def progress_bound(horizon: int, gamma: float, v_max: float, dt: float, route_weight: float) -> float:
+    """The most weighted progress a candidate can gain over another in a ``horizon``-step
+    discounted return: every step at most ``v_max * dt`` metres (faster is not more progress
+    net of the speed principle as long as its weight is at least ``route_weight * dt``)."""
+    return route_weight * v_max * dt * sum(gamma**k for k in range(horizon))
+
+
+def collision_margin(weights, horizon: int, gamma: float, v_max: float, dt: float) -> float:
+    """The weighted cost of one colliding step at the end of the look-ahead (the cheapest
+    collision a return can hold) minus the progress bound. Positive: no gain in progress can
+    outbid a collision within the horizon; negative: a plan that gains enough progress and then
+    collides at the last step can outrank a safe one."""
+    w = np.asarray(weights, float)
+    cheapest = w[Principle.COLLISION] * gamma ** (horizon - 1)
+    return float(cheapest - progress_bound(horizon, gamma, v_max, dt, w[Principle.ROUTE]))
+
+
+def min_collision_weight(route_weight: float, horizon: int, gamma: float, v_max: float, dt: float) -> float:
+    """The collision weight at which ``collision_margin`` is zero."""
+    return progress_bound(horizon, gamma, v_max, dt, route_weight) / gamma ** (horizon - 1)
