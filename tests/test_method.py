@@ -245,6 +245,39 @@ def test_margin_keeps_the_base_plan_unless_a_sample_beats_it(engine_state):
             MPAConfig.parse(bad)
 
 
+def test_an_ensemble_ranks_by_its_mean_or_pessimistically(engine_state):
+    """Two Q members agree on candidate 1 (total 4 each) and disagree on candidate 0 (8 and 2):
+    the mean prefers 0 (5 > 4), pessimism = 1 (mean - std: 5 - 3 = 2 < 4) prefers 1."""
+    from mpa.policies.agent import PolicyAgent
+
+    eng, st = engine_state
+    a = np.zeros((6, 4))
+    b = np.zeros((6, 4))
+    a[0, 0], b[0, 0] = 8.0, 2.0
+    a[1, 1] = b[1, 1] = 4.0
+
+    def agent(pessimism):
+        torch.manual_seed(0)
+        ad = ResidualAdapter(AdapterConfig(base="ad-mlp", diffusion=TINY)).eval()
+        cfg = MPAConfig(base="ad-mlp", samples=6, weights=(1.0,) * 4, margin=None, ensemble=2, pessimism=pessimism)
+        return MPAAgent(PolicyAgent.from_name("ad-mlp"), ad, _FixedQ(a), cfg, ensemble=[_FixedQ(b)])
+
+    mean = _decide(agent(0.0), eng, st)
+    np.testing.assert_allclose(mean.q, (a + b) / 2)  # the members' mean per principle
+    np.testing.assert_allclose(mean.totals, (a + b).sum(1) / 2)
+    assert mean.chosen == 0
+    careful = _decide(agent(1.0), eng, st)
+    np.testing.assert_allclose(careful.totals[:2], [5.0 - 3.0, 4.0])
+    assert careful.chosen == 1
+    c = MPAConfig.parse("mpa:ltf+ensemble=3+pessimism=0.5")
+    assert (c.ensemble, c.pessimism) == (3, 0.5)
+    for bad in ("mpa:ltf+pessimism=1", "mpa:ltf+ensemble=0", "mpa:ltf+ensemble=3+guide=1", "mpa:ltf+ensemble=99"):
+        with pytest.raises(InputError):
+            MPAConfig.parse(bad)
+    with pytest.raises(InputError, match="needs 2 Q models"):
+        MPAAgent(PolicyAgent.from_name("ad-mlp"), None, _FixedQ(a), MPAConfig(base="ad-mlp", ensemble=2, adapter=False))
+
+
 def test_driver_scores_with_the_agents_own_weight_multipliers(engine_state):
     from mpa.episodes.runner import EpisodeDriver, SelectionConfig
 

@@ -29,19 +29,20 @@ def test_quick_reproduce_rebuilds_models_chooses_on_validation_then_benchmarks(t
     result = reproduce(tmp_path, cfg, bench_scenes)
     manifest = tmp_path / "data" / "ad-mlp" / "manifest.json"
     digest = hashlib.sha256(manifest.read_bytes()).hexdigest()
-    for name in ("adapter-ad-mlp", "value", "bc-safe"):
+    for name in ("adapter-ad-mlp", "value", "value-e1", "bc-safe"):
         prov = json.loads((tmp_path / "models" / name / "config.json").read_text())["training"]["provenance"]
         assert prov["data"][0] == {"path": str(tmp_path / "data" / "ad-mlp"), "manifest_sha256": digest}, name
-        assert prov["seed"] == 0
+        assert prov["seed"] == (1 if name == "value-e1" else 0)  # ensemble members differ by their seed
     # the choice is the best validation mean, from the validation episodes themselves
     sel = json.loads((tmp_path / "selection.json").read_text())
     assert sel == result["selection"] and sel["split"] == "validation" and sel["scenes"] == ["intersection_left"]
     rows = [json.loads(p.read_text()) for p in (tmp_path / "validation").rglob("metrics.json")]
     summary = summarize([dict(r, split="validation") for r in rows])
-    means = {v: summary[f"mpa:ad-mlp{v}"]["validation"]["hdscore"]["mean"] for v in ("", "+paper")}
-    assert sel["candidates"]["(default)"]["mean"] == pytest.approx(means[""])
-    assert sel["candidates"]["+paper"]["mean"] == pytest.approx(means["+paper"])
-    assert sel["chosen"] == max(("", "+paper"), key=lambda v: means[v])
+    options = ("", "+paper", "+ensemble=2+pessimism=1")  # the ensemble of the 2 Q models joins
+    means = {v: summary[f"mpa:ad-mlp{v}"]["validation"]["hdscore"]["mean"] for v in options}
+    for v in options:
+        assert sel["candidates"][v or "(default)"]["mean"] == pytest.approx(means[v])
+    assert sel["chosen"] == max(options, key=lambda v: means[v])
     # the benchmark ran after the choice, with the rebuilt models
     main = json.loads((tmp_path / "benchmark" / "main" / "summary.json").read_text())["agents"]
     assert f"mpa:ad-mlp{sel['chosen']}" in main and "mpa:ad-mlp+paper" in main and "bc-safe" in main

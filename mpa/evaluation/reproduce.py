@@ -3,7 +3,7 @@
     OUT/
       data/BASE/            counterfactual data of each base policy on the training scenes
       models/adapter-BASE/  the residual adapter of each base
-      models/value/         the Q model, on the data of every base
+      models/value/         the Q model, on the data of every base (value-e1, ...: ensemble members)
       models/BASELINE/      ad-mlp-cf, bc-safe, diffusion on the same data
       validation/           the selection candidates on the validation split (an eval folder)
       selection.json        the choice (the MPA options of the validated row) and its evidence
@@ -50,6 +50,7 @@ class ReproduceConfig:
     adapter_epochs: int = 60
     value_epochs: int = 8
     value_collision_weight: float = 10.0
+    value_members: int = 3  # Q models of seeds seed, seed+1, ...: models/value, value-e1, value-e2
     baseline_epochs: int = 20
     selection_candidates: tuple[str, ...] = SELECTION_CANDIDATES
     validation_seeds: tuple[int, ...] = (0,)
@@ -83,6 +84,7 @@ def quick_config(seed: int = 0, workers: int = 1, **overrides) -> ReproduceConfi
         frame_stride=40,
         adapter_epochs=1,
         value_epochs=1,
+        value_members=2,
         baseline_epochs=1,
         validation_seeds=(seed,),
         validation_limit=2,
@@ -133,11 +135,12 @@ def train_models(out: Path, cfg: ReproduceConfig, data: dict[str, Path], say: Ca
             say(f"adapter of {base}")
             tcfg = TrainConfig(epochs=cfg.adapter_epochs, batch_size=64, lr=1e-3, seed=cfg.seed)
             train_adapter(base, [data[base]], models / f"adapter-{base}", tcfg, device="cpu")
-    if not done("value"):
-        say("Q model")
-        tcfg = TrainConfig(epochs=cfg.value_epochs, batch_size=256, lr=1e-3, seed=cfg.seed)
-        all_data = [data[b] for b in cfg.bases]
-        train_value(all_data, models / "value", tcfg, collision_weight=cfg.value_collision_weight, device="cpu")
+    all_data = [data[b] for b in cfg.bases]
+    for i, name in enumerate(value_names(cfg)):  # an ensemble's members differ by their seed only
+        if not done(name):
+            say(f"Q model {name}")
+            tcfg = TrainConfig(epochs=cfg.value_epochs, batch_size=256, lr=1e-3, seed=cfg.seed + i)
+            train_value(all_data, models / name, tcfg, collision_weight=cfg.value_collision_weight, device="cpu")
     baseline_data = [data[b] for b in cfg.bases]
     for name in cfg.baselines:
         if not done(name):
@@ -145,6 +148,17 @@ def train_models(out: Path, cfg: ReproduceConfig, data: dict[str, Path], say: Ca
             tcfg = TrainConfig(epochs=cfg.baseline_epochs, batch_size=32, lr=1e-3, seed=cfg.seed)
             train_baseline(name, baseline_data, models / name, tcfg, device="cpu")
     return models
+
+
+def value_names(cfg: ReproduceConfig) -> list[str]:
+    """The Q checkpoints: ``value`` and the other ensemble members (``mpa:BASE+ensemble=N``)."""
+    return ["value"] + [f"value-e{i}" for i in range(1, cfg.value_members)]
+
+
+def candidates(cfg: ReproduceConfig) -> tuple[str, ...]:
+    """The selection's candidates, with the pessimistic ensemble where the members exist."""
+    extra = (f"+ensemble={cfg.value_members}+pessimism=1",) if cfg.value_members > 1 else ()
+    return tuple(dict.fromkeys((*cfg.selection_candidates, *extra)))
 
 
 def validation_scenes(cfg: ReproduceConfig) -> list[tuple[str, str, str]]:
@@ -173,7 +187,8 @@ def select(out: Path, cfg: ReproduceConfig, models: Path, say: Callable[[str], N
     if path.is_file():
         return json.loads(path.read_text())
     scenes = validation_scenes(cfg)
-    agents = [f"mpa:{b}{v}" for v in cfg.selection_candidates for b in cfg.bases]
+    options = candidates(cfg)
+    agents = [f"mpa:{b}{v}" for v in options for b in cfg.bases]
     say(f"selection: {len(agents)} agents x {len(scenes)} validation scenes")
     rows = evaluate(
         agents,
@@ -187,10 +202,10 @@ def select(out: Path, cfg: ReproduceConfig, models: Path, say: Callable[[str], N
     )
     summary = summarize(rows)
     evidence = {}
-    for v in cfg.selection_candidates:
+    for v in options:
         per_base = {b: summary[f"mpa:{b}{v}"]["validation"][SELECTION_METRIC]["mean"] for b in cfg.bases}
         evidence[v or "(default)"] = {"mean": sum(per_base.values()) / len(per_base), "per_base": per_base}
-    best = max(cfg.selection_candidates, key=lambda v: evidence[v or "(default)"]["mean"])  # first of ties
+    best = max(options, key=lambda v: evidence[v or "(default)"]["mean"])  # the first of ties
     result = {
         "chosen": best,
         "metric": SELECTION_METRIC,

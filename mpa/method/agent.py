@@ -10,7 +10,9 @@ guidance on the weighted Q during sampling, scale S; selection stays argmax-Q), 
 folders first, then assets/mpa; the scaling studies use them), ``margin=M`` (the base plan
 competes with the samples and is kept unless the best sample's weighted Q beats it by M),
 ``no-base`` (samples only, plain argmax), ``PRINCIPLE=W`` (e.g. ``route=1``: that principle's
-weight multiplier), ``paper`` (the paper's configuration: all four principles with the caller's
+weight multiplier), ``ensemble=N`` (N Q models ``VALUE``, ``VALUE-e1``, ... read as one: their mean per
+principle), ``pessimism=P`` (with an ensemble, rank by the mean minus P times the std of the
+members' weighted totals), ``paper`` (the paper's configuration: all four principles with the caller's
 weights unscaled, plain argmax over K = 20 adapter samples, no base-plan fallback; later
 options still apply, e.g. ``paper+k=40``).
 
@@ -48,6 +50,7 @@ BASES = POLICY_NAMES  # an MPA agent adapts one of the base policies
 MAX_SAMPLES = 1000  # each sample is a denoising chain: bounds memory and time of one decision
 MAX_INFERENCE_STEPS = 1000
 MAX_GUIDANCE = 1000.0
+MAX_ENSEMBLE = 16
 WEIGHT_SCALE = (0.0, 1.0, 1.0, 1.0)  # the agent's multipliers of the caller's weights: no progress term
 PAPER_SAMPLES = 20  # K of the paper's configuration
 
@@ -66,6 +69,8 @@ class MPAConfig:
     value_name: str = "value"  # the Q checkpoint folder (model folders, then assets/mpa)
     adapter_name: str | None = None  # the adapter checkpoint folder; None: adapter-BASE
     margin: float | None = 1.0  # None: samples only; else the base plan competes, samples need +margin
+    ensemble: int = 1  # Q models read as one: VALUE, VALUE-e1 .. VALUE-e{N-1} (1: VALUE alone)
+    pessimism: float = 0.0  # with an ensemble: rank by mean - pessimism * std of the weighted totals
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -83,6 +88,14 @@ class MPAConfig:
             raise InputError(f"MPA margin must be a finite number >= 0, got {self.margin}")
         if not self.adapter and not self.value:
             raise InputError("an MPA agent without adapter and without Q is the base policy: use its name")
+        if not 1 <= self.ensemble <= MAX_ENSEMBLE:
+            raise InputError(f"MPA ensemble size must be 1..{MAX_ENSEMBLE}, got {self.ensemble}")
+        if not (np.isfinite(self.pessimism) and 0 <= self.pessimism <= MAX_GUIDANCE):
+            raise InputError(f"MPA pessimism must be a finite number in [0, {MAX_GUIDANCE}], got {self.pessimism}")
+        if self.pessimism and self.ensemble < 2:
+            raise InputError("MPA pessimism needs an ensemble of at least 2 Q models (ensemble=N)")
+        if self.ensemble > 1 and self.guidance:
+            raise InputError("MPA gradient guidance uses one Q model: not with ensemble=N")
 
     @staticmethod
     def parse(name: str, seed: int = 0) -> MPAConfig:
@@ -107,6 +120,8 @@ class MPAConfig:
                 enabled[PRINCIPLE_NAMES.index(o[3:])] = False
             elif o.startswith("k=") and o[2:].isdigit():
                 kw["samples"] = int(o[2:])
+            elif o.startswith("ensemble=") and o[9:].isdigit():
+                kw["ensemble"] = int(o[9:])
             elif o.startswith("steps=") and o[6:].isdigit():
                 kw["inference_steps"] = int(o[6:])
             elif o in ("ddpm", "ddim"):
@@ -115,7 +130,7 @@ class MPAConfig:
                 kw["value_name"] = o[6:]
             elif o.startswith("adapter=") and _is_folder_name(o[8:]):
                 kw["adapter_name"] = o[8:]
-            elif key in ("guide", "margin") or (key in PRINCIPLE_NAMES and val):
+            elif key in ("guide", "margin", "pessimism") or (key in PRINCIPLE_NAMES and val):
                 try:
                     number = float(val)
                 except ValueError:
@@ -124,6 +139,8 @@ class MPAConfig:
                     kw["guidance"] = number
                 elif key == "margin":
                     kw["margin"] = number
+                elif key == "pessimism":
+                    kw["pessimism"] = number
                 else:
                     weights[PRINCIPLE_NAMES.index(key)] = number
             else:
@@ -131,6 +148,7 @@ class MPAConfig:
                     f"unknown MPA option {o!r} in {name!r}; known: paper, no-adapter, no-q, no-base, "
                     + ", ".join(f"no-{p}" for p in PRINCIPLE_NAMES)
                     + ", k=N, steps=N, ddpm, ddim, guide=S, value=NAME, adapter=NAME, margin=M, "
+                    + "ensemble=N, pessimism=P, "
                     + ", ".join(f"{p}=W" for p in PRINCIPLE_NAMES)
                 )
         if not any(enabled):
@@ -159,8 +177,12 @@ class MPAAgent(Agent):
 
     selects = True
 
-    def __init__(self, base_agent: PolicyAgent, adapter, value, cfg: MPAConfig):
+    def __init__(self, base_agent: PolicyAgent, adapter, value, cfg: MPAConfig, ensemble=()):
+        """``value``: the Q model (an ensemble's first member); ``ensemble``: its other members."""
         self.base, self.adapter, self.value, self.cfg = base_agent, adapter, value, cfg
+        self.others = list(ensemble)
+        if value is not None and len(self.others) + 1 != cfg.ensemble:
+            raise InputError(f"MPA ensemble={cfg.ensemble} needs {cfg.ensemble} Q models, got {len(self.others) + 1}")
         self._seeds = np.zeros(0, np.int64)  # the worlds' episode seeds, set by reset
         if adapter is not None and cfg.inference_steps and cfg.inference_steps > adapter.cfg.diffusion.train_steps:
             raise InputError(
@@ -205,14 +227,18 @@ class MPAAgent(Agent):
             adapter = load_model(folder, "adapter", device="cpu")
             if adapter.cfg.base != cfg.base:
                 raise InputError(f"{folder}: an adapter of {adapter.cfg.base!r}, {name!r} needs one of {cfg.base!r}")
-        if cfg.value:
-            folder = find_model(cfg.value_name, search)
+        members = []
+        names = [cfg.value_name] + [f"{cfg.value_name}-e{i}" for i in range(1, cfg.ensemble)]
+        for wanted in names if cfg.value else ():
+            folder = find_model(wanted, search)
             if folder is None:
                 raise InputError(
-                    f"no Q-model checkpoint {cfg.value_name!r} for {name!r} in {where}; train it with `mpa train value`"
+                    f"no Q-model checkpoint {wanted!r} for {name!r} in {where}; train it with `mpa train value`"
                 )
-            value = load_model(folder, "value", device="cpu")
-        return MPAAgent(base, adapter, value, cfg)
+            members.append(load_model(folder, "value", device="cpu"))
+        if cfg.value:
+            value = members[0]
+        return MPAAgent(base, adapter, value, cfg, ensemble=members[1:])
 
     @torch.no_grad()
     def act(self, engine, state, weights=None, enabled=None) -> Decision:
@@ -259,6 +285,8 @@ class MPAAgent(Agent):
         if self.value is not None:
             q = self.value(*scene, ego, torch.as_tensor(cands)).double().numpy()  # (B, K, 4)
             totals = np.stack([rank(q[i], w, on) for i in rows])
+            if self.others:  # an ensemble: mean Q; totals mean - pessimism * std over the members
+                q, totals = self._ensemble(q, totals, torch.as_tensor(images), ego, cands, w, on)
             if keep_base:  # candidate 0 is the base plan: a sample must beat it by the margin
                 best = 1 + np.argmax(totals[:, 1:], 1)
                 chosen = np.where(totals[rows, best] > totals[:, 0] + self.cfg.margin, best, 0)
@@ -270,6 +298,19 @@ class MPAAgent(Agent):
             chosen = np.argmax(totals, 1)
         chosen = chosen.astype(np.int64)
         return Decision(cands[rows, chosen], base_plan, cands, q, totals, chosen)
+
+    def _ensemble(self, q0, totals0, images, ego, cands, w, on) -> tuple[np.ndarray, np.ndarray]:
+        """(B, K, 4) mean per-principle Q of the members and (B, K) pessimistic totals: the
+        mean of the members' weighted totals minus ``pessimism`` times their std."""
+        from mpa.counterfactual.oracle import rank
+
+        qs, tots = [q0], [totals0]
+        for member in self.others:
+            qm = member(*member.scene(images), ego, torch.as_tensor(cands)).double().numpy()
+            qs.append(qm)
+            tots.append(np.stack([rank(qm[i], w, on) for i in range(len(qm))]))
+        tots = np.stack(tots)
+        return np.mean(qs, 0), tots.mean(0) - self.cfg.pessimism * tots.std(0)
 
     def _guided(self, i, scene, ego, latent, waypoints, gen, wt, sample) -> np.ndarray:
         """(1, K, H, 2) candidates of world i sampled with gradient guidance on its weighted Q."""
