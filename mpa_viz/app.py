@@ -380,7 +380,13 @@ class ViewerApp:
         if self.scene is not None:
             self.server.scene.reset()
             layers.add_static_scene(self.server, self.scene, splats=self._splat_level())
+            self._set_ended(self.ended)  # the reset removed the end marker too
             self.draw()
+
+    def _set_ended(self, ended: tuple[np.ndarray, str] | None) -> None:
+        """Where and why the episode ended (None: not ended), drawn once when it changes."""
+        self.ended = ended
+        layers.mark_termination(self.server, *(ended or (None,)))
 
     def _place_camera(self, client) -> None:
         """Chase view: behind and above the ego's start, looking down the road."""
@@ -420,7 +426,8 @@ class ViewerApp:
         finally:
             self._quiet = False
         self._sync_principles(live.principles_off)
-        self.previous_choice, self.ended = None, None
+        self.previous_choice = None
+        self._set_ended(None)
         self._mark_timeline({})
         note = live.weight_note
         self.status.content = f"**Live:** {_md(scene.id)} - {_md(scene.description)}" + (
@@ -443,8 +450,7 @@ class ViewerApp:
             self.playing = False
             ended = f"{self.live.driver.recorder.termination} at step {self.frame.step}"
             self.status.content = f"**Episode over:** {_md(ended)}"
-            self.ended = (self.frame.ego_box, ended)
-            layers.mark_termination(self.server, *self.ended)
+            self._set_ended((self.frame.ego_box, ended))
         if self.live.learned:
             self._update_disagreements()
         return self.frame
@@ -496,7 +502,7 @@ class ViewerApp:
         ended = f"{termination} at frame {last}" if termination not in (None, "running") else termination
         ended_here = termination not in (None, "running")
         self._mark_timeline({0: "0", last: f"{termination} {last}" if ended_here else str(last)})
-        self.ended = (replay.frame(last).ego_box, f"{termination} (frame {last})") if ended_here else None
+        self._set_ended((replay.frame(last).ego_box, f"{termination} (frame {last})") if ended_here else None)
         self.status.content = f"**Replay:** {_md(name)} ({len(replay)} frames, {_md(ended)})" + (
             f"  \n{_md(note)}" if note else ""
         )
@@ -646,7 +652,6 @@ class ViewerApp:
             return
         previous = self._previous(f)
         layers.draw_frame(self.server, f, inspected=int(self.inspect.value), previous=previous)
-        layers.mark_termination(self.server, *(self.ended or (None,)))
         m = f.metrics
         line = " | ".join(f"{k.upper()} {m[k]:.1f}" for k in ("rc", "nc", "dac", "ttc", "com", "hdscore") if k in m)
         text = f"step {f.step} t={f.time:.2f} s  \n{line}  \nbest under these weights: #{f.best}"

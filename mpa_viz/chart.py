@@ -5,7 +5,6 @@ step together; an image costs the browser a decode."""
 
 from __future__ import annotations
 
-import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,37 +28,30 @@ class Bar:
     total: float
 
 
-_lock = threading.Lock()  # one figure drawn at a time (matplotlib figures are not thread-safe)
-_figures: dict[tuple[int, int], tuple] = {}
-
-
 def breakdown_image(bars: list[Bar], size: tuple[int, int] = SIZE) -> np.ndarray:
     """(H, W, 3) uint8: the bars' terms stacked (positive up, negative down from 0), a black
     diamond at each total, the weighted score on the y axis and a legend with units."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    with _lock:
-        if size not in _figures:  # one figure per size, cleared and redrawn (creating one costs more)
-            fig = Figure(figsize=(size[0] / 100, size[1] / 100), dpi=100)
-            _figures[size] = (fig, FigureCanvasAgg(fig), fig.add_axes((0.13, 0.3, 0.84, 0.66)))
-        fig, canvas, ax = _figures[size]
-        ax.cla()
-        x = np.arange(len(bars))
-        up, down = np.zeros(len(bars)), np.zeros(len(bars))
-        for i, name in enumerate(PRINCIPLE_NAMES):
-            v = np.array([b.terms[i] for b in bars], float)
-            bottom = np.where(v >= 0, up, down)
-            ax.bar(x, v, 0.6, bottom=bottom, color=PRINCIPLE_COLORS[name], label=f"{name} [{PRINCIPLE_UNITS[name]}]")
-            up, down = up + np.maximum(v, 0), down + np.minimum(v, 0)
-        ax.scatter(x, [b.total for b in bars], marker="D", s=36, color="black", zorder=3, label="total")
-        ax.axhline(0.0, color="0.3", lw=0.8)
-        ax.set_xticks(x, [b.label for b in bars], fontsize=9)
-        ax.set_ylabel("weighted score w * Q", fontsize=9)
-        ax.tick_params(axis="y", labelsize=9)
-        ax.legend(fontsize=8, ncol=2, loc="upper center", bbox_to_anchor=(0.45, -0.13), frameon=False)
-        canvas.draw()
-        return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+    fig = Figure(figsize=(size[0] / 100, size[1] / 100), dpi=100)  # no pyplot: no shared state
+    canvas = FigureCanvasAgg(fig)
+    ax = fig.add_axes((0.13, 0.3, 0.84, 0.66))
+    x = np.arange(len(bars))
+    up, down = np.zeros(len(bars)), np.zeros(len(bars))
+    for i, name in enumerate(PRINCIPLE_NAMES):
+        v = np.array([b.terms[i] for b in bars], float)
+        bottom = np.where(v >= 0, up, down)
+        ax.bar(x, v, 0.6, bottom=bottom, color=PRINCIPLE_COLORS[name], label=f"{name} [{PRINCIPLE_UNITS[name]}]")
+        up, down = up + np.maximum(v, 0), down + np.minimum(v, 0)
+    ax.scatter(x, [b.total for b in bars], marker="D", s=36, color="black", zorder=3, label="total")
+    ax.axhline(0.0, color="0.3", lw=0.8)
+    ax.set_xticks(x, [b.label for b in bars], fontsize=9)
+    ax.set_ylabel("weighted score w * Q", fontsize=9)
+    ax.tick_params(axis="y", labelsize=9)
+    ax.legend(fontsize=8, ncol=2, loc="upper center", bbox_to_anchor=(0.45, -0.13), frameon=False)
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
 
 
 def breakdown_table(bars: list[Bar]) -> str:

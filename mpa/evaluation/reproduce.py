@@ -99,9 +99,9 @@ def quick_config(seed: int = 0, workers: int = 1, **overrides) -> ReproduceConfi
 def _scene_dirs(cfg: ReproduceConfig) -> list[Path]:
     if cfg.train_scene_dirs:
         return [Path(p) for p in cfg.train_scene_dirs]
-    from mpa.evaluation.studies import _train_scene_dirs
+    from mpa.evaluation.studies import train_scene_dirs
 
-    return _train_scene_dirs(cfg.train_scenes)
+    return train_scene_dirs(cfg.train_scenes)
 
 
 def generate_data(out: Path, cfg: ReproduceConfig, say: Callable[[str], None]) -> dict[str, Path]:

@@ -92,7 +92,8 @@ def study_values(study: Study, cfg: StudyConfig) -> tuple:
     return tuple(vals)
 
 
-def _train_scene_dirs(limit: int) -> list[Path]:
+def train_scene_dirs(limit: int) -> list[Path]:
+    """At most ``limit`` train-split scenes of the catalog, spread evenly (0: all)."""
     from mpa.scene.catalog import list_scenes
 
     rows = [e for e in list_scenes() if e["split"] == "train"]
@@ -116,7 +117,7 @@ def _generate(out: Path, base: str, horizon: int, cfg: StudyConfig, progress, de
         seed=cfg.seed,
     )
     if not (out / "manifest.json").is_file():
-        dirs = [Path(p) for p in cfg.scene_dirs] or _train_scene_dirs(cfg.train_scenes)
+        dirs = [Path(p) for p in cfg.scene_dirs] or train_scene_dirs(cfg.train_scenes)
         generate(dirs, out, gcfg, workers=cfg.workers, progress=progress, make_agent=make_agent)
     return out
 
