@@ -952,6 +952,12 @@ def reproduce_cmd(
     train_scenes: int = typer.Option(
         30, min=1, help="training-split scenes whose counterfactual data trains the models"
     ),
+    train_adversarial_scenes: int = typer.Option(
+        20, min=0, help="train_adversarial scenes (safety-critical situations in the training town) added to them"
+    ),
+    until: str = typer.Option(
+        "benchmark", help="stop after this step: data, models, selection or benchmark (a later run goes on)"
+    ),
     adapter_epochs: int = typer.Option(60, min=1, max=100_000, help="adapter epochs"),
     value_epochs: int = typer.Option(8, min=1, max=100_000, help="Q model epochs"),
     baseline_epochs: int = typer.Option(20, min=1, max=100_000, help="baseline epochs"),
@@ -977,6 +983,7 @@ def reproduce_cmd(
             bench = BenchmarkConfig(seeds=tuple(seeds), workers=workers, max_steps=max_steps, seed=seed)
             cfg = ReproduceConfig(
                 train_scenes=train_scenes,
+                train_adversarial_scenes=train_adversarial_scenes,
                 adapter_epochs=adapter_epochs,
                 value_epochs=value_epochs,
                 baseline_epochs=baseline_epochs,
@@ -996,18 +1003,17 @@ def reproduce_cmd(
         for split in ("in_domain", "unseen", "safety_critical"):
             scenes += _eval_scenes([split], None, limit)
         with ProgressReport("reproduce", total=None) as bar:
-            result = reproduce(out, cfg, scenes, say=lambda msg: bar.describe(msg), progress=lambda r: bar.advance())
+            result = reproduce(
+                out, cfg, scenes, say=lambda msg: bar.describe(msg), progress=lambda r: bar.advance(), until=until
+            )
     except MPAError as exc:
         _fail(exc)
-    typer.echo(
-        json.dumps(
-            {
-                "out": str(out),
-                "selection": result["selection"]["chosen"],
-                "report": str(out / "benchmark" / "report.md"),
-            }
-        )
-    )
+    summary = {"out": str(out), "until": until}
+    if "selection" in result:
+        summary["selection"] = result["selection"]["chosen"]
+    if "report" in result:
+        summary["report"] = str(out / "benchmark" / "report.md")
+    typer.echo(json.dumps(summary))
 
 
 @app.command("study")

@@ -160,6 +160,32 @@ def test_the_validation_split_is_in_the_training_town_and_disjoint_from_every_ot
     )
 
 
+def test_the_adversarial_training_split_is_in_the_training_town_and_disjoint_from_every_other_split():
+    """train_adversarial: the five adversary kinds in town A, for the models' data; growing it (or
+    the safety-critical split, 30 scenes over both towns) leaves every other split as it was."""
+    from mpa.suite.build import PRESETS, suite_jobs
+    from mpa.suite.generator import SAFETY_KINDS
+
+    for name, sizes in PRESETS.items():
+        jobs = suite_jobs(name, 0)
+        adv = [j for j in jobs if j.split == "train_adversarial"]
+        assert len(adv) == sizes["train_adversarial"] and {j.town for j in adv} == {"A"}
+        assert {j.safety for j in adv} == set(SAFETY_KINDS) and all(j.layout is None for j in adv)
+        assert not {j.seed for j in adv} & {j.seed for j in jobs if j.split != "train_adversarial"}
+        for split in ("train_adversarial", "safety_critical"):
+            PRESETS["_grown"] = dict(sizes, **{split: sizes[split] + 4})
+            try:
+                grown = suite_jobs("_grown", 0)
+            finally:
+                del PRESETS["_grown"]
+            assert [j for j in grown if j.split != split] == [j for j in jobs if j.split != split]
+            assert [j for j in grown if j.split == split][: sizes[split]] == [j for j in jobs if j.split == split]
+    assert PRESETS["default"]["safety_critical"] >= 30
+    sc = [j for j in suite_jobs("default", 0) if j.split == "safety_critical"]
+    for town in "AB":  # every kind in both towns
+        assert {j.safety for j in sc if j.town == town} == set(SAFETY_KINDS)
+
+
 def test_cli_build_count_writes_scenes_and_a_manifest(tmp_path):
     import subprocess
     import sys

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from dataclasses import replace
 
 import pytest
 
@@ -26,6 +27,9 @@ def test_quick_reproduce_rebuilds_models_chooses_on_validation_then_benchmarks(t
         selection_candidates=("", "+paper"),
     )
     bench_scenes = [("straight_lead", STRAIGHT, "unseen")]
+    # the models step alone, two trainings at a time: no selection yet
+    partial = reproduce(tmp_path, replace(cfg, workers=2), bench_scenes, until="models")
+    assert set(partial) == {"data", "models"} and not (tmp_path / "selection.json").exists()
     result = reproduce(tmp_path, cfg, bench_scenes)
     manifest = tmp_path / "data" / "ad-mlp" / "manifest.json"
     digest = hashlib.sha256(manifest.read_bytes()).hexdigest()
@@ -56,9 +60,36 @@ def test_quick_reproduce_rebuilds_models_chooses_on_validation_then_benchmarks(t
     assert all(p.stat().st_mtime_ns == t for p, t in before.items())
 
 
+@pytest.mark.slow
+def test_shipped_models_round_trip_and_seed_a_run_without_data(tmp_path, monkeypatch):
+    """bench.ship_models: a run's checkpoints go to assets/ (adapters and Q under mpa/, baselines
+    under policies/), and a new run seeded from assets/ trains nothing and needs no data."""
+    from bench.ship_models import main as ship
+
+    cfg = quick_config(bases=("ad-mlp",), baselines=("ad-mlp-cf",), train_scene_dirs=(STRAIGHT,), value_members=1)
+    run = tmp_path / "run"
+    reproduce(run, cfg, [], until="models")
+    monkeypatch.setenv("MPA_ASSETS", str(tmp_path / "assets"))
+    assert ship(["--from", str(run)]) == 0
+    for kind, name in (("mpa", "adapter-ad-mlp"), ("mpa", "value"), ("policies", "ad-mlp-cf")):
+        shipped = (tmp_path / "assets" / kind / name / "model.safetensors").read_bytes()
+        assert shipped == (run / "models" / name / "model.safetensors").read_bytes()
+    seeded = tmp_path / "seeded"
+    assert ship(["--to", str(seeded)]) == 0
+    reproduce(seeded, cfg, [], until="models")
+    assert not (seeded / "data").exists()  # every model was there: no data generated
+    assert ship(["--from", str(tmp_path / "nowhere")]) == 2  # not a run folder: refused
+    (tmp_path / "foreign").mkdir()
+    (tmp_path / "foreign" / "notes.txt").write_text("mine")
+    assert ship(["--to", str(tmp_path / "foreign")]) == 2  # a folder reproduce did not write
+    assert (tmp_path / "foreign" / "notes.txt").read_text() == "mine"
+
+
 def test_reproduce_refuses_validation_scenes_in_the_benchmark(tmp_path):
     cfg = quick_config(train_scene_dirs=(STRAIGHT,))
     with pytest.raises(InputError, match="validation"):
         reproduce(tmp_path, cfg, [("intersection_left", TURN, "validation")])
     with pytest.raises(InputError, match="unknown base"):
         quick_config(bases=("uniad",))
+    with pytest.raises(InputError, match="unknown step"):
+        reproduce(tmp_path / "other", quick_config(train_scene_dirs=(STRAIGHT,)), [], until="tables")

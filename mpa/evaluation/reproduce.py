@@ -2,6 +2,7 @@
 
     OUT/
       data/BASE/            counterfactual data of each base policy on the training scenes
+                            (nominal ``train`` scenes and adversarial ``train_adversarial`` ones)
       models/adapter-BASE/  the residual adapter of each base
       models/value/         the Q model, on the data of every base (value-e1, ...: ensemble members)
       models/BASELINE/      ad-mlp-cf, bc-safe, diffusion on the same data
@@ -36,6 +37,7 @@ from mpa.registry import BASE_POLICIES, BASELINES
 # default (no progress term, margin 1), the paper's configuration, and other margins
 SELECTION_CANDIDATES = ("", "+paper", "+margin=0", "+margin=3")
 SELECTION_METRIC = "hdscore"
+STEPS = ("data", "models", "selection", "benchmark")  # the run's steps, in order (``until``)
 
 
 @dataclass(frozen=True)
@@ -43,6 +45,7 @@ class ReproduceConfig:
     bases: tuple[str, ...] = BASE_POLICIES
     baselines: tuple[str, ...] = BASELINES
     train_scenes: int = 30  # training-split scenes whose counterfactual data trains every model
+    train_adversarial_scenes: int = 20  # train_adversarial scenes added to them (0: none)
     train_scene_dirs: tuple[str, ...] = ()  # these scene folders instead (tests, small runs)
     horizon: int = 5
     beams: int = 2
@@ -79,6 +82,7 @@ def quick_config(seed: int = 0, workers: int = 1, **overrides) -> ReproduceConfi
     )
     cfg = ReproduceConfig(
         train_scenes=2,
+        train_adversarial_scenes=0,
         horizon=2,
         beams=1,
         frame_stride=40,
@@ -101,52 +105,105 @@ def _scene_dirs(cfg: ReproduceConfig) -> list[Path]:
         return [Path(p) for p in cfg.train_scene_dirs]
     from mpa.evaluation.studies import train_scene_dirs
 
-    return train_scene_dirs(cfg.train_scenes)
+    dirs = train_scene_dirs(cfg.train_scenes)
+    if cfg.train_adversarial_scenes:
+        dirs += train_scene_dirs(cfg.train_adversarial_scenes, split="train_adversarial")
+    return dirs
+
+
+def _missing_models(out: Path, cfg: ReproduceConfig) -> list[str]:
+    models = out / "models"
+    names = [f"adapter-{b}" for b in cfg.bases] + value_names(cfg) + list(cfg.baselines)
+    return [n for n in names if not (models / n / "config.json").is_file()]
 
 
 def generate_data(out: Path, cfg: ReproduceConfig, say: Callable[[str], None]) -> dict[str, Path]:
-    """OUT/data/BASE for every base (finished shards are skipped by the generator)."""
+    """OUT/data/BASE for every base whose data a missing model needs (finished shards are skipped
+    by the generator; with every model in place, as after ``bench.ship_models --to``, none)."""
     from mpa.counterfactual.generate import GenerateConfig, generate
     from mpa.registry import make_agent
 
-    dirs = _scene_dirs(cfg)
+    missing = _missing_models(out, cfg)
+    shared = any(not n.startswith("adapter-") for n in missing)  # Q and baselines train on every base
     data = {}
     for base in cfg.bases:
         folder = out / "data" / base
+        data[base] = folder
+        if not (shared or f"adapter-{base}" in missing):
+            continue
         if not (folder / "manifest.json").is_file():
+            dirs = _scene_dirs(cfg)
             say(f"counterfactual data of {base} ({len(dirs)} scenes)")
             gcfg = GenerateConfig(
                 base=base, horizon=cfg.horizon, beams=cfg.beams, frame_stride=cfg.frame_stride, seed=cfg.seed
             )
             generate(dirs, folder, gcfg, workers=cfg.workers, make_agent=make_agent)
-        data[base] = folder
     return data
 
 
-def train_models(out: Path, cfg: ReproduceConfig, data: dict[str, Path], say: Callable[[str], None]) -> Path:
-    """OUT/models: an adapter per base, the Q model and the baselines (finished ones skipped)."""
+@dataclass(frozen=True)
+class TrainJob:
+    """One checkpoint to train: ``kind`` is adapter (of ``base``), value or baseline (``name``)."""
+
+    kind: str
+    name: str
+    data: tuple[str, ...]
+    epochs: int
+    batch_size: int
+    seed: int
+    base: str = ""
+    collision_weight: float = 0.0
+
+
+def train_jobs(cfg: ReproduceConfig, data: dict[str, Path]) -> list[TrainJob]:
+    """Every checkpoint of the run: MPA's (Q models, adapters) first, then the baselines, so an
+    interrupted run has the method's models soonest."""
+    every = tuple(str(data[b]) for b in cfg.bases)
+    jobs = [  # an ensemble's members differ by their seed only
+        TrainJob("value", name, every, cfg.value_epochs, 256, cfg.seed + i, collision_weight=cfg.value_collision_weight)
+        for i, name in enumerate(value_names(cfg))
+    ]
+    jobs += [
+        TrainJob("adapter", f"adapter-{b}", (str(data[b]),), cfg.adapter_epochs, 64, cfg.seed, base=b)
+        for b in cfg.bases
+    ]
+    jobs += [TrainJob("baseline", n, every, cfg.baseline_epochs, 32, cfg.seed) for n in cfg.baselines]
+    return jobs
+
+
+def run_train_job(job: TrainJob, models: str) -> str:
+    """Train one checkpoint into ``models/NAME`` (a pool task: each worker its share of the cores)."""
     from mpa.method.train import train_adapter, train_baseline, train_value
     from mpa.training import TrainConfig
 
+    out = Path(models) / job.name
+    tcfg = TrainConfig(epochs=job.epochs, batch_size=job.batch_size, lr=1e-3, seed=job.seed)
+    data = [Path(d) for d in job.data]
+    if job.kind == "adapter":
+        train_adapter(job.base, data, out, tcfg, device="cpu")
+    elif job.kind == "value":
+        train_value(data, out, tcfg, collision_weight=job.collision_weight, device="cpu")
+    else:
+        train_baseline(job.name, data, out, tcfg, device="cpu")
+    return job.name
+
+
+def train_models(out: Path, cfg: ReproduceConfig, data: dict[str, Path], say: Callable[[str], None]) -> Path:
+    """OUT/models: an adapter per base, the Q model(s) and the baselines (finished ones skipped),
+    ``cfg.workers`` at a time."""
+    from mpa.parallel import run_tasks
+
     models = out / "models"
-    done = lambda name: (models / name / "config.json").is_file()  # noqa: E731
-    for base in cfg.bases:
-        if not done(f"adapter-{base}"):
-            say(f"adapter of {base}")
-            tcfg = TrainConfig(epochs=cfg.adapter_epochs, batch_size=64, lr=1e-3, seed=cfg.seed)
-            train_adapter(base, [data[base]], models / f"adapter-{base}", tcfg, device="cpu")
-    all_data = [data[b] for b in cfg.bases]
-    for i, name in enumerate(value_names(cfg)):  # an ensemble's members differ by their seed only
-        if not done(name):
-            say(f"Q model {name}")
-            tcfg = TrainConfig(epochs=cfg.value_epochs, batch_size=256, lr=1e-3, seed=cfg.seed + i)
-            train_value(all_data, models / name, tcfg, collision_weight=cfg.value_collision_weight, device="cpu")
-    baseline_data = [data[b] for b in cfg.bases]
-    for name in cfg.baselines:
-        if not done(name):
-            say(f"baseline {name}")
-            tcfg = TrainConfig(epochs=cfg.baseline_epochs, batch_size=32, lr=1e-3, seed=cfg.seed)
-            train_baseline(name, baseline_data, models / name, tcfg, device="cpu")
+    todo = [j for j in train_jobs(cfg, data) if not (models / j.name / "config.json").is_file()]
+    if todo:
+        say(f"training {len(todo)} models ({', '.join(j.name for j in todo)}), {cfg.workers} at a time")
+        run_tasks(
+            run_train_job,
+            todo,
+            str(models),
+            workers=cfg.workers,
+            progress=lambda name: say(f"trained {name}"),
+        )
     return models
 
 
@@ -226,21 +283,33 @@ def reproduce(
     benchmark_scenes: list[tuple[str, str, str]],
     say: Callable[[str], None] | None = None,
     progress=None,
+    until: str = "benchmark",
 ) -> dict:
-    """Data -> models -> selection on validation -> benchmark; returns {"selection", "report"}."""
+    """Data -> models -> selection on validation -> benchmark, stopping after step ``until`` (one
+    of :data:`STEPS`); returns what was reached: {"data", "models", "selection", "report"}."""
     from mpa.evaluation.benchmark import run_benchmark
     from mpa.storage.atomic import write_text
     from mpa.storage.outputs import claim_output
 
+    if until not in STEPS:
+        raise InputError(f"unknown step {until!r} (--until); known: {', '.join(STEPS)}")
     say = say or (lambda _msg: None)
     out = claim_output(Path(out), "mpa reproduce", legacy=("reproduce.json",))
     if any(s[2] == "validation" for s in benchmark_scenes):
         raise InputError("the benchmark's scenes must not include the validation split")
     write_text(out / "reproduce.json", json.dumps(asdict(cfg), indent=1, default=list))
     data = generate_data(out, cfg, say)
+    reached: dict = {"data": {b: str(p) for b, p in data.items()}}
+    if until == "data":
+        return reached
     models = train_models(out, cfg, data, say)
-    selection = select(out, cfg, models, say)
+    reached["models"] = str(models)
+    if until == "models":
+        return reached
+    reached["selection"] = selection = select(out, cfg, models, say)
+    if until == "selection":
+        return reached
     say(f"selection frozen: mpa:BASE{selection['chosen']}; the benchmark")
     bench = replace(cfg.benchmark, models=(str(models),), selection=selection["chosen"])
-    report = run_benchmark(out / "benchmark", benchmark_scenes, bench, progress=progress, say=say)
-    return {"selection": selection, "report": report}
+    reached["report"] = run_benchmark(out / "benchmark", benchmark_scenes, bench, progress=progress, say=say)
+    return reached

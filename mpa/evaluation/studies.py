@@ -92,13 +92,13 @@ def study_values(study: Study, cfg: StudyConfig) -> tuple:
     return tuple(vals)
 
 
-def train_scene_dirs(limit: int) -> list[Path]:
-    """At most ``limit`` train-split scenes of the catalog, spread evenly (0: all)."""
+def train_scene_dirs(limit: int, split: str = "train") -> list[Path]:
+    """At most ``limit`` scenes of a training split of the catalog, spread evenly (0: all)."""
     from mpa.scene.catalog import list_scenes
 
-    rows = [e for e in list_scenes() if e["split"] == "train"]
+    rows = [e for e in list_scenes() if e["split"] == split]
     if not rows:
-        raise InputError("no train scenes: run `mpa scenes build --seed 0`")
+        raise InputError(f"no {split} scenes: run `mpa scenes build --seed 0`")
     if limit and len(rows) > limit:
         rows = [rows[round(i * (len(rows) - 1) / max(limit - 1, 1))] for i in range(limit)]
     return [Path(e["path"]) for e in rows]

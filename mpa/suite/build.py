@@ -1,12 +1,20 @@
 """The benchmark scene suite: presets, splits and the manifest.
 
-Splits: ``train`` (town A), ``in_domain`` (every third train scene, evaluated in the town it
-trained in), ``unseen`` (town B), ``safety_critical`` (both towns, the five adversary kinds in
-turn), ``validation`` (town A: nominal scenes of every layout and adversarial scenes of every
-kind, for choosing weights, margins, checkpoints and epochs; no model trains on them and no
-evaluation split holds them). Each split draws its scene seeds from its own range, so the splits
-are disjoint and growing one leaves the others unchanged. Building is deterministic from the
-seed; each scene folder appears atomically.
+Splits:
+
+* ``train`` (town A);
+* ``train_adversarial`` (town A, the five adversary kinds in turn: the safety-critical
+  situations a Q model must learn, which nominal traffic rarely shows);
+* ``in_domain`` (every third train scene, evaluated in the town it trained in);
+* ``unseen`` (town B);
+* ``safety_critical`` (both towns, the five adversary kinds in turn);
+* ``validation`` (town A: nominal scenes of every layout and adversarial scenes of every kind,
+  for choosing weights, margins, checkpoints and epochs; no model trains on them and no
+  evaluation split holds them).
+
+Each split draws its scene seeds from its own range, so the splits are disjoint and growing one
+leaves the others unchanged. Building is deterministic from the seed; each scene folder appears
+atomically.
 """
 
 from __future__ import annotations
@@ -25,14 +33,16 @@ from mpa.suite.generator import LAYOUTS, SAFETY_KINDS, build_scene
 PRESETS = {
     "default": {
         "train": 60,
+        "train_adversarial": 20,
         "in_domain": 20,
         "unseen": 30,
-        "safety_critical": 10,
+        "safety_critical": 30,
         "validation": 6,
         "validation_adversarial": 5,
     },
     "paper": {
         "train": 290,
+        "train_adversarial": 50,
         "in_domain": 70,
         "unseen": 70,
         "safety_critical": 10,
@@ -49,6 +59,7 @@ SEED_OFFSETS = {
     "safety_critical": 200_000,
     "validation": 300_000,
     "validation_adversarial": 410_000,
+    "train_adversarial": 600_000,
 }
 
 
@@ -67,6 +78,10 @@ def suite_jobs(preset: str, seed: int) -> list[SceneJob]:
     n = PRESETS[preset]
     first = {split: seed * 1_000_000 + offset for split, offset in SEED_OFFSETS.items()}
     jobs = [SceneJob(first["train"] + i, "A", LAYOUTS[i % len(LAYOUTS)], None, "train") for i in range(n["train"])]
+    jobs += [
+        SceneJob(first["train_adversarial"] + i, "A", None, SAFETY_KINDS[i % len(SAFETY_KINDS)], "train_adversarial")
+        for i in range(n["train_adversarial"])
+    ]
     jobs += [SceneJob(first["unseen"] + i, "B", LAYOUTS[i % len(LAYOUTS)], None, "unseen") for i in range(n["unseen"])]
     jobs += [
         SceneJob(
