@@ -26,7 +26,8 @@ from mpa.storage.outputs import claim_output
 def shipped_names(value_members: int = 3) -> dict[str, str]:
     """checkpoint name -> assets kind."""
     names = {f"adapter-{b}": "mpa" for b in BASE_POLICIES}
-    names |= {n: "mpa" for n in ["value"] + [f"value-e{i}" for i in range(1, value_members)]}
+    for first in ("value", "value-dagger"):  # the Q models on expert data, and on expert + on-policy data
+        names |= {n: "mpa" for n in [first] + [f"{first}-e{i}" for i in range(1, value_members)]}
     names |= {n: "policies" for n in BASELINES}
     return names
 

@@ -77,7 +77,17 @@ app.add_typer(cf_app, name="counterfactual")
 
 @cf_app.command("generate")
 def counterfactual_generate(
-    base: str = typer.Option("route-follower", help="base agent (route-follower, ad-mlp, ltf, vad)"),
+    base: str = typer.Option(
+        "route-follower", help="base agent (route-follower, ad-mlp, ltf, vad; with --states agent e.g. mpa:ltf+paper)"
+    ),
+    states: str = typer.Option(
+        "expert",
+        help="expert: beam search from the expert's states (teacher forcing); "
+        "agent: the agent's own closed-loop states and the candidates it ranks (DAgger)",
+    ),
+    models: list[Path] = typer.Option(
+        None, "--models", help="checkpoint folders searched before assets/ for the agent's models"
+    ),
     split: str = typer.Option(None, help="scene split (e.g. train)"),
     scenes: Path = typer.Option(None, help="a folder of scene folders instead of a split"),
     horizon: int = typer.Option(5, help="T: rollout steps of each candidate's returns (Q horizon), 1..12"),
@@ -89,7 +99,8 @@ def counterfactual_generate(
     frame_stride: int = typer.Option(8, help="a reference start every n expert steps"),
     seed: int = typer.Option(0, min=0, max=MAX_SEED, help="random seed (augmentation noise)"),
 ) -> None:
-    """Beam-search counterfactual branches of the base agent and store transitions (zarr)."""
+    """Counterfactual transitions (zarr): beam-search branches of the base agent from expert
+    states, or (--states agent) the candidates an agent ranks in its own closed-loop drive."""
     from mpa.counterfactual.generate import GenerateConfig, generate
     from mpa.progress import ProgressReport
     from mpa.registry import make_agent
@@ -99,7 +110,13 @@ def counterfactual_generate(
         if (split is None) == (scenes is None):
             raise MPAError("give exactly one of --split or --scenes")
         # options first (nothing is read or written before they are valid)
-        cfg = GenerateConfig(base=base, horizon=horizon, beams=beams, depth=depth, frame_stride=frame_stride, seed=seed)
+        cfg = GenerateConfig(
+            base=base, horizon=horizon, beams=beams, depth=depth, frame_stride=frame_stride, seed=seed, states=states
+        )
+        if models:
+            import functools
+
+            make_agent = functools.partial(make_agent, models=tuple(str(m) for m in models))
         if out.exists() and not out.is_dir():
             raise MPAError(f"--out {out}: is a file, expected a folder")
         if split is not None:
@@ -956,7 +973,10 @@ def reproduce_cmd(
         20, min=0, help="train_adversarial scenes (safety-critical situations in the training town) added to them"
     ),
     until: str = typer.Option(
-        "benchmark", help="stop after this step: data, models, selection or benchmark (a later run goes on)"
+        "benchmark", help="stop after this step: data, models, onpolicy, selection or benchmark (a later run goes on)"
+    ),
+    onpolicy: bool = typer.Option(
+        True, "--onpolicy/--no-onpolicy", help="a round of on-policy (DAgger) data and the value-dagger Q models"
     ),
     adapter_epochs: int = typer.Option(60, min=1, max=100_000, help="adapter epochs"),
     value_epochs: int = typer.Option(8, min=1, max=100_000, help="Q model epochs"),
@@ -984,6 +1004,7 @@ def reproduce_cmd(
             cfg = ReproduceConfig(
                 train_scenes=train_scenes,
                 train_adversarial_scenes=train_adversarial_scenes,
+                onpolicy=onpolicy,
                 adapter_epochs=adapter_epochs,
                 value_epochs=value_epochs,
                 baseline_epochs=baseline_epochs,

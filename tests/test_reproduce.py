@@ -30,19 +30,29 @@ def test_quick_reproduce_rebuilds_models_chooses_on_validation_then_benchmarks(t
     # the models step alone, two trainings at a time: no selection yet
     partial = reproduce(tmp_path, replace(cfg, workers=2), bench_scenes, until="models")
     assert set(partial) == {"data", "models"} and not (tmp_path / "selection.json").exists()
+    assert not (tmp_path / "data" / "onpolicy-ad-mlp").exists()  # the on-policy round comes after
     result = reproduce(tmp_path, cfg, bench_scenes)
     manifest = tmp_path / "data" / "ad-mlp" / "manifest.json"
     digest = hashlib.sha256(manifest.read_bytes()).hexdigest()
-    for name in ("adapter-ad-mlp", "value", "value-e1", "bc-safe"):
+    for name in ("adapter-ad-mlp", "value", "value-e1", "bc-safe", "value-dagger", "value-dagger-e1"):
         prov = json.loads((tmp_path / "models" / name / "config.json").read_text())["training"]["provenance"]
         assert prov["data"][0] == {"path": str(tmp_path / "data" / "ad-mlp"), "manifest_sha256": digest}, name
-        assert prov["seed"] == (1 if name == "value-e1" else 0)  # ensemble members differ by their seed
+        assert prov["seed"] == (1 if name.endswith("-e1") else 0)  # ensemble members differ by their seed
+    # the on-policy round: mpa:ad-mlp+paper drove with the models of the first round; value-dagger
+    # trained on both datasets
+    onpolicy = tmp_path / "data" / "onpolicy-ad-mlp"
+    settings = json.loads((onpolicy / "settings.json").read_text())["settings"]
+    assert settings["states"] == "agent" and settings["base"] == "mpa:ad-mlp+paper"
+    prov = json.loads((tmp_path / "models" / "value-dagger" / "config.json").read_text())["training"]["provenance"]
+    assert [d["path"] for d in prov["data"]] == [str(tmp_path / "data" / "ad-mlp"), str(onpolicy)]
+    assert prov["data"][1]["manifest_sha256"] == hashlib.sha256((onpolicy / "manifest.json").read_bytes()).hexdigest()
     # the choice is the best validation mean, from the validation episodes themselves
     sel = json.loads((tmp_path / "selection.json").read_text())
     assert sel == result["selection"] and sel["split"] == "validation" and sel["scenes"] == ["intersection_left"]
     rows = [json.loads(p.read_text()) for p in (tmp_path / "validation").rglob("metrics.json")]
     summary = summarize([dict(r, split="validation") for r in rows])
-    options = ("", "+paper", "+ensemble=2+pessimism=1")  # the ensemble of the 2 Q models joins
+    ens, dagger = "+ensemble=2+pessimism=1", "+value=value-dagger"  # the ensemble of the 2 Q models joins,
+    options = ("", "+paper", ens, dagger, "+paper" + dagger, ens + dagger)  # and the on-policy Q models
     means = {v: summary[f"mpa:ad-mlp{v}"]["validation"]["hdscore"]["mean"] for v in options}
     for v in options:
         assert sel["candidates"][v or "(default)"]["mean"] == pytest.approx(means[v])
@@ -66,7 +76,9 @@ def test_shipped_models_round_trip_and_seed_a_run_without_data(tmp_path, monkeyp
     under policies/), and a new run seeded from assets/ trains nothing and needs no data."""
     from bench.ship_models import main as ship
 
-    cfg = quick_config(bases=("ad-mlp",), baselines=("ad-mlp-cf",), train_scene_dirs=(STRAIGHT,), value_members=1)
+    cfg = quick_config(
+        bases=("ad-mlp",), baselines=("ad-mlp-cf",), train_scene_dirs=(STRAIGHT,), value_members=1, onpolicy=False
+    )
     run = tmp_path / "run"
     reproduce(run, cfg, [], until="models")
     monkeypatch.setenv("MPA_ASSETS", str(tmp_path / "assets"))
@@ -76,6 +88,7 @@ def test_shipped_models_round_trip_and_seed_a_run_without_data(tmp_path, monkeyp
         assert shipped == (run / "models" / name / "model.safetensors").read_bytes()
     seeded = tmp_path / "seeded"
     assert ship(["--to", str(seeded)]) == 0
+    monkeypatch.delenv("MPA_ASSETS")  # the base policies: the real shipped ones
     reproduce(seeded, cfg, [], until="models")
     assert not (seeded / "data").exists()  # every model was there: no data generated
     assert ship(["--from", str(tmp_path / "nowhere")]) == 2  # not a run folder: refused

@@ -6,6 +6,11 @@ per-principle T-step returns come from executing its plan for T steps from the s
 (batched forks). Beam states are stored once (cameras, BEV, ego features) and transitions refer
 to them.
 
+With ``states="agent"`` (``mpa.counterfactual.onpolicy``, DAgger-style) the states are instead
+the agent's own closed-loop drive, and the transitions are the candidates the agent itself ranks
+(an MPA agent's adapter samples and the base plan), each scored by the simulator the same way:
+data on the distribution the Q model meets at inference.
+
     DATA/
       .mpa-output.json                    the folder is the output of `mpa counterfactual generate`
       settings.json                       the full GenerateConfig (checked on resume)
@@ -64,6 +69,7 @@ TRANSITION_ARRAYS = {
     "depth": (np.int16, ()),
     "frame": (np.int32, ()),
 }
+STATE_SOURCES = ("expert", "agent")
 COUNT_KEYS = ("transitions", "states", "rejected_lateral", "rejected_reward", "collided")
 MAX_BEAMS, MAX_DEPTH, MAX_FRAME_STRIDE, MAX_IMAGE_SIDE = 64, 24, 100_000, 1024
 _ARRAY_NAMES = "|".join(STATE_ARRAYS + tuple(TRANSITION_ARRAYS))
@@ -94,7 +100,10 @@ def _real(value, name: str, lo: float, hi: float, open_lo: bool = False) -> floa
 class GenerateConfig:
     """``horizon``: T, the steps each candidate is rolled out for its returns (at most the
     plan's 3 s = 12 steps); ``depth``: the beam search's levels (0: T, the paper's setting),
-    so that the return horizon can grow without the tree."""
+    so that the return horizon can grow without the tree. ``states``: where the states come from
+    ("expert": the expert log, the beam search over augmentations; "agent": the ``base`` agent's
+    own drive, its candidates every ``frame_stride`` steps; beams, depth, lateral_limit,
+    min_step_reward and augment then play no part)."""
 
     base: str = "route-follower"
     horizon: int = 5
@@ -109,6 +118,7 @@ class GenerateConfig:
     seed: int = 0
     weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
+    states: str = "expert"  # "expert": teacher forcing (Algorithm 1); "agent": the agent's own drive
 
     def __post_init__(self) -> None:
         put = object.__setattr__  # frozen: normalise numpy scalars to plain numbers (stored as JSON)
@@ -146,6 +156,8 @@ class GenerateConfig:
         put(self, "weights", tuple(_real(v, "each principle weight", -1e6, 1e6) for v in w))
         if not isinstance(self.augment, AugmentConfig):
             raise InputError(f"augment must be an AugmentConfig, not {type(self.augment).__name__}")
+        if self.states not in STATE_SOURCES:
+            raise InputError(f"states (--states) must be one of {', '.join(STATE_SOURCES)}, not {self.states!r}")
 
     @property
     def beam_depth(self) -> int:
@@ -336,7 +348,6 @@ def generate_shard(scene_dir: str, out: str, cfg: GenerateConfig, make_agent: Ca
     """Generate (or skip, if present with the same settings) the shard of one scene; returns its
     counts. ``make_agent(cfg.base)`` builds the base agent (a picklable callable, e.g.
     ``mpa.registry.make_agent``: the shard may run in a worker process)."""
-    from mpa.policies.dataset import drive_length
     from mpa.scene.io import load_scene
     from mpa.sim.engine import Engine
     from mpa.storage.outputs import check_replaceable, staged_folder
@@ -359,24 +370,34 @@ def generate_shard(scene_dir: str, out: str, cfg: GenerateConfig, make_agent: Ca
 
     bev_obs = BEVRasterObserver(32, 1.5)
     rng = np.random.default_rng([cfg.seed, zlib.crc32(scene.id.encode())])  # stable across processes
-    states = {"images": [], "bev": [], "ego": [], "features": []}
-    trans = {
-        k: []
-        for k in (
-            "state",
-            "plan",
-            "base_plan",
-            "mode",
-            "rewards",
-            "returns",
-            "best",
-            "collided",
-            "done",
-            "depth",
-            "frame",
-        )
-    }
+    states: dict[str, list] = {k: [] for k in STATE_ARRAYS}
+    trans: dict[str, list] = {k: [] for k in TRANSITION_ARRAYS}
     counts = {"transitions": 0, "states": 0, "rejected_lateral": 0, "rejected_reward": 0, "collided": 0, "per_mode": {}}
+    if cfg.states == "agent":
+        from mpa.counterfactual.onpolicy import agent_states
+
+        agent_states(scene, engine, agent, renderer, bev_obs, cfg, states, trans, counts)
+    else:
+        _expert_states(scene, engine, agent, renderer, bev_obs, rng, cfg, states, trans, counts)
+    counts["transitions"] = int(sum(len(x) for x in trans["state"]))
+    counts["states"] = len(states["ego"])
+    attrs = {
+        "format": SHARD_FORMAT,
+        "scene": scene.id,
+        "scene_dir": str(Path(scene_dir).resolve()),
+        "counts": counts,
+        "config": cfg_dict,
+    }
+    with staged_folder(final, _is_shard, _shard_file, "a counterfactual shard") as tmp:
+        _write_shard(tmp, states, trans, attrs)
+    return counts
+
+
+def _expert_states(scene, engine, agent, renderer, bev_obs, rng, cfg, states, trans, counts) -> None:
+    """The paper's Algorithm 1: from expert states every ``frame_stride`` steps (teacher forcing),
+    the beam search over augmentations of the base agent's plans; appends to the tables."""
+    from mpa.policies.dataset import drive_length
+
     discount = cfg.gamma ** np.arange(cfg.horizon)
     w = np.asarray(cfg.weights, float)
     for t0 in range(0, max(drive_length(scene.ego_log) - 2 * max(cfg.horizon, cfg.beam_depth), 1), cfg.frame_stride):
@@ -393,12 +414,14 @@ def generate_shard(scene_dir: str, out: str, cfg: GenerateConfig, make_agent: Ca
                 sub = beam_states.take([i])
                 states["bev"].append(bev_obs.observe(engine, sub))
                 states["ego"].append(sub.ego[0].astype(np.float32))
-                h = np.asarray(hists[i])
-                past = np.stack([h[max(len(h) - 1 - 2 * k, 0), :3] for k in range(F.HISTORY, 0, -1)] + [h[-1, :3]])
-                acc = (h[-1, 3] - h[-2, 3]) / scene.dt if len(h) > 1 else 0.0
-                yr = float(np.angle(np.exp(1j * (h[-1, 2] - h[-2, 2])))) / scene.dt if len(h) > 1 else 0.0
                 states["features"].append(
-                    F.ego_features(past, h[-1, 3], acc, yr, scene.speed_limit, engine.ctx.route, engine.ctx.route_cum)
+                    F.history_features(
+                        [np.asarray(p, float) for p in hists[i]],
+                        scene.dt,
+                        scene.speed_limit,
+                        engine.ctx.route,
+                        engine.ctx.route_cum,
+                    )
                 )
                 if renderer is not None:
                     outs = renderer.render(sub.ego[0], sub.agents[0], sub.agent_valid[0], *cfg.image_hw)
@@ -441,18 +464,6 @@ def generate_shard(scene_dir: str, out: str, cfg: GenerateConfig, make_agent: Ca
             nxt, _ = engine.step_plans(beam_states.take(s.parent[s.kept]), s.plans[s.kept])
             hists = [hists[p] + [nxt.ego[j, :4]] for j, p in enumerate(s.parent[s.kept])]
             beam_states = WorldState.concat([nxt])
-    counts["transitions"] = int(sum(len(x) for x in trans["state"]))
-    counts["states"] = len(states["ego"])
-    attrs = {
-        "format": SHARD_FORMAT,
-        "scene": scene.id,
-        "scene_dir": str(Path(scene_dir).resolve()),
-        "counts": counts,
-        "config": cfg_dict,
-    }
-    with staged_folder(final, _is_shard, _shard_file, "a counterfactual shard") as tmp:
-        _write_shard(tmp, states, trans, attrs)
-    return counts
 
 
 def _base_of(s, keep) -> np.ndarray:
@@ -473,6 +484,8 @@ def _base_of(s, keep) -> np.ndarray:
 
 def _jsonable(cfg: GenerateConfig) -> dict:
     d = asdict(cfg)
+    if d["states"] == "expert":  # datasets from before on-policy states were teacher-forced: their settings hold
+        del d["states"]
     return json.loads(json.dumps(d, default=list))
 
 

@@ -6,6 +6,9 @@
       models/adapter-BASE/  the residual adapter of each base
       models/value/         the Q model, on the data of every base (value-e1, ...: ensemble members)
       models/BASELINE/      ad-mlp-cf, bc-safe, diffusion on the same data
+      data/onpolicy-BASE/   on-policy data (DAgger): mpa:BASE+paper with the models above drives
+                            the training scenes; the candidates it ranks, scored by the simulator
+      models/value-dagger/  the Q model on both kinds of data (value-dagger-e1, ...: members)
       validation/           the selection candidates on the validation split (an eval folder)
       selection.json        the choice (the MPA options of the validated row) and its evidence
       benchmark/            `mpa benchmark` with these models, run once the choice is frozen
@@ -37,7 +40,8 @@ from mpa.registry import BASE_POLICIES, BASELINES
 # default (no progress term, margin 1), the paper's configuration, and other margins
 SELECTION_CANDIDATES = ("", "+paper", "+margin=0", "+margin=3")
 SELECTION_METRIC = "hdscore"
-STEPS = ("data", "models", "selection", "benchmark")  # the run's steps, in order (``until``)
+STEPS = ("data", "models", "onpolicy", "selection", "benchmark")  # the run's steps, in order (``until``)
+DAGGER_VALUE = "value-dagger"  # the Q model trained on the expert and the on-policy data
 
 
 @dataclass(frozen=True)
@@ -55,6 +59,9 @@ class ReproduceConfig:
     value_collision_weight: float = 10.0
     value_members: int = 3  # Q models of seeds seed, seed+1, ...: models/value, value-e1, value-e2
     baseline_epochs: int = 20
+    onpolicy: bool = True  # a round of on-policy data and the Q models trained on it (value-dagger)
+    onpolicy_agent: str = "+paper"  # the options of the MPA agent that drives it (mpa:BASE+...)
+    onpolicy_stride: int = 4  # a state every this many steps of its drive
     selection_candidates: tuple[str, ...] = SELECTION_CANDIDATES
     validation_seeds: tuple[int, ...] = (0,)
     validation_limit: int = 0  # at most this many validation scenes (0: all)
@@ -73,6 +80,10 @@ class ReproduceConfig:
             raise InputError(f"unknown baselines {unknown}; known: {', '.join(BASELINES)}")
         if not self.selection_candidates:
             raise InputError("the selection needs at least one candidate")
+        if self.onpolicy_stride < 1:
+            raise InputError(f"onpolicy_stride must be >= 1, not {self.onpolicy_stride}")
+        if self.onpolicy_agent and not self.onpolicy_agent.startswith("+"):
+            raise InputError(f"onpolicy_agent holds MPA options such as '+paper', not {self.onpolicy_agent!r}")
 
 
 def quick_config(seed: int = 0, workers: int = 1, **overrides) -> ReproduceConfig:
@@ -88,6 +99,7 @@ def quick_config(seed: int = 0, workers: int = 1, **overrides) -> ReproduceConfi
         frame_stride=40,
         adapter_epochs=1,
         value_epochs=1,
+        onpolicy_stride=40,
         value_members=2,
         baseline_epochs=1,
         validation_seeds=(seed,),
@@ -114,6 +126,7 @@ def _scene_dirs(cfg: ReproduceConfig) -> list[Path]:
 def _missing_models(out: Path, cfg: ReproduceConfig) -> list[str]:
     models = out / "models"
     names = [f"adapter-{b}" for b in cfg.bases] + value_names(cfg) + list(cfg.baselines)
+    names += value_names(cfg, DAGGER_VALUE) if cfg.onpolicy else []
     return [n for n in names if not (models / n / "config.json").is_file()]
 
 
@@ -124,7 +137,7 @@ def generate_data(out: Path, cfg: ReproduceConfig, say: Callable[[str], None]) -
     from mpa.registry import make_agent
 
     missing = _missing_models(out, cfg)
-    shared = any(not n.startswith("adapter-") for n in missing)  # Q and baselines train on every base
+    shared = any(not n.startswith("adapter-") for n in missing)  # Q models, baselines: on every base
     data = {}
     for base in cfg.bases:
         folder = out / "data" / base
@@ -137,8 +150,19 @@ def generate_data(out: Path, cfg: ReproduceConfig, say: Callable[[str], None]) -
             gcfg = GenerateConfig(
                 base=base, horizon=cfg.horizon, beams=cfg.beams, frame_stride=cfg.frame_stride, seed=cfg.seed
             )
-            generate(dirs, folder, gcfg, workers=cfg.workers, make_agent=make_agent)
+            generate(dirs, folder, gcfg, workers=cfg.workers, make_agent=make_agent, progress=_counter(say, base, dirs))
     return data
+
+
+def _counter(say: Callable[[str], None], what: str, dirs: list) -> Callable[[], None]:
+    """A progress callback that says how many of the scenes are done."""
+    done = [0]
+
+    def tick() -> None:
+        done[0] += 1
+        say(f"data of {what}: {done[0]}/{len(dirs)} scenes")
+
+    return tick
 
 
 @dataclass(frozen=True)
@@ -207,15 +231,57 @@ def train_models(out: Path, cfg: ReproduceConfig, data: dict[str, Path], say: Ca
     return models
 
 
-def value_names(cfg: ReproduceConfig) -> list[str]:
-    """The Q checkpoints: ``value`` and the other ensemble members (``mpa:BASE+ensemble=N``)."""
-    return ["value"] + [f"value-e{i}" for i in range(1, cfg.value_members)]
+def value_names(cfg: ReproduceConfig, first: str = "value") -> list[str]:
+    """The Q checkpoints: ``first`` and the other ensemble members (``mpa:BASE+ensemble=N``)."""
+    return [first] + [f"{first}-e{i}" for i in range(1, cfg.value_members)]
 
 
 def candidates(cfg: ReproduceConfig) -> tuple[str, ...]:
-    """The selection's candidates, with the pessimistic ensemble where the members exist."""
+    """The selection's candidates, with the pessimistic ensemble where the members exist, and
+    with the on-policy Q model (``value=value-dagger``) in the default and the paper's form."""
     extra = (f"+ensemble={cfg.value_members}+pessimism=1",) if cfg.value_members > 1 else ()
+    if cfg.onpolicy:
+        dagger = f"+value={DAGGER_VALUE}"
+        extra += (dagger, f"+paper{dagger}") + tuple(f"{e}{dagger}" for e in extra)
     return tuple(dict.fromkeys((*cfg.selection_candidates, *extra)))
+
+
+def onpolicy_round(
+    out: Path, cfg: ReproduceConfig, data: dict[str, Path], models: Path, say: Callable[[str], None]
+) -> None:
+    """OUT/data/onpolicy-BASE (the MPA agent of each base drives the training scenes with the
+    models just trained), then the value-dagger Q models on the expert and on-policy data of
+    every base (finished parts skipped)."""
+    import functools
+
+    from mpa.counterfactual.generate import GenerateConfig, generate
+    from mpa.parallel import run_tasks
+    from mpa.registry import make_agent
+
+    names = value_names(cfg, DAGGER_VALUE)
+    if all((models / n / "config.json").is_file() for n in names):
+        return
+    maker = functools.partial(make_agent, models=(str(models),))  # picklable: the pool's workers build it
+    onpolicy = []
+    for base in cfg.bases:
+        folder = out / "data" / f"onpolicy-{base}"
+        onpolicy.append(folder)
+        if not (folder / "manifest.json").is_file():
+            dirs = _scene_dirs(cfg)
+            agent = f"mpa:{base}{cfg.onpolicy_agent}"
+            say(f"on-policy data of {agent} ({len(dirs)} scenes)")
+            gcfg = GenerateConfig(
+                base=agent, states="agent", horizon=cfg.horizon, frame_stride=cfg.onpolicy_stride, seed=cfg.seed
+            )
+            generate(dirs, folder, gcfg, workers=cfg.workers, make_agent=maker, progress=_counter(say, agent, dirs))
+    both = tuple(str(data[b]) for b in cfg.bases) + tuple(map(str, onpolicy))
+    todo = [
+        TrainJob("value", n, both, cfg.value_epochs, 256, cfg.seed + i, collision_weight=cfg.value_collision_weight)
+        for i, n in enumerate(names)
+        if not (models / n / "config.json").is_file()
+    ]
+    say(f"training {', '.join(j.name for j in todo)} on expert and on-policy data, {cfg.workers} at a time")
+    run_tasks(run_train_job, todo, str(models), workers=cfg.workers, progress=lambda n: say(f"trained {n}"))
 
 
 def validation_scenes(cfg: ReproduceConfig) -> list[tuple[str, str, str]]:
@@ -305,6 +371,10 @@ def reproduce(
     models = train_models(out, cfg, data, say)
     reached["models"] = str(models)
     if until == "models":
+        return reached
+    if cfg.onpolicy:
+        onpolicy_round(out, cfg, data, models, say)
+    if until == "onpolicy":
         return reached
     reached["selection"] = selection = select(out, cfg, models, say)
     if until == "selection":

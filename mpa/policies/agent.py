@@ -71,15 +71,8 @@ class PolicyAgent(Agent):
         dt = engine.config.dt
         feats = []
         for b, hist in enumerate(self._histories):  # a few vector ops per world
-            ego = state.ego[b]
-            hist.append(ego[:4].copy())
-            past = np.stack([hist[max(len(hist) - 1 - 2 * k, 0)][:3] for k in range(F.HISTORY, 0, -1)] + [ego[:3]])
-            prev = hist[-2] if len(hist) > 1 else hist[-1]
-            a = (ego[3] - prev[3]) / dt
-            yr = np.angle(np.exp(1j * (ego[2] - prev[2]))) / dt
-            feats.append(
-                F.ego_features(past, ego[3], a, yr, engine.scene.speed_limit, engine.ctx.route, engine.ctx.route_cum)
-            )
+            hist.append(state.ego[b, :4].copy())
+            feats.append(F.history_features(hist, dt, engine.scene.speed_limit, engine.ctx.route, engine.ctx.route_cum))
         h, w = self.policy.cfg.image_hw
         if self.policy.uses_images or images:
             if self._renderer is None:

@@ -53,6 +53,20 @@ def ego_features(
     )
 
 
+def history_features(
+    history: list[np.ndarray], dt: float, speed_limit: float, route: np.ndarray, route_cum: np.ndarray
+) -> np.ndarray:
+    """The ego features of the last pose of ``history`` (poses [x, y, yaw, v], oldest first, the
+    current one last): the past poses every second step, acceleration and yaw rate from the last
+    two (0 for a lone pose). What a policy sees in closed loop and what counterfactual data stores."""
+    cur = history[-1]
+    past = np.stack([history[max(len(history) - 1 - 2 * k, 0)][:3] for k in range(HISTORY, 0, -1)] + [cur[:3]])
+    prev = history[-2] if len(history) > 1 else cur
+    a = (cur[3] - prev[3]) / dt
+    yr = np.angle(np.exp(1j * (cur[2] - prev[2]))) / dt
+    return ego_features(past, cur[3], a, yr, speed_limit, route, route_cum)
+
+
 def agent_targets(pose: np.ndarray, boxes: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """(MAX_AGENTS, 6): nearest valid agents in the ego frame (x, y, cos, sin, l, w) + padding;
     column 6 is the existence flag."""
