@@ -40,6 +40,22 @@ def trained(cf_data, tmp_path_factory):
     return root
 
 
+def test_policy_baselines_fine_tune_the_base_policy(cf_data, tmp_path):
+    """bc-safe starts from the shipped ltf (weights and normalizer): with a zero learning rate it
+    is the base policy itself, and one real epoch moves it off."""
+    from mpa.method.train import train_baseline
+    from mpa.policies.agent import policy_assets
+    from mpa.policies.models import load_policy
+
+    ltf = load_policy(policy_assets() / "ltf").state_dict()
+    for lr, same in ((0.0, True), (1e-3, False)):
+        out = tmp_path / f"bc-{lr}"
+        info = train_baseline("bc-safe", [cf_data], out, TrainConfig(epochs=1, batch_size=16, lr=lr), device="cpu")
+        assert info["fine_tuned_from"].endswith("ltf")
+        tuned = load_policy(out).state_dict()
+        assert all(torch.equal(tuned[k], v) for k, v in ltf.items()) == same
+
+
 def test_training_writes_checkpoints_and_loss_curves(trained):
     for sub in ("mpa/adapter-ad-mlp", "mpa/value", "policies/ad-mlp-cf", "policies/bc-safe", "policies/diffusion"):
         folder = trained / sub

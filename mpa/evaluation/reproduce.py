@@ -177,6 +177,7 @@ class TrainJob:
     seed: int
     base: str = ""
     collision_weight: float = 0.0
+    lr: float = 1e-3
 
 
 def train_jobs(cfg: ReproduceConfig, data: dict[str, Path]) -> list[TrainJob]:
@@ -191,7 +192,10 @@ def train_jobs(cfg: ReproduceConfig, data: dict[str, Path]) -> list[TrainJob]:
         TrainJob("adapter", f"adapter-{b}", (str(data[b]),), cfg.adapter_epochs, 64, cfg.seed, base=b)
         for b in cfg.bases
     ]
-    jobs += [TrainJob("baseline", n, every, cfg.baseline_epochs, 32, cfg.seed) for n in cfg.baselines]
+    jobs += [  # the policy baselines fine-tune a base policy: a tenth of the from-scratch rate
+        TrainJob("baseline", n, every, cfg.baseline_epochs, 32, cfg.seed, lr=1e-3 if n == "diffusion" else 1e-4)
+        for n in cfg.baselines
+    ]
     return jobs
 
 
@@ -201,7 +205,7 @@ def run_train_job(job: TrainJob, models: str) -> str:
     from mpa.training import TrainConfig
 
     out = Path(models) / job.name
-    tcfg = TrainConfig(epochs=job.epochs, batch_size=job.batch_size, lr=1e-3, seed=job.seed)
+    tcfg = TrainConfig(epochs=job.epochs, batch_size=job.batch_size, lr=job.lr, seed=job.seed)
     data = [Path(d) for d in job.data]
     if job.kind == "adapter":
         train_adapter(job.base, data, out, tcfg, device="cpu")

@@ -143,6 +143,9 @@ def train_value(
     return _finish(model, out, history, "Q model", extra, start)
 
 
+FINE_TUNED_FROM = {"ad-mlp-cf": "ad-mlp", "bc-safe": "ltf"}  # the base policy each policy baseline starts from
+
+
 def train_baseline(
     name: str,
     data_dirs: list[Path],
@@ -152,8 +155,11 @@ def train_baseline(
     weights=None,
     device: str = "auto",
 ) -> dict:
-    """ad-mlp-cf / bc-safe (policy checkpoints) or diffusion (a DDIM planner)."""
-    from mpa.policies.models import make_policy, save_policy
+    """ad-mlp-cf / bc-safe (policy checkpoints: the base policy ad-mlp / ltf fine-tuned on the
+    best safe candidate a* of every state; ad-mlp-cf on every state's a*) or diffusion (a DDIM
+    planner, trained from scratch)."""
+    from mpa.policies.agent import policy_assets
+    from mpa.policies.models import load_policy, save_policy
 
     if name not in BASELINES:
         raise InputError(f"unknown baseline {name!r}; known: {', '.join(BASELINES)}")
@@ -178,8 +184,12 @@ def train_baseline(
             device=device,
         )
         return _finish(model, out, history, name, extra, start)
-    policy = make_policy("ad-mlp" if name == "ad-mlp-cf" else "ltf", image_hw=hw)
-    policy.set_normalizer(ego, best)
+    # the paper's BC baselines fine-tune the base policy: start from its weights and normalizer
+    base = policy_assets() / FINE_TUNED_FROM[name]
+    policy = load_policy(base)
+    if tuple(policy.cfg.image_hw) != hw:
+        raise InputError(f"{name}: the data's images are {hw}, the base policy {base} sees {policy.cfg.image_hw}")
+    extra["fine_tuned_from"] = str(base)
     arrays = {"images": images, "ego": ego, "target": best}
 
     history = fit(
