@@ -832,6 +832,9 @@ def eval_cmd(
     models: list[Path] = typer.Option(
         None, "--models", help="checkpoint folders searched before assets/ (one or more)"
     ),
+    committed: Path = typer.Option(
+        None, help="an episodes.csv of an earlier session: its episodes of this run (same checkpoints) count as run"
+    ),
 ) -> None:
     """Closed-loop evaluation of agents on scene splits over seeds: records, tables, summary.json."""
     from mpa.evaluation.run import evaluate
@@ -866,6 +869,8 @@ def eval_cmd(
                 progress=lambda r: bar.advance(),
                 models=tuple(models or ()),
                 batch=batch,
+                committed=committed,
+                say=lambda msg: bar.describe(msg),
             )
         summary = write_tables(out, rows, list(agents))
     except MPAError as exc:
@@ -915,6 +920,9 @@ def benchmark_cmd(
         EVAL_BATCH, min=1, max=MAX_BATCH, help="episodes of one scene run as the worlds of one engine"
     ),
     ray: str = typer.Option(None, help="'auto', an address, or 'local' (a local Ray with --workers CPUs)"),
+    committed: Path = typer.Option(
+        None, help="a folder of PART.csv (earlier sessions' episodes.csv, e.g. docs/results): episodes counted as run"
+    ),
 ) -> None:
     """The paper's tables, ablations and scaling studies in one resumable run; OUT/report.md."""
     from mpa.evaluation.benchmark import PARTS, BenchmarkConfig, run_benchmark
@@ -941,6 +949,7 @@ def benchmark_cmd(
             seed=seed,
             ablation_limit=ablation_limit,
             study_limit=study_limit,
+            committed=str(committed or ""),
         )
         from mpa.storage.outputs import claim_output
 
@@ -986,6 +995,9 @@ def reproduce_cmd(
     seed: int = typer.Option(0, min=0, max=MAX_SEED, help="seed of data generation and training"),
     max_steps: int = typer.Option(200, min=1, max=100_000, help="episode step limit"),
     workers: int = typer.Option(1, min=1, max=256, help="local worker processes"),
+    committed: Path = typer.Option(
+        None, help="a folder of PART.csv and validation.csv (earlier sessions' episodes): their episodes count as run"
+    ),
 ) -> None:
     """Every model from today's code and every table: counterfactual data of each base, adapters,
     Q model, baselines, the selection on the validation split (OUT/selection.json), then the
@@ -1000,7 +1012,9 @@ def reproduce_cmd(
             cfg = quick_config(seed=seed, workers=workers)
             limit = 2
         else:
-            bench = BenchmarkConfig(seeds=tuple(seeds), workers=workers, max_steps=max_steps, seed=seed)
+            bench = BenchmarkConfig(
+                seeds=tuple(seeds), workers=workers, max_steps=max_steps, seed=seed, committed=str(committed or "")
+            )
             cfg = ReproduceConfig(
                 train_scenes=train_scenes,
                 train_adversarial_scenes=train_adversarial_scenes,

@@ -41,6 +41,7 @@ class BenchmarkConfig:
     train_scenes: int = 0
     models: tuple[str, ...] = ()  # checkpoint folders searched before assets/ (`mpa reproduce`'s)
     selection: str = ""  # the validated MPA options: the main table's default rows are mpa:BASE+this
+    committed: str = ""  # a folder of PART.csv (episodes.csv of earlier sessions) whose episodes count as run
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -59,6 +60,12 @@ def _split_scenes(scenes: list[tuple[str, str, str]], splits, limit: int = 0) ->
             rows = [s for s in scenes if s[2] == split]
             out += spread(rows, limit, key=lambda r: r[0]) if limit else rows
     return out
+
+
+def _committed(cfg: BenchmarkConfig, part: str) -> Path | None:
+    """The part's committed episodes (``COMMITTED/PART.csv``), when there are any."""
+    path = Path(cfg.committed) / f"{part}.csv" if cfg.committed else None
+    return path if path is not None and path.is_file() else None
 
 
 def run_benchmark(out: Path, scenes: list[tuple[str, str, str]], cfg: BenchmarkConfig, progress=None, say=None) -> str:
@@ -97,6 +104,8 @@ def run_benchmark(out: Path, scenes: list[tuple[str, str, str]], cfg: BenchmarkC
             progress,
             models=tuple(cfg.models),
             batch=cfg.batch,
+            committed=_committed(cfg, part),
+            say=say,
         )
         write_tables(out / part, rows, agents)
         sections.append(_table_section(out / part, part))

@@ -301,6 +301,12 @@ def validation_scenes(cfg: ReproduceConfig) -> list[tuple[str, str, str]]:
     return [(e["id"], e["path"], "validation") for e in rows]
 
 
+def _committed_validation(cfg: ReproduceConfig) -> Path | None:
+    """The validation episodes of earlier sessions (``COMMITTED/validation.csv``), if any."""
+    path = Path(cfg.benchmark.committed) / "validation.csv" if cfg.benchmark.committed else None
+    return path if path is not None and path.is_file() else None
+
+
 def select(out: Path, cfg: ReproduceConfig, models: Path, say: Callable[[str], None]) -> dict:
     """Each candidate MPA variant of every base on the validation scenes; the chosen variant has
     the best mean HDScore over the bases (ties: the earlier candidate). Writes OUT/selection.json
@@ -326,6 +332,8 @@ def select(out: Path, cfg: ReproduceConfig, models: Path, say: Callable[[str], N
         max_steps=cfg.max_steps,
         models=(str(models),),
         batch=cfg.benchmark.batch,
+        committed=_committed_validation(cfg),
+        say=say,
     )
     summary = summarize(rows)
     evidence = {}

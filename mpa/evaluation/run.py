@@ -41,6 +41,7 @@ class EvalJob:
     seed: int
     max_steps: int = 200
     models: tuple[str, ...] = ()  # checkpoint folders searched before assets/ (scaling studies)
+    models_sha256: str = ""  # the fingerprint of every checkpoint the run can load (mpa.evaluation.committed)
 
 
 def safe_agent_dir(agent: str) -> str:
@@ -66,6 +67,7 @@ def run_jobs(jobs: list[EvalJob], out: str) -> list[dict]:
     from mpa.config import SimConfig
     from mpa.episodes.batch import WorldGroup, run_batch
     from mpa.episodes.writer import write_episode
+    from mpa.provenance import code_version
     from mpa.registry import make_agent
     from mpa.scene.io import load_scene
     from mpa.threads import configure
@@ -89,6 +91,8 @@ def run_jobs(jobs: list[EvalJob], out: str) -> list[dict]:
             )
             for name, at in todo.items()
         ]
+        version = code_version()
+        code = f"{version['commit'] or 'unknown'}{'-dirty' if version['dirty'] else ''}"
         t0 = time.perf_counter()
         records = run_batch(scene, groups, SimConfig(max_steps=first.max_steps))
         wall = time.perf_counter() - t0
@@ -97,7 +101,7 @@ def run_jobs(jobs: list[EvalJob], out: str) -> list[dict]:
             job = jobs[i]
             # the batch's wall time shared by steps (not in the record: it is not reproducible)
             timing = {"wall_seconds": round(wall * rec.num_steps / world_steps, 3), "batch_worlds": len(records)}
-            extra = {**asdict(job), "models": list(job.models), **timing}
+            extra = {**asdict(job), "models": list(job.models), "code": code, **timing}
             rows[i] = write_episode(episode_dir(Path(out), job), rec, extra=extra)
     return rows
 
@@ -122,6 +126,12 @@ def _stored_row(path: Path, job: EvalJob) -> dict:
             raise FormatError(path, key, f"{row.get(key)!r} in the stored episode, {want!r} asked")
     if [str(Path(m).resolve()) for m in row.get("models", [])] != [str(Path(m).resolve()) for m in job.models]:
         raise FormatError(path, "models", f"{row.get('models')!r} in the stored episode, {list(job.models)!r} asked")
+    if row.get("models_sha256", job.models_sha256) != job.models_sha256:  # absent: an episode from before
+        raise FormatError(
+            path,
+            "models_sha256",
+            f"made with other checkpoints ({row['models_sha256']}, now {job.models_sha256}): use another --out",
+        )
     for key in METRICS:
         v = row.get(key)
         if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
@@ -142,11 +152,19 @@ def check_agents(agents: list[str], models: tuple[str, ...] = ()) -> None:
 
 
 def plan_jobs(
-    agents: list[str], scenes: list[tuple[str, str, str]], seeds: list[int], max_steps: int, models: tuple = ()
+    agents: list[str],
+    scenes: list[tuple[str, str, str]],
+    seeds: list[int],
+    max_steps: int,
+    models: tuple = (),
+    fingerprint: str = "",
 ) -> list[EvalJob]:
     models = tuple(str(m) for m in models)
     return [
-        EvalJob(a, sid, path, split, s, max_steps, models) for a in agents for sid, path, split in scenes for s in seeds
+        EvalJob(a, sid, path, split, s, max_steps, models, fingerprint)
+        for a in agents
+        for sid, path, split in scenes
+        for s in seeds
     ]
 
 
@@ -161,10 +179,14 @@ def evaluate(
     progress: Callable[[dict], None] | None = None,
     models: tuple = (),
     batch: int = DEFAULT_BATCH,
+    committed: Path | None = None,
+    say: Callable[[str], None] | None = None,
 ) -> list[dict]:
     """All episodes; returns their metric rows in job order. ``models``: checkpoint folders
     searched before assets/ (agent options ``adapter=NAME`` / ``value=NAME``). ``batch``: at most
-    this many episodes of one scene run as the worlds of one engine (records as when run alone)."""
+    this many episodes of one scene run as the worlds of one engine (records as when run alone).
+    ``committed``: an ``episodes.csv`` of an earlier session whose episodes of this run (same
+    checkpoints, ``mpa.evaluation.committed``) count as finished."""
     from mpa.storage.atomic import write_text
 
     if not agents or not scenes or not seeds:
@@ -174,6 +196,10 @@ def evaluate(
     for sid, _path, _split in scenes:
         check_name(sid, "scene id")
     check_agents(agents, tuple(str(m) for m in models))
+    if committed is not None:
+        from mpa.evaluation.committed import read_committed
+
+        read_committed(Path(committed))  # a bad file is refused before anything is written
     out = Path(out)
     meta_path = out / "eval.json"
     if meta_path.is_file():
@@ -200,7 +226,17 @@ def evaluate(
             }
         ),
     )
-    jobs = plan_jobs(agents, scenes, seeds, max_steps, models)
+    from mpa.evaluation.committed import import_committed, models_fingerprint
+
+    fingerprint = models_fingerprint(tuple(str(m) for m in models))
+    jobs = plan_jobs(agents, scenes, seeds, max_steps, models, fingerprint)
+    if committed is not None:
+        report = import_committed(out, jobs, Path(committed), fingerprint)
+        if say:
+            say(
+                f"{report['imported']} episodes from {committed}; {report['other_checkpoints']} made with other "
+                f"checkpoints and {report['not_in_run']} of other runs left out"
+            )
     from mpa.parallel import run_tasks
 
     batches = batch_jobs(jobs, batch)

@@ -22,7 +22,18 @@ SPLIT_TITLES = {
 
 CONFIDENCE = 0.95
 RESAMPLES = 4000  # bootstrap resamples of the scenes (fixed seed: the same rows give the same interval)
-EPISODE_COLUMNS = ("agent", "split", "scene", "seed", "steps", "termination", *METRICS)
+EPISODE_COLUMNS = (
+    "agent",
+    "split",
+    "scene",
+    "seed",
+    "steps",
+    "termination",
+    *METRICS,
+    "max_steps",
+    "models_sha256",  # the checkpoints (mpa.evaluation.committed.models_fingerprint)
+    "code",  # the commit the episode ran on ("-dirty": with uncommitted changes)
+)
 
 
 def scene_means(rows: list[dict], metric: str) -> dict[str, float]:
@@ -127,7 +138,8 @@ def episodes_csv(rows: list[dict]) -> str:
     w.writerow(EPISODE_COLUMNS)
     key = lambda r: (r["agent"], r["split"], r["scene"], r["seed"])  # noqa: E731
     for r in sorted(rows, key=key):
-        w.writerow([r.get(c, "") if c not in METRICS else f"{float(r[c]):.4f}" for c in EPISODE_COLUMNS])
+        # metrics at full precision (repr round-trips): a table rebuilt from this file is the same
+        w.writerow([r.get(c, "") if c not in METRICS else repr(float(r[c])) for c in EPISODE_COLUMNS])
     return buf.getvalue()
 
 

@@ -1,0 +1,125 @@
+"""Episodes kept as CSV between working sessions, and an evaluation that resumes from them.
+
+The full benchmark takes longer than one session, and its output folder does not outlive the
+machine. What does outlive it is the small result: each part's ``episodes.csv`` (one row per
+episode: agent, split, scene, seed, steps, termination, the six metrics, the step limit, the
+fingerprint of the checkpoints and the code's commit), committed under ``docs/results/``.
+
+``evaluate(..., committed=CSV)`` takes a committed row as a finished episode of this run when its
+agent, scene and seed are a job's and its step limit and checkpoint fingerprint are this run's:
+it writes that episode's ``metrics.json`` from the row (marked ``imported_from``) and runs only
+the rest. A row made with other checkpoints is not an episode of this run and is left out
+(counted in the returned report), so a retrained model never inherits old numbers. Imported
+episodes have no record, frames or HUGSIM files: the tables, which read only metrics, are the
+same as from a run in one session.
+
+The checkpoint fingerprint (:func:`models_fingerprint`) is the sha256 over every checkpoint file
+(``model.safetensors``, ``config.json``) in ``assets/policies``, ``assets/mpa`` and the run's
+model folders, each under its role and name. Code changes are not part of it (the commit is
+recorded per row, and the report lists the commits its rows came from)."""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import math
+from pathlib import Path
+
+from mpa.errors import FormatError
+
+CHECKPOINT_FILES = ("model.safetensors", "config.json")
+KEY_COLUMNS = ("agent", "scene", "seed", "max_steps", "models_sha256")
+
+
+def models_fingerprint(models: tuple[str, ...] = ()) -> str:
+    """16 hex digits: the checkpoints every agent of a run can load (shipped and ``models``)."""
+    from mpa.provenance import sha256_file
+    from mpa.resources import assets_dir
+
+    roots = [(f"assets/{kind}", assets_dir(kind)) for kind in ("policies", "mpa")]
+    roots += [(f"models{i}", Path(m)) for i, m in enumerate(models)]
+    h = hashlib.sha256()
+    for role, root in roots:
+        if not root.is_dir():
+            continue
+        for f in sorted(p for p in root.glob("*/*") if p.name in CHECKPOINT_FILES and p.is_file()):
+            h.update(f"{role}/{f.parent.name}/{f.name} {sha256_file(f)}\n".encode())
+    return h.hexdigest()[:16]
+
+
+def read_committed(path: Path) -> list[dict]:
+    """The rows of a committed ``episodes.csv``, each field checked (a FormatError naming the
+    file, row and column otherwise)."""
+    from mpa.evaluation.run import METRICS
+    from mpa.storage.names import check_name
+
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise FormatError(path, None, "no such file (a committed episodes.csv)") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise FormatError(path, None, f"unreadable ({exc})") from exc
+    reader = csv.DictReader(text.splitlines())
+    wanted = (*KEY_COLUMNS, "split", "steps", "termination", *METRICS)
+    missing = [c for c in wanted if c not in (reader.fieldnames or ())]
+    if missing:
+        raise FormatError(path, "header", f"missing columns {missing}")
+    rows = []
+    for i, r in enumerate(reader, start=2):
+        where = lambda col, i=i: f"line {i}, {col}"  # noqa: E731
+        check_name(r["agent"], "agent name", path, where("agent"))
+        check_name(r["scene"], "scene id", path, where("scene"))
+        row = {"agent": r["agent"], "scene": r["scene"], "split": r["split"], "termination": r["termination"]}
+        for col in ("seed", "max_steps", "steps"):
+            try:
+                row[col] = int(r[col])
+            except (TypeError, ValueError):
+                raise FormatError(path, where(col), f"expected an integer, got {r[col]!r}") from None
+        for col in METRICS:
+            try:
+                row[col] = float(r[col])
+            except (TypeError, ValueError):
+                row[col] = math.nan
+            if not math.isfinite(row[col]) or not 0.0 <= row[col] <= 100.0:
+                raise FormatError(path, where(col), f"expected a number in 0..100, got {r[col]!r}")
+        row["models_sha256"] = r["models_sha256"]
+        row["code"] = r.get("code", "")
+        rows.append(row)
+    return rows
+
+
+def import_committed(out: Path, jobs: list, committed: Path, fingerprint: str) -> dict:
+    """Write metrics.json for every job without one that a committed row finishes; returns
+    {"imported", "other_checkpoints", "not_in_run"} row counts."""
+    import json
+
+    from mpa.episodes.writer import METRICS_JSON
+    from mpa.evaluation.run import episode_dir
+    from mpa.storage.atomic import write_text
+
+    rows = read_committed(committed)
+    by_key = {}
+    for r in rows:
+        key = (r["agent"], r["scene"], r["seed"], r["max_steps"])
+        if key in by_key and by_key[key]["models_sha256"] == r["models_sha256"]:
+            raise FormatError(committed, "rows", f"episode {key[:3]} is listed twice")
+        if r["models_sha256"] == fingerprint or key not in by_key:
+            by_key[key] = r
+    report = {"imported": 0, "other_checkpoints": 0, "not_in_run": len(rows)}
+    for job in jobs:
+        r = by_key.get((job.agent, job.scene, job.seed, job.max_steps))
+        if r is None:
+            continue
+        report["not_in_run"] -= 1
+        if r["models_sha256"] != fingerprint:
+            report["other_checkpoints"] += 1
+            continue
+        target = episode_dir(Path(out), job) / METRICS_JSON
+        if target.is_file():
+            continue
+        target.parent.mkdir(parents=True, exist_ok=True)
+        row = {**r, "split": job.split, "path": job.path, "models": list(job.models)}
+        write_text(target, json.dumps({**row, "imported_from": str(committed)}, indent=1))
+        report["imported"] += 1
+    return report
