@@ -3,6 +3,12 @@
 
     python -m bench.results_report --benchmark out/benchmark [--seed 0]
     python -m bench.results_report --replot   # only the main / ablation figures, from docs/results.md's tables
+    python -m bench.results_report --rebuild  # every table and figure of docs/results/ from its episode CSVs
+
+The first form also copies each part's episodes.csv to docs/results/PART.csv (and a reproduce
+run's validation episodes to docs/results/validation.csv): the committed per-episode results,
+from which ``--rebuild`` remakes the tables, and from which a later session's ``mpa benchmark
+--committed docs/results`` goes on without running those episodes again.
 """
 
 from __future__ import annotations
@@ -52,15 +58,78 @@ def replot(results: Path = REPO / "docs" / "results.md") -> None:
         print(f"wrote docs/figures/benchmark_{name}.png ({len(table)} agents)")
 
 
+RESULTS = REPO / "docs" / "results"
+
+
+def commit_episodes(benchmark: Path, results: Path = RESULTS) -> list[Path]:
+    """docs/results/PART.csv from each part's episodes.csv (and the validation's, for a
+    reproduce run's benchmark folder). The rows an earlier session committed for the same run
+    (same checkpoints) are kept where this folder lacks them; rows of other checkpoints go."""
+    from mpa.evaluation.committed import read_committed
+    from mpa.evaluation.tables import episodes_csv
+
+    results.mkdir(parents=True, exist_ok=True)
+    written = []
+    sources = {p.parent.name: p for p in sorted(benchmark.glob("*/episodes.csv"))}
+    validation = benchmark.parent / "validation" / "episodes.csv"
+    if validation.is_file():
+        sources["validation"] = validation
+    for part, src in sources.items():
+        dst = results / f"{part}.csv"
+        new = read_committed(src)
+        runs = {r["models_sha256"] for r in new}
+        keys = {(r["agent"], r["scene"], r["seed"], r["max_steps"]) for r in new}
+        # earlier sessions' episodes of the same run (same checkpoints) stay; other runs' go
+        old = [
+            r
+            for r in (read_committed(dst) if dst.is_file() else [])
+            if r["models_sha256"] in runs and (r["agent"], r["scene"], r["seed"], r["max_steps"]) not in keys
+        ]
+        dst.write_text(episodes_csv(old + new))
+        written.append(dst)
+    return written
+
+
+def rebuild(results: Path = RESULTS) -> list[Path]:
+    """Every part's tables (tables.md, differences.md, summary.json, hdscore.png) again from
+    docs/results/PART.csv, into docs/results/PART/; the agents in the presets' order."""
+    from mpa.evaluation.committed import read_committed
+    from mpa.evaluation.presets import PRESETS
+    from mpa.evaluation.tables import write_tables
+
+    written = []
+    for csv_path in sorted(results.glob("*.csv")):
+        rows = read_committed(csv_path)
+        if not rows:
+            continue
+        runs = {r["models_sha256"] for r in rows}
+        if len(runs) > 1:  # one table is one run's checkpoints
+            raise SystemExit(f"{csv_path}: episodes of {len(runs)} runs (models_sha256 {sorted(runs)}); keep one")
+        part = csv_path.stem
+        present = list(dict.fromkeys(r["agent"] for r in rows))
+        order = PRESETS[part]["agents"]() if part in PRESETS else []
+        agents = [a for a in order if a in present] + [a for a in present if a not in order]
+        write_tables(results / part, rows, agents)
+        written.append(results / part)
+    return written
+
+
 def main(
     benchmark: Path = typer.Option(Path("out/benchmark"), help="a `mpa benchmark` folder"),
     seed: int = typer.Option(0, help="unused: the numbers come from the benchmark folder (kept for the CLI rule)"),
     intro: Path = typer.Option(REPO / "docs" / "results_intro.md", help="hand-written text placed first"),
     replot_only: bool = typer.Option(False, "--replot", help="only redraw the main / ablation figures"),
+    rebuild_only: bool = typer.Option(False, "--rebuild", help="only the tables of docs/results/ from its CSVs"),
 ) -> None:
     if replot_only:
         replot()
         return
+    if rebuild_only:
+        for folder in rebuild():
+            print(f"wrote {folder.relative_to(REPO)}/")
+        return
+    for path in commit_episodes(benchmark):
+        print(f"wrote {path.relative_to(REPO)}")
     report = (benchmark / "report.md").read_text()
     figures = REPO / "docs" / "figures"
 

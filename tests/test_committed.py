@@ -114,3 +114,25 @@ def test_bad_committed_files_name_the_file_line_and_column(tmp_path):
     )
     assert proc.returncode == 2 and "nope.csv" in proc.stderr and "Traceback" not in proc.stderr
     assert not (tmp_path / "s3").exists()  # refused before the output folder was made
+
+
+def test_the_report_commits_episodes_and_rebuilds_the_tables_from_them(tmp_path):
+    from bench.results_report import commit_episodes, rebuild
+
+    _run(tmp_path / "bench" / "main", [0, 1])
+    results = tmp_path / "results"
+    (csv,) = commit_episodes(tmp_path / "bench", results)
+    assert csv == results / "main.csv" and len(read_committed(csv)) == 2
+    # a later session's folder with one more seed: the committed two stay, the third joins
+    _run(tmp_path / "later" / "main", [2])
+    commit_episodes(tmp_path / "later", results)
+    assert sorted(r["seed"] for r in read_committed(csv)) == [0, 1, 2]
+    (folder,) = rebuild(results)
+    table = (folder / "tables.md").read_text()
+    _run(tmp_path / "one", [0, 1, 2])
+    assert table == (tmp_path / "one" / "tables.md").read_text()  # the table of one session's run
+    # episodes of other checkpoints replace, not join, the committed run
+    rows = (tmp_path / "later" / "main" / "episodes.csv").read_text().replace(models_fingerprint(), "e" * 16)
+    (tmp_path / "later" / "main" / "episodes.csv").write_text(rows)
+    commit_episodes(tmp_path / "later", results)
+    assert [(r["seed"], r["models_sha256"]) for r in read_committed(csv)] == [(2, "e" * 16)]
