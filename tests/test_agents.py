@@ -179,3 +179,23 @@ def test_a_non_editable_install_finds_its_assets_from_any_folder(tmp_path):
         text=True,
     )
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
+
+
+def test_the_selection_oracle_ranks_mpas_samples_and_base_plan_with_the_papers_weights(scene):
+    """The main table's upper bound of selection: MPA's K samples and its base plan, scored by
+    the simulator, ranked with every principle at the caller's weights (progress included)."""
+    from mpa.counterfactual.oracle import oracle_q
+    from mpa.evaluation.presets import SELECTION_ORACLE
+    from mpa.sim.rewards import PrincipleWeights
+
+    engine = Engine(scene)
+    state = engine.reset(1, seed=0)
+    oracle = make_agent(SELECTION_ORACLE.format("ad-mlp"), seed=0)
+    oracle.reset(engine, state)
+    w = PrincipleWeights().as_array()
+    d = oracle.act(engine, state, weights=w)
+    assert d.num_candidates == 21 and np.array_equal(d.candidates[0, 0], d.base_plan[0])  # 20 samples + base
+    q = oracle_q(engine, state, d.candidates[0])
+    np.testing.assert_allclose(d.q_true[0], q)
+    np.testing.assert_allclose(d.totals[0], q @ w)  # the route weight is on
+    assert d.chosen[0] == int(np.argmax(q @ w))

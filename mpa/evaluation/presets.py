@@ -12,10 +12,23 @@ from mpa.registry import BASELINES
 ABLATION_OPTIONS = ("", "+no-adapter", "+no-q", "+no-base", "+route=1", "+no-dist", "+no-collision", "+no-speed")
 
 
+# the upper bound of MPA's selection: the candidates it ranks (its K adapter samples and the base
+# plan) scored by the simulator's true returns with the paper's weights (route on), argmax
+SELECTION_ORACLE = "oracle:mpa:{}+route=1"
+
+
 def main_agents() -> list[str]:
     """The base policies, MPA in its validated default and in the paper's configuration
-    (``+paper``: both rows are reported), the baselines, and the privileged reference."""
-    return [*BASES, *(f"mpa:{b}" for b in BASES), *(f"mpa:{b}+paper" for b in BASES), *BASELINES, "oracle:ltf"]
+    (``+paper``: both rows are reported), the baselines, and the privileged references: the
+    oracle over MPA's own candidates for every base, and over 21 augmentations of ltf's plan."""
+    return [
+        *BASES,
+        *(f"mpa:{b}" for b in BASES),
+        *(f"mpa:{b}+paper" for b in BASES),
+        *BASELINES,
+        *(SELECTION_ORACLE.format(b) for b in BASES),
+        "oracle:ltf",
+    ]
 
 
 def ablation_agents(bases=BASES) -> list[str]:
