@@ -20,6 +20,8 @@ def main(
     value: list[Path] = typer.Option(..., "--value", help="Q checkpoint folders (repeat)"),
     seed: int = typer.Option(0, help="unused: the check is deterministic (kept for the CLI rule)"),
     out: Path = typer.Option(REPO / "bench" / "results_q_selection.json", help="where the numbers go"),
+    members: int = typer.Option(1, min=1, help="also rank each --value V as the ensemble V, V-e1 .. V-e{N-1}"),
+    pessimism: float = typer.Option(1.0, min=0.0, help="the ensemble's ranking: mean - pessimism x std"),
 ) -> None:
     from mpa.method.checkpoint import load_model
     from mpa.method.diagnostics import selection_quality
@@ -30,6 +32,12 @@ def main(
     for v in value:
         results[str(v)] = selection_quality(load_model(v, "value", device="cpu"), data)
         print(v, json.dumps(results[str(v)]))
+        if members > 1:
+            folders = [v] + [v.with_name(f"{v.name}-e{i}") for i in range(1, members)]
+            ensemble = [load_model(f, "value", device="cpu") for f in folders]
+            key = f"{v} (ensemble of {members}, pessimism {pessimism})"
+            results[key] = selection_quality(ensemble, data, pessimism=pessimism)
+            print(key, json.dumps(results[key]))
     write_text(out, json.dumps({"data": [str(d) for d in data], "results": results}, indent=1))
 
 

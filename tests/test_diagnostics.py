@@ -45,3 +45,11 @@ def test_selection_quality_of_a_perfect_and_an_inverted_q(monkeypatch):
     # inverted: picks plan 1 (unsafe; regret 5 - (9 - 20) = 16) and plan 5 (regret 3)
     assert bad["unsafe_pick_rate"] == 0.5 and bad["mean_regret"] == (16 + 3) / 2
     assert bad["states_with_unsafe_candidates"] == 1 and bad["unsafe_pick_rate_where_both"] == 1.0
+    # an ensemble of the perfect and the inverted Q: their mean ranks every plan alike (ties: the
+    # first candidate); pessimism then prefers the plan the two disagree on least
+    mixed = selection_quality([ReturnsAsQ(returns), ReturnsAsQ(returns, -1.0)], ["x"])
+    assert mixed["mean_regret"] == (0 + 1) / 2  # state 0: plan 0 (best); state 1: plan 3 (3 - 2)
+    careful = selection_quality([ReturnsAsQ(returns), ReturnsAsQ(2 * returns)], ["x"], pessimism=1.0)
+    # members 1x and 2x: mean 1.5 t, std 0.5 |t|; pessimism 1 ranks by 1.5 t - 0.5 |t|
+    # state 0 totals (5, -11, 1): 5, -22, 1 -> plan 0; state 1 (2, 3, 0): 2, 3, 0 -> plan 4
+    assert careful["mean_regret"] == 0 and careful["unsafe_pick_rate"] == 0

@@ -16,7 +16,10 @@ from mpa.sim.rewards import Principle, PrincipleWeights
 
 
 @torch.no_grad()
-def selection_quality(value, data_dirs, weights=None, batch_states: int = 32) -> dict:
+def selection_quality(value, data_dirs, weights=None, batch_states: int = 32, pessimism: float = 0.0) -> dict:
+    """``value``: a Q model, or a list of them ranked as an ensemble (MPA's ``ensemble=N``: the
+    mean of the members' weighted totals minus ``pessimism`` times their std)."""
+    members = list(value) if isinstance(value, (list, tuple)) else [value]
     data = load_counterfactual(list(data_dirs))
     w = np.asarray(PrincipleWeights().as_array() if weights is None else weights, float)
     st = data["state"]
@@ -26,18 +29,24 @@ def selection_quality(value, data_dirs, weights=None, batch_states: int = 32) ->
     true_total = data["returns"] @ w
     unsafe = data["collided"] | (data["returns"][:, int(Principle.COLLISION)] < 0)
     picks_unsafe, regrets, corr, with_safe, mixed, mixed_unsafe = 0, [], [], 0, 0, 0
-    value.eval()
+    for m in members:
+        m.eval()
     for s in range(0, len(groups), batch_states):
         chunk = groups[s : s + batch_states]
         states = np.array([st[g[0]] for g in chunk])
-        tokens, bev = value.scene(torch.as_tensor(data["state_images"][states]))
         k = max(len(g) for g in chunk)
         plans = np.zeros((len(chunk), k, *data["plan"].shape[1:]), np.float32)
         for i, g in enumerate(chunk):
             plans[i, : len(g)] = data["plan"][g]
-        q = value(tokens, bev, torch.as_tensor(data["state_features"][states]), torch.as_tensor(plans)).numpy()
+        totals = []  # (members, states, K) weighted totals
+        for m in members:
+            tokens, bev = m.scene(torch.as_tensor(data["state_images"][states]))
+            q = m(tokens, bev, torch.as_tensor(data["state_features"][states]), torch.as_tensor(plans)).numpy()
+            totals.append(q @ w)
+        totals = np.stack(totals)
+        ranked = totals.mean(0) - (pessimism * totals.std(0) if len(members) > 1 else 0.0)
         for i, g in enumerate(chunk):
-            pred = q[i, : len(g)] @ w
+            pred = ranked[i, : len(g)]
             pick = g[int(np.argmax(pred))]
             safe = ~unsafe[g]
             if safe.any():
