@@ -603,7 +603,15 @@ def test_train_base_refuses_a_damaged_dataset(ds, tmp_path):
     assert code == 2 and "target" in out and "chunk" in out, out
 
 
-def test_dataset_build_options_and_folders(tmp_path):
+def test_dataset_build_options_and_folders(tmp_path, monkeypatch):
+    from mpa.scene import catalog
+
+    # the catalog of a fresh clone (the suite listed, not built), whether or not this checkout built it
+    fresh = tmp_path / "fresh_scenes"
+    fresh.mkdir()
+    shutil.copy(catalog.REPO_SCENES / "manifest.json", fresh / "manifest.json")
+    (fresh / "demo").symlink_to(catalog.REPO_SCENES / "demo")
+    monkeypatch.setattr(catalog, "REPO_SCENES", fresh)
     (tmp_path / "afile").write_text("x")
     mine = tmp_path / "mine"
     mine.mkdir()
