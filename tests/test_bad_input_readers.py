@@ -242,7 +242,7 @@ def test_every_shipped_checkpoint_still_loads():
     load_model(POLICIES / "diffusion", "diffusion-planner", device="cpu")
     for name in ("adapter-ad-mlp", "adapter-ltf", "adapter-vad"):
         load_model(METHOD / name, "adapter", device="cpu")
-    for name in ("value", "value-sc"):
+    for name in ("value", "value-e1", "value-e2"):
         load_model(METHOD / name, "value", device="cpu")
 
 
