@@ -184,10 +184,7 @@ def train_jobs(cfg: ReproduceConfig, data: dict[str, Path]) -> list[TrainJob]:
     """Every checkpoint of the run: MPA's (Q models, adapters) first, then the baselines, so an
     interrupted run has the method's models soonest."""
     every = tuple(str(data[b]) for b in cfg.bases)
-    jobs = [  # an ensemble's members differ by their seed only
-        TrainJob("value", name, every, cfg.value_epochs, 256, cfg.seed + i, collision_weight=cfg.value_collision_weight)
-        for i, name in enumerate(value_names(cfg))
-    ]
+    jobs = value_jobs(cfg, "value", every)
     jobs += [
         TrainJob("adapter", f"adapter-{b}", (str(data[b]),), cfg.adapter_epochs, 64, cfg.seed, base=b)
         for b in cfg.bases
@@ -197,6 +194,24 @@ def train_jobs(cfg: ReproduceConfig, data: dict[str, Path]) -> list[TrainJob]:
         for n in cfg.baselines
     ]
     return jobs
+
+
+def value_jobs(cfg: ReproduceConfig, first: str, data: tuple[str, ...]) -> list[TrainJob]:
+    """The Q models ``first``, ``first-e1``, ...: an ensemble's members differ by their seed only."""
+    return [
+        TrainJob("value", n, data, cfg.value_epochs, 256, cfg.seed + i, collision_weight=cfg.value_collision_weight)
+        for i, n in enumerate(value_names(cfg, first))
+    ]
+
+
+def _train(todo: list[TrainJob], models: Path, cfg: ReproduceConfig, say: Callable[[str], None], what: str = ""):
+    """The jobs not finished yet, ``cfg.workers`` at a time."""
+    from mpa.parallel import run_tasks
+
+    todo = [j for j in todo if not (models / j.name / "config.json").is_file()]
+    if todo:
+        say(f"training {', '.join(j.name for j in todo)}{what}, {cfg.workers} at a time")
+        run_tasks(run_train_job, todo, str(models), workers=cfg.workers, progress=lambda n: say(f"trained {n}"))
 
 
 def run_train_job(job: TrainJob, models: str) -> str:
@@ -219,19 +234,8 @@ def run_train_job(job: TrainJob, models: str) -> str:
 def train_models(out: Path, cfg: ReproduceConfig, data: dict[str, Path], say: Callable[[str], None]) -> Path:
     """OUT/models: an adapter per base, the Q model(s) and the baselines (finished ones skipped),
     ``cfg.workers`` at a time."""
-    from mpa.parallel import run_tasks
-
     models = out / "models"
-    todo = [j for j in train_jobs(cfg, data) if not (models / j.name / "config.json").is_file()]
-    if todo:
-        say(f"training {len(todo)} models ({', '.join(j.name for j in todo)}), {cfg.workers} at a time")
-        run_tasks(
-            run_train_job,
-            todo,
-            str(models),
-            workers=cfg.workers,
-            progress=lambda name: say(f"trained {name}"),
-        )
+    _train(train_jobs(cfg, data), models, cfg, say)
     return models
 
 
@@ -259,7 +263,6 @@ def onpolicy_round(
     import functools
 
     from mpa.counterfactual.generate import GenerateConfig, generate
-    from mpa.parallel import run_tasks
     from mpa.registry import make_agent
 
     names = value_names(cfg, DAGGER_VALUE)
@@ -279,13 +282,7 @@ def onpolicy_round(
             )
             generate(dirs, folder, gcfg, workers=cfg.workers, make_agent=maker, progress=_counter(say, agent, dirs))
     both = tuple(str(data[b]) for b in cfg.bases) + tuple(map(str, onpolicy))
-    todo = [
-        TrainJob("value", n, both, cfg.value_epochs, 256, cfg.seed + i, collision_weight=cfg.value_collision_weight)
-        for i, n in enumerate(names)
-        if not (models / n / "config.json").is_file()
-    ]
-    say(f"training {', '.join(j.name for j in todo)} on expert and on-policy data, {cfg.workers} at a time")
-    run_tasks(run_train_job, todo, str(models), workers=cfg.workers, progress=lambda n: say(f"trained {n}"))
+    _train(value_jobs(cfg, DAGGER_VALUE, both), models, cfg, say, " on expert and on-policy data")
 
 
 def validation_scenes(cfg: ReproduceConfig) -> list[tuple[str, str, str]]:
