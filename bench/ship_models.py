@@ -18,16 +18,17 @@ import sys
 from pathlib import Path
 
 from mpa.errors import InputError
+from mpa.method.agent import member_name
 from mpa.registry import BASE_POLICIES, BASELINES
 from mpa.resources import assets_dir
 from mpa.storage.outputs import claim_output
 
 
-def shipped_names(value_members: int = 3) -> dict[str, str]:
-    """checkpoint name -> assets kind."""
-    names = {f"adapter-{b}": "mpa" for b in BASE_POLICIES}
-    for first in ("value", "value-dagger"):  # the Q models on expert data, and on expert + on-policy data
-        names |= {n: "mpa" for n in [first] + [f"{first}-e{i}" for i in range(1, value_members)]}
+def shipped_names(members: int = 3) -> dict[str, str]:
+    """checkpoint name -> assets kind: every training seed's adapters and Q models (NAME, NAME-e1, ...)."""
+    firsts = [f"adapter-{b}" for b in BASE_POLICIES]
+    firsts += ["value", "value-dagger"]  # the Q models on expert data, and on expert + on-policy data
+    names = {member_name(first, i): "mpa" for first in firsts for i in range(members)}
     names |= {n: "policies" for n in BASELINES}
     return names
 
@@ -58,7 +59,12 @@ def main(argv: list[str] | None = None) -> int:
     way = ap.add_mutually_exclusive_group(required=True)
     way.add_argument("--from", dest="src", type=Path, help="a reproduce run (--out) whose models go to assets/")
     way.add_argument("--to", dest="dst", type=Path, help="a reproduce run (--out) to seed with the shipped models")
-    ap.add_argument("--members", type=int, default=3, help="Q ensemble members (value, value-e1, ...)")
+    ap.add_argument(
+        "--members",
+        type=int,
+        default=3,
+        help="training seeds of every MPA model (value, value-e1, ..., adapter-BASE-e1, ...)",
+    )
     args = ap.parse_args(argv)
     names = shipped_names(args.members)
     try:

@@ -904,6 +904,13 @@ def benchmark_cmd(
     study_seeds: list[int] = typer.Option(
         [0], "--study-seeds", min=0, max=MAX_SEED, help="episode seeds of the studies (one or more)"
     ),
+    training_seeds: list[int] = typer.Option(
+        [0],
+        "--training-seeds",
+        min=0,
+        max=99,
+        help="the main table's MPA rows: these training seeds' checkpoints (N > 0: adapter-BASE-eN, value-eN)",
+    ),
     seed: int = typer.Option(0, min=0, max=MAX_SEED, help="seed of the studies' data generation and training"),
     limit: int = typer.Option(0, min=0, help="at most this many scenes per split (0: all)"),
     split_limit: list[str] = typer.Option(
@@ -933,12 +940,13 @@ def benchmark_cmd(
         if quick:
             limit = min(limit, 2) if limit else 2
             limits = {k: min(v, 2) if v else 2 for k, v in limits.items()}
-            seeds, ablation_seeds, study_seeds = [0], [0], [0]
+            seeds, ablation_seeds, study_seeds, training_seeds = [0], [0], [0], [0]
             train_scenes = min(train_scenes, 6) if train_scenes else 6
         cfg = BenchmarkConfig(
             seeds=tuple(seeds),
             ablation_seeds=tuple(ablation_seeds),
             study_seeds=tuple(study_seeds),
+            training_seeds=tuple(training_seeds),
             parts=tuple(parts or PARTS),
             quick=quick,
             workers=workers,

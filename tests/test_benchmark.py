@@ -29,7 +29,7 @@ def test_quick_benchmark_writes_every_table_and_study(tmp_path):
     main = json.loads((tmp_path / "main" / "summary.json").read_text())["agents"]
     assert set(main) == set(main_agents()) and set(main["mpa:ltf"]) == {"in_domain", "unseen", "safety_critical"}
     abl = json.loads((tmp_path / "ablations" / "summary.json").read_text())["agents"]
-    assert set(abl) == set(ablation_agents()) and "in_domain" not in abl["mpa:vad+no-adapter"]
+    assert set(abl) == set(ablation_agents()) and "in_domain" not in abl["mpa:vad+paper+no-adapter"]
     for name in ("samples", "guidance", "modes", "steps"):
         study = json.loads((tmp_path / "studies" / name / "study.json").read_text())
         assert len(study["values"]) == 2 and (tmp_path / "studies" / name / "study.png").is_file()
@@ -61,3 +61,22 @@ def test_scene_limits_spread_over_layouts():
     picked = _split_scenes(scenes, ("unseen",), 3)
     assert [s[0] for s in picked] == ["B_straight_0", "B_curve_2", "B_merge_3"]
     assert len(_split_scenes(scenes, ("unseen", "safety_critical"), 0)) == 5
+
+
+def test_the_mpa_rows_run_once_per_training_seed():
+    from mpa.evaluation.benchmark import with_training_seeds
+
+    agents = ["ltf", "mpa:ltf+paper", "oracle:mpa:ltf+route=1", "bc-safe"]
+    assert with_training_seeds(agents, (0, 1, 2)) == [
+        "ltf",
+        "mpa:ltf+paper",
+        "mpa:ltf+paper+train_seed=1",
+        "mpa:ltf+paper+train_seed=2",
+        "oracle:mpa:ltf+route=1",
+        "bc-safe",
+    ]
+    assert with_training_seeds(agents, (0,)) == agents
+    assert with_training_seeds(agents, (0, 1), bases=("vad",)) == agents  # only the bases trained per seed
+    for bad in ((), (-1,), (100,)):
+        with pytest.raises(InputError, match="training seeds"):
+            BenchmarkConfig(training_seeds=bad)

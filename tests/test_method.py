@@ -168,6 +168,28 @@ def test_parse_agent_names():
             MPAConfig.parse(bad)
 
 
+def test_train_seed_picks_the_checkpoints_of_that_seed():
+    zero = MPAConfig.parse("mpa:vad+paper")
+    assert (zero.adapter_folder, zero.value_folders) == ("adapter-vad", ["value"])
+    two = MPAConfig.parse("mpa:vad+paper+value=value-dagger+train_seed=2")
+    assert (two.adapter_folder, two.value_folders) == ("adapter-vad-e2", ["value-dagger-e2"])
+    named = MPAConfig.parse("mpa:ltf+adapter=adapter-ltf-k2+train_seed=1")
+    assert named.adapter_folder == "adapter-ltf-k2-e1"
+    # an ensemble's members are the Q model's seeds: train_seed then picks the adapter only
+    ens = MPAConfig.parse("mpa:ltf+ensemble=3+pessimism=1+train_seed=1")
+    assert (ens.adapter_folder, ens.value_folders) == ("adapter-ltf-e1", ["value", "value-e1", "value-e2"])
+    for bad in ("mpa:ltf+train_seed=-1", "mpa:ltf+train_seed=x", "mpa:ltf+train_seed=100"):
+        with pytest.raises(InputError):
+            MPAConfig.parse(bad)
+
+
+def test_a_missing_training_seed_is_a_clear_error(tmp_path):
+    from mpa.method.agent import MPAAgent
+
+    with pytest.raises(InputError, match="adapter-ltf-e7"):
+        MPAAgent.from_name("mpa:ltf+train_seed=7", models=(tmp_path,))
+
+
 @pytest.fixture(scope="module")
 def engine_state():
     from mpa.scene.catalog import resolve_scene

@@ -34,10 +34,18 @@ def test_quick_reproduce_rebuilds_models_chooses_on_validation_then_benchmarks(t
     result = reproduce(tmp_path, cfg, bench_scenes)
     manifest = tmp_path / "data" / "ad-mlp" / "manifest.json"
     digest = hashlib.sha256(manifest.read_bytes()).hexdigest()
-    for name in ("adapter-ad-mlp", "value", "value-e1", "bc-safe", "value-dagger", "value-dagger-e1"):
+    for name in (
+        "adapter-ad-mlp",
+        "adapter-ad-mlp-e1",
+        "value",
+        "value-e1",
+        "bc-safe",
+        "value-dagger",
+        "value-dagger-e1",
+    ):
         prov = json.loads((tmp_path / "models" / name / "config.json").read_text())["training"]["provenance"]
         assert prov["data"][0] == {"path": str(tmp_path / "data" / "ad-mlp"), "manifest_sha256": digest}, name
-        assert prov["seed"] == (1 if name.endswith("-e1") else 0)  # ensemble members differ by their seed
+        assert prov["seed"] == (1 if name.endswith("-e1") else 0)  # training seeds differ by their seed only
     # the on-policy round: mpa:ad-mlp+paper drove with the models of the first round; value-dagger
     # trained on both datasets
     onpolicy = tmp_path / "data" / "onpolicy-ad-mlp"
@@ -60,6 +68,9 @@ def test_quick_reproduce_rebuilds_models_chooses_on_validation_then_benchmarks(t
     # the benchmark ran after the choice, with the rebuilt models
     main = json.loads((tmp_path / "benchmark" / "main" / "summary.json").read_text())["agents"]
     assert f"mpa:ad-mlp{sel['chosen']}" in main and "mpa:ad-mlp+paper" in main and "bc-safe" in main
+    # the MPA rows pool their two training seeds (adapter-ad-mlp-e1 with value-e1 is the second)
+    assert main["mpa:ad-mlp+paper"]["unseen"]["training_seeds"] == [0, 1]
+    assert main["bc-safe"]["unseen"]["training_seeds"] == [0]
     episode = next((tmp_path / "benchmark" / "main").rglob("metrics.json"))
     assert json.loads(episode.read_text())["models"] == [str(tmp_path / "models")]
     # a second run resumes: nothing is retrained, the frozen choice stays
@@ -77,7 +88,7 @@ def test_shipped_models_round_trip_and_seed_a_run_without_data(tmp_path, monkeyp
     from bench.ship_models import main as ship
 
     cfg = quick_config(
-        bases=("ad-mlp",), baselines=("ad-mlp-cf",), train_scene_dirs=(STRAIGHT,), value_members=1, onpolicy=False
+        bases=("ad-mlp",), baselines=("ad-mlp-cf",), train_scene_dirs=(STRAIGHT,), members=1, onpolicy=False
     )
     run = tmp_path / "run"
     reproduce(run, cfg, [], until="models")

@@ -82,3 +82,23 @@ def test_the_episode_csv_holds_every_episode():
         ("vad", "x", "1"),
     ]
     assert [float(r["hdscore"]) for r in back] == [7.0, 1.5, 2.5] and back[0]["termination"] == "route_complete"
+
+
+def test_training_seeds_of_an_agent_pool_into_one_row():
+    # hand-made: training seed 0 scores a: 10, b: 50; seed 1 scores a: 30, b: 90 (one episode seed)
+    rows = _rows("mpa:ltf+paper", "unseen", {"a": [10.0], "b": [50.0]})
+    rows += _rows("mpa:ltf+paper+train_seed=1", "unseen", {"a": [30.0], "b": [90.0]})
+    rows += _rows("ltf", "unseen", {"a": [0.0], "b": [40.0]})
+    s = summarize(rows)
+    assert set(s) == {"mpa:ltf+paper", "ltf"}
+    e = s["mpa:ltf+paper"]["unseen"]
+    assert (e["episodes"], e["scenes"], e["training_seeds"]) == (4, 2, [0, 1])
+    assert e["hdscore"]["mean"] == pytest.approx(45.0)
+    assert e["hdscore"]["per_training_seed"] == [30.0, 60.0]
+    # scenes averaged over both trainings (a: 20, b: 70) are what the interval resamples
+    assert e["hdscore"]["ci"] == list(bootstrap_interval([20.0, 70.0]))
+    d = paired_difference(rows, "mpa:ltf+paper", "ltf", "unseen")
+    assert (d["mean"], d["scenes"]) == (pytest.approx(25.0), 2)
+    assert "mpa:ltf+paper (2 trainings)" in markdown(s, ["mpa:ltf+paper", "ltf"])
+    back = list(csv.DictReader(io.StringIO(episodes_csv(rows))))
+    assert {(r["agent"], r["training_seed"]) for r in back} >= {("mpa:ltf+paper+train_seed=1", "1"), ("ltf", "0")}

@@ -41,6 +41,8 @@ class BenchmarkConfig:
     train_scenes: int = 0
     models: tuple[str, ...] = ()  # checkpoint folders searched before assets/ (`mpa reproduce`'s)
     selection: str = ""  # the validated MPA options: the main table's default rows are mpa:BASE+this
+    training_seeds: tuple[int, ...] = (0,)  # the main table's MPA rows: each trained model set (+train_seed=N)
+    training_bases: tuple[str, ...] = BASES  # the bases whose MPA rows run per training seed
     committed: str = ""  # a folder of PART.csv (episodes.csv of earlier sessions) whose episodes count as run
     seed: int = 0
 
@@ -48,6 +50,10 @@ class BenchmarkConfig:
         unknown = [p for p in self.parts if p not in PARTS]
         if unknown:
             raise InputError(f"unknown benchmark parts {unknown}; known: {', '.join(PARTS)}")
+        from mpa.method.agent import MAX_TRAIN_SEED
+
+        if not self.training_seeds or not all(0 <= n <= MAX_TRAIN_SEED for n in self.training_seeds):
+            raise InputError(f"benchmark training seeds must be 0..{MAX_TRAIN_SEED}, got {list(self.training_seeds)}")
 
 
 def _split_scenes(scenes: list[tuple[str, str, str]], splits, limit: int = 0) -> list[tuple[str, str, str]]:
@@ -60,6 +66,19 @@ def _split_scenes(scenes: list[tuple[str, str, str]], splits, limit: int = 0) ->
             rows = [s for s in scenes if s[2] == split]
             out += spread(rows, limit, key=lambda r: r[0]) if limit else rows
     return out
+
+
+def with_training_seeds(agents: list[str], seeds: tuple[int, ...], bases=BASES) -> list[str]:
+    """Every MPA agent of ``bases`` once per training seed (``+train_seed=N`` for N > 0; the
+    tables pool them into one row); every other agent once."""
+    from mpa.evaluation.tables import base_of
+
+    out = []
+    for a in agents:
+        out.append(a)
+        if base_of(a) in bases:
+            out += [f"{a}+train_seed={n}" for n in seeds if n > 0]
+    return list(dict.fromkeys(out))
 
 
 def _committed(cfg: BenchmarkConfig, part: str) -> Path | None:
@@ -89,6 +108,8 @@ def run_benchmark(out: Path, scenes: list[tuple[str, str, str]], cfg: BenchmarkC
         if part == "main" and cfg.selection:  # the validated variant replaces the code's default row
             agents = list(dict.fromkeys(a + cfg.selection if a in (f"mpa:{b}" for b in BASES) else a for a in agents))
         chosen = _split_scenes(scenes, p["splits"], cfg.ablation_limit if part == "ablations" else 0)
+        if part == "main":
+            agents = with_training_seeds(agents, cfg.training_seeds, cfg.training_bases)
         if not chosen:
             raise InputError(f"benchmark part {part!r}: no scenes of the splits {', '.join(p['splits'])}")
         seeds = list(cfg.seeds if part == "main" else cfg.ablation_seeds)

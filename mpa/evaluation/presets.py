@@ -7,9 +7,11 @@ from mpa.errors import InputError
 from mpa.registry import BASE_POLICIES as BASES
 from mpa.registry import BASELINES
 
-# the default selection has no progress term (route multiplier 0): its row is "+route=1", which
-# adds it back; "+no-base" drops the base plan from the candidates (plain argmax over samples)
-ABLATION_OPTIONS = ("", "+no-adapter", "+no-q", "+no-base", "+route=1", "+no-dist", "+no-collision", "+no-speed")
+# Table 3: the paper's configuration (+paper: four principles, argmax over K = 20 samples) with
+# one part removed: the adapter (candidates: augmentations of the base plan), the Q model (the
+# sample nearest the samples' mean) or one principle; the base policies are rows too, for the
+# paired differences to them
+ABLATION_OPTIONS = ("", "+no-adapter", "+no-q", "+no-route", "+no-dist", "+no-collision", "+no-speed")
 
 
 # the upper bound of MPA's selection: the candidates it ranks (its K adapter samples and the base
@@ -32,7 +34,7 @@ def main_agents() -> list[str]:
 
 
 def ablation_agents(bases=BASES) -> list[str]:
-    return [f"mpa:{b}{o}" for b in bases for o in ABLATION_OPTIONS]
+    return [*bases, *(f"mpa:{b}+paper{o}" for b in bases for o in ABLATION_OPTIONS)]
 
 
 PRESETS = {

@@ -57,7 +57,10 @@ class ReproduceConfig:
     adapter_epochs: int = 60
     value_epochs: int = 8
     value_collision_weight: float = 10.0
-    value_members: int = 3  # Q models of seeds seed, seed+1, ...: models/value, value-e1, value-e2
+    # every MPA model trained with seeds seed, seed+1, ...: value, value-e1, ... (the Q ensemble's
+    # members) and adapter-BASE, adapter-BASE-e1, ...; the main table's MPA rows use each pair
+    # (mpa:BASE+train_seed=N) so their intervals hold the spread between trainings
+    members: int = 3
     baseline_epochs: int = 20
     onpolicy: bool = True  # a round of on-policy data and the Q models trained on it (value-dagger)
     onpolicy_agent: str = "+paper"  # the options of the MPA agent that drives it (mpa:BASE+...)
@@ -100,7 +103,7 @@ def quick_config(seed: int = 0, workers: int = 1, **overrides) -> ReproduceConfi
         adapter_epochs=1,
         value_epochs=1,
         onpolicy_stride=40,
-        value_members=2,
+        members=2,
         baseline_epochs=1,
         validation_seeds=(seed,),
         validation_limit=2,
@@ -125,7 +128,7 @@ def _scene_dirs(cfg: ReproduceConfig) -> list[Path]:
 
 def _missing_models(out: Path, cfg: ReproduceConfig) -> list[str]:
     models = out / "models"
-    names = [f"adapter-{b}" for b in cfg.bases] + value_names(cfg) + list(cfg.baselines)
+    names = [n for b in cfg.bases for n in adapter_names(cfg, b)] + value_names(cfg) + list(cfg.baselines)
     names += value_names(cfg, DAGGER_VALUE) if cfg.onpolicy else []
     return [n for n in names if not (models / n / "config.json").is_file()]
 
@@ -142,7 +145,7 @@ def generate_data(out: Path, cfg: ReproduceConfig, say: Callable[[str], None]) -
     for base in cfg.bases:
         folder = out / "data" / base
         data[base] = folder
-        if not (shared or f"adapter-{base}" in missing):
+        if not (shared or set(adapter_names(cfg, base)) & set(missing)):
             continue
         if not (folder / "manifest.json").is_file():
             dirs = _scene_dirs(cfg)
@@ -186,8 +189,10 @@ def train_jobs(cfg: ReproduceConfig, data: dict[str, Path]) -> list[TrainJob]:
     every = tuple(str(data[b]) for b in cfg.bases)
     jobs = value_jobs(cfg, "value", every)
     jobs += [
-        TrainJob("adapter", f"adapter-{b}", (str(data[b]),), cfg.adapter_epochs, 64, cfg.seed, base=b)
+        TrainJob("adapter", n, (str(data[b]),), cfg.adapter_epochs, 64, cfg.seed + i, base=b)
+        for i in range(cfg.members)  # every base's first adapter first
         for b in cfg.bases
+        for n in adapter_names(cfg, b)[i : i + 1]
     ]
     jobs += [  # the policy baselines fine-tune a base policy: a tenth of the from-scratch rate
         TrainJob("baseline", n, every, cfg.baseline_epochs, 32, cfg.seed, lr=1e-3 if n == "diffusion" else 1e-4)
@@ -240,14 +245,23 @@ def train_models(out: Path, cfg: ReproduceConfig, data: dict[str, Path], say: Ca
 
 
 def value_names(cfg: ReproduceConfig, first: str = "value") -> list[str]:
-    """The Q checkpoints: ``first`` and the other ensemble members (``mpa:BASE+ensemble=N``)."""
-    return [first] + [f"{first}-e{i}" for i in range(1, cfg.value_members)]
+    """The Q checkpoints: ``first`` and the other members (``mpa:BASE+ensemble=N``, ``+train_seed=N``)."""
+    from mpa.method.agent import member_name
+
+    return [member_name(first, i) for i in range(cfg.members)]
+
+
+def adapter_names(cfg: ReproduceConfig, base: str) -> list[str]:
+    """The adapters of ``base``: adapter-BASE and one per further training seed (``+train_seed=N``)."""
+    from mpa.method.agent import member_name
+
+    return [member_name(f"adapter-{base}", i) for i in range(cfg.members)]
 
 
 def candidates(cfg: ReproduceConfig) -> tuple[str, ...]:
     """The selection's candidates, with the pessimistic ensemble where the members exist, and
     with the on-policy Q model (``value=value-dagger``) in the default and the paper's form."""
-    extra = (f"+ensemble={cfg.value_members}+pessimism=1",) if cfg.value_members > 1 else ()
+    extra = (f"+ensemble={cfg.members}+pessimism=1",) if cfg.members > 1 else ()
     if cfg.onpolicy:
         dagger = f"+value={DAGGER_VALUE}"
         extra += (dagger, f"+paper{dagger}") + tuple(f"{e}{dagger}" for e in extra)
@@ -389,6 +403,12 @@ def reproduce(
     if until == "selection":
         return reached
     say(f"selection frozen: mpa:BASE{selection['chosen']}; the benchmark")
-    bench = replace(cfg.benchmark, models=(str(models),), selection=selection["chosen"])
+    bench = replace(
+        cfg.benchmark,
+        models=(str(models),),
+        selection=selection["chosen"],
+        training_seeds=tuple(range(cfg.members)),
+        training_bases=cfg.bases,  # the bases whose adapters this run trained per seed
+    )
     reached["report"] = run_benchmark(out / "benchmark", benchmark_scenes, bench, progress=progress, say=say)
     return reached

@@ -1,11 +1,16 @@
 """Tables from episode metrics: per agent and split, each metric (x100 scale, as HUGSIM
-reports) averaged over the split's scenes for every seed, then mean and std over seeds."""
+reports) averaged over the split's scenes for every seed, then mean and std over seeds.
+
+An MPA agent run with several training seeds (``mpa:ltf+paper``, ``mpa:ltf+paper+train_seed=1``,
+...) is one row: its episodes of every training seed pool, each scene averaged over all of them,
+so the interval over scenes also holds the spread between trainings."""
 
 from __future__ import annotations
 
 import csv
 import io
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +32,7 @@ EPISODE_COLUMNS = (
     "split",
     "scene",
     "seed",
+    "training_seed",  # MPA's checkpoints of that training seed (+train_seed=N; 0 for every other agent)
     "steps",
     "termination",
     *METRICS,
@@ -34,6 +40,19 @@ EPISODE_COLUMNS = (
     "models_sha256",  # the checkpoints (mpa.evaluation.committed.models_fingerprint)
     "code",  # the commit the episode ran on ("-dirty": with uncommitted changes)
 )
+
+
+TRAIN_SEED_OPTION = re.compile(r"\+train_seed=(\d+)")
+
+
+def training_seed(agent: str) -> tuple[str, int]:
+    """The agent's table row (its name without ``+train_seed=N``) and the training seed N (0 without)."""
+    found = TRAIN_SEED_OPTION.findall(agent)
+    return TRAIN_SEED_OPTION.sub("", agent), int(found[-1]) if found else 0
+
+
+def row_name(agent: str) -> str:
+    return training_seed(agent)[0]
 
 
 def scene_means(rows: list[dict], metric: str) -> dict[str, float]:
@@ -69,8 +88,8 @@ def paired_difference(rows: list[dict], agent: str, reference: str, split: str, 
     """``agent`` minus ``reference`` on the scenes of ``split`` both drove: the mean over those
     scenes of the per-scene difference (each scene averaged over its seeds) and its paired
     bootstrap interval (scenes resampled together for both agents)."""
-    a = scene_means([r for r in rows if r["agent"] == agent and r["split"] == split], metric)
-    b = scene_means([r for r in rows if r["agent"] == reference and r["split"] == split], metric)
+    a = scene_means([r for r in rows if row_name(r["agent"]) == agent and r["split"] == split], metric)
+    b = scene_means([r for r in rows if row_name(r["agent"]) == reference and r["split"] == split], metric)
     common = sorted(set(a) & set(b))
     diffs = np.array([a[s] - b[s] for s in common])
     low, high = bootstrap_interval(diffs)
@@ -83,16 +102,24 @@ def paired_difference(rows: list[dict], agent: str, reference: str, split: str, 
 
 
 def summarize(rows: list[dict]) -> dict:
-    """{agent: {split: {metric: {mean, std, per_seed, ci}, episodes, seeds, scenes}}}: mean of
-    the per-seed split means, their std over seeds, and the 95 % bootstrap interval of the mean
-    over scenes (``ci``: the uncertainty a new draw of scenes would show)."""
+    """{agent: {split: {metric: {mean, std, per_seed, ci[, per_training_seed]}, episodes, seeds,
+    training_seeds, scenes}}}: mean of the per-seed split means, their std over seeds, and the
+    95 % bootstrap interval of the mean over scenes (``ci``: the uncertainty a new draw of scenes
+    would show). Agents are table rows (:func:`row_name`): training seeds pool; with several,
+    ``per_training_seed`` holds each one's split mean."""
     out: dict = {}
     groups: dict = {}
     for r in rows:
-        groups.setdefault((r["agent"], r["split"]), []).append(r)
+        groups.setdefault((row_name(r["agent"]), r["split"]), []).append(r)
     for (agent, split), rs in groups.items():
         seeds = sorted({r["seed"] for r in rs})
-        entry = {"episodes": len(rs), "seeds": seeds, "scenes": len({r["scene"] for r in rs})}
+        trained = sorted({training_seed(r["agent"])[1] for r in rs})
+        entry = {
+            "episodes": len(rs),
+            "seeds": seeds,
+            "training_seeds": trained,
+            "scenes": len({r["scene"] for r in rs}),
+        }
         for m in METRICS:
             per_seed = [float(np.mean([r[m] for r in rs if r["seed"] == s])) for s in seeds]
             ci = bootstrap_interval(list(scene_means(rs, m).values()))
@@ -102,6 +129,10 @@ def summarize(rows: list[dict]) -> dict:
                 "per_seed": per_seed,
                 "ci": list(ci),
             }
+            if len(trained) > 1:
+                entry[m]["per_training_seed"] = [
+                    float(np.mean([r[m] for r in rs if training_seed(r["agent"])[1] == t])) for t in trained
+                ]
         out.setdefault(agent, {})[split] = entry
     return out
 
@@ -139,6 +170,7 @@ def episodes_csv(rows: list[dict]) -> str:
     key = lambda r: (r["agent"], r["split"], r["scene"], r["seed"])  # noqa: E731
     for r in sorted(rows, key=key):
         # metrics at full precision (repr round-trips): a table rebuilt from this file is the same
+        r = {**r, "training_seed": training_seed(r["agent"])[1]}
         w.writerow([r.get(c, "") if c not in METRICS else repr(float(r[c])) for c in EPISODE_COLUMNS])
     return buf.getvalue()
 
@@ -168,7 +200,9 @@ def markdown(summary: dict, agents: list[str]) -> str:
             if e is None:
                 continue
             cells = [_cell(e[m]) for m in METRICS]
-            lines.append(f"| {a} | " + " | ".join(cells) + " |")
+            trainings = len(e.get("training_seeds", ()))
+            label = f"{a} ({trainings} trainings)" if trainings > 1 else a
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines)
 
@@ -186,6 +220,7 @@ def csv_text(summary: dict) -> str:
 def write_tables(out: Path, rows: list[dict], agents: list[str]) -> dict:
     from mpa.storage.atomic import write_text
 
+    agents = list(dict.fromkeys(map(row_name, agents)))  # training seeds of an agent: one row
     summary = summarize(rows)
     write_text(Path(out) / "summary.json", json.dumps({"format": FORMAT, "agents": summary}, indent=1))
     write_text(Path(out) / "tables.md", markdown(summary, agents))

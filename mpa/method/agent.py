@@ -9,7 +9,10 @@ guidance on the weighted Q during sampling, scale S; selection stays argmax-Q), 
 ``adapter=NAME`` (another Q / adapter checkpoint folder: looked up in the caller's model
 folders first, then assets/mpa; the scaling studies use them), ``margin=M`` (the base plan
 competes with the samples and is kept unless the best sample's weighted Q beats it by M),
-``no-base`` (samples only, plain argmax), ``PRINCIPLE=W`` (e.g. ``route=1``: that principle's
+``no-base`` (samples only, plain argmax), ``train_seed=N`` (the checkpoints of training seed N >= 1:
+``ADAPTER-eN`` and ``VALUE-eN``, e.g. ``adapter-ltf-e1`` and ``value-e1``; 0, the default, is
+``ADAPTER`` and ``VALUE``; with ``ensemble=N``, whose members are the Q model's seeds, the
+adapter's only), ``PRINCIPLE=W`` (e.g. ``route=1``: that principle's
 weight multiplier), ``ensemble=N`` (N Q models ``VALUE``, ``VALUE-e1``, ... read as one: their mean per
 principle), ``pessimism=P`` (with an ensemble, rank by the mean minus P times the std of the
 members' weighted totals), ``paper`` (the paper's configuration: all four principles with the caller's
@@ -51,6 +54,7 @@ MAX_SAMPLES = 1000  # each sample is a denoising chain: bounds memory and time o
 MAX_INFERENCE_STEPS = 1000
 MAX_GUIDANCE = 1000.0
 MAX_ENSEMBLE = 16
+MAX_TRAIN_SEED = 99
 WEIGHT_SCALE = (0.0, 1.0, 1.0, 1.0)  # the agent's multipliers of the caller's weights: no progress term
 PAPER_SAMPLES = 20  # K of the paper's configuration
 
@@ -71,6 +75,7 @@ class MPAConfig:
     margin: float | None = 1.0  # None: samples only; else the base plan competes, samples need +margin
     ensemble: int = 1  # Q models read as one: VALUE, VALUE-e1 .. VALUE-e{N-1} (1: VALUE alone)
     pessimism: float = 0.0  # with an ensemble: rank by mean - pessimism * std of the weighted totals
+    train_seed: int = 0  # the checkpoints of this training seed: ADAPTER-eN and VALUE-eN (0: ADAPTER, VALUE)
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -94,6 +99,8 @@ class MPAConfig:
             raise InputError(f"MPA pessimism must be a finite number in [0, {MAX_GUIDANCE}], got {self.pessimism}")
         if self.pessimism and self.ensemble < 2:
             raise InputError("MPA pessimism needs an ensemble of at least 2 Q models (ensemble=N)")
+        if not 0 <= self.train_seed <= MAX_TRAIN_SEED:
+            raise InputError(f"MPA train_seed must be 0..{MAX_TRAIN_SEED}, got {self.train_seed}")
         if self.ensemble > 1 and self.guidance:
             raise InputError("MPA gradient guidance uses one Q model: not with ensemble=N")
 
@@ -120,6 +127,8 @@ class MPAConfig:
                 enabled[PRINCIPLE_NAMES.index(o[3:])] = False
             elif o.startswith("k=") and o[2:].isdigit():
                 kw["samples"] = int(o[2:])
+            elif o.startswith("train_seed=") and o[11:].isdigit():
+                kw["train_seed"] = int(o[11:])
             elif o.startswith("ensemble=") and o[9:].isdigit():
                 kw["ensemble"] = int(o[9:])
             elif o.startswith("steps=") and o[6:].isdigit():
@@ -148,12 +157,29 @@ class MPAConfig:
                     f"unknown MPA option {o!r} in {name!r}; known: paper, no-adapter, no-q, no-base, "
                     + ", ".join(f"no-{p}" for p in PRINCIPLE_NAMES)
                     + ", k=N, steps=N, ddpm, ddim, guide=S, value=NAME, adapter=NAME, margin=M, "
-                    + "ensemble=N, pessimism=P, "
+                    + "ensemble=N, pessimism=P, train_seed=N, "
                     + ", ".join(f"{p}=W" for p in PRINCIPLE_NAMES)
                 )
         if not any(enabled):
             raise InputError(f"{name!r} disables every principle")
         return MPAConfig(**kw, enabled=tuple(enabled), weights=tuple(weights))
+
+    @property
+    def adapter_folder(self) -> str:
+        """The adapter checkpoint's folder name (the training seed's member of ``adapter_name``)."""
+        return member_name(self.adapter_name or f"adapter-{self.base}", self.train_seed)
+
+    @property
+    def value_folders(self) -> list[str]:
+        """The Q checkpoints' folder names: an ensemble's members (its seeds), else the training seed's."""
+        if self.train_seed and self.ensemble == 1:
+            return [member_name(self.value_name, self.train_seed)]
+        return [member_name(self.value_name, i) for i in range(self.ensemble)]
+
+
+def member_name(name: str, index: int) -> str:
+    """Member ``index`` of a family of checkpoints trained with seeds seed, seed+1, ...: NAME, NAME-e1, ..."""
+    return f"{name}-e{index}" if index else name
 
 
 def _is_folder_name(name: str) -> bool:
@@ -218,7 +244,7 @@ class MPAAgent(Agent):
         base = PolicyAgent.from_name(cfg.base)
         adapter = value = None
         if cfg.adapter:
-            wanted = cfg.adapter_name or f"adapter-{cfg.base}"
+            wanted = cfg.adapter_folder
             folder = find_model(wanted, search)
             if folder is None:
                 raise InputError(
@@ -228,8 +254,7 @@ class MPAAgent(Agent):
             if adapter.cfg.base != cfg.base:
                 raise InputError(f"{folder}: an adapter of {adapter.cfg.base!r}, {name!r} needs one of {cfg.base!r}")
         members = []
-        names = [cfg.value_name] + [f"{cfg.value_name}-e{i}" for i in range(1, cfg.ensemble)]
-        for wanted in names if cfg.value else ():
+        for wanted in cfg.value_folders if cfg.value else ():
             folder = find_model(wanted, search)
             if folder is None:
                 raise InputError(
