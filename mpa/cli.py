@@ -92,6 +92,9 @@ def counterfactual_generate(
     scenes: Path = typer.Option(None, help="a folder of scene folders instead of a split"),
     horizon: int = typer.Option(5, help="T: rollout steps of each candidate's returns (Q horizon), 1..12"),
     depth: int = typer.Option(0, help="beam search levels (0: T)"),
+    tail: int = typer.Option(
+        0, help="braking-tail steps after T: a plan whose reached state braking cannot save counts a collision (0: off)"
+    ),
     beams: int = typer.Option(4, help="K: branches kept per step"),
     out: Path = typer.Option(..., help="output folder (shards + manifest)"),
     workers: int = typer.Option(1, min=1, max=256, help="local worker processes"),
@@ -111,7 +114,14 @@ def counterfactual_generate(
             raise MPAError("give exactly one of --split or --scenes")
         # options first (nothing is read or written before they are valid)
         cfg = GenerateConfig(
-            base=base, horizon=horizon, beams=beams, depth=depth, frame_stride=frame_stride, seed=seed, states=states
+            base=base,
+            horizon=horizon,
+            beams=beams,
+            depth=depth,
+            frame_stride=frame_stride,
+            seed=seed,
+            states=states,
+            tail=tail,
         )
         if models:
             import functools
@@ -995,6 +1005,9 @@ def reproduce_cmd(
     onpolicy: bool = typer.Option(
         True, "--onpolicy/--no-onpolicy", help="a round of on-policy (DAgger) data and the value-dagger Q models"
     ),
+    tail: int = typer.Option(
+        0, min=0, max=200, help="braking-check steps of every return (a doomed plan counts a collision; 0: off)"
+    ),
     adapter_epochs: int = typer.Option(60, min=1, max=100_000, help="adapter epochs"),
     value_epochs: int = typer.Option(8, min=1, max=100_000, help="Q model epochs"),
     baseline_epochs: int = typer.Option(20, min=1, max=100_000, help="baseline epochs"),
@@ -1027,6 +1040,7 @@ def reproduce_cmd(
                 train_scenes=train_scenes,
                 train_adversarial_scenes=train_adversarial_scenes,
                 onpolicy=onpolicy,
+                tail=tail,
                 adapter_epochs=adapter_epochs,
                 value_epochs=value_epochs,
                 baseline_epochs=baseline_epochs,

@@ -27,6 +27,7 @@ BASE_POLICIES = POLICY_NAMES
 POLICY_BASELINES = ("ad-mlp-cf", "bc-safe")  # the base-policy architecture on counterfactual data
 BASELINES = (*POLICY_BASELINES, "diffusion")
 MPA_PREFIX, ORACLE_PREFIX = "mpa:", "oracle:"
+ORACLE_TAIL_PREFIX = "oracle-tail:"  # the oracle whose values include the braking tail
 
 
 @dataclass(frozen=True)
@@ -86,6 +87,14 @@ def _oracle(name: str, seed: int, models: tuple) -> Agent:
     return OracleAgent(make_agent(name[len(ORACLE_PREFIX) :], seed=seed, models=models), seed=seed)
 
 
+def _oracle_tail(name: str, seed: int, models: tuple) -> Agent:
+    from mpa.counterfactual.oracle import OracleAgent
+    from mpa.counterfactual.returns import BRAKING_TAIL
+
+    inner = make_agent(name[len(ORACLE_TAIL_PREFIX) :], seed=seed, models=models)
+    return OracleAgent(inner, seed=seed, tail=BRAKING_TAIL)
+
+
 ENTRIES: dict[str, AgentEntry] = {
     "route-follower": AgentEntry(
         "route-follower", "privileged", (), _route_follower, "follows the route with IDM on ground truth"
@@ -97,6 +106,9 @@ ENTRIES: dict[str, AgentEntry] = {
 FAMILIES: dict[str, AgentEntry] = {
     MPA_PREFIX: AgentEntry("mpa:BASE[+OPTION...]", "mpa", ("mpa/adapter-BASE", "mpa/value"), _mpa, "MPA"),
     ORACLE_PREFIX: AgentEntry("oracle:AGENT", "oracle", (), _oracle, "privileged oracle around an agent"),
+    ORACLE_TAIL_PREFIX: AgentEntry(
+        "oracle-tail:AGENT", "oracle", (), _oracle_tail, "the oracle with T-step returns plus the braking tail"
+    ),
 }
 
 

@@ -97,3 +97,22 @@ def test_torch_dataset_and_ego_history(dataset):
     # history pose lies behind the ego (negative x in the ego frame) once the log has a past
     hist_x = d["state_features"][:, 7]
     assert np.isfinite(hist_x).all()
+
+
+def test_the_braking_tail_only_adds_doomed_collisions(dataset, tmp_path):
+    """With --tail the stored transitions are the same; a return changes only in its collision
+    column, by one colliding step at T where braking could not save the reached state."""
+    import dataclasses
+
+    out = tmp_path / "tail"
+    generate(SCENES, out, dataclasses.replace(CFG, tail=12), make_agent=make_agent)
+    a, b = load_shards(dataset), load_shards(out)
+    np.testing.assert_array_equal(a["plan"], b["plan"])
+    np.testing.assert_array_equal(a["rewards"], b["rewards"])
+    col = 2  # Principle.COLLISION
+    others = [0, 1, 3]
+    np.testing.assert_allclose(a["returns"][:, others], b["returns"][:, others])
+    added = a["returns"][:, col] - b["returns"][:, col]
+    assert np.all(np.isclose(added, 0, atol=1e-6) | np.isclose(added, CFG.gamma**CFG.horizon, atol=1e-6))
+    settings = lambda d: json.loads((d / "settings.json").read_text())["settings"]  # noqa: E731
+    assert settings(out)["tail"] == 12 and "tail" not in settings(dataset)  # older datasets stay valid

@@ -42,6 +42,7 @@ import numpy as np
 from mpa.agents.base import Agent
 from mpa.counterfactual.augment import AugmentConfig
 from mpa.counterfactual.beam import BeamConfig, beam_search
+from mpa.counterfactual.returns import MAX_TAIL, candidate_returns
 from mpa.errors import FormatError, InputError
 from mpa.policies import features as F
 from mpa.scene.io import read_scene_id
@@ -103,7 +104,8 @@ class GenerateConfig:
     so that the return horizon can grow without the tree. ``states``: where the states come from
     ("expert": the expert log, the beam search over augmentations; "agent": the ``base`` agent's
     own drive, its candidates every ``frame_stride`` steps; beams, depth, lateral_limit,
-    min_step_reward and augment then play no part)."""
+    min_step_reward and augment then play no part). ``tail``: steps of the braking check after
+    the T steps (``mpa.counterfactual.returns``; 0: the paper's T-step returns alone)."""
 
     base: str = "route-follower"
     horizon: int = 5
@@ -119,6 +121,7 @@ class GenerateConfig:
     weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     states: str = "expert"  # "expert": teacher forcing (Algorithm 1); "agent": the agent's own drive
+    tail: int = 0  # braking-tail steps added to every return (mpa.counterfactual.returns; 0: T steps alone)
 
     def __post_init__(self) -> None:
         put = object.__setattr__  # frozen: normalise numpy scalars to plain numbers (stored as JSON)
@@ -156,6 +159,7 @@ class GenerateConfig:
         put(self, "weights", tuple(_real(v, "each principle weight", -1e6, 1e6) for v in w))
         if not isinstance(self.augment, AugmentConfig):
             raise InputError(f"augment must be an AugmentConfig, not {type(self.augment).__name__}")
+        put(self, "tail", _int(self.tail, "braking tail (--tail, steps)", 0, MAX_TAIL))
         if self.states not in STATE_SOURCES:
             raise InputError(f"states (--states) must be one of {', '.join(STATE_SOURCES)}, not {self.states!r}")
 
@@ -398,7 +402,6 @@ def _expert_states(scene, engine, agent, renderer, bev_obs, rng, cfg, states, tr
     the beam search over augmentations of the base agent's plans; appends to the tables."""
     from mpa.policies.dataset import drive_length
 
-    discount = cfg.gamma ** np.arange(cfg.horizon)
     w = np.asarray(cfg.weights, float)
     for t0 in range(0, max(drive_length(scene.ego_log) - 2 * max(cfg.horizon, cfg.beam_depth), 1), cfg.frame_stride):
         start = _state_at(engine, scene, t0)
@@ -429,10 +432,9 @@ def _expert_states(scene, engine, agent, renderer, bev_obs, rng, cfg, states, tr
                 else:
                     states["images"].append(np.zeros((6, *cfg.image_hw, 3), np.uint8))
             # T-step returns of every branch: execute its plan from its parent state
-            forks = beam_states.take(s.parent)
-            _, rewards = engine.rollout_plans(forks, s.plans, steps=cfg.horizon)  # (T, N, 4)
-            rewards = np.transpose(rewards, (1, 0, 2))
-            returns = np.einsum("t,ntp->np", discount, rewards)
+            labels = candidate_returns(engine, beam_states.take(s.parent), s.plans, cfg.horizon, cfg.gamma, cfg.tail)
+            rewards = np.transpose(labels.rewards, (1, 0, 2))  # (N, T, 4)
+            returns = labels.returns
             totals = returns @ w
             best = np.zeros(len(s.parent), np.int64)
             for p in np.unique(s.parent):  # a* of each beam state (argmax over its 21 candidates)
@@ -486,6 +488,8 @@ def _jsonable(cfg: GenerateConfig) -> dict:
     d = asdict(cfg)
     if d["states"] == "expert":  # datasets from before on-policy states were teacher-forced: their settings hold
         del d["states"]
+    if d["tail"] == 0:  # and had no braking tail
+        del d["tail"]
     return json.loads(json.dumps(d, default=list))
 
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mpa.counterfactual.oracle import discounted
+from mpa.counterfactual.returns import candidate_returns
 from mpa.policies import features as F
 from mpa.sim.rewards import Principle, PrincipleWeights
 
@@ -52,8 +52,8 @@ def agent_states(scene, engine, agent, renderer, bev_obs, cfg, states: dict, tra
             plans, modes = candidates_with_base(d.candidates[0], d.base_plan[0])
             _store_state(scene, engine, state, hist, renderer, bev_obs, cfg, states)
             forks = state.take(np.zeros(len(plans), np.int64))
-            final, rewards = engine.rollout_plans(forks, plans, steps=cfg.horizon)  # (T, K, 4)
-            returns = discounted(rewards, cfg.gamma)
+            labels = candidate_returns(engine, forks, plans, cfg.horizon, cfg.gamma, cfg.tail)
+            rewards, returns, final = labels.rewards, labels.returns, labels.final  # rewards (T, K, 4)
             collided = (rewards[:, :, int(Principle.COLLISION)] < 0).any(0)
             best = int(np.argmax(returns @ w))
             n = len(plans)

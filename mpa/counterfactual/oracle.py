@@ -22,25 +22,25 @@ import numpy as np
 
 from mpa.agents.base import Agent, Decision, episode_seeds
 from mpa.counterfactual.augment import augment
+from mpa.counterfactual.returns import candidate_returns
 from mpa.sim.engine import Engine
 from mpa.sim.rewards import PrincipleWeights
 from mpa.sim.state import WorldState
 
 
 def oracle_q(
-    engine: Engine, state: WorldState, plans: np.ndarray, horizon: int = 5, gamma: float = 0.9, world: int = 0
+    engine: Engine,
+    state: WorldState,
+    plans: np.ndarray,
+    horizon: int = 5,
+    gamma: float = 0.9,
+    world: int = 0,
+    tail: int = 0,
 ) -> np.ndarray:
     """(K, 4) discounted sums of the four principle rewards for each plan (K, H, 2), each
-    executed open loop for ``horizon`` steps from world ``world`` of ``state``."""
-    forks = state.fork(world, len(plans))
-    _, rewards = engine.rollout_plans(forks, plans, steps=horizon)  # (T, K, 4)
-    return discounted(rewards, gamma)
-
-
-def discounted(rewards: np.ndarray, gamma: float) -> np.ndarray:
-    """(K, 4) discounted sums over time of rewards (T, K, 4)."""
-    discount = gamma ** np.arange(len(rewards))
-    return np.einsum("t,tkp->kp", discount, rewards)
+    executed open loop for ``horizon`` steps from world ``world`` of ``state`` (then braking on
+    the route for ``tail`` steps: ``mpa.counterfactual.returns``)."""
+    return candidate_returns(engine, state.fork(world, len(plans)), plans, horizon, gamma, tail).returns
 
 
 def rank(q: np.ndarray, weights: np.ndarray, enabled: np.ndarray | None = None) -> np.ndarray:
@@ -52,8 +52,12 @@ def rank(q: np.ndarray, weights: np.ndarray, enabled: np.ndarray | None = None) 
 class OracleAgent(Agent):
     selects = True
 
-    def __init__(self, inner: Agent, horizon: int = 5, gamma: float = 0.9, seed: int = 0, execute: bool = True):
+    def __init__(
+        self, inner: Agent, horizon: int = 5, gamma: float = 0.9, seed: int = 0, execute: bool = True, tail: int = 0
+    ):
+        """``tail``: braking-tail steps after the ``horizon`` plan steps (``mpa.counterfactual.returns``)."""
         self.inner, self.horizon, self.gamma, self.seed, self.execute = inner, horizon, gamma, seed, execute
+        self.tail = tail
         self._seeds: np.ndarray | None = None  # the worlds' episode seeds, set by reset (None: ``seed``)
 
     @property
@@ -89,8 +93,8 @@ class OracleAgent(Agent):
         )
         k = cands.shape[1]
         forks = state.take(np.repeat(np.arange(b), k))
-        _, rewards = engine.rollout_plans(forks, cands.reshape(b * k, *cands.shape[2:]), steps=self.horizon)
-        q_true = discounted(rewards, self.gamma).reshape(b, k, 4)
+        plans = cands.reshape(b * k, *cands.shape[2:])
+        q_true = candidate_returns(engine, forks, plans, self.horizon, self.gamma, self.tail).returns.reshape(b, k, 4)
         w = PrincipleWeights().as_array() if weights is None else np.asarray(weights, float)
         on = np.ones(4, bool) if enabled is None else np.asarray(enabled, bool)
         totals = np.stack([rank(q_true[i], w * self.weight_scale, on & self.enabled) for i in range(b)])

@@ -31,7 +31,7 @@ def family(agent: str) -> tuple[str, str]:
         return "base", agent
     if agent.startswith(MPA_PREFIX):
         return "mpa", agent[len(MPA_PREFIX) :].split("+")[0]
-    if agent.startswith("oracle:"):  # around a base policy, or around an MPA agent (its candidates)
+    if agent.startswith(("oracle:", "oracle-tail:")):  # around a base policy, or around an MPA agent (its candidates)
         inner = agent.split(":", 1)[1]
         return "oracle", family(inner)[1] or inner.split("+")[0]
     return "baseline", ""

@@ -52,6 +52,7 @@ class ReproduceConfig:
     train_adversarial_scenes: int = 20  # train_adversarial scenes added to them (0: none)
     train_scene_dirs: tuple[str, ...] = ()  # these scene folders instead (tests, small runs)
     horizon: int = 5
+    tail: int = 0  # braking-check steps of every return (mpa.counterfactual.returns; 0: T-step returns alone)
     beams: int = 2
     frame_stride: int = 16
     adapter_epochs: int = 60
@@ -151,7 +152,12 @@ def generate_data(out: Path, cfg: ReproduceConfig, say: Callable[[str], None]) -
             dirs = _scene_dirs(cfg)
             say(f"counterfactual data of {base} ({len(dirs)} scenes)")
             gcfg = GenerateConfig(
-                base=base, horizon=cfg.horizon, beams=cfg.beams, frame_stride=cfg.frame_stride, seed=cfg.seed
+                base=base,
+                horizon=cfg.horizon,
+                beams=cfg.beams,
+                frame_stride=cfg.frame_stride,
+                seed=cfg.seed,
+                tail=cfg.tail,
             )
             generate(dirs, folder, gcfg, workers=cfg.workers, make_agent=make_agent, progress=_counter(say, base, dirs))
     return data
@@ -292,7 +298,12 @@ def onpolicy_round(
             agent = f"mpa:{base}{cfg.onpolicy_agent}"
             say(f"on-policy data of {agent} ({len(dirs)} scenes)")
             gcfg = GenerateConfig(
-                base=agent, states="agent", horizon=cfg.horizon, frame_stride=cfg.onpolicy_stride, seed=cfg.seed
+                base=agent,
+                states="agent",
+                horizon=cfg.horizon,
+                frame_stride=cfg.onpolicy_stride,
+                seed=cfg.seed,
+                tail=cfg.tail,
             )
             generate(dirs, folder, gcfg, workers=cfg.workers, make_agent=maker, progress=_counter(say, agent, dirs))
     both = tuple(str(data[b]) for b in cfg.bases) + tuple(map(str, onpolicy))

@@ -1,0 +1,83 @@
+"""The returns a candidate plan is labelled with: its plan executed open loop for T steps from a
+forked world, then, optionally, a braking tail that tells whether the state it reached is doomed.
+
+Why a tail: HUGSIM's ego brakes at most 2 m/s^2, so stopping from the towns' 13.9 m/s takes 7 s
+and 48 m, while the paper's T = 5 steps look 1.25 s ahead. A plan that speeds towards a queue is
+collision-free for those 1.25 s and doomed after them, and its T-step return ranks it first
+(route progress pays for speed). Measured on the states ``mpa:ltf+paper`` visits, that is how it
+fails (docs/method.md). The tail continues each world after its T plan steps with a fixed
+fallback: brake as hard as the vehicle can along the reference route, for ``tail`` more steps.
+If the fallback collides (or leaves the drivable area), no braking saves the state the plan
+reached, and the plan's collision return gets one colliding step at T: ``-gamma^T``. Nothing
+else of the tail is added (its progress is the fallback's, not the plan's), so the other
+principles keep the paper's T-step returns, and a doomed plan costs ``w_collision * gamma^T``:
+with T = 5 and the default weight 20, 11.8, more than a 1.25 s plan can gain in progress up to
+11.5 m/s (``mpa.sim.rewards.progress_bound``: 1.02 per m/s).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mpa.errors import InputError
+from mpa.sim.engine import Engine
+from mpa.sim.rewards import Principle
+from mpa.sim.state import WorldState
+
+MAX_TAIL = 200  # steps: an episode's length
+BRAKING_TAIL = 28  # steps (7 s): braking at 2 m/s^2 stops the ego from the towns' 13.9 m/s
+
+
+@dataclass(frozen=True)
+class CandidateReturns:
+    """final: the worlds after the T plan steps (before the tail); rewards (T, N, 4): the plan's
+    steps; tail_rewards (tail, N, 4): the fallback's; doomed (N,): the fallback collided;
+    returns (N, 4): the T-step discounted returns, the collision column with ``-gamma^T`` where
+    doomed."""
+
+    final: WorldState
+    rewards: np.ndarray
+    tail_rewards: np.ndarray
+    doomed: np.ndarray
+    returns: np.ndarray
+
+
+def braking_plans(engine: Engine, state: WorldState) -> np.ndarray:
+    """(B, H, 2) ego-frame plans that stop each world as fast as its vehicle can, on the
+    reference route: waypoint k at the distance braking at ``min_accel`` covers in k plan
+    steps from the current speed, along the route from the ego's projection on it."""
+    from mpa.geometry import polyline_interp, polyline_project, world_to_ego
+
+    cfg = engine.config
+    decel = -cfg.vehicle.min_accel
+    v = np.maximum(state.ego[:, 3], 0.0)[:, None]
+    t = np.arange(1, cfg.plan_horizon + 1) * cfg.plan_dt
+    stop = v / decel
+    travelled = np.where(t < stop, v * t - 0.5 * decel * t**2, v**2 / (2 * decel))  # (B, H)
+    s0, _, _ = polyline_project(state.ego[:, :2], engine.ctx.route, engine.ctx.route_cum)
+    points, _ = polyline_interp(engine.ctx.route, engine.ctx.route_cum, s0[:, None] + travelled)
+    return world_to_ego(points, state.ego_pose)
+
+
+def candidate_returns(
+    engine: Engine, forks: WorldState, plans: np.ndarray, horizon: int, gamma: float, tail: int = 0
+) -> CandidateReturns:
+    """Each world of ``forks`` follows its plan (N, H, 2) for ``horizon`` steps, then brakes on
+    the route for ``tail`` steps (0: the paper's T-step return alone)."""
+    if not 0 <= int(tail) <= MAX_TAIL:
+        raise InputError(f"the braking tail must be 0..{MAX_TAIL} steps, not {tail}")
+    final, rewards = engine.rollout_plans(forks, plans, steps=horizon)  # (T, N, 4)
+    state, tail_rewards = final, []
+    for _ in range(int(tail)):  # a loop over time; the worlds step as one batch
+        if state.done.all():  # finished worlds earn nothing more
+            tail_rewards.append(np.zeros_like(rewards[0]))
+            continue
+        state, out = engine.step_plans(state, braking_plans(engine, state))
+        tail_rewards.append(out.rewards)
+    tail_rewards = np.stack(tail_rewards) if tail_rewards else np.zeros((0, *rewards.shape[1:]))
+    doomed = (tail_rewards[:, :, Principle.COLLISION] < 0).any(0)
+    returns = np.einsum("t,tkp->kp", gamma ** np.arange(len(rewards)), rewards)
+    returns[:, Principle.COLLISION] -= gamma ** len(rewards) * doomed
+    return CandidateReturns(final, rewards, tail_rewards, doomed, returns)
