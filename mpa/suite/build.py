@@ -37,8 +37,8 @@ PRESETS = {
         "in_domain": 20,
         "unseen": 30,
         "safety_critical": 30,
-        "validation": 6,
-        "validation_adversarial": 5,
+        "validation": 12,
+        "validation_adversarial": 10,
     },
     "paper": {
         "train": 290,
