@@ -268,6 +268,20 @@ def _checkpoint_out(target: Path) -> Path:
     return target
 
 
+def _weights(text: str, option: str = "--weights") -> tuple[float, float, float, float]:
+    """ROUTE,DIST,COLLISION,SPEED: 4 comma-separated finite non-negative numbers."""
+    from mpa.sim.rewards import check_weights
+
+    try:
+        numbers = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise MPAError(f"{option} must be 4 comma-separated numbers route,dist,collision,speed, got {text!r}") from None
+    return check_weights(numbers, option)
+
+
+A_STAR_WEIGHTS_HELP = "principle weights route,dist,collision,speed that choose each state's a* (select with the same)"
+
+
 def _positive(value: float, option: str) -> float:
     if not (math.isfinite(value) and value > 0):
         raise MPAError(f"{option} must be a positive finite number, got {value!r}")
@@ -303,6 +317,7 @@ def train_adapter_cmd(
     scheduler: str = typer.Option("ddim", help="sampling scheduler: ddim or ddpm"),
     inference_steps: int = typer.Option(10, min=1, max=1000, help="denoising steps at sampling"),
     device: str = typer.Option("auto", help="auto (CUDA when present), cpu or cuda; torchrun for several GPUs"),
+    weights: str = typer.Option("1,1,20,1", help=A_STAR_WEIGHTS_HELP),
     seed: int = typer.Option(0, min=0, max=MAX_SEED, help="random seed"),
 ) -> None:
     """Train the diffusion residual adapter of a base policy (min-over-modes DDPM loss)."""
@@ -317,13 +332,16 @@ def train_adapter_cmd(
         check_name(name, "base policy name")
         target = _checkpoint_out(out or _method_assets() / f"adapter-{name}")
         cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=_positive(lr, "--lr"), seed=seed)
+        a_star = _weights(weights)
         acfg = AdapterConfig(
             base=name, diffusion=DiffusionConfig(modes=modes, scheduler=scheduler, inference_steps=inference_steps)
         )
     except MPAError as exc:
         _fail(exc)
     info = _train_run(
-        f"adapter ({name})", epochs, lambda p: train_adapter(base, data, target, cfg, acfg, progress=p, device=device)
+        f"adapter ({name})",
+        epochs,
+        lambda p: train_adapter(base, data, target, cfg, acfg, progress=p, weights=a_star, device=device),
     )
     typer.echo(json.dumps({"checkpoint": str(target), "epochs": info["epochs_run"], "last": info["history"][-1]}))
 
@@ -372,6 +390,7 @@ def train_baseline_cmd(
     batch_size: int = typer.Option(32, min=1, max=65_536, help="batch size"),
     lr: float = typer.Option(1e-3, help="learning rate"),
     device: str = typer.Option("auto", help="auto (CUDA when present), cpu or cuda; torchrun for several GPUs"),
+    weights: str = typer.Option("1,1,20,1", help=A_STAR_WEIGHTS_HELP),
     seed: int = typer.Option(0, min=0, max=MAX_SEED, help="random seed"),
 ) -> None:
     """Train a baseline on the counterfactual data."""
@@ -384,9 +403,12 @@ def train_baseline_cmd(
     try:
         target = _checkpoint_out(out or _policy_assets() / name)
         cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=_positive(lr, "--lr"), seed=seed)
+        a_star = _weights(weights)
     except MPAError as exc:
         _fail(exc)
-    info = _train_run(name, epochs, lambda p: train_baseline(name, data, target, cfg, progress=p, device=device))
+    info = _train_run(
+        name, epochs, lambda p: train_baseline(name, data, target, cfg, progress=p, weights=a_star, device=device)
+    )
     typer.echo(json.dumps({"checkpoint": str(target), "epochs": info["epochs_run"]}))
 
 
@@ -510,12 +532,7 @@ def sim_run(
     from mpa.storage.outputs import claim_output
 
     try:
-        try:
-            w = tuple(float(x) for x in weights.split(","))
-        except ValueError as exc:
-            raise MPAError(f"--weights must be 4 comma-separated numbers, got {weights!r}") from exc
-        if len(w) != 4 or not all(math.isfinite(x) and x >= 0 for x in w):
-            raise MPAError(f"--weights must be 4 comma-separated finite non-negative numbers, got {weights!r}")
+        w = _weights(weights)
         if select not in ("base", "oracle"):
             raise MPAError(f"--select must be base or oracle, not {select!r}")
         check_name(agent, "agent name")
@@ -1008,6 +1025,9 @@ def reproduce_cmd(
     tail: int = typer.Option(
         0, min=0, max=200, help="braking-check steps of every return (a doomed plan counts a collision; 0: off)"
     ),
+    weights: str = typer.Option(
+        "1,1,20,1", help="principle weights route,dist,collision,speed of a* and of mpa:BASE+paper's selection"
+    ),
     adapter_epochs: int = typer.Option(60, min=1, max=100_000, help="adapter epochs"),
     value_epochs: int = typer.Option(8, min=1, max=100_000, help="Q model epochs"),
     baseline_epochs: int = typer.Option(20, min=1, max=100_000, help="baseline epochs"),
@@ -1041,6 +1061,7 @@ def reproduce_cmd(
                 train_adversarial_scenes=train_adversarial_scenes,
                 onpolicy=onpolicy,
                 tail=tail,
+                weights=_weights(weights),
                 adapter_epochs=adapter_epochs,
                 value_epochs=value_epochs,
                 baseline_epochs=baseline_epochs,

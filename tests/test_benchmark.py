@@ -80,3 +80,22 @@ def test_the_mpa_rows_run_once_per_training_seed():
     for bad in ((), (-1,), (100,)):
         with pytest.raises(InputError, match="training seeds"):
             BenchmarkConfig(training_seeds=bad)
+
+
+def test_the_paper_rows_select_with_the_runs_weights():
+    """Every +paper row (main and ablations) carries the weights its a* was chosen with; the
+    validated selection replaces the default row without its weights repeated; rows of other
+    weightings (the default, the oracle) stay as they are."""
+    from mpa.evaluation.benchmark import part_agents
+
+    cfg = BenchmarkConfig(weights=(0.25, 1.0, 20.0, 1.0), selection="+paper+route=0.25+value=value-dagger")
+    main = part_agents("main", cfg)
+    assert "mpa:ltf+paper+route=0.25" in main and "mpa:ltf+paper" not in main
+    assert "mpa:ltf+paper+route=0.25+value=value-dagger" in main  # the chosen variant, weights once
+    assert "oracle:mpa:ltf+route=1" in main and "ltf" in main
+    ablations = part_agents("ablations", cfg)
+    assert "mpa:vad+paper+route=0.25+no-collision" in ablations
+    assert all("+paper+route=0.25" in a for a in ablations if "+paper" in a)
+    assert part_agents("main", BenchmarkConfig()) == [*main_agents()]  # the defaults: the preset itself
+    with pytest.raises(InputError, match="benchmark weights"):
+        BenchmarkConfig(weights=(1.0, float("nan"), 20.0, 1.0))

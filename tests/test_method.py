@@ -313,6 +313,25 @@ def test_driver_scores_with_the_agents_own_weight_multipliers(engine_state):
     np.testing.assert_allclose(view.totals, driver.score(table))  # the viewer re-ranks as the agent ranked
 
 
+@pytest.mark.parametrize(
+    "weights", [(1.0, 1.0, 20.0, 1.0), (0.25, 1.0, 20.0, 1.0), (1.0, 3.0, 1.0 / 3.0, 0.7), (0.0, 1.0, 30.0, 2.0)]
+)
+def test_paper_weights_make_the_paper_configuration_select_with_those_weights(weights):
+    """``paper_weights`` round trip: the runner's default selection weights times the agent's
+    multipliers parsed back from the name are exactly the weights asked for."""
+    from mpa.method.agent import paper_weights
+    from mpa.sim.rewards import PrincipleWeights
+
+    name = paper_weights("mpa:ltf+paper+no-dist+value=value-dagger", weights)
+    cfg = MPAConfig.parse(name)
+    assert np.array_equal(np.asarray(cfg.weights) * PrincipleWeights().as_array(), np.asarray(weights))
+    assert not cfg.enabled[1] and cfg.value_name == "value-dagger" and cfg.margin is None  # the rest stays
+    assert paper_weights("mpa:ltf+paper", PrincipleWeights.default_tuple()) == "mpa:ltf+paper"
+    assert paper_weights("mpa:ltf+margin=3", weights) == "mpa:ltf+margin=3"  # not the paper's: its own weighting
+    with pytest.raises(InputError, match="not all 0"):
+        paper_weights("mpa:ltf+paper", (0, 0, 0, 0))
+
+
 def test_decisions_are_deterministic_for_a_seed(engine_state):
     eng, st = engine_state
     a, b, c = _agent(seed=0), _agent(seed=0), _agent(seed=1)

@@ -159,3 +159,46 @@ def test_stored_base_plans_come_from_each_beams_own_state_and_history(cf_data):
     err = np.abs(pred - d["base_plan"]).max((1, 2))
     assert len(err) > 20 and np.all(err < 0.3), np.sort(err)[-5:]
     assert d["depth"].max() >= 1  # beams beyond the first step are covered
+
+
+def test_the_adapter_learns_the_a_star_of_its_weights_and_records_them(cf_data, tmp_path):
+    """a* follows the given principle weights: the adapter's residual normalizer is the mean of
+    (a* - base plan) over the states with a safe candidate; which states those are does not
+    depend on the weights, so between two weightings the base plans cancel and the normalizers
+    differ by the difference of the mean a*, computed here by brute force over each state's
+    stored candidates. The checkpoint records the weights."""
+    from mpa.method.checkpoint import load_model
+    from mpa.method.data import load_counterfactual
+
+    data = load_counterfactual([cf_data])
+    res_mean, best_mean = {}, {}
+    for w in ((1.0, 1.0, 20.0, 1.0), (0.0, 1.0, 20.0, 1.0)):
+        out = tmp_path / f"adapter-{w[0]}"
+        info = train_adapter_once(cf_data, out, w)
+        assert info["a_star_weights"] == list(w)
+        assert json.loads((out / "config.json").read_text())["training"]["a_star_weights"] == list(w)
+        chosen = []
+        for state in np.unique(data["state"]):
+            rows = np.flatnonzero(data["state"] == state)
+            safe = [r for r in rows if not data["collided"][r] and data["returns"][r, 2] >= 0]
+            if safe:
+                chosen.append(data["plan"][max(safe, key=lambda r: float(data["returns"][r] @ np.asarray(w)))])
+        assert info["states"] == len(chosen)
+        res_mean[w[0]] = load_model(out, "adapter", device="cpu").res_mean.numpy()
+        best_mean[w[0]] = np.mean(chosen, 0)
+    assert not np.allclose(best_mean[1.0], best_mean[0.0], atol=0.1)  # the two weightings choose other a*
+    np.testing.assert_allclose(res_mean[1.0] - res_mean[0.0], best_mean[1.0] - best_mean[0.0], atol=1e-3)
+
+
+def train_adapter_once(cf_data, out, weights):
+    from mpa.method.train import train_adapter
+
+    return train_adapter("ad-mlp", [cf_data], out, TrainConfig(epochs=1, batch_size=16), weights=weights, device="cpu")
+
+
+@pytest.mark.parametrize("bad", ["1,1,20", "1,x,20,1", "1,-1,20,1", "0,0,0,0", "1,nan,20,1"])
+def test_a_star_weights_on_the_command_line_are_checked(tmp_path, bad):
+    for cmd in (["train", "adapter", "ad-mlp"], ["train", "baseline", "bc-safe"]):
+        r = CliRunner().invoke(app, [*cmd, "--data", str(tmp_path), "--weights", bad, "--out", str(tmp_path / "m")])
+        assert r.exit_code == 2 and "--weights" in r.output, r.output
+        assert not (tmp_path / "m").exists()

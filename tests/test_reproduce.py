@@ -7,6 +7,7 @@ import hashlib
 import json
 from dataclasses import replace
 
+import numpy as np
 import pytest
 
 from mpa.errors import InputError
@@ -117,3 +118,53 @@ def test_reproduce_refuses_validation_scenes_in_the_benchmark(tmp_path):
         quick_config(bases=("uniad",))
     with pytest.raises(InputError, match="unknown step"):
         reproduce(tmp_path / "other", quick_config(train_scene_dirs=(STRAIGHT,)), [], until="tables")
+
+
+def test_one_weighting_chooses_a_star_and_the_paper_configurations_selection(tmp_path):
+    """``weights``: every adapter and policy baseline trains on the a* of those weights, and
+    every +paper agent of the run (on-policy round, selection candidates) selects with them;
+    a run goes on only with the weights it was made with."""
+    from mpa.evaluation.reproduce import _check_resume, candidates, train_jobs
+    from mpa.method.agent import MPAConfig
+
+    w = (0.25, 1.0, 30.0, 1.0)
+    cfg = quick_config(bases=("ltf",), baselines=("bc-safe",), train_scene_dirs=(STRAIGHT,), weights=w)
+    jobs = train_jobs(cfg, {"ltf": tmp_path / "data"})
+    assert {j.weights for j in jobs if j.kind in ("adapter", "baseline")} == {w}
+    paper = [c for c in candidates(cfg) if "+paper" in c]
+    assert paper and all(c.startswith("+paper+route=0.25+collision=1.5") for c in paper)
+    for c in paper:
+        parsed = MPAConfig.parse(f"mpa:ltf{c}")
+        assert tuple(np.asarray(parsed.weights) * (1, 1, 20, 1)) == w
+    assert "" in candidates(cfg)  # the code's default keeps its own weighting
+    # resuming: the same weights go on, others are refused naming the file and field
+    path = tmp_path / "reproduce.json"
+    from dataclasses import asdict
+
+    written = json.loads(json.dumps(asdict(cfg)))  # as reproduce writes it
+    path.write_text(json.dumps(written))
+    _check_resume(path, cfg)
+    with pytest.raises(InputError, match=r"reproduce.json: field 'weights'"):
+        _check_resume(path, replace(cfg, weights=(1.0, 1.0, 20.0, 1.0)))
+    with pytest.raises(InputError, match=r"field 'tail'"):
+        _check_resume(path, replace(cfg, tail=28))
+    del written["weights"]  # a run from before the knob: made with the default weights
+    path.write_text(json.dumps(written))
+    _check_resume(path, replace(cfg, weights=(1.0, 1.0, 20.0, 1.0)))
+    with pytest.raises(InputError, match=r"field 'weights'"):
+        _check_resume(path, cfg)
+    with pytest.raises(InputError, match="not all 0"):
+        quick_config(weights=(0, 0, 0, 0))
+    with pytest.raises(InputError, match="reproduce weights"):
+        quick_config(weights=(1, 1, 20))
+
+
+def test_reproduce_refuses_bad_weights_before_writing(tmp_path):
+    from typer.testing import CliRunner
+
+    from mpa.cli import app
+
+    for bad in ("1,1,20", "1,1,20,-1", "a,b,c,d"):
+        r = CliRunner().invoke(app, ["reproduce", "--out", str(tmp_path / "run"), "--weights", bad])
+        assert r.exit_code == 2 and "--weights" in r.output, r.output
+        assert not (tmp_path / "run").exists()

@@ -19,6 +19,7 @@ from pathlib import Path
 from mpa.errors import InputError
 from mpa.evaluation.run import DEFAULT_BATCH
 from mpa.registry import BASE_POLICIES as BASES
+from mpa.sim.rewards import PrincipleWeights, check_weights
 
 PARTS = ("main", "ablations", "samples", "guidance", "modes", "steps")
 
@@ -41,6 +42,8 @@ class BenchmarkConfig:
     train_scenes: int = 0
     models: tuple[str, ...] = ()  # checkpoint folders searched before assets/ (`mpa reproduce`'s)
     selection: str = ""  # the validated MPA options: the main table's default rows are mpa:BASE+this
+    # the principle weights of the +paper rows' selection (those their adapters' a* was chosen with)
+    weights: tuple[float, float, float, float] = PrincipleWeights.default_tuple()
     training_seeds: tuple[int, ...] = (0,)  # the main table's MPA rows: each trained model set (+train_seed=N)
     training_bases: tuple[str, ...] = BASES  # the bases whose MPA rows run per training seed
     committed: str = ""  # a folder of PART.csv (episodes.csv of earlier sessions) whose episodes count as run
@@ -50,10 +53,27 @@ class BenchmarkConfig:
         unknown = [p for p in self.parts if p not in PARTS]
         if unknown:
             raise InputError(f"unknown benchmark parts {unknown}; known: {', '.join(PARTS)}")
+        object.__setattr__(self, "weights", check_weights(self.weights, "benchmark weights"))
         from mpa.method.agent import MAX_TRAIN_SEED
 
         if not self.training_seeds or not all(0 <= n <= MAX_TRAIN_SEED for n in self.training_seeds):
             raise InputError(f"benchmark training seeds must be 0..{MAX_TRAIN_SEED}, got {list(self.training_seeds)}")
+
+
+def part_agents(part: str, cfg: BenchmarkConfig) -> list[str]:
+    """The agents of a table: the preset's, the validated variant in place of the code's default
+    MPA row (main), the +paper rows selecting with ``cfg.weights``, the main table's MPA rows
+    once per training seed."""
+    from mpa.evaluation.presets import PRESETS
+    from mpa.method.agent import paper_weights
+
+    agents = list(PRESETS[part]["agents"]())
+    if part == "main" and cfg.selection:  # the validated variant replaces the code's default row
+        agents = [a + cfg.selection if a in (f"mpa:{b}" for b in BASES) else a for a in agents]
+    agents = list(dict.fromkeys(paper_weights(a, cfg.weights) for a in agents))
+    if part == "main":
+        agents = with_training_seeds(agents, cfg.training_seeds, cfg.training_bases)
+    return agents
 
 
 def _split_scenes(scenes: list[tuple[str, str, str]], splits, limit: int = 0) -> list[tuple[str, str, str]]:
@@ -104,12 +124,8 @@ def run_benchmark(out: Path, scenes: list[tuple[str, str, str]], cfg: BenchmarkC
         if part not in cfg.parts:
             continue
         p = PRESETS[part]
-        agents = list(p["agents"]())
-        if part == "main" and cfg.selection:  # the validated variant replaces the code's default row
-            agents = list(dict.fromkeys(a + cfg.selection if a in (f"mpa:{b}" for b in BASES) else a for a in agents))
+        agents = part_agents(part, cfg)
         chosen = _split_scenes(scenes, p["splits"], cfg.ablation_limit if part == "ablations" else 0)
-        if part == "main":
-            agents = with_training_seeds(agents, cfg.training_seeds, cfg.training_bases)
         if not chosen:
             raise InputError(f"benchmark part {part!r}: no scenes of the splits {', '.join(p['splits'])}")
         seeds = list(cfg.seeds if part == "main" else cfg.ablation_seeds)

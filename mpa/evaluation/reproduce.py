@@ -35,6 +35,7 @@ from pathlib import Path
 from mpa.errors import InputError
 from mpa.evaluation.benchmark import BenchmarkConfig
 from mpa.registry import BASE_POLICIES, BASELINES
+from mpa.sim.rewards import PrincipleWeights, check_weights
 
 # the MPA variants the validation chooses between (options appended to mpa:BASE): the code's
 # default (no progress term, margin 1), the paper's configuration, and other margins
@@ -53,6 +54,9 @@ class ReproduceConfig:
     train_scene_dirs: tuple[str, ...] = ()  # these scene folders instead (tests, small runs)
     horizon: int = 5
     tail: int = 0  # braking-check steps of every return (mpa.counterfactual.returns; 0: T-step returns alone)
+    # the principle weights (route, dist, collision, speed) of a* (the adapters' and the policy
+    # baselines' target) and of the paper configuration's selection: one knob, as the paper has it
+    weights: tuple[float, float, float, float] = PrincipleWeights.default_tuple()
     beams: int = 2
     frame_stride: int = 16
     adapter_epochs: int = 60
@@ -76,6 +80,7 @@ class ReproduceConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "weights", check_weights(self.weights, "reproduce weights"))
         unknown = [b for b in self.bases if b not in BASE_POLICIES]
         if unknown:
             raise InputError(f"unknown base policies {unknown}; known: {', '.join(BASE_POLICIES)}")
@@ -187,6 +192,11 @@ class TrainJob:
     base: str = ""
     collision_weight: float = 0.0
     lr: float = 1e-3
+    weights: tuple[float, ...] = PrincipleWeights.default_tuple()  # a*'s (adapters, policy baselines)
+
+
+def _baseline_lr(name: str) -> float:
+    return 1e-3 if name == "diffusion" else 1e-4  # diffusion trains from scratch
 
 
 def train_jobs(cfg: ReproduceConfig, data: dict[str, Path]) -> list[TrainJob]:
@@ -195,13 +205,13 @@ def train_jobs(cfg: ReproduceConfig, data: dict[str, Path]) -> list[TrainJob]:
     every = tuple(str(data[b]) for b in cfg.bases)
     jobs = value_jobs(cfg, "value", every)
     jobs += [
-        TrainJob("adapter", n, (str(data[b]),), cfg.adapter_epochs, 64, cfg.seed + i, base=b)
+        TrainJob("adapter", n, (str(data[b]),), cfg.adapter_epochs, 64, cfg.seed + i, base=b, weights=cfg.weights)
         for i in range(cfg.members)  # every base's first adapter first
         for b in cfg.bases
         for n in adapter_names(cfg, b)[i : i + 1]
     ]
     jobs += [  # the policy baselines fine-tune a base policy: a tenth of the from-scratch rate
-        TrainJob("baseline", n, every, cfg.baseline_epochs, 32, cfg.seed, lr=1e-3 if n == "diffusion" else 1e-4)
+        TrainJob("baseline", n, every, cfg.baseline_epochs, 32, cfg.seed, lr=_baseline_lr(n), weights=cfg.weights)
         for n in cfg.baselines
     ]
     return jobs
@@ -234,11 +244,11 @@ def run_train_job(job: TrainJob, models: str) -> str:
     tcfg = TrainConfig(epochs=job.epochs, batch_size=job.batch_size, lr=job.lr, seed=job.seed)
     data = [Path(d) for d in job.data]
     if job.kind == "adapter":
-        train_adapter(job.base, data, out, tcfg, device="cpu")
+        train_adapter(job.base, data, out, tcfg, weights=job.weights, device="cpu")
     elif job.kind == "value":
         train_value(data, out, tcfg, collision_weight=job.collision_weight, device="cpu")
     else:
-        train_baseline(job.name, data, out, tcfg, device="cpu")
+        train_baseline(job.name, data, out, tcfg, weights=job.weights, device="cpu")
     return job.name
 
 
@@ -266,12 +276,15 @@ def adapter_names(cfg: ReproduceConfig, base: str) -> list[str]:
 
 def candidates(cfg: ReproduceConfig) -> tuple[str, ...]:
     """The selection's candidates, with the pessimistic ensemble where the members exist, and
-    with the on-policy Q model (``value=value-dagger``) in the default and the paper's form."""
+    with the on-policy Q model (``value=value-dagger``) in the default and the paper's form.
+    The paper-configuration candidates select with the run's weights (``paper_weights``)."""
+    from mpa.method.agent import paper_weights
+
     extra = (f"+ensemble={cfg.members}+pessimism=1",) if cfg.members > 1 else ()
     if cfg.onpolicy:
         dagger = f"+value={DAGGER_VALUE}"
         extra += (dagger, f"+paper{dagger}") + tuple(f"{e}{dagger}" for e in extra)
-    return tuple(dict.fromkeys((*cfg.selection_candidates, *extra)))
+    return tuple(dict.fromkeys(paper_weights(o, cfg.weights) for o in (*cfg.selection_candidates, *extra)))
 
 
 def onpolicy_round(
@@ -283,6 +296,7 @@ def onpolicy_round(
     import functools
 
     from mpa.counterfactual.generate import GenerateConfig, generate
+    from mpa.method.agent import paper_weights
     from mpa.registry import make_agent
 
     names = value_names(cfg, DAGGER_VALUE)
@@ -295,7 +309,7 @@ def onpolicy_round(
         onpolicy.append(folder)
         if not (folder / "manifest.json").is_file():
             dirs = _scene_dirs(cfg)
-            agent = f"mpa:{base}{cfg.onpolicy_agent}"
+            agent = paper_weights(f"mpa:{base}{cfg.onpolicy_agent}", cfg.weights)
             say(f"on-policy data of {agent} ({len(dirs)} scenes)")
             gcfg = GenerateConfig(
                 base=agent,
@@ -377,6 +391,26 @@ def select(out: Path, cfg: ReproduceConfig, models: Path, say: Callable[[str], N
     return result
 
 
+# the settings every dataset and model of a run depends on: a run goes on only with the same ones
+FROZEN_SETTINGS = ("horizon", "tail", "beams", "frame_stride", "weights", "seed")
+
+
+def _check_resume(path: Path, cfg: ReproduceConfig) -> None:
+    """Refuse to go on with a run made with other data or a* settings (its finished parts would
+    mix with new ones). Settings a run's file predates count as their defaults."""
+    from mpa.storage.jsonfile import read_json
+
+    if not path.is_file():
+        return
+    old = read_json(path, "reproduce configuration", kind=dict)
+    # both as the file holds them (tuples as lists)
+    defaults, current = (json.loads(json.dumps(asdict(c))) for c in (ReproduceConfig(), cfg))
+    for key in FROZEN_SETTINGS:
+        before, now = old.get(key, defaults[key]), current[key]
+        if before != now:
+            raise InputError(f"{path}: field {key!r}: this run was made with {before!r}, not {now!r}; use a new --out")
+
+
 def reproduce(
     out: Path,
     cfg: ReproduceConfig,
@@ -397,6 +431,7 @@ def reproduce(
     out = claim_output(Path(out), "mpa reproduce", legacy=("reproduce.json",))
     if any(s[2] == "validation" for s in benchmark_scenes):
         raise InputError("the benchmark's scenes must not include the validation split")
+    _check_resume(out / "reproduce.json", cfg)
     write_text(out / "reproduce.json", json.dumps(asdict(cfg), indent=1, default=list))
     data = generate_data(out, cfg, say)
     reached: dict = {"data": {b: str(p) for b, p in data.items()}}
@@ -416,6 +451,7 @@ def reproduce(
     say(f"selection frozen: mpa:BASE{selection['chosen']}; the benchmark")
     bench = replace(
         cfg.benchmark,
+        weights=cfg.weights,
         models=(str(models),),
         selection=selection["chosen"],
         training_seeds=tuple(range(cfg.members)),

@@ -39,7 +39,7 @@ from mpa.agents.base import Agent, Decision, episode_seeds
 from mpa.errors import InputError
 from mpa.policies.agent import PolicyAgent
 from mpa.policies.models import POLICY_NAMES
-from mpa.sim.rewards import PRINCIPLE_NAMES
+from mpa.sim.rewards import PRINCIPLE_NAMES, PrincipleWeights, check_weights
 
 
 def method_assets() -> Path:
@@ -175,6 +175,29 @@ class MPAConfig:
         if self.train_seed and self.ensemble == 1:
             return [member_name(self.value_name, self.train_seed)]
         return [member_name(self.value_name, i) for i in range(self.ensemble)]
+
+
+def weight_options(weights) -> str:
+    """The options that make ``mpa:BASE+paper`` select with the principle ``weights`` (route,
+    dist, collision, speed) where the caller passes the default ones (the episode runner's
+    1 / 1 / 20 / 1): each weight as a multiplier of its default, '' for the defaults. They go
+    after ``+paper``, which resets the multipliers to 1."""
+    w = check_weights(weights)
+    default = PrincipleWeights.default_tuple()
+    return "".join(f"+{n}={x / d!r}" for n, x, d in zip(PRINCIPLE_NAMES, w, default) if x != d)
+
+
+def paper_weights(name: str, weights) -> str:
+    """An agent name (or options) with ``weight_options(weights)`` right after ``+paper``, so the
+    paper's configuration selects with the weights its a* was chosen with; names without
+    ``+paper`` keep their own weighting. Idempotent."""
+    if "+paper" not in name:
+        return name
+    head, _, rest = name.partition("+paper")
+    options = weight_options(weights)
+    if rest.startswith(options):  # already there: the same name again
+        return name
+    return f"{head}+paper{options}{rest}"
 
 
 def member_name(name: str, index: int) -> str:

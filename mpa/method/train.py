@@ -16,7 +16,7 @@ from mpa.method.baselines import BASELINES, DiffusionPlanner, DiffusionPlannerCo
 from mpa.method.checkpoint import save_model
 from mpa.method.data import batched, load_counterfactual, per_state
 from mpa.method.qmodel import QConfig, QModel
-from mpa.sim.rewards import PrincipleWeights
+from mpa.sim.rewards import PrincipleWeights, check_weights
 from mpa.training import TrainConfig, fit, is_main_process, loss_curve_png
 
 
@@ -51,13 +51,16 @@ def train_adapter(
     device: str = "auto",
 ) -> dict:
     """The residual adapter of one base policy, on the states whose best candidate a* (largest
-    weighted return among the non-colliding stored candidates; default weights) exists.
+    weighted return among the non-colliding stored candidates) exists. ``weights``: the
+    principle weights of that choice (default 1 / 1 / 20 / 1; recorded in the checkpoint), the
+    same the agent is to select with.
     The frozen base policy gives the scene encoding and the base plan (recomputed from the
     stored features, exactly as at deployment)."""
     start = time.time()
     torch.manual_seed(cfg.seed)
     data = load_counterfactual(data_dirs)
-    table = per_state(data, PrincipleWeights().as_array() if weights is None else weights)
+    weights = check_weights(PrincipleWeights.default_tuple() if weights is None else weights, "a* weights")
+    table = per_state(data, np.asarray(weights))
     keep = np.flatnonzero(table["best_safe"])
     if len(keep) < 2:
         raise InputError(f"{', '.join(map(str, data_dirs))}: fewer than 2 states with a safe best candidate")
@@ -85,7 +88,13 @@ def train_adapter(
         progress=progress,
         device=device,
     )
-    extra = {"base": str(folder), "data": [str(d) for d in data_dirs], "states": int(len(keep)), "config": cfg.__dict__}
+    extra = {
+        "base": str(folder),
+        "data": [str(d) for d in data_dirs],
+        "states": int(len(keep)),
+        "config": cfg.__dict__,
+        "a_star_weights": list(weights),  # the principle weights that chose each state's a*
+    }
     return _finish(model, out, history, f"adapter ({policy.cfg.name})", extra, start)
 
 
@@ -166,11 +175,18 @@ def train_baseline(
     start = time.time()
     torch.manual_seed(cfg.seed)
     data = load_counterfactual(data_dirs)
-    table = per_state(data, PrincipleWeights().as_array() if weights is None else weights)
+    weights = check_weights(PrincipleWeights.default_tuple() if weights is None else weights, "a* weights")
+    table = per_state(data, np.asarray(weights))
     keep = np.flatnonzero(table["best_safe"] if name != "ad-mlp-cf" else table["has_transitions"])
     images, ego, best = data["state_images"][keep], data["state_features"][keep], table["best"][keep]
     hw = tuple(images.shape[2:4])
-    extra = {"data": [str(d) for d in data_dirs], "states": int(len(keep)), "config": cfg.__dict__, "baseline": name}
+    extra = {
+        "data": [str(d) for d in data_dirs],
+        "states": int(len(keep)),
+        "config": cfg.__dict__,
+        "baseline": name,
+        "a_star_weights": list(weights),
+    }
     if name == "diffusion":
         model = DiffusionPlanner(DiffusionPlannerConfig(image_hw=hw, seed=cfg.seed))
         model.set_normalizer(ego, best)

@@ -8,6 +8,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mpa.errors import InputError
+
 
 class Principle(enum.IntEnum):
     ROUTE = 0
@@ -38,6 +40,20 @@ class PrincipleWeights:
 
     def as_array(self) -> np.ndarray:
         return np.array([self.route, self.dist, self.collision, self.speed])
+
+
+def check_weights(weights, what: str = "principle weights") -> tuple[float, float, float, float]:
+    """4 finite non-negative numbers (route, dist, collision, speed), not all zero, as a tuple;
+    anything else is an InputError naming ``what``."""
+    try:
+        w = tuple(float(x) for x in weights)
+    except (TypeError, ValueError):
+        raise InputError(f"{what} must be 4 numbers (route, dist, collision, speed), got {weights!r}") from None
+    if len(w) != 4 or not all(np.isfinite(w)) or min(w) < 0 or max(w) == 0:
+        raise InputError(
+            f"{what} must be 4 finite non-negative numbers, not all 0 (route, dist, collision, speed), got {weights!r}"
+        )
+    return w
 
 
 def principle_rewards(
