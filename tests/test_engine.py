@@ -153,6 +153,31 @@ def test_attacker_closes_in_on_the_ego():
     assert d1 < d0 - 10.0
 
 
+def test_the_attacker_search_runs_for_attackers_only_with_the_same_result():
+    """attacker_step over the attacker columns alone gives exactly the rows the search over
+    every agent gives them (the other agents still count as obstacles)."""
+    from mpa.sim.agents import ATTACKER, attacker_step
+
+    rows = np.zeros((5, 80, 4))
+    rows[:, 0] = [
+        [40.0, 3.0, np.pi, 6.0],
+        [20.0, 0.0, 0.0, 5.0],
+        [60.0, -3.0, np.pi, 8.0],
+        [30.0, 3.0, 0.0, 4.0],
+        [80.0, 0.0, np.pi, 9.0],
+    ]
+    agents = [car("a0", "attacker", v_max=12.0), car("i1", "idm", lanes=["l0"]), car("a2", "attacker", v_max=10.0)]
+    agents += [car("i3", "idm", lanes=["l0"]), car("i4", "idm", lanes=["l0"])]
+    eng = Engine(straight_scene(agents, rows))
+    st = eng.reset(3)
+    for _ in range(3):
+        st, _ = eng.step(st, np.array([[1.0, 0.0], [0.0, 0.05], [-1.0, 0.0]]))
+    cols = np.flatnonzero(eng.ctx.agents.controller == ATTACKER)
+    assert list(cols) == [0, 2]
+    args = (eng.ctx.agents, st.agents, st.agent_valid, st.ego, 0.25, 0.75)
+    np.testing.assert_array_equal(attacker_step(*args, cols), attacker_step(*args)[:, cols])
+
+
 def test_pedestrian_waits_then_walks():
     from mpa.scene.model import AgentSpec
 

@@ -290,7 +290,9 @@ def step_agents(
     # --- attackers
     att = (ctrl == ATTACKER) & valid
     if att.any():
-        new = np.where(att[..., None], attacker_step(ctx, agents, valid, ego, dt, (t_next - 1) * dt), new)
+        cols = np.flatnonzero(ctx.controller == ATTACKER)  # the lattice search runs for these agents only
+        moved = attacker_step(ctx, agents, valid, ego, dt, (t_next - 1) * dt, cols)
+        new[:, cols] = np.where(att[:, cols, None], moved, new[:, cols])
     return new, new_s, new_valid
 
 
@@ -299,15 +301,19 @@ ATTACK_YAW_RATES = np.array([-0.5, -0.25, 0.0, 0.25, 0.5])
 ATTACK_HORIZON = 8  # steps (2 s)
 
 
-def attacker_step(ctx: AgentContext, agents, valid, ego, dt, time_s: float):
-    """One step of every attacker, (B, A, 4); non-attacker rows are garbage (masked by caller)."""
+def attacker_step(ctx: AgentContext, agents, valid, ego, dt, time_s: float, cols=None):
+    """One step of the agents ``cols`` (C,) (default: all), (B, C, 4): each picks the lattice
+    trajectory that cuts into the ego's predicted path while keeping clear of every other agent.
+    Rows of agents that are no attackers are garbage (masked by the caller)."""
     b, a = valid.shape
+    cols = np.arange(a) if cols is None else np.asarray(cols)
     acc, yr = np.meshgrid(ATTACK_ACCELS, ATTACK_YAW_RATES, indexing="ij")
     acc, yr = acc.ravel(), yr.ravel()  # (S,)
     n = len(acc)
-    x = np.repeat(agents[..., None, :], n, -2)  # (B, A, S, 4)
-    traj = np.empty((b, a, n, ATTACK_HORIZON, 4))
-    vmax = ctx.attack_v_max[None, :, None]
+    own = agents[:, cols]  # (B, C, 4)
+    x = np.repeat(own[..., None, :], n, -2)  # (B, C, S, 4)
+    traj = np.empty((b, len(cols), n, ATTACK_HORIZON, 4))
+    vmax = ctx.attack_v_max[None, cols, None]
     for k in range(ATTACK_HORIZON):  # loop over the short horizon only
         v = np.clip(x[..., 3] + acc * dt, 0.0, vmax)
         yaw = wrap_angle(x[..., 2] + yr * dt * np.minimum(v, 1.0))
@@ -319,26 +325,26 @@ def attacker_step(ctx: AgentContext, agents, valid, ego, dt, time_s: float):
     )
     # aim at where the ego will be at the end of the horizon (cut into its path) and stay
     # close to its predicted positions on the way
-    dist_ego = np.linalg.norm(traj[..., :2] - ego_pred[:, None, None], axis=-1)  # (B, A, S, H)
+    dist_ego = np.linalg.norm(traj[..., :2] - ego_pred[:, None, None], axis=-1)  # (B, C, S, H)
     cost = dist_ego[..., -1] + 0.1 * dist_ego.mean(-1)
     # keep clear of the other agents (predicted at constant velocity)
     vel = agents[..., 3:4] * np.stack([np.cos(agents[..., 2]), np.sin(agents[..., 2])], -1)
     others = agents[:, :, None, :2] + t[None, None, :, None] * vel[:, :, None]  # (B, A, H, 2)
-    d_oth = np.linalg.norm(traj[:, :, :, None, :, :2] - others[:, None, None], axis=-1).min(-1)  # (B, A, S, A)
-    self_mask = np.eye(a, dtype=bool)[None, :, None, :] | ~valid[:, None, None, :]
+    d_oth = np.linalg.norm(traj[:, :, :, None, :, :2] - others[:, None, None], axis=-1).min(-1)  # (B, C, S, A)
+    self_mask = np.eye(a, dtype=bool)[cols][None, :, None, :] | ~valid[:, None, None, :]
     clash = ((d_oth < 3.0) & ~self_mask).any(-1)
     cost = cost + 1e3 * clash
     best = cost.argmin(-1)
     attack = np.take_along_axis(traj[..., 0, :], best[..., None, None], -2)[..., 0, :]
     # after its attack window the attacker drives off straight ahead, speeding up
-    v = np.minimum(agents[..., 3] + 2.0 * dt, ctx.attack_v_max[None])
+    v = np.minimum(own[..., 3] + 2.0 * dt, ctx.attack_v_max[None, cols])
     away = np.stack(
         [
-            agents[..., 0] + v * np.cos(agents[..., 2]) * dt,
-            agents[..., 1] + v * np.sin(agents[..., 2]) * dt,
-            agents[..., 2],
+            own[..., 0] + v * np.cos(own[..., 2]) * dt,
+            own[..., 1] + v * np.sin(own[..., 2]) * dt,
+            own[..., 2],
             v,
         ],
         -1,
     )
-    return np.where((time_s < ctx.attack_until)[None, :, None], attack, away)
+    return np.where((time_s < ctx.attack_until[cols])[None, :, None], attack, away)
