@@ -60,7 +60,7 @@ class ProgressReport:
     def __exit__(self, *exc) -> None:
         if self._bar is not None:
             self._bar.__exit__(*exc)
-        elif exc[0] is None and self.done:
+        elif exc[0] is None and (self.done or not self.total):  # a report of phases ends with its time too
             self._line(final=True)
 
     def advance(self, n: int = 1) -> None:
@@ -82,6 +82,10 @@ class ProgressReport:
 
     def _line(self, final: bool = False) -> None:
         elapsed = max(time.monotonic() - self._start, 1e-9)
+        if not self.total and not self.done:  # a report of phases only (describe): no count to show
+            state = f"done in {_clock(elapsed)}" if final else f"{_clock(elapsed)} so far"
+            print(f"{self.label} ({state})", file=self.stream, flush=True)
+            return
         rate = self.done / elapsed
         unit = f" {self.unit}" if self.unit else ""
         count = f"{self.done}/{self.total}" if self.total else f"{self.done}"

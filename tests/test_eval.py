@@ -166,3 +166,18 @@ def test_progress_lines_when_not_a_terminal():
     with ProgressReport("x", total=3, every=3600.0, stream=quiet, interactive=False) as p:
         p.advance(3)
     assert quiet.getvalue().count("\n") == 1  # only the final line within the interval
+
+
+def test_a_report_of_phases_says_the_phase_not_a_zero_count():
+    """mpa reproduce reports phases (describe) without a count: its lines name the phase and
+    the time, not '0 (0/s)'."""
+    import io
+
+    from mpa.progress import ProgressReport
+
+    out = io.StringIO()
+    with ProgressReport("reproduce", every=0.0, stream=out, interactive=False) as p:
+        p.describe("data of ltf: 3/50 scenes")
+    lines = out.getvalue().splitlines()
+    assert lines[0].startswith("data of ltf: 3/50 scenes (") and "so far" in lines[0]
+    assert "0/s" not in out.getvalue() and "done in" in lines[-1]
