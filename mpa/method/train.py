@@ -30,6 +30,12 @@ def _finish(model, out: Path, history: list[dict], title: str, extra: dict, star
     return info
 
 
+def _a_star_table(data: dict, weights) -> tuple[tuple[float, ...], dict]:
+    """The checked a* weights (default 1 / 1 / 20 / 1) and the per-state table they choose a* by."""
+    weights = check_weights(PrincipleWeights.default_tuple() if weights is None else weights, "a* weights")
+    return weights, per_state(data, np.asarray(weights))
+
+
 def _base_policy(base: str | Path):
     from mpa.policies.agent import policy_assets
     from mpa.policies.models import load_policy
@@ -59,8 +65,7 @@ def train_adapter(
     start = time.time()
     torch.manual_seed(cfg.seed)
     data = load_counterfactual(data_dirs)
-    weights = check_weights(PrincipleWeights.default_tuple() if weights is None else weights, "a* weights")
-    table = per_state(data, np.asarray(weights))
+    weights, table = _a_star_table(data, weights)
     keep = np.flatnonzero(table["best_safe"])
     if len(keep) < 2:
         raise InputError(f"{', '.join(map(str, data_dirs))}: fewer than 2 states with a safe best candidate")
@@ -175,8 +180,7 @@ def train_baseline(
     start = time.time()
     torch.manual_seed(cfg.seed)
     data = load_counterfactual(data_dirs)
-    weights = check_weights(PrincipleWeights.default_tuple() if weights is None else weights, "a* weights")
-    table = per_state(data, np.asarray(weights))
+    weights, table = _a_star_table(data, weights)
     keep = np.flatnonzero(table["best_safe"] if name != "ad-mlp-cf" else table["has_transitions"])
     images, ego, best = data["state_images"][keep], data["state_features"][keep], table["best"][keep]
     hw = tuple(images.shape[2:4])
