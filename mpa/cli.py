@@ -1010,6 +1010,12 @@ def reproduce_cmd(
     out: Path = typer.Option(Path("out/reproduce"), help="output folder (resumable)"),
     quick: bool = typer.Option(False, "--quick", help="the whole pipeline small: 2 train / validation scenes, 1 epoch"),
     bases: list[str] = typer.Option(None, "--bases", help="base policies (one or more; default all)"),
+    baselines: list[str] = typer.Option(
+        None, "--baselines", help="the baselines to train (one or more; 'none': none; default all)"
+    ),
+    members: int = typer.Option(
+        3, min=1, max=16, help="training seeds of every MPA model (adapters, Q models: the ensemble's members)"
+    ),
     train_scenes: int = typer.Option(
         30, min=1, help="training-split scenes whose counterfactual data trains the models"
     ),
@@ -1070,10 +1076,14 @@ def reproduce_cmd(
                 workers=workers,
                 seed=seed,
             )
-        if chosen_bases:
-            import dataclasses
+        import dataclasses
 
+        if chosen_bases:
             cfg = dataclasses.replace(cfg, bases=chosen_bases)
+        if baselines:
+            cfg = dataclasses.replace(cfg, baselines=() if list(baselines) == ["none"] else tuple(baselines))
+        if not quick:
+            cfg = dataclasses.replace(cfg, members=members)
         from mpa.storage.outputs import claim_output
 
         claim_output(out, "mpa reproduce", legacy=("reproduce.json",))  # before any work

@@ -168,3 +168,34 @@ def test_reproduce_refuses_bad_weights_before_writing(tmp_path):
         r = CliRunner().invoke(app, ["reproduce", "--out", str(tmp_path / "run"), "--weights", bad])
         assert r.exit_code == 2 and "--weights" in r.output, r.output
         assert not (tmp_path / "run").exists()
+
+
+def test_reproduce_cli_picks_baselines_and_training_seeds(tmp_path, monkeypatch):
+    """--baselines and --members reach the run's configuration (a small run of one base, one
+    training seed, no baselines); an unknown baseline is refused before anything is written."""
+    from typer.testing import CliRunner
+
+    import mpa.evaluation.reproduce as rep
+    from mpa.cli import app
+
+    seen = {}
+
+    def fake_reproduce(out, cfg, scenes, **kwargs):
+        seen["cfg"] = cfg
+        return {}
+
+    monkeypatch.setattr(rep, "reproduce", fake_reproduce)
+    monkeypatch.setattr("mpa.cli._eval_scenes", lambda splits, ids, limit: [])
+    base = ["reproduce", "--out", str(tmp_path / "run"), "--bases", "ltf"]
+    r = CliRunner().invoke(app, [*base, "--baselines", "none", "--members", "1"])
+    assert r.exit_code == 0, r.output
+    cfg = seen.pop("cfg")
+    assert (cfg.bases, cfg.baselines, cfg.members) == (("ltf",), (), 1)
+    assert rep.value_names(cfg) == ["value"] and rep.adapter_names(cfg, "ltf") == ["adapter-ltf"]
+    assert [j.name for j in rep.train_jobs(cfg, {"ltf": tmp_path})] == ["value", "adapter-ltf"]
+    r = CliRunner().invoke(app, [*base, "--baselines", "bc-safe", "--baselines", "diffusion"])
+    assert r.exit_code == 0, r.output
+    assert seen.pop("cfg").baselines == ("bc-safe", "diffusion") and seen == {}
+    r = CliRunner().invoke(app, ["reproduce", "--out", str(tmp_path / "other"), "--baselines", "bc-unsafe"])
+    assert r.exit_code == 2 and "bc-unsafe" in r.output, r.output
+    assert not (tmp_path / "other").exists()

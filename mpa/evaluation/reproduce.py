@@ -89,6 +89,8 @@ class ReproduceConfig:
             raise InputError(f"unknown baselines {unknown}; known: {', '.join(BASELINES)}")
         if not self.selection_candidates:
             raise InputError("the selection needs at least one candidate")
+        if self.members < 1:
+            raise InputError(f"members (training seeds) must be >= 1, not {self.members}")
         if self.onpolicy_stride < 1:
             raise InputError(f"onpolicy_stride must be >= 1, not {self.onpolicy_stride}")
         if self.onpolicy_agent and not self.onpolicy_agent.startswith("+"):
