@@ -354,6 +354,11 @@ def train_value_cmd(
     collision_weight: float = typer.Option(
         10.0, help="extra loss weight of colliding transitions on the collision head"
     ),
+    braking_check: bool = typer.Option(
+        True,
+        "--braking-check/--no-braking-check",
+        help="learn the returns as stored (with --tail data: the braking check's mark) or the plain T-step ones",
+    ),
     epochs: int = typer.Option(12, min=1, max=100_000, help="epochs"),
     batch_size: int = typer.Option(256, min=1, max=65_536, help="batch size"),
     lr: float = typer.Option(1e-3, help="learning rate"),
@@ -375,7 +380,14 @@ def train_value_cmd(
         "Q model",
         epochs,
         lambda p: train_value(
-            data, target, cfg, encoder=encoder, progress=p, device=device, collision_weight=collision_weight
+            data,
+            target,
+            cfg,
+            encoder=encoder,
+            progress=p,
+            device=device,
+            collision_weight=collision_weight,
+            braking_check=braking_check,
         ),
     )
     typer.echo(json.dumps({"checkpoint": str(target), "epochs": info["epochs_run"], "last": info["history"][-1]}))

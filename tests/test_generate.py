@@ -116,3 +116,13 @@ def test_the_braking_tail_only_adds_doomed_collisions(dataset, tmp_path):
     assert np.all(np.isclose(added, 0, atol=1e-6) | np.isclose(added, CFG.gamma**CFG.horizon, atol=1e-6))
     settings = lambda d: json.loads((d / "settings.json").read_text())["settings"]  # noqa: E731
     assert settings(out)["tail"] == 12 and "tail" not in settings(dataset)  # older datasets stay valid
+    # the Q model's --no-braking-check targets: the returns of the same data generated without it
+    from mpa.method.data import load_counterfactual, without_braking_check
+
+    plain = without_braking_check(load_counterfactual([out]), [out])
+    np.testing.assert_allclose(plain["returns"], a["returns"], atol=1e-5)
+    assert np.any(~np.isclose(added, 0, atol=1e-6)), "the scenes must hold a doomed plan for this check to bite"
+    broken = load_counterfactual([out])
+    broken["returns"][0, 0] += 1.0  # a route return that is not its rewards' sum
+    with pytest.raises(InputError, match="not the discounted rewards"):
+        without_braking_check(broken, [out])

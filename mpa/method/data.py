@@ -32,6 +32,33 @@ def load_counterfactual(dirs: list[Path]) -> dict[str, np.ndarray]:
     return data
 
 
+def without_braking_check(data: dict[str, np.ndarray], dirs: list[Path]) -> dict[str, np.ndarray]:
+    """``data`` with the paper's T-step returns (the discounted stored per-step rewards) in place
+    of the stored ones, i.e. without the braking check's colliding step at T
+    (``mpa.counterfactual.returns``). Every stored return must be that plus at most the check's
+    mark on the collision principle; anything else means the data are not what this assumes."""
+    from mpa.counterfactual.generate import load_manifest
+
+    gammas = {float(load_manifest(d)["config"]["gamma"]) for d in dirs}
+    if len(gammas) != 1:
+        raise InputError(f"counterfactual data in {', '.join(map(str, dirs))} mix discounts {sorted(gammas)}")
+    gamma = gammas.pop()
+    rewards = data["rewards"].astype(np.float64)
+    horizon = rewards.shape[1]
+    plain = (rewards * gamma ** np.arange(horizon)[None, :, None]).sum(1)
+    extra = data["returns"] - plain
+    mark = -(gamma**horizon)
+    col = int(Principle.COLLISION)
+    others = np.delete(extra, col, axis=1)
+    marked = np.isclose(extra[:, col], mark, atol=1e-4)
+    if np.abs(others).max(initial=0.0) > 1e-3 or not (marked | np.isclose(extra[:, col], 0.0, atol=1e-4)).all():
+        raise InputError(
+            f"counterfactual data in {', '.join(map(str, dirs))}: stored returns are not the discounted rewards"
+            " plus the braking check's mark"
+        )
+    return {**data, "returns": plain.astype(data["returns"].dtype)}
+
+
 def per_state(data: dict[str, np.ndarray], weights=None) -> dict[str, np.ndarray]:
     """(S, ...) per-state table: base_plan, best, best_safe, has_transitions.
 

@@ -14,7 +14,7 @@ from mpa.errors import InputError
 from mpa.method.adapter import AdapterConfig, ResidualAdapter
 from mpa.method.baselines import BASELINES, DiffusionPlanner, DiffusionPlannerConfig
 from mpa.method.checkpoint import save_model
-from mpa.method.data import batched, load_counterfactual, per_state
+from mpa.method.data import batched, load_counterfactual, per_state, without_braking_check
 from mpa.method.qmodel import QConfig, QModel
 from mpa.sim.rewards import PrincipleWeights, check_weights
 from mpa.training import TrainConfig, fit, is_main_process, loss_curve_png
@@ -112,12 +112,16 @@ def train_value(
     progress=None,
     collision_weight: float = 0.0,
     device: str = "auto",
+    braking_check: bool = True,
 ) -> dict:
     """The Q model on every stored transition (colliding ones included: they teach the
-    collision head). The frozen encoder's tokens are computed once per state."""
+    collision head). The frozen encoder's tokens are computed once per state. ``braking_check``
+    False: it learns the plain T-step returns of data generated with ``--tail``."""
     start = time.time()
     torch.manual_seed(cfg.seed)
     data = load_counterfactual(data_dirs)
+    if not braking_check:
+        data = without_braking_check(data, [Path(d) for d in data_dirs])
     policy, folder = _base_policy(encoder)
     if policy.cfg.name != "ltf":
         raise InputError(f"the Q model's frozen encoder comes from an ltf checkpoint, {folder} is {policy.cfg.name}")
@@ -150,6 +154,7 @@ def train_value(
     extra = {
         "encoder": str(folder),
         "collision_weight": collision_weight,
+        "braking_check": braking_check,
         "data": [str(d) for d in data_dirs],
         "transitions": int(len(st)),
         "config": cfg.__dict__,
