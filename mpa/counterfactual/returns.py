@@ -17,6 +17,7 @@ with T = 5 and the default weight 20, 11.8, more than a 1.25 s plan can gain in 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -62,10 +63,17 @@ def braking_plans(engine: Engine, state: WorldState) -> np.ndarray:
 
 
 def candidate_returns(
-    engine: Engine, forks: WorldState, plans: np.ndarray, horizon: int, gamma: float, tail: int = 0
+    engine: Engine,
+    forks: WorldState,
+    plans: np.ndarray,
+    horizon: int,
+    gamma: float,
+    tail: int = 0,
+    observe: Callable[[Engine, int, WorldState, np.ndarray], None] | None = None,
 ) -> CandidateReturns:
     """Each world of ``forks`` follows its plan (N, H, 2) for ``horizon`` steps, then brakes on
-    the route for ``tail`` steps (0: the paper's T-step return alone)."""
+    the route for ``tail`` steps (0: the paper's T-step return alone). ``observe(engine, k,
+    state, rewards)``, if given, sees each fallback step k it runs (diagnostics: what the fallback hits)."""
     if not 0 <= int(tail) <= MAX_TAIL:
         raise InputError(f"the braking tail must be 0..{MAX_TAIL} steps, not {tail}")
     final, rewards = engine.rollout_plans(forks, plans, steps=horizon)  # (T, N, 4)
@@ -76,6 +84,8 @@ def candidate_returns(
             continue
         state, out = engine.step_plans(state, braking_plans(engine, state))
         tail_rewards.append(out.rewards)
+        if observe is not None:
+            observe(engine, len(tail_rewards) - 1, state, out.rewards)
     tail_rewards = np.stack(tail_rewards) if tail_rewards else np.zeros((0, *rewards.shape[1:]))
     doomed = (tail_rewards[:, :, Principle.COLLISION] < 0).any(0)
     returns = np.einsum("t,tkp->kp", gamma ** np.arange(len(rewards)), rewards)
