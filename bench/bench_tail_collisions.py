@@ -1,5 +1,5 @@
-"""What the braking check's fallback collides with: at each fallback step that collides, the
-agent nearest the ego (ahead or behind in the ego frame, its controller), the ego's speed and the
+"""What the braking check's fallback collides with: at each world's first colliding fallback step,
+the agent nearest the ego (ahead or behind in the ego frame, its controller), the ego's speed and the
 step. Generates ltf's counterfactual data with ``--tail`` on a few training scenes and watches
 every fallback (``mpa.counterfactual.returns.candidate_returns(observe=...)``).
 
@@ -37,8 +37,15 @@ def main(
 
     hits = []  # (fallback step, x, y of the nearest agent in the ego frame, ego speed, controller)
 
+    seen = np.zeros(0, bool)  # the worlds of the current call that have collided already
+
     def observe(engine, k, state, rewards):
-        for b in np.flatnonzero(rewards[:, Principle.COLLISION] < 0):  # a collision ends a world
+        nonlocal seen
+        if k == 0:  # a new candidate_returns call
+            seen = np.zeros(len(rewards), bool)
+        first = (rewards[:, Principle.COLLISION] < 0) & ~seen  # each world's first fallback collision
+        seen |= first
+        for b in np.flatnonzero(first):
             rel = world_to_ego(state.agents[b : b + 1, :, :2], state.ego_pose[b : b + 1])[0]
             dist = np.where(state.agent_valid[b], np.hypot(rel[:, 0], rel[:, 1]), np.inf)
             j = int(np.argmin(dist))
