@@ -1,6 +1,7 @@
-"""What the braking check's fallback collides with: at each world's first colliding fallback step,
-the agent nearest the ego (ahead or behind in the ego frame, its controller), the ego's speed and the
-step. Generates ltf's counterfactual data with ``--tail`` on a few training scenes and watches
+"""What the braking check's fallback runs into: at each world's first fallback step that counts
+as a collision, what it is (an agent, a static obstacle, or leaving the drivable area, which the
+collision principle also counts), for agents the nearest one (ahead or behind in the ego frame,
+its controller), the ego's speed and the step. Generates ltf's counterfactual data with ``--tail`` on a few training scenes and watches
 every fallback (``mpa.counterfactual.returns.candidate_returns(observe=...)``).
 
     python -m bench.bench_tail_collisions --nominal 4 --adversarial 3 --seed 0
@@ -35,36 +36,39 @@ def main(
     from mpa.sim.rewards import Principle
     from mpa.storage.atomic import write_text
 
-    hits = []  # (fallback step, x, y of the nearest agent in the ego frame, ego speed, controller)
+    hits = []  # (fallback step, kind, x, y of the nearest agent in the ego frame, ego speed, controller)
+    seen = np.zeros(0, bool)  # the worlds of the current call whose first hit is recorded
 
-    seen = np.zeros(0, bool)  # the worlds of the current call that have collided already
-
-    def observe(engine, k, state, rewards):
+    def observe(engine, k, state, out):
         nonlocal seen
         if k == 0:  # a new candidate_returns call
-            seen = np.zeros(len(rewards), bool)
-        first = (rewards[:, Principle.COLLISION] < 0) & ~seen  # each world's first fallback collision
+            seen = np.zeros(len(out.rewards), bool)
+        first = (out.rewards[:, Principle.COLLISION] < 0) & ~seen
         seen |= first
         for b in np.flatnonzero(first):
+            kind = "agent" if out.collision_agent[b] else "static" if out.collision_static[b] else "off_road"
             rel = world_to_ego(state.agents[b : b + 1, :, :2], state.ego_pose[b : b + 1])[0]
             dist = np.where(state.agent_valid[b], np.hypot(rel[:, 0], rel[:, 1]), np.inf)
-            j = int(np.argmin(dist))
-            hits.append((k, rel[j, 0], rel[j, 1], state.ego[b, 3], int(engine.ctx.agents.controller[j])))
+            j = int(np.argmin(dist)) if np.isfinite(dist).any() else -1
+            ctrl = CONTROLLERS[int(engine.ctx.agents.controller[j])] if j >= 0 else ""
+            x = float(rel[j, 0]) if j >= 0 else np.nan
+            hits.append({"step": k, "kind": kind, "x": x, "speed": float(state.ego[b, 3]), "controller": ctrl})
 
     gen.candidate_returns = functools.partial(candidate_returns, observe=observe)  # the generator's reference
     dirs = train_scene_dirs(30)[:nominal] + train_scene_dirs(20, split="train_adversarial")[:adversarial]
     cfg = gen.GenerateConfig(base="ltf", horizon=5, beams=2, frame_stride=16, seed=seed, tail=tail)
     with tempfile.TemporaryDirectory() as tmp:
         gen.generate(dirs, Path(tmp) / "data", cfg, workers=1, make_agent=make_agent)
-    h = np.array(hits, float).reshape(-1, 5)
+    agent = [h for h in hits if h["kind"] == "agent"]
     results = {
         "scenes": [d.name for d in dirs],
-        "fallback_collisions": len(h),
-        "nearest_agent_ahead": float((h[:, 1] >= 0).mean()),
-        "nearest_agent_behind": float((h[:, 1] < 0).mean()),
-        "ego_speed_mean": float(h[:, 3].mean()),
-        "fallback_step_median": float(np.median(h[:, 0])),
-        "controllers": {CONTROLLERS[int(c)]: int((h[:, 4] == c).sum()) for c in np.unique(h[:, 4])},
+        "fallback_collisions": len(hits),
+        "kinds": {k: sum(h["kind"] == k for h in hits) for k in ("agent", "static", "off_road")},
+        "agent_ahead": sum(h["x"] >= 0 for h in agent),
+        "agent_behind": sum(h["x"] < 0 for h in agent),
+        "agent_controllers": {c: sum(h["controller"] == c for h in agent) for c in CONTROLLERS},
+        "ego_speed_mean": float(np.mean([h["speed"] for h in hits])) if hits else None,
+        "fallback_step_median": float(np.median([h["step"] for h in hits])) if hits else None,
     }
     print(json.dumps(results, indent=1))
     write_text(out, json.dumps(results, indent=1))

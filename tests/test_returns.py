@@ -61,9 +61,8 @@ def test_a_plan_that_cannot_brake_out_of_a_collision_counts_as_one():
     hit = np.flatnonzero(tail.tail_rewards[:, 0, Principle.COLLISION] < 0)
     assert len(hit) == 1 and np.all(tail.tail_rewards[hit[0] + 1 :, 0] == 0)  # a collision ends the episode
     seen = []  # the diagnostics hook sees every fallback step, with the rewards stored
-    candidate_returns(
-        eng, st, plans, horizon=5, gamma=0.9, tail=BRAKING_TAIL, observe=lambda e, k, s, r: seen.append((k, r))
-    )
+    watch = lambda e, k, s, out: seen.append((k, out.rewards))  # noqa: E731
+    candidate_returns(eng, st, plans, horizon=5, gamma=0.9, tail=BRAKING_TAIL, observe=watch)
     assert [k for k, _ in seen] == list(range(BRAKING_TAIL))
     np.testing.assert_array_equal(np.stack([r for _, r in seen]), tail.tail_rewards)
     # hand-computed: the doomed plan's collision return is one colliding step at T, the rest as before

@@ -25,7 +25,7 @@ import numpy as np
 from mpa.errors import InputError
 from mpa.sim.engine import Engine
 from mpa.sim.rewards import Principle
-from mpa.sim.state import WorldState
+from mpa.sim.state import StepOutput, WorldState
 
 MAX_TAIL = 200  # steps: an episode's length
 BRAKING_TAIL = 28  # steps (7 s): braking at 2 m/s^2 stops the ego from the towns' 13.9 m/s
@@ -69,11 +69,12 @@ def candidate_returns(
     horizon: int,
     gamma: float,
     tail: int = 0,
-    observe: Callable[[Engine, int, WorldState, np.ndarray], None] | None = None,
+    observe: Callable[[Engine, int, WorldState, StepOutput], None] | None = None,
 ) -> CandidateReturns:
     """Each world of ``forks`` follows its plan (N, H, 2) for ``horizon`` steps, then brakes on
     the route for ``tail`` steps (0: the paper's T-step return alone). ``observe(engine, k,
-    state, rewards)``, if given, sees each fallback step k it runs (diagnostics: what the fallback hits)."""
+    state, out)``, if given, sees each fallback step k it runs and its ``StepOutput`` (diagnostics:
+    what the fallback hits)."""
     if not 0 <= int(tail) <= MAX_TAIL:
         raise InputError(f"the braking tail must be 0..{MAX_TAIL} steps, not {tail}")
     final, rewards = engine.rollout_plans(forks, plans, steps=horizon)  # (T, N, 4)
@@ -85,7 +86,7 @@ def candidate_returns(
         state, out = engine.step_plans(state, braking_plans(engine, state))
         tail_rewards.append(out.rewards)
         if observe is not None:
-            observe(engine, len(tail_rewards) - 1, state, out.rewards)
+            observe(engine, len(tail_rewards) - 1, state, out)
     tail_rewards = np.stack(tail_rewards) if tail_rewards else np.zeros((0, *rewards.shape[1:]))
     doomed = (tail_rewards[:, :, Principle.COLLISION] < 0).any(0)
     returns = np.einsum("t,tkp->kp", gamma ** np.arange(len(rewards)), rewards)
