@@ -1,8 +1,9 @@
 """What the braking check's fallback runs into: at each world's first fallback step that counts
 as a collision, what it is (an agent, a static obstacle, or leaving the drivable area, which the
 collision principle also counts), for agents the nearest one (ahead or behind in the ego frame,
-its controller), the ego's speed and the step. Generates ltf's counterfactual data with ``--tail`` on a few training scenes and watches
-every fallback (``mpa.counterfactual.returns.candidate_returns(observe=...)``).
+its controller), the ego's speed and the step. Generates ltf's counterfactual data with
+``--tail`` on a few training scenes and watches every fallback
+(``mpa.counterfactual.returns.candidate_returns(observe=...)``).
 
     python -m bench.bench_tail_collisions --nominal 4 --adversarial 3 --seed 0
 """
@@ -36,7 +37,7 @@ def main(
     from mpa.sim.rewards import Principle
     from mpa.storage.atomic import write_text
 
-    hits = []  # (fallback step, kind, x, y of the nearest agent in the ego frame, ego speed, controller)
+    hits = []  # per first hit: fallback step, kind, the nearest agent's x in the ego frame, ego speed, its controller
     seen = np.zeros(0, bool)  # the worlds of the current call whose first hit is recorded
 
     def observe(engine, k, state, out):

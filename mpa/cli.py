@@ -1026,7 +1026,7 @@ def reproduce_cmd(
         None, "--baselines", help="the baselines to train (one or more; 'none': none; default all)"
     ),
     members: int = typer.Option(
-        3, min=1, max=16, help="training seeds of every MPA model (adapters, Q models: the ensemble's members)"
+        None, min=1, max=16, help="training seeds of every MPA model (adapters, Q models: ensemble members; default 3)"
     ),
     train_scenes: int = typer.Option(
         30, min=1, help="training-split scenes whose counterfactual data trains the models"
@@ -1094,7 +1094,7 @@ def reproduce_cmd(
             cfg = dataclasses.replace(cfg, bases=chosen_bases)
         if baselines:
             cfg = dataclasses.replace(cfg, baselines=() if list(baselines) == ["none"] else tuple(baselines))
-        if not quick:
+        if members is not None:  # also with --quick
             cfg = dataclasses.replace(cfg, members=members)
         from mpa.storage.outputs import claim_output
 

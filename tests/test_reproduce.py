@@ -196,6 +196,9 @@ def test_reproduce_cli_picks_baselines_and_training_seeds(tmp_path, monkeypatch)
     r = CliRunner().invoke(app, [*base, "--baselines", "bc-safe", "--baselines", "diffusion"])
     assert r.exit_code == 0, r.output
     assert seen.pop("cfg").baselines == ("bc-safe", "diffusion") and seen == {}
+    r = CliRunner().invoke(app, [*base, "--quick", "--members", "1"])  # --quick keeps a --members it is given
+    assert r.exit_code == 0, r.output
+    assert seen.pop("cfg").members == 1
     r = CliRunner().invoke(app, ["reproduce", "--out", str(tmp_path / "other"), "--baselines", "bc-unsafe"])
     assert r.exit_code == 2 and "bc-unsafe" in r.output, r.output
     assert not (tmp_path / "other").exists()
