@@ -95,6 +95,11 @@ def counterfactual_generate(
     tail: int = typer.Option(
         0, help="braking-tail steps after T: a plan whose reached state braking cannot save counts a collision (0: off)"
     ),
+    tail_counts: str = typer.Option(
+        "collision_or_off_road",
+        help="what makes the braking tail collide: collision_or_off_road (any collision-principle step) "
+        "or obstacles_ahead (agents ahead and static obstacles: what braking cannot avoid)",
+    ),
     beams: int = typer.Option(4, help="K: branches kept per step"),
     out: Path = typer.Option(..., help="output folder (shards + manifest)"),
     workers: int = typer.Option(1, min=1, max=256, help="local worker processes"),
@@ -122,6 +127,7 @@ def counterfactual_generate(
             seed=seed,
             states=states,
             tail=tail,
+            tail_counts=tail_counts,
         )
         if models:
             import functools
@@ -1043,6 +1049,9 @@ def reproduce_cmd(
     tail: int = typer.Option(
         0, min=0, max=200, help="braking-check steps of every return (a doomed plan counts a collision; 0: off)"
     ),
+    tail_counts: str = typer.Option(
+        "collision_or_off_road", help="what the braking check counts: collision_or_off_road or obstacles_ahead"
+    ),
     weights: str = typer.Option(
         "1,1,20,1", help="principle weights route,dist,collision,speed of a* and of mpa:BASE+paper's selection"
     ),
@@ -1068,7 +1077,15 @@ def reproduce_cmd(
     try:
         chosen_bases = tuple(bases) if bases else None
         if quick:
-            cfg = quick_config(seed=seed, workers=workers)
+            # small in scenes, epochs and episodes; the method's knobs stay the ones given
+            cfg = quick_config(
+                seed=seed,
+                workers=workers,
+                onpolicy=onpolicy,
+                tail=tail,
+                tail_counts=tail_counts,
+                weights=_weights(weights),
+            )
             limit = 2
         else:
             bench = BenchmarkConfig(
@@ -1079,6 +1096,7 @@ def reproduce_cmd(
                 train_adversarial_scenes=train_adversarial_scenes,
                 onpolicy=onpolicy,
                 tail=tail,
+                tail_counts=tail_counts,
                 weights=_weights(weights),
                 adapter_epochs=adapter_epochs,
                 value_epochs=value_epochs,

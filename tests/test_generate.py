@@ -126,3 +126,13 @@ def test_the_braking_tail_only_adds_doomed_collisions(dataset, tmp_path):
     broken["returns"][0, 0] += 1.0  # a route return that is not its rewards' sum
     with pytest.raises(InputError, match="not the discounted rewards"):
         without_braking_check(broken, [out])
+    # counting only what braking cannot avoid dooms a subset of those plans, recorded in the settings
+    ahead = tmp_path / "ahead"
+    generate(SCENES, ahead, dataclasses.replace(CFG, tail=12, tail_counts="obstacles_ahead"), make_agent=make_agent)
+    c = load_shards(ahead)
+    np.testing.assert_allclose(c["returns"][:, others], b["returns"][:, others])
+    fewer = ~np.isclose(a["returns"][:, col] - c["returns"][:, col], 0, atol=1e-6)
+    assert not np.any(fewer & np.isclose(added, 0, atol=1e-6))
+    assert settings(ahead)["tail_counts"] == "obstacles_ahead" and "tail_counts" not in settings(out)
+    with pytest.raises(InputError, match="tail-counts"):
+        GenerateConfig(tail=12, tail_counts="off_road")

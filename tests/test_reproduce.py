@@ -148,6 +148,8 @@ def test_one_weighting_chooses_a_star_and_the_paper_configurations_selection(tmp
         _check_resume(path, replace(cfg, weights=(1.0, 1.0, 20.0, 1.0)))
     with pytest.raises(InputError, match=r"field 'tail'"):
         _check_resume(path, replace(cfg, tail=28))
+    with pytest.raises(InputError, match=r"field 'tail_counts'"):
+        _check_resume(path, replace(cfg, tail_counts="obstacles_ahead"))
     del written["weights"]  # a run from before the knob: made with the default weights
     path.write_text(json.dumps(written))
     _check_resume(path, replace(cfg, weights=(1.0, 1.0, 20.0, 1.0)))
@@ -196,9 +198,21 @@ def test_reproduce_cli_picks_baselines_and_training_seeds(tmp_path, monkeypatch)
     r = CliRunner().invoke(app, [*base, "--baselines", "bc-safe", "--baselines", "diffusion"])
     assert r.exit_code == 0, r.output
     assert seen.pop("cfg").baselines == ("bc-safe", "diffusion") and seen == {}
-    r = CliRunner().invoke(app, [*base, "--quick", "--members", "1"])  # --quick keeps a --members it is given
+    # --quick keeps the --members, braking check and weights it is given
+    quick = [*base, "--quick", "--members", "1", "--tail", "28", "--tail-counts", "obstacles_ahead"]
+    r = CliRunner().invoke(app, [*quick, "--weights", "0.25,1,20,1", "--no-onpolicy"])
     assert r.exit_code == 0, r.output
-    assert seen.pop("cfg").members == 1
+    cfg = seen.pop("cfg")
+    assert (cfg.members, cfg.tail, cfg.tail_counts, cfg.weights, cfg.onpolicy, cfg.adapter_epochs) == (
+        1,
+        28,
+        "obstacles_ahead",
+        (0.25, 1.0, 20.0, 1.0),
+        False,
+        1,
+    )
+    r = CliRunner().invoke(app, [*base, "--tail", "28", "--tail-counts", "ahead"])
+    assert r.exit_code == 2 and "obstacles_ahead" in r.output, r.output
     r = CliRunner().invoke(app, ["reproduce", "--out", str(tmp_path / "other"), "--baselines", "bc-unsafe"])
     assert r.exit_code == 2 and "bc-unsafe" in r.output, r.output
     assert not (tmp_path / "other").exists()

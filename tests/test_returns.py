@@ -4,7 +4,7 @@ vehicle can, on the route, and a plan that cannot be braked out of a collision c
 import numpy as np
 import pytest
 
-from mpa.counterfactual.returns import BRAKING_TAIL, braking_plans, candidate_returns
+from mpa.counterfactual.returns import BRAKING_TAIL, TAIL_COUNTS, braking_plans, candidate_returns
 from mpa.errors import InputError
 from mpa.sim.engine import Engine
 from mpa.sim.rewards import Principle
@@ -72,3 +72,40 @@ def test_a_plan_that_cannot_brake_out_of_a_collision_counts_as_one():
     assert tail.returns[1] @ w > tail.returns[0] @ w  # now the slow plan ranks first
     with pytest.raises(InputError, match="braking tail"):
         candidate_returns(eng, st, plans, horizon=5, gamma=0.9, tail=-1)
+    with pytest.raises(InputError, match="obstacles_ahead"):
+        candidate_returns(eng, st, plans, horizon=5, gamma=0.9, tail=1, tail_counts="anything")
+
+
+def _doomed(eng: Engine, plans: np.ndarray) -> dict[str, list[bool]]:
+    st = eng.reset(len(plans))
+    return {
+        c: candidate_returns(eng, st, plans, horizon=5, gamma=0.9, tail=BRAKING_TAIL, tail_counts=c).doomed.tolist()
+        for c in TAIL_COUNTS
+    }
+
+
+def test_only_what_braking_cannot_avoid_dooms_a_plan_when_asked():
+    fast = np.stack([np.arange(1, 7) * 6.0, np.zeros(6)], -1)  # 12 m/s
+    slow = np.stack([np.arange(1, 7) * 2.0, np.zeros(6)], -1)  # 4 m/s
+    # a parked car ahead and a static obstacle ahead: both counts doom the fast plan alone
+    assert _doomed(_parked_car_at(38.0), np.stack([fast, slow])) == {c: [True, False] for c in TAIL_COUNTS}
+    # a static obstacle: 400 points on a 2 m square (a collision is > 100 inside the ego box)
+    wall = np.stack(np.meshgrid(*[np.arange(0.0, 2.0, 0.1)] * 2, [0.5]), -1).reshape(-1, 3) + [38.0, -1.0, 0.0]
+    assert _doomed(Engine(straight_scene(obstacles=wall)), np.stack([fast, slow])) == {
+        c: [True, False] for c in TAIL_COUNTS
+    }
+    # a follower replaying its log at 12 m/s from 20 m behind: it runs into the braking ego
+    rows = np.zeros((1, 80, 4))
+    rows[0, :, 0] = -20.0 + 3.0 * np.arange(80)
+    rows[0, :, 3] = 12.0
+    follower = Engine(straight_scene([car("f")], rows))
+    paper = candidate_returns(follower, follower.reset(1), slow[None], horizon=5, gamma=0.9)
+    assert paper.returns[0, Principle.COLLISION] == 0  # not within the plan's own T steps
+    assert _doomed(follower, slow[None]) == {"collision_or_off_road": [True], "obstacles_ahead": [False]}
+    # a plan that ends beside the road (y = 5.5 m; the road is 3.5 m either side): the fallback
+    # starts off the road, which the collision principle counts, but nothing is there to hit
+    aside = np.stack([np.arange(1, 7) * 2.0, np.linspace(1.0, 5.5, 6)], -1)
+    assert _doomed(Engine(straight_scene()), aside[None]) == {
+        "collision_or_off_road": [True],
+        "obstacles_ahead": [False],
+    }

@@ -42,7 +42,7 @@ import numpy as np
 from mpa.agents.base import Agent
 from mpa.counterfactual.augment import AugmentConfig
 from mpa.counterfactual.beam import BeamConfig, beam_search
-from mpa.counterfactual.returns import MAX_TAIL, candidate_returns
+from mpa.counterfactual.returns import MAX_TAIL, TAIL_COUNTS, candidate_returns
 from mpa.errors import FormatError, InputError
 from mpa.policies import features as F
 from mpa.scene.io import read_scene_id
@@ -105,7 +105,8 @@ class GenerateConfig:
     ("expert": the expert log, the beam search over augmentations; "agent": the ``base`` agent's
     own drive, its candidates every ``frame_stride`` steps; beams, depth, lateral_limit,
     min_step_reward and augment then play no part). ``tail``: steps of the braking check after
-    the T steps (``mpa.counterfactual.returns``; 0: the paper's T-step returns alone)."""
+    the T steps (``mpa.counterfactual.returns``; 0: the paper's T-step returns alone);
+    ``tail_counts``: what makes its fallback count as colliding (``TAIL_COUNTS``)."""
 
     base: str = "route-follower"
     horizon: int = 5
@@ -122,6 +123,7 @@ class GenerateConfig:
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     states: str = "expert"  # "expert": teacher forcing (Algorithm 1); "agent": the agent's own drive
     tail: int = 0  # braking-tail steps added to every return (mpa.counterfactual.returns; 0: T steps alone)
+    tail_counts: str = TAIL_COUNTS[0]  # the first version of the check: datasets made before it hold it
 
     def __post_init__(self) -> None:
         put = object.__setattr__  # frozen: normalise numpy scalars to plain numbers (stored as JSON)
@@ -160,6 +162,11 @@ class GenerateConfig:
         if not isinstance(self.augment, AugmentConfig):
             raise InputError(f"augment must be an AugmentConfig, not {type(self.augment).__name__}")
         put(self, "tail", _int(self.tail, "braking tail (--tail, steps)", 0, MAX_TAIL))
+        if self.tail_counts not in TAIL_COUNTS:
+            raise InputError(
+                f"what the braking tail counts (--tail-counts) must be one of {', '.join(TAIL_COUNTS)}, "
+                f"not {self.tail_counts!r}"
+            )
         if self.states not in STATE_SOURCES:
             raise InputError(f"states (--states) must be one of {', '.join(STATE_SOURCES)}, not {self.states!r}")
 
@@ -432,7 +439,15 @@ def _expert_states(scene, engine, agent, renderer, bev_obs, rng, cfg, states, tr
                 else:
                     states["images"].append(np.zeros((6, *cfg.image_hw, 3), np.uint8))
             # T-step returns of every branch: execute its plan from its parent state
-            labels = candidate_returns(engine, beam_states.take(s.parent), s.plans, cfg.horizon, cfg.gamma, cfg.tail)
+            labels = candidate_returns(
+                engine,
+                beam_states.take(s.parent),
+                s.plans,
+                cfg.horizon,
+                cfg.gamma,
+                cfg.tail,
+                tail_counts=cfg.tail_counts,
+            )
             rewards = np.transpose(labels.rewards, (1, 0, 2))  # (N, T, 4)
             returns = labels.returns
             totals = returns @ w
@@ -490,6 +505,8 @@ def _jsonable(cfg: GenerateConfig) -> dict:
         del d["states"]
     if d["tail"] == 0:  # and had no braking tail
         del d["tail"]
+    if d["tail_counts"] == TAIL_COUNTS[0]:  # nor a choice of what it counts
+        del d["tail_counts"]
     return json.loads(json.dumps(d, default=list))
 
 

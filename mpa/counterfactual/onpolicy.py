@@ -52,7 +52,9 @@ def agent_states(scene, engine, agent, renderer, bev_obs, cfg, states: dict, tra
             plans, modes = candidates_with_base(d.candidates[0], d.base_plan[0])
             _store_state(scene, engine, state, hist, renderer, bev_obs, cfg, states)
             forks = state.take(np.zeros(len(plans), np.int64))
-            labels = candidate_returns(engine, forks, plans, cfg.horizon, cfg.gamma, cfg.tail)
+            labels = candidate_returns(
+                engine, forks, plans, cfg.horizon, cfg.gamma, cfg.tail, tail_counts=cfg.tail_counts
+            )
             rewards, returns, final = labels.rewards, labels.returns, labels.final  # rewards (T, K, 4)
             collided = (rewards[:, :, int(Principle.COLLISION)] < 0).any(0)
             best = int(np.argmax(returns @ w))

@@ -7,8 +7,14 @@ collision-free for those 1.25 s and doomed after them, and its T-step return ran
 (route progress pays for speed). Measured on the states ``mpa:ltf+paper`` visits, that is how it
 fails (docs/method.md). The tail continues each world after its T plan steps with a fixed
 fallback: brake as hard as the vehicle can along the reference route, for ``tail`` more steps.
-If the fallback collides (or leaves the drivable area), no braking saves the state the plan
-reached, and the plan's collision return gets one colliding step at T: ``-gamma^T``. Nothing
+If the fallback collides, no braking saves the state the plan reached, and the plan's
+collision return gets one colliding step at T: ``-gamma^T``. What counts as the fallback
+colliding (``TAIL_COUNTS``): "collision_or_off_road", any step the collision principle
+penalises (the first version of the check); "obstacles_ahead", only what braking cannot avoid,
+an agent ahead of the ego or a static obstacle. Measured on ltf's data, 28 % of the first
+version's marks were the fallback leaving the drivable area on its way back to the route and
+6 % followers running into the braking ego (``bench/bench_tail_collisions.py``): neither says
+that the state the plan reached is doomed. Nothing
 else of the tail is added (its progress is the fallback's, not the plan's), so the other
 principles keep the paper's T-step returns, and a doomed plan costs ``w_collision * gamma^T``:
 with T = 5 and the default weight 20, 11.8, more than a 1.25 s plan can gain in progress up to
@@ -29,6 +35,8 @@ from mpa.sim.state import StepOutput, WorldState
 
 MAX_TAIL = 200  # steps: an episode's length
 BRAKING_TAIL = 28  # steps (7 s): braking at 2 m/s^2 stops the ego from the towns' 13.9 m/s
+# what makes the braking fallback count as colliding (the module's docstring)
+TAIL_COUNTS = ("collision_or_off_road", "obstacles_ahead")
 
 
 @dataclass(frozen=True)
@@ -62,6 +70,20 @@ def braking_plans(engine: Engine, state: WorldState) -> np.ndarray:
     return world_to_ego(points, state.ego_pose)
 
 
+def unavoidable_hits(engine: Engine, state: WorldState, out: StepOutput) -> np.ndarray:
+    """(B,) the step that led to ``state`` put the ego into a static obstacle or into an agent
+    whose centre is ahead of the ego's (ego frame x >= 0): what braking cannot avoid. An agent
+    behind that runs into the braking ego does not count, nor does leaving the drivable area."""
+    from mpa.geometry import boxes_overlap, world_to_ego
+
+    hit = out.collision_static.copy()
+    if state.agents.shape[1] and out.collision_agent.any():
+        overlap = boxes_overlap(engine.ego_box5(state.ego)[:, None], engine.agent_box5(state.agents))
+        ahead = world_to_ego(state.agents[..., :2], state.ego_pose)[..., 0] >= 0.0  # (B, A)
+        hit |= out.collision_agent & (overlap & state.agent_valid & ahead).any(1)
+    return hit
+
+
 def candidate_returns(
     engine: Engine,
     forks: WorldState,
@@ -70,25 +92,33 @@ def candidate_returns(
     gamma: float,
     tail: int = 0,
     observe: Callable[[Engine, int, WorldState, StepOutput], None] | None = None,
+    tail_counts: str = TAIL_COUNTS[0],
 ) -> CandidateReturns:
     """Each world of ``forks`` follows its plan (N, H, 2) for ``horizon`` steps, then brakes on
-    the route for ``tail`` steps (0: the paper's T-step return alone). ``observe(engine, k,
+    the route for ``tail`` steps (0: the paper's T-step return alone); ``tail_counts`` says
+    which of the fallback's steps make the plan doomed (``TAIL_COUNTS``). ``observe(engine, k,
     state, out)``, if given, sees each fallback step k it runs and its ``StepOutput`` (diagnostics:
     what the fallback hits)."""
     if not 0 <= int(tail) <= MAX_TAIL:
         raise InputError(f"the braking tail must be 0..{MAX_TAIL} steps, not {tail}")
+    if tail_counts not in TAIL_COUNTS:
+        raise InputError(f"what the braking tail counts must be one of {', '.join(TAIL_COUNTS)}, not {tail_counts!r}")
     final, rewards = engine.rollout_plans(forks, plans, steps=horizon)  # (T, N, 4)
     state, tail_rewards = final, []
+    doomed = np.zeros(len(plans), bool)
     for _ in range(int(tail)):  # a loop over time; the worlds step as one batch
         if state.done.all():  # finished worlds earn nothing more
             tail_rewards.append(np.zeros_like(rewards[0]))
             continue
         state, out = engine.step_plans(state, braking_plans(engine, state))
         tail_rewards.append(out.rewards)
+        if tail_counts == "collision_or_off_road":
+            doomed |= out.rewards[:, Principle.COLLISION] < 0
+        else:
+            doomed |= unavoidable_hits(engine, state, out)
         if observe is not None:
             observe(engine, len(tail_rewards) - 1, state, out)
     tail_rewards = np.stack(tail_rewards) if tail_rewards else np.zeros((0, *rewards.shape[1:]))
-    doomed = (tail_rewards[:, :, Principle.COLLISION] < 0).any(0)
     returns = np.einsum("t,tkp->kp", gamma ** np.arange(len(rewards)), rewards)
     returns[:, Principle.COLLISION] -= gamma ** len(rewards) * doomed
     return CandidateReturns(final, rewards, tail_rewards, doomed, returns)

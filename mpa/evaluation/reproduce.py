@@ -32,6 +32,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+from mpa.counterfactual.returns import TAIL_COUNTS
 from mpa.errors import InputError
 from mpa.evaluation.benchmark import BenchmarkConfig
 from mpa.registry import BASE_POLICIES, BASELINES
@@ -54,6 +55,7 @@ class ReproduceConfig:
     train_scene_dirs: tuple[str, ...] = ()  # these scene folders instead (tests, small runs)
     horizon: int = 5
     tail: int = 0  # braking-check steps of every return (mpa.counterfactual.returns; 0: T-step returns alone)
+    tail_counts: str = TAIL_COUNTS[0]  # what makes the check's fallback collide (mpa.counterfactual.returns)
     # the principle weights (route, dist, collision, speed) of a* (the adapters' and the policy
     # baselines' target) and of the paper configuration's selection: one knob, as the paper has it
     weights: tuple[float, float, float, float] = PrincipleWeights.default_tuple()
@@ -89,6 +91,8 @@ class ReproduceConfig:
             raise InputError(f"unknown baselines {unknown}; known: {', '.join(BASELINES)}")
         if not self.selection_candidates:
             raise InputError("the selection needs at least one candidate")
+        if self.tail_counts not in TAIL_COUNTS:
+            raise InputError(f"tail_counts must be one of {', '.join(TAIL_COUNTS)}, not {self.tail_counts!r}")
         if self.members < 1:
             raise InputError(f"members (training seeds) must be >= 1, not {self.members}")
         if self.onpolicy_stride < 1:
@@ -165,6 +169,7 @@ def generate_data(out: Path, cfg: ReproduceConfig, say: Callable[[str], None]) -
                 frame_stride=cfg.frame_stride,
                 seed=cfg.seed,
                 tail=cfg.tail,
+                tail_counts=cfg.tail_counts,
             )
             generate(dirs, folder, gcfg, workers=cfg.workers, make_agent=make_agent, progress=_counter(say, base, dirs))
     return data
@@ -320,6 +325,7 @@ def onpolicy_round(
                 frame_stride=cfg.onpolicy_stride,
                 seed=cfg.seed,
                 tail=cfg.tail,
+                tail_counts=cfg.tail_counts,
             )
             generate(dirs, folder, gcfg, workers=cfg.workers, make_agent=maker, progress=_counter(say, agent, dirs))
     both = tuple(str(data[b]) for b in cfg.bases) + tuple(map(str, onpolicy))
@@ -394,7 +400,7 @@ def select(out: Path, cfg: ReproduceConfig, models: Path, say: Callable[[str], N
 
 
 # the settings every dataset and model of a run depends on: a run goes on only with the same ones
-FROZEN_SETTINGS = ("horizon", "tail", "beams", "frame_stride", "weights", "seed")
+FROZEN_SETTINGS = ("horizon", "tail", "tail_counts", "beams", "frame_stride", "weights", "seed")
 
 
 def _check_resume(path: Path, cfg: ReproduceConfig) -> None:
