@@ -1046,6 +1046,12 @@ def reproduce_cmd(
     onpolicy: bool = typer.Option(
         True, "--onpolicy/--no-onpolicy", help="a round of on-policy (DAgger) data and the value-dagger Q models"
     ),
+    onpolicy_rounds: int = typer.Option(
+        1, min=1, max=8, help="DAgger rounds: round R drives with round R-1's Q model (value-daggerR-1)"
+    ),
+    onpolicy_agent: str = typer.Option(
+        "+paper", help="the MPA options of the on-policy driver (mpa:BASE...; '' for the default variant)"
+    ),
     tail: int = typer.Option(
         0, min=0, max=200, help="braking-check steps of every return (a doomed plan counts a collision; 0: off)"
     ),
@@ -1082,6 +1088,8 @@ def reproduce_cmd(
                 seed=seed,
                 workers=workers,
                 onpolicy=onpolicy,
+                onpolicy_rounds=onpolicy_rounds,
+                onpolicy_agent=onpolicy_agent,
                 tail=tail,
                 tail_counts=tail_counts,
                 weights=_weights(weights),
@@ -1095,6 +1103,8 @@ def reproduce_cmd(
                 train_scenes=train_scenes,
                 train_adversarial_scenes=train_adversarial_scenes,
                 onpolicy=onpolicy,
+                onpolicy_rounds=onpolicy_rounds,
+                onpolicy_agent=onpolicy_agent,
                 tail=tail,
                 tail_counts=tail_counts,
                 weights=_weights(weights),

@@ -216,3 +216,34 @@ def test_reproduce_cli_picks_baselines_and_training_seeds(tmp_path, monkeypatch)
     r = CliRunner().invoke(app, ["reproduce", "--out", str(tmp_path / "other"), "--baselines", "bc-unsafe"])
     assert r.exit_code == 2 and "bc-unsafe" in r.output, r.output
     assert not (tmp_path / "other").exists()
+
+
+@pytest.mark.slow
+def test_dagger_rounds_drive_with_the_previous_rounds_q_and_aggregate_their_states(tmp_path):
+    """--onpolicy-rounds 2: round 2 is driven by the MPA agent with round 1's value-dagger, and
+    value-dagger2 learns on the expert data and both rounds' states; both rounds' Q models are
+    selection candidates; a run goes on only with the driver it was made with."""
+    from mpa.evaluation.reproduce import _check_resume, candidates
+
+    cfg = quick_config(bases=("ad-mlp",), baselines=(), train_scene_dirs=(STRAIGHT,), members=1, onpolicy_rounds=2)
+    reproduce(tmp_path, cfg, [], until="onpolicy")
+    data = tmp_path / "data"
+    drivers = [
+        json.loads((data / f / "settings.json").read_text())["settings"]["base"]
+        for f in ("onpolicy-ad-mlp", "onpolicy2-ad-mlp")
+    ]
+    assert drivers == ["mpa:ad-mlp+paper", "mpa:ad-mlp+paper+value=value-dagger"]
+    prov = lambda n: json.loads((tmp_path / "models" / n / "config.json").read_text())["training"]["provenance"]  # noqa: E731
+    assert [d["path"] for d in prov("value-dagger")["data"]] == [str(data / "ad-mlp"), str(data / "onpolicy-ad-mlp")]
+    assert [d["path"] for d in prov("value-dagger2")["data"]] == [
+        str(data / "ad-mlp"),
+        str(data / "onpolicy-ad-mlp"),
+        str(data / "onpolicy2-ad-mlp"),
+    ]
+    assert {"+value=value-dagger", "+paper+value=value-dagger2"} <= set(candidates(cfg))
+    with pytest.raises(InputError, match="field 'onpolicy_agent'"):
+        _check_resume(tmp_path / "reproduce.json", replace(cfg, onpolicy_agent=""))
+    with pytest.raises(InputError, match="onpolicy_rounds"):
+        quick_config(onpolicy_rounds=0)
+    with pytest.raises(InputError, match="previous round"):
+        quick_config(onpolicy_rounds=2, onpolicy_agent="+paper+value=value")

@@ -9,6 +9,8 @@
       data/onpolicy-BASE/   on-policy data (DAgger): mpa:BASE+paper with the models above drives
                             the training scenes; the candidates it ranks, scored by the simulator
       models/value-dagger/  the Q model on both kinds of data (value-dagger-e1, ...: members)
+      data/onpolicyR-BASE/  with --onpolicy-rounds: round R (2, 3, ...) driven with round R-1's
+      models/value-daggerR/ Q model, and the Q model on the expert data and rounds 1..R
       validation/           the selection candidates on the validation split (an eval folder)
       selection.json        the choice (the MPA options of the validated row) and its evidence
       benchmark/            `mpa benchmark` with these models, run once the choice is frozen
@@ -44,6 +46,17 @@ SELECTION_CANDIDATES = ("", "+paper", "+margin=0", "+margin=3")
 SELECTION_METRIC = "hdscore"
 STEPS = ("data", "models", "onpolicy", "selection", "benchmark")  # the run's steps, in order (``until``)
 DAGGER_VALUE = "value-dagger"  # the Q model trained on the expert and the on-policy data
+MAX_ONPOLICY_ROUNDS = 8
+
+
+def dagger_value(round_: int) -> str:
+    """The Q model of on-policy round ``round_`` (1, 2, ...): value-dagger, value-dagger2, ..."""
+    return DAGGER_VALUE if round_ == 1 else f"{DAGGER_VALUE}{round_}"
+
+
+def onpolicy_folder(round_: int, base: str) -> str:
+    """The data folder (under OUT/data) of on-policy round ``round_`` of ``base``."""
+    return f"onpolicy-{base}" if round_ == 1 else f"onpolicy{round_}-{base}"
 
 
 @dataclass(frozen=True)
@@ -70,7 +83,10 @@ class ReproduceConfig:
     members: int = 3
     baseline_epochs: int = 20
     onpolicy: bool = True  # a round of on-policy data and the Q models trained on it (value-dagger)
-    onpolicy_agent: str = "+paper"  # the options of the MPA agent that drives it (mpa:BASE+...)
+    onpolicy_agent: str = "+paper"  # the options of the MPA agent that drives it (mpa:BASE+...; "": the default)
+    # DAgger rounds: round R >= 2 is driven by that agent with round R-1's Q model, whose
+    # successor learns on the expert data and on every round's states so far
+    onpolicy_rounds: int = 1
     onpolicy_stride: int = 4  # a state every this many steps of its drive
     selection_candidates: tuple[str, ...] = SELECTION_CANDIDATES
     validation_seeds: tuple[int, ...] = (0,)
@@ -99,6 +115,13 @@ class ReproduceConfig:
             raise InputError(f"onpolicy_stride must be >= 1, not {self.onpolicy_stride}")
         if self.onpolicy_agent and not self.onpolicy_agent.startswith("+"):
             raise InputError(f"onpolicy_agent holds MPA options such as '+paper', not {self.onpolicy_agent!r}")
+        if not 1 <= self.onpolicy_rounds <= MAX_ONPOLICY_ROUNDS:
+            raise InputError(f"onpolicy_rounds must be 1..{MAX_ONPOLICY_ROUNDS}, not {self.onpolicy_rounds}")
+        if self.onpolicy_rounds > 1 and "+value=" in self.onpolicy_agent:
+            raise InputError(
+                f"onpolicy_agent {self.onpolicy_agent!r} names a Q model: rounds after the first drive with the "
+                "previous round's"
+            )
 
 
 def quick_config(seed: int = 0, workers: int = 1, **overrides) -> ReproduceConfig:
@@ -141,7 +164,8 @@ def _scene_dirs(cfg: ReproduceConfig) -> list[Path]:
 def _missing_models(out: Path, cfg: ReproduceConfig) -> list[str]:
     models = out / "models"
     names = [n for b in cfg.bases for n in adapter_names(cfg, b)] + value_names(cfg) + list(cfg.baselines)
-    names += value_names(cfg, DAGGER_VALUE) if cfg.onpolicy else []
+    for r in range(1, cfg.onpolicy_rounds + 1) if cfg.onpolicy else ():
+        names += value_names(cfg, dagger_value(r))
     return [n for n in names if not (models / n / "config.json").is_file()]
 
 
@@ -283,40 +307,61 @@ def adapter_names(cfg: ReproduceConfig, base: str) -> list[str]:
 
 def candidates(cfg: ReproduceConfig) -> tuple[str, ...]:
     """The selection's candidates, with the pessimistic ensemble where the members exist, and
-    with the on-policy Q model (``value=value-dagger``) in the default and the paper's form.
-    The paper-configuration candidates select with the run's weights (``paper_weights``)."""
+    with the on-policy Q model of every round (``value=value-dagger``, ``value-dagger2``, ...)
+    in the default and the paper's form (the ensemble with the last round's). The
+    paper-configuration candidates select with the run's weights (``paper_weights``)."""
     from mpa.method.agent import paper_weights
 
-    extra = (f"+ensemble={cfg.members}+pessimism=1",) if cfg.members > 1 else ()
-    if cfg.onpolicy:
-        dagger = f"+value={DAGGER_VALUE}"
-        extra += (dagger, f"+paper{dagger}") + tuple(f"{e}{dagger}" for e in extra)
+    ensemble = (f"+ensemble={cfg.members}+pessimism=1",) if cfg.members > 1 else ()
+    extra = ensemble
+    for r in range(1, cfg.onpolicy_rounds + 1) if cfg.onpolicy else ():
+        dagger = f"+value={dagger_value(r)}"
+        extra += (dagger, f"+paper{dagger}")
+        if r == cfg.onpolicy_rounds:
+            extra += tuple(f"{e}{dagger}" for e in ensemble)
     return tuple(dict.fromkeys(paper_weights(o, cfg.weights) for o in (*cfg.selection_candidates, *extra)))
 
 
-def onpolicy_round(
+def onpolicy_rounds(
     out: Path, cfg: ReproduceConfig, data: dict[str, Path], models: Path, say: Callable[[str], None]
 ) -> None:
-    """OUT/data/onpolicy-BASE (the MPA agent of each base drives the training scenes with the
-    models just trained), then the value-dagger Q models on the expert and on-policy data of
-    every base (finished parts skipped)."""
+    """Every DAgger round in turn (finished ones skipped)."""
+    for r in range(1, cfg.onpolicy_rounds + 1):
+        onpolicy_round(out, cfg, data, models, say, r)
+
+
+def onpolicy_driver(cfg: ReproduceConfig, base: str, round_: int = 1) -> str:
+    """The agent that drives round ``round_``: the configured MPA variant of ``base``, from round
+    2 on with the previous round's Q model."""
+    from mpa.method.agent import paper_weights
+
+    q = f"+value={dagger_value(round_ - 1)}" if round_ > 1 else ""
+    return paper_weights(f"mpa:{base}{cfg.onpolicy_agent}{q}", cfg.weights)
+
+
+def onpolicy_round(
+    out: Path, cfg: ReproduceConfig, data: dict[str, Path], models: Path, say: Callable[[str], None], round_: int = 1
+) -> None:
+    """OUT/data/onpolicy-BASE (round 1: the MPA agent of each base drives the training scenes
+    with the models just trained; round R: ``onpolicy_driver``'s, data/onpolicyR-BASE), then
+    that round's Q models on the expert data and the on-policy data of rounds 1..R of every base
+    (finished parts skipped)."""
     import functools
 
     from mpa.counterfactual.generate import GenerateConfig, generate
-    from mpa.method.agent import paper_weights
     from mpa.registry import make_agent
 
-    names = value_names(cfg, DAGGER_VALUE)
+    names = value_names(cfg, dagger_value(round_))
     if all((models / n / "config.json").is_file() for n in names):
         return
     maker = functools.partial(make_agent, models=(str(models),))  # picklable: the pool's workers build it
-    onpolicy = []
+    onpolicy = [out / "data" / onpolicy_folder(r, b) for r in range(1, round_) for b in cfg.bases]
     for base in cfg.bases:
-        folder = out / "data" / f"onpolicy-{base}"
+        folder = out / "data" / onpolicy_folder(round_, base)
         onpolicy.append(folder)
         if not (folder / "manifest.json").is_file():
             dirs = _scene_dirs(cfg)
-            agent = paper_weights(f"mpa:{base}{cfg.onpolicy_agent}", cfg.weights)
+            agent = onpolicy_driver(cfg, base, round_)
             say(f"on-policy data of {agent} ({len(dirs)} scenes)")
             gcfg = GenerateConfig(
                 base=agent,
@@ -329,7 +374,8 @@ def onpolicy_round(
             )
             generate(dirs, folder, gcfg, workers=cfg.workers, make_agent=maker, progress=_counter(say, agent, dirs))
     both = tuple(str(data[b]) for b in cfg.bases) + tuple(map(str, onpolicy))
-    _train(value_jobs(cfg, DAGGER_VALUE, both), models, cfg, say, " on expert and on-policy data")
+    what = " on expert and on-policy data" + (f" (round {round_})" if round_ > 1 else "")
+    _train(value_jobs(cfg, dagger_value(round_), both), models, cfg, say, what)
 
 
 def validation_scenes(cfg: ReproduceConfig) -> list[tuple[str, str, str]]:
@@ -400,7 +446,7 @@ def select(out: Path, cfg: ReproduceConfig, models: Path, say: Callable[[str], N
 
 
 # the settings every dataset and model of a run depends on: a run goes on only with the same ones
-FROZEN_SETTINGS = ("horizon", "tail", "tail_counts", "beams", "frame_stride", "weights", "seed")
+FROZEN_SETTINGS = ("horizon", "tail", "tail_counts", "onpolicy_agent", "beams", "frame_stride", "weights", "seed")
 
 
 def _check_resume(path: Path, cfg: ReproduceConfig) -> None:
@@ -450,7 +496,7 @@ def reproduce(
     if until == "models":
         return reached
     if cfg.onpolicy:
-        onpolicy_round(out, cfg, data, models, say)
+        onpolicy_rounds(out, cfg, data, models, say)
     if until == "onpolicy":
         return reached
     reached["selection"] = selection = select(out, cfg, models, say)
