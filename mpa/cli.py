@@ -324,6 +324,11 @@ def train_adapter_cmd(
     inference_steps: int = typer.Option(10, min=1, max=1000, help="denoising steps at sampling"),
     device: str = typer.Option("auto", help="auto (CUDA when present), cpu or cuda; torchrun for several GPUs"),
     weights: str = typer.Option("1,1,20,1", help=A_STAR_WEIGHTS_HELP),
+    braking_check: bool = typer.Option(
+        True,
+        "--braking-check/--no-braking-check",
+        help="choose a* by the returns as stored (with --tail data: the braking check's mark) or the plain T-step ones",
+    ),
     seed: int = typer.Option(0, min=0, max=MAX_SEED, help="random seed"),
 ) -> None:
     """Train the diffusion residual adapter of a base policy (min-over-modes DDPM loss)."""
@@ -347,7 +352,9 @@ def train_adapter_cmd(
     info = _train_run(
         f"adapter ({name})",
         epochs,
-        lambda p: train_adapter(base, data, target, cfg, acfg, progress=p, weights=a_star, device=device),
+        lambda p: train_adapter(
+            base, data, target, cfg, acfg, progress=p, weights=a_star, device=device, braking_check=braking_check
+        ),
     )
     typer.echo(json.dumps({"checkpoint": str(target), "epochs": info["epochs_run"], "last": info["history"][-1]}))
 

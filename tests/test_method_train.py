@@ -202,3 +202,32 @@ def test_a_star_weights_on_the_command_line_are_checked(tmp_path, bad):
         r = CliRunner().invoke(app, [*cmd, "--data", str(tmp_path), "--weights", bad, "--out", str(tmp_path / "m")])
         assert r.exit_code == 2 and "--weights" in r.output, r.output
         assert not (tmp_path / "m").exists()
+
+
+def test_an_adapter_without_the_braking_check_learns_the_plain_a_star(tmp_path):
+    """``--no-braking-check``: on data made with ``--tail``, the adapter trains as on the same
+    scene generated without it (same states, same a*, same seed: the same weights), while with
+    the check it learns another a* (the scene holds a state whose best plan is doomed)."""
+    import dataclasses
+
+    from mpa.method.checkpoint import load_model
+    from mpa.method.train import train_adapter
+
+    scene, cfg_data = [resolve_scene("intersection_left")], dataclasses.replace(CFG, frame_stride=8)
+    generate(scene, tmp_path / "no-tail", cfg_data, make_agent=make_agent)
+    generate(scene, tmp_path / "tail", dataclasses.replace(cfg_data, tail=28), make_agent=make_agent)
+    cfg = TrainConfig(epochs=1, batch_size=16)
+    weights = {}
+    for name, data, check in (("ref", "no-tail", True), ("plain", "tail", False), ("checked", "tail", True)):
+        info = train_adapter("ad-mlp", [tmp_path / data], tmp_path / name, cfg, device="cpu", braking_check=check)
+        assert info["braking_check"] is check
+        weights[name] = load_model(tmp_path / name, "adapter", device="cpu").state_dict()
+    same = lambda a, b: all(torch.equal(weights[a][k], weights[b][k]) for k in weights[a])  # noqa: E731
+    assert same("plain", "ref") and not same("checked", "ref")
+    r = CliRunner().invoke(
+        app,
+        ["train", "adapter", "ad-mlp", "--data", str(tmp_path / "tail"), "--no-braking-check", "--epochs", "1"]
+        + ["--out", str(tmp_path / "cli"), "--device", "cpu"],
+    )
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "cli" / "config.json").read_text())["training"]["braking_check"] is False

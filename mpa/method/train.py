@@ -55,16 +55,20 @@ def train_adapter(
     progress=None,
     weights=None,
     device: str = "auto",
+    braking_check: bool = True,
 ) -> dict:
     """The residual adapter of one base policy, on the states whose best candidate a* (largest
     weighted return among the non-colliding stored candidates) exists. ``weights``: the
     principle weights of that choice (default 1 / 1 / 20 / 1; recorded in the checkpoint), the
-    same the agent is to select with.
+    same the agent is to select with. ``braking_check`` False: a* is chosen by the plain T-step
+    returns of data generated with ``--tail`` (the same states and candidates, without the mark).
     The frozen base policy gives the scene encoding and the base plan (recomputed from the
     stored features, exactly as at deployment)."""
     start = time.time()
     torch.manual_seed(cfg.seed)
     data = load_counterfactual(data_dirs)
+    if not braking_check:
+        data = without_braking_check(data, [Path(d) for d in data_dirs])
     weights, table = _a_star_table(data, weights)
     keep = np.flatnonzero(table["best_safe"])
     if len(keep) < 2:
@@ -99,6 +103,7 @@ def train_adapter(
         "states": int(len(keep)),
         "config": cfg.__dict__,
         "a_star_weights": list(weights),  # the principle weights that chose each state's a*
+        "braking_check": braking_check,
     }
     return _finish(model, out, history, f"adapter ({policy.cfg.name})", extra, start)
 
