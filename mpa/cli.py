@@ -1089,18 +1089,17 @@ def reproduce_cmd(
 
     try:
         chosen_bases = tuple(bases) if bases else None
+        # the method's knobs: the same with --quick, which is small in scenes, epochs and episodes
+        method = dict(
+            onpolicy=onpolicy,
+            onpolicy_rounds=onpolicy_rounds,
+            onpolicy_agent=onpolicy_agent,
+            tail=tail,
+            tail_counts=tail_counts,
+            weights=_weights(weights),
+        )
         if quick:
-            # small in scenes, epochs and episodes; the method's knobs stay the ones given
-            cfg = quick_config(
-                seed=seed,
-                workers=workers,
-                onpolicy=onpolicy,
-                onpolicy_rounds=onpolicy_rounds,
-                onpolicy_agent=onpolicy_agent,
-                tail=tail,
-                tail_counts=tail_counts,
-                weights=_weights(weights),
-            )
+            cfg = quick_config(seed=seed, workers=workers, **method)
             limit = 2
         else:
             bench = BenchmarkConfig(
@@ -1109,12 +1108,6 @@ def reproduce_cmd(
             cfg = ReproduceConfig(
                 train_scenes=train_scenes,
                 train_adversarial_scenes=train_adversarial_scenes,
-                onpolicy=onpolicy,
-                onpolicy_rounds=onpolicy_rounds,
-                onpolicy_agent=onpolicy_agent,
-                tail=tail,
-                tail_counts=tail_counts,
-                weights=_weights(weights),
                 adapter_epochs=adapter_epochs,
                 value_epochs=value_epochs,
                 baseline_epochs=baseline_epochs,
@@ -1122,6 +1115,7 @@ def reproduce_cmd(
                 benchmark=bench,
                 workers=workers,
                 seed=seed,
+                **method,
             )
         import dataclasses
 
