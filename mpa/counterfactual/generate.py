@@ -42,7 +42,7 @@ import numpy as np
 from mpa.agents.base import Agent
 from mpa.counterfactual.augment import AugmentConfig
 from mpa.counterfactual.beam import BeamConfig, beam_search
-from mpa.counterfactual.returns import MAX_TAIL, TAIL_COUNTS, candidate_returns
+from mpa.counterfactual.returns import MAX_TAIL, TAIL_COUNTS, candidate_returns, check_tail_counts
 from mpa.errors import FormatError, InputError
 from mpa.policies import features as F
 from mpa.scene.io import read_scene_id
@@ -162,11 +162,7 @@ class GenerateConfig:
         if not isinstance(self.augment, AugmentConfig):
             raise InputError(f"augment must be an AugmentConfig, not {type(self.augment).__name__}")
         put(self, "tail", _int(self.tail, "braking tail (--tail, steps)", 0, MAX_TAIL))
-        if self.tail_counts not in TAIL_COUNTS:
-            raise InputError(
-                f"what the braking tail counts (--tail-counts) must be one of {', '.join(TAIL_COUNTS)}, "
-                f"not {self.tail_counts!r}"
-            )
+        check_tail_counts(self.tail_counts, "what the braking tail counts (--tail-counts)")
         if self.states not in STATE_SOURCES:
             raise InputError(f"states (--states) must be one of {', '.join(STATE_SOURCES)}, not {self.states!r}")
 

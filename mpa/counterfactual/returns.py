@@ -39,6 +39,13 @@ BRAKING_TAIL = 28  # steps (7 s): braking at 2 m/s^2 stops the ego from the town
 TAIL_COUNTS = ("collision_or_off_road", "obstacles_ahead")
 
 
+def check_tail_counts(value: str, what: str = "what the braking tail counts") -> str:
+    """``value`` if it is one of ``TAIL_COUNTS``, else an InputError naming ``what``."""
+    if value not in TAIL_COUNTS:
+        raise InputError(f"{what} must be one of {', '.join(TAIL_COUNTS)}, not {value!r}")
+    return value
+
+
 @dataclass(frozen=True)
 class CandidateReturns:
     """final: the worlds after the T plan steps (before the tail); rewards (T, N, 4): the plan's
@@ -101,8 +108,7 @@ def candidate_returns(
     what the fallback hits)."""
     if not 0 <= int(tail) <= MAX_TAIL:
         raise InputError(f"the braking tail must be 0..{MAX_TAIL} steps, not {tail}")
-    if tail_counts not in TAIL_COUNTS:
-        raise InputError(f"what the braking tail counts must be one of {', '.join(TAIL_COUNTS)}, not {tail_counts!r}")
+    check_tail_counts(tail_counts)
     final, rewards = engine.rollout_plans(forks, plans, steps=horizon)  # (T, N, 4)
     state, tail_rewards = final, []
     doomed = np.zeros(len(plans), bool)

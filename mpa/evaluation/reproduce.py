@@ -34,7 +34,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-from mpa.counterfactual.returns import TAIL_COUNTS
+from mpa.counterfactual.returns import TAIL_COUNTS, check_tail_counts
 from mpa.errors import InputError
 from mpa.evaluation.benchmark import BenchmarkConfig
 from mpa.registry import BASE_POLICIES, BASELINES
@@ -107,8 +107,7 @@ class ReproduceConfig:
             raise InputError(f"unknown baselines {unknown}; known: {', '.join(BASELINES)}")
         if not self.selection_candidates:
             raise InputError("the selection needs at least one candidate")
-        if self.tail_counts not in TAIL_COUNTS:
-            raise InputError(f"tail_counts must be one of {', '.join(TAIL_COUNTS)}, not {self.tail_counts!r}")
+        check_tail_counts(self.tail_counts, "tail_counts (--tail-counts)")
         if self.members < 1:
             raise InputError(f"members (training seeds) must be >= 1, not {self.members}")
         if self.onpolicy_stride < 1:
