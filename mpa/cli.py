@@ -1056,8 +1056,10 @@ def reproduce_cmd(
     onpolicy_rounds: int = typer.Option(
         1, min=1, max=8, help="DAgger rounds: round R drives with round R-1's Q model (value-daggerR-1)"
     ),
-    onpolicy_agent: str = typer.Option(
-        "+paper", help="the MPA options of the on-policy driver (mpa:BASE...; '' for the default variant)"
+    onpolicy_agent: list[str] = typer.Option(
+        ["+paper"],
+        help="the MPA options of the on-policy driver (mpa:BASE...; '' for the default variant); repeated: "
+        "one per round, the last driving the rounds after it",
     ),
     tail: int = typer.Option(
         0, min=0, max=200, help="braking-check steps of every return (a doomed plan counts a collision; 0: off)"
@@ -1093,7 +1095,7 @@ def reproduce_cmd(
         method = dict(
             onpolicy=onpolicy,
             onpolicy_rounds=onpolicy_rounds,
-            onpolicy_agent=onpolicy_agent,
+            onpolicy_agent=tuple(onpolicy_agent),
             tail=tail,
             tail_counts=tail_counts,
             weights=_weights(weights),

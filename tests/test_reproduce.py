@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import replace
+from dataclasses import asdict, replace
 
 import numpy as np
 import pytest
@@ -211,6 +211,14 @@ def test_reproduce_cli_picks_baselines_and_training_seeds(tmp_path, monkeypatch)
         False,
         1,
     )
+    # --onpolicy-agent repeated: one driver per round
+    drivers = ["--onpolicy-rounds", "3", "--onpolicy-agent", "", "--onpolicy-agent", "+paper"]
+    r = CliRunner().invoke(app, [*base, *drivers])
+    assert r.exit_code == 0, r.output
+    cfg = seen.pop("cfg")
+    assert [cfg.round_driver(n) for n in (1, 2, 3)] == ["", "+paper", "+paper"]
+    r = CliRunner().invoke(app, [*base, "--onpolicy-agent", "", "--onpolicy-agent", "+paper"])
+    assert r.exit_code == 2 and "2 drivers for 1 on-policy rounds" in r.output, r.output
     r = CliRunner().invoke(app, [*base, "--tail", "28", "--tail-counts", "ahead"])
     assert r.exit_code == 2 and "obstacles_ahead" in r.output, r.output
     r = CliRunner().invoke(app, ["reproduce", "--out", str(tmp_path / "other"), "--baselines", "bc-unsafe"])
@@ -247,3 +255,36 @@ def test_dagger_rounds_drive_with_the_previous_rounds_q_and_aggregate_their_stat
         quick_config(onpolicy_rounds=0)
     with pytest.raises(InputError, match="previous round"):
         quick_config(onpolicy_rounds=2, onpolicy_agent="+paper+value=value")
+
+
+def test_per_round_drivers_and_a_run_goes_on_with_more_rounds(tmp_path):
+    """One driver per round (the last drives the rounds after it); a run made with fewer rounds
+    goes on with new drivers for the new rounds only, and a run file of before per-round drivers
+    (one string) reads as that one driver."""
+    from mpa.evaluation.reproduce import _check_resume, onpolicy_driver
+
+    cfg = quick_config(onpolicy_rounds=3, onpolicy_agent=("", "+paper"), weights=(0.25, 1, 20, 1))
+    assert [onpolicy_driver(cfg, "ltf", r) for r in (1, 2, 3)] == [
+        "mpa:ltf",
+        "mpa:ltf+paper+route=0.25+value=value-dagger",
+        "mpa:ltf+paper+route=0.25+value=value-dagger2",
+    ]
+    assert quick_config(onpolicy_agent="").onpolicy_agent == ("",)
+    with pytest.raises(InputError, match="3 drivers for 2 on-policy rounds"):
+        quick_config(onpolicy_rounds=2, onpolicy_agent=("", "", "+paper"))
+    with pytest.raises(InputError, match="MPA options"):
+        quick_config(onpolicy_rounds=2, onpolicy_agent=("", "paper"))
+    # round 1 alone may name its Q model; a driver of a later round may not
+    quick_config(onpolicy_rounds=2, onpolicy_agent=("+value=value", "+paper"))
+    with pytest.raises(InputError, match="previous round"):
+        quick_config(onpolicy_rounds=2, onpolicy_agent=("", "+paper+value=value"))
+
+    path = tmp_path / "reproduce.json"
+    two = quick_config(onpolicy_rounds=2, onpolicy_agent="")
+    old = json.loads(json.dumps(asdict(two), default=list))
+    old["onpolicy_agent"] = ""  # as a run file of before per-round drivers holds it
+    path.write_text(json.dumps(old))
+    _check_resume(path, replace(two, onpolicy_rounds=3, onpolicy_agent=("", "", "+paper")))
+    _check_resume(path, replace(two, onpolicy_rounds=1))
+    with pytest.raises(InputError, match="field 'onpolicy_agent'"):
+        _check_resume(path, replace(two, onpolicy_rounds=3, onpolicy_agent=("", "+paper")))

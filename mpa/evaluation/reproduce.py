@@ -83,7 +83,9 @@ class ReproduceConfig:
     members: int = 3
     baseline_epochs: int = 20
     onpolicy: bool = True  # a round of on-policy data and the Q models trained on it (value-dagger)
-    onpolicy_agent: str = "+paper"  # the options of the MPA agent that drives it (mpa:BASE+...; "": the default)
+    # the options of the MPA agent that drives the on-policy rounds (mpa:BASE+...; "": the default
+    # variant): one for every round, or one per round, the last driving the rounds after it
+    onpolicy_agent: tuple[str, ...] = ("+paper",)
     # DAgger rounds: round R >= 2 is driven by that agent with round R-1's Q model, whose
     # successor learns on the expert data and on every round's states so far
     onpolicy_rounds: int = 1
@@ -112,15 +114,38 @@ class ReproduceConfig:
             raise InputError(f"members (training seeds) must be >= 1, not {self.members}")
         if self.onpolicy_stride < 1:
             raise InputError(f"onpolicy_stride must be >= 1, not {self.onpolicy_stride}")
-        if self.onpolicy_agent and not self.onpolicy_agent.startswith("+"):
-            raise InputError(f"onpolicy_agent holds MPA options such as '+paper', not {self.onpolicy_agent!r}")
         if not 1 <= self.onpolicy_rounds <= MAX_ONPOLICY_ROUNDS:
             raise InputError(f"onpolicy_rounds must be 1..{MAX_ONPOLICY_ROUNDS}, not {self.onpolicy_rounds}")
-        if self.onpolicy_rounds > 1 and "+value=" in self.onpolicy_agent:
+        agents = _as_drivers(self.onpolicy_agent)
+        object.__setattr__(self, "onpolicy_agent", agents)
+        if not agents or len(agents) > self.onpolicy_rounds:
             raise InputError(
-                f"onpolicy_agent {self.onpolicy_agent!r} names a Q model: rounds after the first drive with the "
-                "previous round's"
+                f"onpolicy_agent: {len(agents)} drivers for {self.onpolicy_rounds} on-policy rounds; give one for "
+                "every round or one per round"
             )
+        for r, options in enumerate(agents, start=1):
+            if options and not options.startswith("+"):
+                raise InputError(f"onpolicy_agent holds MPA options such as '+paper', not {options!r}")
+            drives_later = r > 1 or (r == len(agents) and self.onpolicy_rounds > 1)
+            if "+value=" in options and drives_later:
+                raise InputError(
+                    f"onpolicy_agent {options!r} names a Q model: rounds after the first drive with the "
+                    "previous round's"
+                )
+
+    def round_driver(self, round_: int) -> str:
+        """The MPA options that drive on-policy round ``round_`` (1, 2, ...)."""
+        return _round_driver(self.onpolicy_agent, round_)
+
+
+def _as_drivers(value) -> tuple[str, ...]:
+    """The per-round drivers as a tuple (a run file of before per-round drivers holds one string)."""
+    return (value,) if isinstance(value, str) else tuple(value)
+
+
+def _round_driver(agents, round_: int) -> str:
+    agents = _as_drivers(agents)
+    return agents[min(round_, len(agents)) - 1]
 
 
 def quick_config(seed: int = 0, workers: int = 1, **overrides) -> ReproduceConfig:
@@ -330,12 +355,12 @@ def onpolicy_rounds(
 
 
 def onpolicy_driver(cfg: ReproduceConfig, base: str, round_: int = 1) -> str:
-    """The agent that drives round ``round_``: the configured MPA variant of ``base``, from round
-    2 on with the previous round's Q model."""
+    """The agent that drives round ``round_``: that round's configured MPA variant of ``base``,
+    from round 2 on with the previous round's Q model."""
     from mpa.method.agent import paper_weights
 
     q = f"+value={dagger_value(round_ - 1)}" if round_ > 1 else ""
-    return paper_weights(f"mpa:{base}{cfg.onpolicy_agent}{q}", cfg.weights)
+    return paper_weights(f"mpa:{base}{cfg.round_driver(round_)}{q}", cfg.weights)
 
 
 def onpolicy_round(
@@ -460,6 +485,9 @@ def _check_resume(path: Path, cfg: ReproduceConfig) -> None:
     defaults, current = (json.loads(json.dumps(asdict(c))) for c in (ReproduceConfig(), cfg))
     for key in FROZEN_SETTINGS:
         before, now = old.get(key, defaults[key]), current[key]
+        if key == "onpolicy_agent":  # the drivers of the rounds both runs have (later ones are new)
+            rounds = range(1, min(old.get("onpolicy_rounds", 1), cfg.onpolicy_rounds) + 1)
+            before, now = ([_round_driver(a, r) for r in rounds] for a in (before, now))
         if before != now:
             raise InputError(f"{path}: field {key!r}: this run was made with {before!r}, not {now!r}; use a new --out")
 
