@@ -185,12 +185,12 @@ def test_the_selection_oracle_ranks_mpas_samples_and_base_plan_with_the_papers_w
     """The main table's upper bound of selection: MPA's K samples and its base plan, scored by
     the simulator, ranked with every principle at the caller's weights (progress included)."""
     from mpa.counterfactual.oracle import oracle_q
-    from mpa.evaluation.presets import SELECTION_ORACLE
+    from mpa.evaluation.presets import selection_oracle
     from mpa.sim.rewards import PrincipleWeights
 
     engine = Engine(scene)
     state = engine.reset(1, seed=0)
-    oracle = make_agent(SELECTION_ORACLE.format("ad-mlp"), seed=0)
+    oracle = make_agent(selection_oracle("ad-mlp"), seed=0)
     oracle.reset(engine, state)
     w = PrincipleWeights().as_array()
     d = oracle.act(engine, state, weights=w)

@@ -84,15 +84,18 @@ def test_the_mpa_rows_run_once_per_training_seed():
 
 def test_the_paper_rows_select_with_the_runs_weights():
     """Every +paper row (main and ablations) carries the weights its a* was chosen with; the
-    validated selection replaces the default row without its weights repeated; rows of other
-    weightings (the default, the oracle) stay as they are."""
+    validated selection replaces the default row without its weights repeated, and the oracle
+    of MPA's selection ranks with the same weights; the default row keeps its own weighting."""
     from mpa.evaluation.benchmark import part_agents
+    from mpa.evaluation.presets import selection_oracle
 
     cfg = BenchmarkConfig(weights=(0.25, 1.0, 20.0, 1.0), selection="+paper+route=0.25+value=value-dagger")
     main = part_agents("main", cfg)
     assert "mpa:ltf+paper+route=0.25" in main and "mpa:ltf+paper" not in main
     assert "mpa:ltf+paper+route=0.25+value=value-dagger" in main  # the chosen variant, weights once
-    assert "oracle:mpa:ltf+route=1" in main and "ltf" in main
+    assert "oracle:mpa:ltf+route=0.25" in main and "oracle:mpa:ltf+route=1" not in main and "ltf" in main
+    assert selection_oracle("vad") == "oracle:mpa:vad+route=1"  # the paper's weights
+    assert selection_oracle("vad", (2.0, 1.0, 10.0, 1.0)) == "oracle:mpa:vad+route=2+collision=0.5"
     ablations = part_agents("ablations", cfg)
     assert "mpa:vad+paper+route=0.25+no-collision" in ablations
     assert all("+paper+route=0.25" in a for a in ablations if "+paper" in a)

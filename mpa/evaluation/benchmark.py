@@ -62,14 +62,16 @@ class BenchmarkConfig:
 
 def part_agents(part: str, cfg: BenchmarkConfig) -> list[str]:
     """The agents of a table: the preset's, the validated variant in place of the code's default
-    MPA row (main), the +paper rows selecting with ``cfg.weights``, the main table's MPA rows
-    once per training seed."""
-    from mpa.evaluation.presets import PRESETS
+    MPA row (main), the +paper rows and the selection oracles ranking with ``cfg.weights``, the
+    main table's MPA rows once per training seed."""
+    from mpa.evaluation.presets import PRESETS, selection_oracle
     from mpa.method.agent import paper_weights
 
     agents = list(PRESETS[part]["agents"]())
     if part == "main" and cfg.selection:  # the validated variant replaces the code's default row
         agents = [a + cfg.selection if a in (f"mpa:{b}" for b in BASES) else a for a in agents]
+    oracles = {selection_oracle(b): selection_oracle(b, cfg.weights) for b in BASES}  # the run's weights
+    agents = [oracles.get(a, a) for a in agents]
     agents = list(dict.fromkeys(paper_weights(a, cfg.weights) for a in agents))
     if part == "main":
         agents = with_training_seeds(agents, cfg.training_seeds, cfg.training_bases)

@@ -6,6 +6,7 @@ from __future__ import annotations
 from mpa.errors import InputError
 from mpa.registry import BASE_POLICIES as BASES
 from mpa.registry import BASELINES
+from mpa.sim.rewards import PrincipleWeights, check_weights
 
 # Table 3: the paper's configuration (+paper: four principles, argmax over K = 20 samples) with
 # one part removed: the adapter (candidates: augmentations of the base plan), the Q model (the
@@ -14,9 +15,17 @@ from mpa.registry import BASELINES
 ABLATION_OPTIONS = ("", "+no-adapter", "+no-q", "+no-route", "+no-dist", "+no-collision", "+no-speed")
 
 
-# the upper bound of MPA's selection: the candidates it ranks (its K adapter samples and the base
-# plan) scored by the simulator's true returns with the paper's weights (route on), argmax
-SELECTION_ORACLE = "oracle:mpa:{}+route=1"
+def selection_oracle(base: str, weights=None) -> str:
+    """The upper bound of MPA's selection: the candidates it ranks (its K adapter samples and the
+    base plan) scored by the simulator's true returns, argmax, with the principle ``weights``
+    (route, dist, collision, speed; default the paper's). The route multiplier is always named:
+    MPA's default variant leaves progress out."""
+    from mpa.method.agent import weight_options
+
+    w = check_weights(PrincipleWeights.default_tuple() if weights is None else weights)
+    default = PrincipleWeights.default_tuple()
+    others = weight_options((default[0], *w[1:]))
+    return f"oracle:mpa:{base}+route={w[0] / default[0]:g}{others}"
 
 
 def main_agents() -> list[str]:
@@ -28,7 +37,7 @@ def main_agents() -> list[str]:
         *(f"mpa:{b}" for b in BASES),
         *(f"mpa:{b}+paper" for b in BASES),
         *BASELINES,
-        *(SELECTION_ORACLE.format(b) for b in BASES),
+        *(selection_oracle(b) for b in BASES),
         "oracle:ltf",
     ]
 
