@@ -963,6 +963,9 @@ def benchmark_cmd(
         max=99,
         help="the main table's MPA rows: these training seeds' checkpoints (N > 0: adapter-BASE-eN, value-eN)",
     ),
+    study_training_seeds: list[int] = typer.Option(
+        [0], "--study-training-seeds", min=0, max=99, help="the studies: each point trained and run once per seed"
+    ),
     seed: int = typer.Option(0, min=0, max=MAX_SEED, help="seed of the studies' data generation and training"),
     limit: int = typer.Option(0, min=0, help="at most this many scenes per split (0: all)"),
     split_limit: list[str] = typer.Option(
@@ -993,8 +996,10 @@ def benchmark_cmd(
             limit = min(limit, 2) if limit else 2
             limits = {k: min(v, 2) if v else 2 for k, v in limits.items()}
             seeds, ablation_seeds, study_seeds, training_seeds = [0], [0], [0], [0]
+            study_training_seeds = [0]
             train_scenes = min(train_scenes, 6) if train_scenes else 6
         cfg = BenchmarkConfig(
+            study_training_seeds=tuple(study_training_seeds),
             seeds=tuple(seeds),
             ablation_seeds=tuple(ablation_seeds),
             study_seeds=tuple(study_seeds),
@@ -1167,6 +1172,16 @@ def study_cmd(
     ),
     adapter_epochs: int = typer.Option(60, min=1, max=100_000, help="epochs of each adapter"),
     value_epochs: int = typer.Option(4, min=1, max=100_000, help="epochs of each Q model (steps study)"),
+    training_seeds: list[int] = typer.Option(
+        [0], "--training-seeds", min=0, max=99, help="steps / modes: each point trained once per seed (seed + N)"
+    ),
+    variant: str = typer.Option("", help="MPA options every point starts from (e.g. '+value=value-dagger2')"),
+    models: list[Path] = typer.Option(None, "--models", help="checkpoint folders searched after the study's own"),
+    weights: str = typer.Option("1,1,20,1", help="principle weights route,dist,collision,speed of the adapters' a*"),
+    tail: int = typer.Option(0, min=0, max=200, help="braking-check steps of the study's new data (0: off)"),
+    tail_counts: str = typer.Option(
+        "collision_or_off_road", help="what the braking check counts: collision_or_off_road or obstacles_ahead"
+    ),
     out: Path = typer.Option(None, help="study folder (default out/studies/NAME; resumable)"),
     max_steps: int = typer.Option(200, min=1, max=100_000, help="episode step limit"),
     workers: int = typer.Option(1, min=1, max=256, help="local worker processes"),
@@ -1190,6 +1205,12 @@ def study_cmd(
             adapter_epochs=adapter_epochs,
             value_epochs=value_epochs,
             workers=workers,
+            training_seeds=tuple(training_seeds),
+            variant=variant,
+            models=tuple(str(m) for m in models or ()),
+            weights=_weights(weights),
+            tail=tail,
+            tail_counts=tail_counts,
         )
         cfg = quick_training(cfg) if quick else cfg
         if name not in STUDIES:

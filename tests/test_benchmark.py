@@ -102,3 +102,39 @@ def test_the_paper_rows_select_with_the_runs_weights():
     assert part_agents("main", BenchmarkConfig()) == [*main_agents()]  # the defaults: the preset itself
     with pytest.raises(InputError, match="benchmark weights"):
         BenchmarkConfig(weights=(1.0, float("nan"), 20.0, 1.0))
+
+
+def test_the_studies_measure_the_runs_method(tmp_path, monkeypatch):
+    """Inside a run, every study gets the validated variant, the run's checkpoints, its a* weights
+    and braking check and the training seeds of its points; the modes study the run's data."""
+    import mpa.evaluation.studies as studies
+
+    seen = {}
+
+    def fake_study(name, root, cfg, scenes, seeds, max_steps, progress, say):
+        seen[name] = cfg
+        return {"title": name, "study": name, "splits": {}, "seeds": seeds, "x_label": name, "values": []}
+
+    monkeypatch.setattr(studies, "run_study", fake_study)
+    cfg = BenchmarkConfig(
+        parts=("modes", "samples"),
+        selection="+value=value-dagger2",
+        models=("run/models",),
+        weights=(0.25, 1, 20, 1),
+        tail=28,
+        tail_counts="obstacles_ahead",
+        study_training_seeds=(0, 1),
+        study_data=("run/data/ltf",),
+    )
+    run_benchmark(tmp_path / "b", [("s", "p", "unseen")], cfg)
+    for name, data in (("modes", ("run/data/ltf",)), ("samples", ())):
+        c = seen[name]
+        assert (c.variant, c.models, c.weights, c.tail, c.tail_counts, c.training_seeds, c.data) == (
+            "+value=value-dagger2",
+            ("run/models",),
+            (0.25, 1.0, 20.0, 1.0),
+            28,
+            "obstacles_ahead",
+            (0, 1),
+            data,
+        )

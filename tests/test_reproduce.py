@@ -72,6 +72,8 @@ def test_quick_reproduce_rebuilds_models_chooses_on_validation_then_benchmarks(t
     # the MPA rows pool their two training seeds (adapter-ad-mlp-e1 with value-e1 is the second)
     assert main["mpa:ad-mlp+paper"]["unseen"]["training_seeds"] == [0, 1]
     assert main["bc-safe"]["unseen"]["training_seeds"] == [0]
+    report = (tmp_path / "benchmark" / "report.md").read_text()  # the studies train as the run does
+    assert '"study_training_seeds": [0, 1]' in report and '"tail": 0' in report
     episode = next((tmp_path / "benchmark" / "main").rglob("metrics.json"))
     assert json.loads(episode.read_text())["models"] == [str(tmp_path / "models")]
     # a second run resumes: nothing is retrained, the frozen choice stays

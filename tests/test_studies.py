@@ -48,6 +48,49 @@ def test_modes_study_trains_one_adapter_per_mode_count(tmp_path):
     assert again["splits"] == result["splits"]
 
 
+def test_modes_study_trains_each_point_per_training_seed_with_the_runs_weights(tmp_path):
+    """As inside `mpa reproduce`: every point trained once per training seed (seed + N, the -eN
+    member) with the run's a* weights, run with the run's variant (+train_seed=N), the seeds
+    pooled into one point; a resumed study with other weights is refused."""
+    from mpa.counterfactual.generate import GenerateConfig, generate
+    from mpa.registry import make_agent
+
+    data = tmp_path / "cf"
+    gcfg = GenerateConfig(base="ad-mlp", horizon=2, beams=1, frame_stride=30)
+    generate([resolve_scene("straight_lead")], data, gcfg, make_agent=make_agent)
+    weights = (0.25, 1.0, 20.0, 1.0)
+    cfg = StudyConfig(
+        base="ad-mlp",
+        values=(2,),
+        data=(str(data),),
+        adapter_epochs=1,
+        seed=3,
+        weights=weights,
+        training_seeds=(0, 1),
+        variant="+margin=3",
+    )
+    result = run_study("modes", tmp_path / "s", cfg, SCENES, [0], max_steps=4)
+    models = tmp_path / "s" / "models"
+    trained = [
+        json.loads((models / n / "config.json").read_text())["training"]
+        for n in ("adapter-ad-mlp-N2", "adapter-ad-mlp-N2-e1")
+    ]
+    assert [t["config"]["seed"] for t in trained] == [3, 4]
+    assert all(t["a_star_weights"] == list(weights) for t in trained)
+    assert result["agents"] == [
+        "mpa:ad-mlp+margin=3+adapter=adapter-ad-mlp-N2",
+        "mpa:ad-mlp+margin=3+adapter=adapter-ad-mlp-N2+train_seed=1",
+    ]
+    summary = json.loads((tmp_path / "s" / "eval" / "summary.json").read_text())["agents"]
+    pooled = summary["mpa:ad-mlp+margin=3+adapter=adapter-ad-mlp-N2"]["demo"]
+    assert pooled["training_seeds"] == [0, 1] and pooled["episodes"] == 2
+    assert result["splits"]["demo"]["hdscore"]["mean"] == [pytest.approx(pooled["hdscore"]["mean"])]
+    with pytest.raises(InputError, match="field 'weights'"):
+        run_study("modes", tmp_path / "s", StudyConfig(**{**cfg.__dict__, "weights": (1, 1, 20, 1)}), SCENES, [0])
+    with pytest.raises(InputError, match="variant"):
+        StudyConfig(variant="paper")
+
+
 def test_steps_study_generates_data_per_horizon(tmp_path):
     cfg = StudyConfig(
         base="ad-mlp",
@@ -58,11 +101,14 @@ def test_steps_study_generates_data_per_horizon(tmp_path):
         steps_depth=1,
         steps_frame_stride=30,
         scene_dirs=(str(resolve_scene("straight_lead")),),
+        tail=4,
+        tail_counts="obstacles_ahead",
     )
     result = run_study("steps", tmp_path / "s", cfg, SCENES, [0], max_steps=4)
     for t in (1, 2):
         manifest = json.loads((tmp_path / "s" / "data" / f"T{t}" / "manifest.json").read_text())
         assert manifest["config"]["horizon"] == t
+        assert (manifest["config"]["tail"], manifest["config"]["tail_counts"]) == (4, "obstacles_ahead")
         from mpa.counterfactual.generate import load_shards
 
         data = load_shards(tmp_path / "s" / "data" / f"T{t}")
@@ -76,6 +122,17 @@ def test_samples_study_and_bad_points(tmp_path):
     _check(result, tmp_path / "s")
     k = [json.loads(p.read_text()) for p in (tmp_path / "s" / "eval" / "episodes").glob("*k3/*/seed0/metrics.json")]
     assert k and np.isfinite(k[0]["hdscore"])
+    # a run's checkpoints (here a Q model only it holds) reach the agents of the study
+    import shutil
+
+    from mpa.resources import assets_dir
+
+    shutil.copytree(assets_dir("mpa") / "value", tmp_path / "run" / "value-run")
+    cfg = StudyConfig(base="ad-mlp", values=(1,), variant="+value=value-run", models=(str(tmp_path / "run"),))
+    ran = run_study("samples", tmp_path / "m", cfg, SCENES, [0], max_steps=2)
+    assert ran["agents"] == ["mpa:ad-mlp+value=value-run+k=1"] and ran["variant"] == "+value=value-run"
+    with pytest.raises(InputError, match="value-run"):
+        run_study("samples", tmp_path / "n", StudyConfig(**{**cfg.__dict__, "models": ()}), SCENES, [0], max_steps=2)
     with pytest.raises(InputError, match="positive integers"):
         run_study("samples", tmp_path / "x", StudyConfig(values=("0",)), SCENES, [0])
     with pytest.raises(InputError, match="unknown study"):

@@ -16,6 +16,7 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+from mpa.counterfactual.returns import TAIL_COUNTS, check_tail_counts
 from mpa.errors import InputError
 from mpa.evaluation.run import DEFAULT_BATCH
 from mpa.registry import BASE_POLICIES as BASES
@@ -47,6 +48,12 @@ class BenchmarkConfig:
     training_seeds: tuple[int, ...] = (0,)  # the main table's MPA rows: each trained model set (+train_seed=N)
     training_bases: tuple[str, ...] = BASES  # the bases whose MPA rows run per training seed
     committed: str = ""  # a folder of PART.csv (episodes.csv of earlier sessions) whose episodes count as run
+    # the studies (mpa.evaluation.studies): their adapters' data and training as the run's, each
+    # point once per training seed; study_data: the modes study's data (default: generated)
+    tail: int = 0
+    tail_counts: str = TAIL_COUNTS[0]
+    study_training_seeds: tuple[int, ...] = (0,)
+    study_data: tuple[str, ...] = ()
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -58,6 +65,10 @@ class BenchmarkConfig:
 
         if not self.training_seeds or not all(0 <= n <= MAX_TRAIN_SEED for n in self.training_seeds):
             raise InputError(f"benchmark training seeds must be 0..{MAX_TRAIN_SEED}, got {list(self.training_seeds)}")
+        seeds = self.study_training_seeds
+        if not seeds or not all(0 <= n <= MAX_TRAIN_SEED for n in seeds):
+            raise InputError(f"benchmark study training seeds must be 0..{MAX_TRAIN_SEED}, got {list(seeds)}")
+        check_tail_counts(self.tail_counts, "benchmark tail_counts")
 
 
 def part_agents(part: str, cfg: BenchmarkConfig) -> list[str]:
@@ -162,6 +173,13 @@ def run_benchmark(out: Path, scenes: list[tuple[str, str, str]], cfg: BenchmarkC
             train_scenes=cfg.train_scenes,
             scene_dirs=cfg.train_scene_dirs,
             workers=cfg.workers,
+            variant=cfg.selection,
+            models=tuple(cfg.models),
+            weights=cfg.weights,
+            tail=cfg.tail,
+            tail_counts=cfg.tail_counts,
+            training_seeds=cfg.study_training_seeds,
+            data=cfg.study_data if name == "modes" else (),
         )
         if cfg.quick:
             scfg = quick_training(scfg)

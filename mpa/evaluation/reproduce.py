@@ -537,6 +537,11 @@ def reproduce(
         selection=selection["chosen"],
         training_seeds=tuple(range(cfg.members)),
         training_bases=cfg.bases,  # the bases whose adapters this run trained per seed
+        # the studies train their points as this run trains its models, two training seeds each
+        tail=cfg.tail,
+        tail_counts=cfg.tail_counts,
+        study_training_seeds=tuple(range(min(2, cfg.members))),
+        study_data=(str(data[cfg.benchmark.study_base]),) if cfg.benchmark.study_base in data else (),
     )
     reached["report"] = run_benchmark(out / "benchmark", benchmark_scenes, bench, progress=progress, say=say)
     return reached

@@ -5,21 +5,29 @@ need (data and checkpoints under ``STUDY/models``), evaluates one MPA agent per 
 
     STUDY/
       data/T{T}/                  counterfactual data per rollout horizon (steps study)
-      models/adapter-BASE-T{T}, value-T{T}, adapter-BASE-N{N}
+      models/adapter-BASE-T{T}, value-T{T}, adapter-BASE-N{N}   (-eN: training seed N)
       eval/                       an ordinary results folder (tables, summary.json, episodes)
+      settings.json               what the data and checkpoints depend on (a resumed study must match)
       study.json, study.png       HDScore (and RC / NC) per point and split, mean and std over seeds
+
+Inside ``mpa benchmark`` and ``mpa reproduce`` a study measures the run's method: every point's
+agent is the validated variant (``variant``) with the run's checkpoints (``models``), the steps
+and modes points train their adapters with the run's a* weights on data with its braking check,
+and each point runs once per training seed (``+train_seed=N``), pooled into one point.
 """
 
 from __future__ import annotations
 
 import json
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
+from mpa.counterfactual.returns import TAIL_COUNTS, check_tail_counts
 from mpa.errors import InputError
+from mpa.sim.rewards import PrincipleWeights, check_weights
 
 
 @dataclass(frozen=True)
@@ -42,18 +50,21 @@ STUDIES = {
 GUIDANCE_SCALE = 0.3
 
 
-def agent_for(study: str, base: str, v) -> str:
-    """The MPA agent name of one study point (checkpoints named as `prepare` writes them)."""
+def agent_for(study: str, base: str, v, variant: str = "", train_seed: int = 0) -> str:
+    """The MPA agent name of one study point (checkpoints named as `prepare` writes them): the
+    MPA options ``variant`` with the point's after them (a later option wins), for training seed
+    ``train_seed`` (``+train_seed=N``: the checkpoints' -eN members)."""
     if study == "steps":
-        return f"mpa:{base}+adapter=adapter-{base}-T{v}+value=value-T{v}"
-    if study == "modes":
-        return f"mpa:{base}+adapter=adapter-{base}-N{v}"
-    if study == "samples":
-        return f"mpa:{base}+k={v}"
-    if study == "guidance":
-        options = {"none": "+no-q", "Q-argmax": "", "gradient+argmax": f"+guide={GUIDANCE_SCALE}"}
-        return f"mpa:{base}{options[v]}"
-    raise InputError(f"unknown study {study!r}; known: {', '.join(STUDIES)}")
+        point = f"+adapter=adapter-{base}-T{v}+value=value-T{v}"
+    elif study == "modes":
+        point = f"+adapter=adapter-{base}-N{v}"
+    elif study == "samples":
+        point = f"+k={v}"
+    elif study == "guidance":
+        point = {"none": "+no-q", "Q-argmax": "", "gradient+argmax": f"+guide={GUIDANCE_SCALE}"}[v]
+    else:
+        raise InputError(f"unknown study {study!r}; known: {', '.join(STUDIES)}")
+    return f"mpa:{base}{variant}{point}" + (f"+train_seed={train_seed}" if train_seed else "")
 
 
 @dataclass(frozen=True)
@@ -72,6 +83,60 @@ class StudyConfig:
     steps_depth: int = 2  # steps study: beam levels, fixed so that only T varies (0: T)
     steps_frame_stride: int = 8  # steps study: more start frames, as the shallow tree stores fewer states
     workers: int = 1
+    variant: str = ""  # the MPA options every point's agent starts from (a run's validated selection)
+    models: tuple[str, ...] = ()  # checkpoint folders searched after the study's own (a run's models)
+    weights: tuple[float, float, float, float] = PrincipleWeights.default_tuple()  # a* of the study's adapters
+    tail: int = 0  # braking-check steps of the study's new data (mpa.counterfactual.returns)
+    tail_counts: str = TAIL_COUNTS[0]
+    training_seeds: tuple[int, ...] = (0,)  # each point trained (steps, modes) and run once per seed
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "weights", check_weights(self.weights, "study weights"))
+        check_tail_counts(self.tail_counts, "study tail_counts")
+        if self.variant and not self.variant.startswith("+"):
+            raise InputError(f"study variant holds MPA options such as '+paper', not {self.variant!r}")
+        from mpa.method.agent import MAX_TRAIN_SEED
+
+        if not self.training_seeds or any(not 0 <= n <= MAX_TRAIN_SEED for n in self.training_seeds):
+            raise InputError(f"study training seeds must be 0..{MAX_TRAIN_SEED}, got {list(self.training_seeds)}")
+        if self.tail < 0:
+            raise InputError(f"study tail must be >= 0, not {self.tail}")
+
+
+# what a study's data and checkpoints depend on: a study goes on only with the same ones
+FROZEN_STUDY_SETTINGS = (
+    "base",
+    "seed",
+    "data",
+    "train_scenes",
+    "scene_dirs",
+    "adapter_epochs",
+    "value_epochs",
+    "beams",
+    "frame_stride",
+    "steps_depth",
+    "steps_frame_stride",
+    "weights",
+    "tail",
+    "tail_counts",
+)
+
+
+def check_study_settings(root: Path, cfg: StudyConfig) -> None:
+    """Record the study's frozen settings in ROOT/settings.json, or refuse to go on with others
+    (finished data and checkpoints would silently mix with new ones). A study folder of before
+    the record counts as made with the defaults of the settings it lacks."""
+    from mpa.storage.atomic import write_text
+    from mpa.storage.jsonfile import read_json
+
+    path = root / "settings.json"
+    current = {k: v for k, v in json.loads(json.dumps(asdict(cfg), default=list)).items() if k in FROZEN_STUDY_SETTINGS}
+    if path.is_file():
+        old = read_json(path, "study settings", kind=dict)
+        for key, now in current.items():
+            if key in old and old[key] != now:
+                raise InputError(f"{path}: field {key!r}: this study was made with {old[key]!r}, not {now!r}")
+    write_text(path, json.dumps(current, indent=1))
 
 
 def quick_training(cfg: StudyConfig) -> StudyConfig:
@@ -115,6 +180,8 @@ def _generate(out: Path, base: str, horizon: int, cfg: StudyConfig, progress, de
         depth=min(depth, horizon),
         frame_stride=stride or cfg.frame_stride,
         seed=cfg.seed,
+        tail=cfg.tail,
+        tail_counts=cfg.tail_counts,
     )
     if not (out / "manifest.json").is_file():
         dirs = [Path(p) for p in cfg.scene_dirs] or train_scene_dirs(cfg.train_scenes)
@@ -126,6 +193,7 @@ def prepare(study: str, root: Path, cfg: StudyConfig, progress: Callable[[str], 
     """Data and checkpoints of the study's points (skipping finished ones); returns the model
     folders to search."""
     from mpa.method.adapter import AdapterConfig
+    from mpa.method.agent import member_name
     from mpa.method.diffusion import DiffusionConfig
     from mpa.method.train import train_adapter, train_value
     from mpa.training import TrainConfig
@@ -133,41 +201,45 @@ def prepare(study: str, root: Path, cfg: StudyConfig, progress: Callable[[str], 
     s = STUDIES[study]
     models = root / "models"
     if study in ("samples", "guidance"):
-        return ()
+        return tuple(cfg.models)
     say = progress or (lambda _msg: None)
-    acfg = TrainConfig(epochs=cfg.adapter_epochs, batch_size=64, lr=1e-3, seed=cfg.seed)
     for v in study_values(s, cfg):
         if study == "steps":
             say(f"T={v}: counterfactual data")
             data = [_generate(root / "data" / f"T{v}", cfg.base, v, cfg, None, cfg.steps_depth, cfg.steps_frame_stride)]
-            adapter_dir, value_dir = models / f"adapter-{cfg.base}-T{v}", models / f"value-T{v}"
-            if not (value_dir / "config.json").is_file():
-                say(f"T={v}: Q model")
-                vcfg = TrainConfig(epochs=cfg.value_epochs, batch_size=256, lr=1e-3, seed=cfg.seed)
-                train_value(data, value_dir, vcfg, collision_weight=10.0, device="cpu")
-            modes = None
+            adapter_name, modes = f"adapter-{cfg.base}-T{v}", None
         else:
             data = [Path(d) for d in cfg.data] or [_generate(root / "data" / "T5", cfg.base, 5, cfg, None)]
-            adapter_dir, modes = models / f"adapter-{cfg.base}-N{v}", v
-        if not (adapter_dir / "config.json").is_file():
-            say(f"{s.x_label} {v}: adapter")
-            a = None
-            if modes is not None:
-                from mpa.policies.agent import policy_assets
-                from mpa.policies.models import load_policy
+            adapter_name, modes = f"adapter-{cfg.base}-N{v}", v
+        for n in cfg.training_seeds:  # seed cfg.seed + n, as `mpa reproduce` trains its members
+            tag = f"{s.x_label} {v}" + (f", training seed {n}" if n else "")
+            value_dir = models / member_name(f"value-T{v}", n)
+            if study == "steps" and not (value_dir / "config.json").is_file():
+                say(f"{tag}: Q model")
+                vcfg = TrainConfig(epochs=cfg.value_epochs, batch_size=256, lr=1e-3, seed=cfg.seed + n)
+                train_value(data, value_dir, vcfg, collision_weight=10.0, device="cpu")
+            adapter_dir = models / member_name(adapter_name, n)
+            if not (adapter_dir / "config.json").is_file():
+                say(f"{tag}: adapter")
+                a = None
+                if modes is not None:
+                    from mpa.policies.agent import policy_assets
+                    from mpa.policies.models import load_policy
 
-                pol = load_policy(policy_assets() / cfg.base, device="cpu")
-                diffusion = DiffusionConfig(modes=modes)
-                a = AdapterConfig(base=pol.cfg.name, latent_dim=pol.cfg.latent_dim, diffusion=diffusion)
-            train_adapter(cfg.base, data, adapter_dir, acfg, adapter_cfg=a, device="cpu")
-    return (models,)
+                    pol = load_policy(policy_assets() / cfg.base, device="cpu")
+                    diffusion = DiffusionConfig(modes=modes)
+                    a = AdapterConfig(base=pol.cfg.name, latent_dim=pol.cfg.latent_dim, diffusion=diffusion)
+                acfg = TrainConfig(epochs=cfg.adapter_epochs, batch_size=64, lr=1e-3, seed=cfg.seed + n)
+                train_adapter(cfg.base, data, adapter_dir, acfg, adapter_cfg=a, weights=cfg.weights, device="cpu")
+    return (models, *cfg.models)
 
 
-def collect(study: str, base: str, values: tuple, summary: dict) -> dict:
-    """{split: {metric: {"mean": [...], "std": [...]}}} over the points, from an eval summary."""
+def collect(study: str, base: str, values: tuple, summary: dict, variant: str = "") -> dict:
+    """{split: {metric: {"mean": [...], "std": [...]}}} over the points, from an eval summary
+    (whose rows pool a point's training seeds)."""
     out: dict = {}
     for v in values:
-        for split, e in summary.get(agent_for(study, base, v), {}).items():
+        for split, e in summary.get(agent_for(study, base, v, variant), {}).items():
             for m in ("hdscore", "rc", "nc"):
                 d = out.setdefault(split, {}).setdefault(m, {"mean": [], "std": []})
                 d["mean"].append(e[m]["mean"])
@@ -234,11 +306,12 @@ def run_study(
     from mpa.storage.outputs import claim_output
 
     root = claim_output(Path(root), "mpa study", legacy=("study.json", "eval"))
+    check_study_settings(root, cfg)
     models = prepare(study, root, cfg, say)
-    agents = [agent_for(study, cfg.base, v) for v in values]
+    agents = [agent_for(study, cfg.base, v, cfg.variant, n) for v in values for n in cfg.training_seeds]
     rows = evaluate(agents, scenes, seeds, root / "eval", cfg.workers, None, max_steps, progress, models)
     summary = write_tables(root / "eval", rows, agents)
-    table = collect(study, cfg.base, values, summary)
+    table = collect(study, cfg.base, values, summary, cfg.variant)
     result = {
         "study": study,
         "title": s.title,
@@ -246,6 +319,8 @@ def run_study(
         "x_label": s.x_label,
         "values": list(values),
         "agents": agents,
+        "variant": cfg.variant,
+        "training_seeds": list(cfg.training_seeds),
         "seeds": list(seeds),
         "scenes": [sc[0] for sc in scenes],
         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.__dict__.items()},
