@@ -104,6 +104,30 @@ def test_the_paper_rows_select_with_the_runs_weights():
         BenchmarkConfig(weights=(1.0, float("nan"), 20.0, 1.0))
 
 
+def test_the_paper_rows_use_their_validated_q_model():
+    """With the paper configuration's validated form (its Q model chosen on validation), its main
+    and ablation rows use it, per training seed in the main table; the default row takes the
+    validated selection, also when that is a +paper variant itself."""
+    from mpa.evaluation.benchmark import part_agents
+    from mpa.evaluation.reproduce import paper_choice
+
+    paper = "+paper+route=0.25+value=value-dagger2"
+    cfg = BenchmarkConfig(weights=(0.25, 1, 20, 1), selection="+value=value-dagger2", paper_variant=paper)
+    main = part_agents("main", cfg)
+    assert "mpa:ltf+paper+route=0.25+value=value-dagger2" in main and "mpa:ltf+paper+route=0.25" not in main
+    seeded = part_agents("main", BenchmarkConfig(**{**cfg.__dict__, "training_seeds": (0, 1)}))
+    assert "mpa:ltf+paper+route=0.25+value=value-dagger2+train_seed=1" in seeded
+    ablations = part_agents("ablations", cfg)
+    assert "mpa:vad+paper+route=0.25+value=value-dagger2+no-q" in ablations
+    assert all(paper in a for a in ablations if "+paper" in a)
+    same = part_agents("main", BenchmarkConfig(weights=(0.25, 1, 20, 1), selection=paper, paper_variant=paper))
+    assert same.count("mpa:ltf+paper+route=0.25+value=value-dagger2") == 1
+    evidence = {"(default)": {"mean": 70.0}, "+paper+route=0.25": {"mean": 7.0}, paper: {"mean": 44.7}}
+    assert paper_choice(evidence) == paper and paper_choice({"(default)": {"mean": 1.0}}) == ""
+    with pytest.raises(InputError, match="paper_variant"):
+        BenchmarkConfig(paper_variant="+value=value-dagger2")
+
+
 def test_the_studies_measure_the_runs_method(tmp_path, monkeypatch):
     """Inside a run, every study gets the validated variant, the run's checkpoints, its a* weights
     and braking check and the training seeds of its points; the modes study the run's data."""

@@ -66,11 +66,14 @@ def test_quick_reproduce_rebuilds_models_chooses_on_validation_then_benchmarks(t
     for v in options:
         assert sel["candidates"][v or "(default)"]["mean"] == pytest.approx(means[v])
     assert sel["chosen"] == max(options, key=lambda v: means[v])
+    # and the paper configuration's row: the best of its candidates (its Q model of each round)
+    assert sel["paper_chosen"] == max(("+paper", "+paper" + dagger), key=lambda v: means[v])
     # the benchmark ran after the choice, with the rebuilt models
     main = json.loads((tmp_path / "benchmark" / "main" / "summary.json").read_text())["agents"]
-    assert f"mpa:ad-mlp{sel['chosen']}" in main and "mpa:ad-mlp+paper" in main and "bc-safe" in main
+    paper = f"mpa:ad-mlp{sel['paper_chosen']}"
+    assert f"mpa:ad-mlp{sel['chosen']}" in main and paper in main and "bc-safe" in main
     # the MPA rows pool their two training seeds (adapter-ad-mlp-e1 with value-e1 is the second)
-    assert main["mpa:ad-mlp+paper"]["unseen"]["training_seeds"] == [0, 1]
+    assert main[paper]["unseen"]["training_seeds"] == [0, 1]
     assert main["bc-safe"]["unseen"]["training_seeds"] == [0]
     report = (tmp_path / "benchmark" / "report.md").read_text()  # the studies train as the run does
     assert '"study_training_seeds": [0, 1]' in report and '"tail": 0' in report

@@ -43,6 +43,9 @@ class BenchmarkConfig:
     train_scenes: int = 0
     models: tuple[str, ...] = ()  # checkpoint folders searched before assets/ (`mpa reproduce`'s)
     selection: str = ""  # the validated MPA options: the main table's default rows are mpa:BASE+this
+    # the validated options of the paper configuration's rows (main and ablations), e.g.
+    # "+paper+route=0.25+value=value-dagger2": its Q model chosen on validation ("": plain +paper)
+    paper_variant: str = ""
     # the principle weights of the +paper rows' selection (those their adapters' a* was chosen with)
     weights: tuple[float, float, float, float] = PrincipleWeights.default_tuple()
     training_seeds: tuple[int, ...] = (0,)  # the main table's MPA rows: each trained model set (+train_seed=N)
@@ -69,16 +72,21 @@ class BenchmarkConfig:
         if not seeds or not all(0 <= n <= MAX_TRAIN_SEED for n in seeds):
             raise InputError(f"benchmark study training seeds must be 0..{MAX_TRAIN_SEED}, got {list(seeds)}")
         check_tail_counts(self.tail_counts, "benchmark tail_counts")
+        if self.paper_variant and not self.paper_variant.startswith("+paper"):
+            raise InputError(f"benchmark paper_variant must start with '+paper', not {self.paper_variant!r}")
 
 
 def part_agents(part: str, cfg: BenchmarkConfig) -> list[str]:
     """The agents of a table: the preset's, the validated variant in place of the code's default
-    MPA row (main), the +paper rows and the selection oracles ranking with ``cfg.weights``, the
-    main table's MPA rows once per training seed."""
+    MPA row (main), the +paper rows in their validated form (``cfg.paper_variant``), they and the
+    selection oracles ranking with ``cfg.weights``, the main table's MPA rows once per training
+    seed."""
     from mpa.evaluation.presets import PRESETS, selection_oracle
     from mpa.method.agent import paper_weights
 
     agents = list(PRESETS[part]["agents"]())
+    if cfg.paper_variant:  # the paper configuration's rows with their validated Q model
+        agents = [a.replace("+paper", cfg.paper_variant, 1) if a.startswith("mpa:") else a for a in agents]
     if part == "main" and cfg.selection:  # the validated variant replaces the code's default row
         agents = [a + cfg.selection if a in (f"mpa:{b}" for b in BASES) else a for a in agents]
     oracles = {selection_oracle(b): selection_oracle(b, cfg.weights) for b in BASES}  # the run's weights

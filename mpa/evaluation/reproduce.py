@@ -457,6 +457,7 @@ def select(out: Path, cfg: ReproduceConfig, models: Path, say: Callable[[str], N
     best = max(options, key=lambda v: evidence[v or "(default)"]["mean"])  # the first of ties
     result = {
         "chosen": best,
+        "paper_chosen": paper_choice(evidence),
         "metric": SELECTION_METRIC,
         "split": "validation",
         "scenes": [s[0] for s in scenes],
@@ -467,6 +468,14 @@ def select(out: Path, cfg: ReproduceConfig, models: Path, say: Callable[[str], N
     }
     write_text(path, json.dumps(result, indent=1))
     return result
+
+
+def paper_choice(evidence: dict) -> str:
+    """The paper configuration's row among the selection's candidates (the ``+paper`` ones, which
+    differ by their Q model: first round, each on-policy round): the best validation mean, the
+    first of ties; "" without such a candidate."""
+    paper = [v for v in evidence if v.startswith("+paper")]
+    return max(paper, key=lambda v: evidence[v]["mean"]) if paper else ""
 
 
 # the settings every dataset and model of a run depends on: a run goes on only with the same ones
@@ -535,6 +544,8 @@ def reproduce(
         weights=cfg.weights,
         models=(str(models),),
         selection=selection["chosen"],
+        # a selection of before this choice was recorded holds the evidence to make it
+        paper_variant=selection.get("paper_chosen", paper_choice(selection["candidates"])),
         training_seeds=tuple(range(cfg.members)),
         training_bases=cfg.bases,  # the bases whose adapters this run trained per seed
         # the studies train their points as this run trains its models, two training seeds each
