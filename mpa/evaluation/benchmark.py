@@ -64,13 +64,10 @@ class BenchmarkConfig:
         if unknown:
             raise InputError(f"unknown benchmark parts {unknown}; known: {', '.join(PARTS)}")
         object.__setattr__(self, "weights", check_weights(self.weights, "benchmark weights"))
-        from mpa.method.agent import MAX_TRAIN_SEED
+        from mpa.method.agent import check_train_seeds
 
-        if not self.training_seeds or not all(0 <= n <= MAX_TRAIN_SEED for n in self.training_seeds):
-            raise InputError(f"benchmark training seeds must be 0..{MAX_TRAIN_SEED}, got {list(self.training_seeds)}")
-        seeds = self.study_training_seeds
-        if not seeds or not all(0 <= n <= MAX_TRAIN_SEED for n in seeds):
-            raise InputError(f"benchmark study training seeds must be 0..{MAX_TRAIN_SEED}, got {list(seeds)}")
+        check_train_seeds(self.training_seeds, "benchmark training seeds")
+        check_train_seeds(self.study_training_seeds, "benchmark study training seeds")
         check_tail_counts(self.tail_counts, "benchmark tail_counts")
         if self.paper_variant and not self.paper_variant.startswith("+paper"):
             raise InputError(f"benchmark paper_variant must start with '+paper', not {self.paper_variant!r}")

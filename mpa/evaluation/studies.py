@@ -95,10 +95,9 @@ class StudyConfig:
         check_tail_counts(self.tail_counts, "study tail_counts")
         if self.variant and not self.variant.startswith("+"):
             raise InputError(f"study variant holds MPA options such as '+paper', not {self.variant!r}")
-        from mpa.method.agent import MAX_TRAIN_SEED
+        from mpa.method.agent import check_train_seeds
 
-        if not self.training_seeds or any(not 0 <= n <= MAX_TRAIN_SEED for n in self.training_seeds):
-            raise InputError(f"study training seeds must be 0..{MAX_TRAIN_SEED}, got {list(self.training_seeds)}")
+        check_train_seeds(self.training_seeds, "study training seeds")
         if self.tail < 0:
             raise InputError(f"study tail must be >= 0, not {self.tail}")
 

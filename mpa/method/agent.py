@@ -55,6 +55,16 @@ MAX_INFERENCE_STEPS = 1000
 MAX_GUIDANCE = 1000.0
 MAX_ENSEMBLE = 16
 MAX_TRAIN_SEED = 99
+
+
+def check_train_seeds(seeds, what: str) -> tuple[int, ...]:
+    """A non-empty list of training seeds 0..MAX_TRAIN_SEED as a tuple, else an InputError naming ``what``."""
+    seeds = tuple(seeds)
+    if not seeds or not all(0 <= n <= MAX_TRAIN_SEED for n in seeds):
+        raise InputError(f"{what} must be 0..{MAX_TRAIN_SEED}, got {list(seeds)}")
+    return seeds
+
+
 WEIGHT_SCALE = (0.0, 1.0, 1.0, 1.0)  # the agent's multipliers of the caller's weights: no progress term
 PAPER_SAMPLES = 20  # K of the paper's configuration
 
