@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 
 from mpa.errors import InputError
+from mpa.evaluation.run_state import finished_checkpoint
 from mpa.method.agent import member_name
 from mpa.registry import BASE_POLICIES, BASELINES
 from mpa.resources import assets_dir
@@ -31,14 +32,6 @@ def shipped_names(members: int = 3) -> dict[str, str]:
     names = {member_name(first, i): "mpa" for first in firsts for i in range(members)}
     names |= {n: "policies" for n in BASELINES}
     return names
-
-
-def _has_provenance(folder: Path) -> bool:
-    try:
-        cfg = json.loads((folder / "config.json").read_text())
-    except (OSError, json.JSONDecodeError):
-        return False
-    return isinstance(cfg.get("training", {}).get("provenance"), dict)
 
 
 def _copy(src: Path, dst: Path) -> None:
@@ -79,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, kind in names.items():
         shipped = assets_dir(kind) / name
         src, dst = (args.src / "models" / name, shipped) if args.src else (shipped, args.dst / "models" / name)
-        if not _has_provenance(src):
+        if not finished_checkpoint(src):
             print(f"skip {name}: {src} is not a finished checkpoint with provenance", file=sys.stderr)
             continue
         dst.parent.mkdir(parents=True, exist_ok=True)

@@ -1084,7 +1084,9 @@ def reproduce_cmd(
     max_steps: int = typer.Option(200, min=1, max=100_000, help="episode step limit"),
     workers: int = typer.Option(1, min=1, max=256, help="local worker processes"),
     committed: Path = typer.Option(
-        None, help="a folder of PART.csv and validation.csv (earlier sessions' episodes): their episodes count as run"
+        None,
+        help="earlier sessions' results (e.g. docs/results): PART.csv and validation.csv episodes count as run, "
+        "run/models/ checkpoints (bench.commit_run) as trained",
     ),
 ) -> None:
     """Every model from today's code and every table: counterfactual data of each base, adapters,

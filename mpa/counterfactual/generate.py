@@ -612,6 +612,30 @@ def load_manifest(out: str | Path) -> dict:
     return m
 
 
+def content_fingerprint(out: str | Path) -> dict:
+    """{"content_sha256", "transitions", "shards"} of a finished dataset: the SHA-256 over its
+    settings and every shard's array checksums (as recorded when written), in scene order. Unlike
+    the manifest's hash it does not depend on where the data or the scenes lie, so a dataset
+    generated again on another machine can be compared with the one a model was trained on.
+    Reads only the shards' metadata (a FormatError naming the shard if it holds no checksums)."""
+    import hashlib
+
+    out = Path(out)
+    m = load_manifest(out)
+    h = hashlib.sha256(json.dumps(m["config"], sort_keys=True).encode())
+    for sid in sorted(m["shards"]):
+        path = shard_path(out, sid)
+        records = (_group_attrs(path) or {}).get("arrays")
+        if not isinstance(records, dict):
+            raise FormatError(path, "arrays", f"no checksums recorded; {REGENERATE}")
+        for name in sorted(records):
+            digest = records[name].get("sha256") if isinstance(records[name], dict) else None
+            if not isinstance(digest, str):
+                raise FormatError(path, f"arrays.{name}.sha256", f"missing; {REGENERATE}")
+            h.update(f"{sid} {name} {digest}\n".encode())
+    return {"content_sha256": h.hexdigest(), "transitions": m["transitions"], "shards": len(m["shards"])}
+
+
 def load_shards(out: str | Path) -> dict[str, np.ndarray]:
     """All shards concatenated (transition state indices made global), each verified."""
     out = Path(out)

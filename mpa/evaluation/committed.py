@@ -51,7 +51,6 @@ def read_committed(path: Path) -> list[dict]:
     """The rows of a committed ``episodes.csv``, each field checked (a FormatError naming the
     file, row and column otherwise)."""
     from mpa.evaluation.run import METRICS
-    from mpa.storage.names import check_name
 
     path = Path(path)
     try:
@@ -65,27 +64,51 @@ def read_committed(path: Path) -> list[dict]:
     missing = [c for c in wanted if c not in (reader.fieldnames or ())]
     if missing:
         raise FormatError(path, "header", f"missing columns {missing}")
+    return [_checked_row(r, path, f"line {i}") for i, r in enumerate(reader, start=2)]
+
+
+def _checked_row(r: dict, path: Path, at: str) -> dict:
+    """One episode's row (a CSV line or a metrics.json), each field checked (a FormatError naming
+    ``path``, ``at`` and the column otherwise)."""
+    from mpa.evaluation.run import METRICS
+    from mpa.storage.names import check_name
+
+    where = lambda col: f"{at}, {col}" if at else col  # noqa: E731
+    r = {**r, "termination": r.get("termination") or ""}  # None: an episode that ran to its step limit
+    for col in ("agent", "scene", "split", "termination", "models_sha256"):
+        if not isinstance(r.get(col), str):
+            raise FormatError(path, where(col), f"expected text, got {r.get(col)!r}")
+    check_name(r["agent"], "agent name", path, where("agent"))
+    check_name(r["scene"], "scene id", path, where("scene"))
+    row = {"agent": r["agent"], "scene": r["scene"], "split": r["split"], "termination": r["termination"]}
+    for col in ("seed", "max_steps", "steps"):
+        v = r.get(col)
+        try:
+            if isinstance(v, (bool, float)):
+                raise ValueError
+            row[col] = int(v)
+        except (TypeError, ValueError):
+            raise FormatError(path, where(col), f"expected an integer, got {v!r}") from None
+    for col in METRICS:
+        try:
+            row[col] = float(r.get(col))
+        except (TypeError, ValueError):
+            row[col] = math.nan
+        if not math.isfinite(row[col]) or not 0.0 <= row[col] <= 100.0:
+            raise FormatError(path, where(col), f"expected a number in 0..100, got {r.get(col)!r}")
+    row["models_sha256"] = r["models_sha256"]
+    row["code"] = r.get("code") or ""
+    return row
+
+
+def finished_rows(folder: Path) -> list[dict]:
+    """The rows of every finished episode of an ``mpa eval`` folder (its episodes' metrics.json,
+    each checked), so that a run stopped half-way can commit what it has."""
+    from mpa.storage.jsonfile import read_json
+
     rows = []
-    for i, r in enumerate(reader, start=2):
-        where = lambda col, i=i: f"line {i}, {col}"  # noqa: E731
-        check_name(r["agent"], "agent name", path, where("agent"))
-        check_name(r["scene"], "scene id", path, where("scene"))
-        row = {"agent": r["agent"], "scene": r["scene"], "split": r["split"], "termination": r["termination"]}
-        for col in ("seed", "max_steps", "steps"):
-            try:
-                row[col] = int(r[col])
-            except (TypeError, ValueError):
-                raise FormatError(path, where(col), f"expected an integer, got {r[col]!r}") from None
-        for col in METRICS:
-            try:
-                row[col] = float(r[col])
-            except (TypeError, ValueError):
-                row[col] = math.nan
-            if not math.isfinite(row[col]) or not 0.0 <= row[col] <= 100.0:
-                raise FormatError(path, where(col), f"expected a number in 0..100, got {r[col]!r}")
-        row["models_sha256"] = r["models_sha256"]
-        row["code"] = r.get("code", "")
-        rows.append(row)
+    for path in sorted(Path(folder).glob("episodes/*/*/seed*/metrics.json")):
+        rows.append(_checked_row(read_json(path, "episode's metrics", kind=dict), path, ""))
     return rows
 
 

@@ -185,12 +185,16 @@ def _scene_dirs(cfg: ReproduceConfig) -> list[Path]:
     return dirs
 
 
-def _missing_models(out: Path, cfg: ReproduceConfig) -> list[str]:
-    models = out / "models"
+def _run_models(cfg: ReproduceConfig) -> list[str]:
+    """Every checkpoint the run trains."""
     names = [n for b in cfg.bases for n in adapter_names(cfg, b)] + value_names(cfg) + list(cfg.baselines)
     for r in range(1, cfg.onpolicy_rounds + 1) if cfg.onpolicy else ():
         names += value_names(cfg, dagger_value(r))
-    return [n for n in names if not (models / n / "config.json").is_file()]
+    return names
+
+
+def _missing_models(out: Path, cfg: ReproduceConfig) -> list[str]:
+    return [n for n in _run_models(cfg) if not (out / "models" / n / "config.json").is_file()]
 
 
 def generate_data(out: Path, cfg: ReproduceConfig, say: Callable[[str], None]) -> dict[str, Path]:
@@ -220,7 +224,16 @@ def generate_data(out: Path, cfg: ReproduceConfig, say: Callable[[str], None]) -
                 tail_counts=cfg.tail_counts,
             )
             generate(dirs, folder, gcfg, workers=cfg.workers, make_agent=make_agent, progress=_counter(say, base, dirs))
+            _compare_committed(out, cfg, folder, say)
     return data
+
+
+def _compare_committed(out: Path, cfg: ReproduceConfig, folder: Path, say: Callable[[str], None]) -> None:
+    """A dataset generated again: the same as the one the committed models trained on?"""
+    if cfg.benchmark.committed:
+        from mpa.evaluation.run_state import check_regenerated
+
+        check_regenerated(out, Path(cfg.benchmark.committed), folder, say)
 
 
 def _counter(say: Callable[[str], None], what: str, dirs: list) -> Callable[[], None]:
@@ -349,9 +362,16 @@ def candidates(cfg: ReproduceConfig) -> tuple[str, ...]:
 def onpolicy_rounds(
     out: Path, cfg: ReproduceConfig, data: dict[str, Path], models: Path, say: Callable[[str], None]
 ) -> None:
-    """Every DAgger round in turn (finished ones skipped)."""
-    for r in range(1, cfg.onpolicy_rounds + 1):
+    """Every DAgger round in turn (finished ones skipped). A round's data is made again where a
+    later round's Q models, which train on it, are still missing (as in a session that goes on
+    from committed checkpoints without the data)."""
+    missing = [r for r in range(1, cfg.onpolicy_rounds + 1) if _missing_values(models, cfg, r)]
+    for r in range(1, max(missing, default=0) + 1):
         onpolicy_round(out, cfg, data, models, say, r)
+
+
+def _missing_values(models: Path, cfg: ReproduceConfig, round_: int) -> list[str]:
+    return [n for n in value_names(cfg, dagger_value(round_)) if not (models / n / "config.json").is_file()]
 
 
 def onpolicy_driver(cfg: ReproduceConfig, base: str, round_: int = 1) -> str:
@@ -369,15 +389,12 @@ def onpolicy_round(
     """OUT/data/onpolicy-BASE (round 1: the MPA agent of each base drives the training scenes
     with the models just trained; round R: ``onpolicy_driver``'s, data/onpolicyR-BASE), then
     that round's Q models on the expert data and the on-policy data of rounds 1..R of every base
-    (finished parts skipped)."""
+    (finished parts skipped: the data where it has a manifest, the models where they exist)."""
     import functools
 
     from mpa.counterfactual.generate import GenerateConfig, generate
     from mpa.registry import make_agent
 
-    names = value_names(cfg, dagger_value(round_))
-    if all((models / n / "config.json").is_file() for n in names):
-        return
     maker = functools.partial(make_agent, models=(str(models),))  # picklable: the pool's workers build it
     onpolicy = [out / "data" / onpolicy_folder(r, b) for r in range(1, round_) for b in cfg.bases]
     for base in cfg.bases:
@@ -397,6 +414,9 @@ def onpolicy_round(
                 tail_counts=cfg.tail_counts,
             )
             generate(dirs, folder, gcfg, workers=cfg.workers, make_agent=maker, progress=_counter(say, agent, dirs))
+            _compare_committed(out, cfg, folder, say)
+    if not _missing_values(models, cfg, round_):
+        return  # its data was needed by a later round only
     both = tuple(str(data[b]) for b in cfg.bases) + tuple(map(str, onpolicy))
     what = " on expert and on-policy data" + (f" (round {round_})" if round_ > 1 else "")
     _train(value_jobs(cfg, dagger_value(round_), both), models, cfg, say, what)
@@ -490,15 +510,37 @@ def _check_resume(path: Path, cfg: ReproduceConfig) -> None:
     if not path.is_file():
         return
     old = read_json(path, "reproduce configuration", kind=dict)
-    # both as the file holds them (tuples as lists)
-    defaults, current = (json.loads(json.dumps(asdict(c))) for c in (ReproduceConfig(), cfg))
+    problem = frozen_difference(old, json.loads(json.dumps(asdict(cfg), default=list)))
+    if problem:
+        raise InputError(f"{path}: {problem}; use a new --out")
+
+
+def frozen_difference(old: dict, new: dict) -> str:
+    """The first frozen setting in which two runs' reproduce.json differ ("" if none), e.g.
+    "field 'tail': this run was made with 0, not 28". Settings a file predates count as their
+    defaults; the on-policy drivers are compared for the rounds both runs have."""
+    defaults = json.loads(json.dumps(asdict(ReproduceConfig()), default=list))  # tuples as lists, as in the files
     for key in FROZEN_SETTINGS:
-        before, now = old.get(key, defaults[key]), current[key]
+        before, now = old.get(key, defaults[key]), new.get(key, defaults[key])
         if key == "onpolicy_agent":  # the drivers of the rounds both runs have (later ones are new)
-            rounds = range(1, min(old.get("onpolicy_rounds", 1), cfg.onpolicy_rounds) + 1)
+            rounds = range(1, min(old.get("onpolicy_rounds", 1), new.get("onpolicy_rounds", 1)) + 1)
             before, now = ([_round_driver(a, r) for r in rounds] for a in (before, now))
         if before != now:
-            raise InputError(f"{path}: field {key!r}: this run was made with {before!r}, not {now!r}; use a new --out")
+            return f"field {key!r}: this run was made with {before!r}, not {now!r}"
+    return ""
+
+
+def _restore_committed(out: Path, cfg: ReproduceConfig, say: Callable[[str], None]) -> None:
+    """With ``--committed``: the checkpoints (and the selection) an earlier session committed for
+    this run (``mpa.evaluation.run_state``), checked to be of its frozen settings."""
+    from mpa.evaluation.run_state import RUN, restore_run
+
+    if not cfg.benchmark.committed:
+        return
+    committed = Path(cfg.benchmark.committed)
+    if (committed / RUN / "reproduce.json").is_file():
+        _check_resume(committed / RUN / "reproduce.json", cfg)
+        restore_run(out, committed, _run_models(cfg), say)
 
 
 def reproduce(
@@ -523,6 +565,7 @@ def reproduce(
         raise InputError("the benchmark's scenes must not include the validation split")
     _check_resume(out / "reproduce.json", cfg)
     write_text(out / "reproduce.json", json.dumps(asdict(cfg), indent=1, default=list))
+    _restore_committed(out, cfg, say)
     data = generate_data(out, cfg, say)
     reached: dict = {"data": {b: str(p) for b, p in data.items()}}
     if until == "data":

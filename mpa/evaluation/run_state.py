@@ -1,0 +1,188 @@
+"""A reproduce run's small results, kept between working sessions.
+
+A full ``mpa reproduce`` takes longer than a working session, and its output folder does not
+outlive the machine. Its data (gigabytes of rendered states) is left behind; what is kept, and
+committed, is small:
+
+    COMMITTED/run/reproduce.json     the run's configuration (later sessions go on with its settings)
+    COMMITTED/run/models/NAME/       every finished checkpoint (config.json with provenance, weights)
+    COMMITTED/run/data/FOLDER.json   every dataset's content fingerprint, as the models trained on it
+    COMMITTED/run/selection.json     the frozen choice, once made
+    COMMITTED/validation.csv         the selection's finished validation episodes
+
+``save_run`` writes it (``python -m bench.commit_run --run OUT``). ``mpa reproduce --committed
+COMMITTED`` takes it back: the committed checkpoints go to OUT/models where it lacks them, so no
+model is trained twice; only the data a missing model still needs is generated again, and each
+regenerated dataset is compared with the fingerprint of the one the committed models trained on
+(OUT/regenerated.json; a difference is said, and the run goes on with the new data)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+
+from mpa.errors import InputError
+from mpa.storage.names import check_name
+
+RUN = "run"
+REGENERATED = "regenerated.json"
+CHECKPOINT_FILES = ("config.json", "model.safetensors")
+
+
+def finished_checkpoint(folder: Path) -> bool:
+    """A checkpoint of a finished training: its config records a provenance."""
+    try:
+        cfg = json.loads((folder / "config.json").read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return False
+    prov = cfg.get("training", {}).get("provenance") if isinstance(cfg, dict) else None
+    return isinstance(prov, dict) and (folder / "model.safetensors").is_file()
+
+
+def _same_files(a: Path, b: Path) -> bool:
+    return all((a / f).read_bytes() == (b / f).read_bytes() for f in CHECKPOINT_FILES)
+
+
+def copy_checkpoint(src: Path, dst: Path) -> None:
+    """The checkpoint files of ``src`` into the new folder ``dst``, in one rename (a reader
+    never sees half a model)."""
+    tmp = dst.with_name(f".{dst.name}.copying")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    for f in CHECKPOINT_FILES:
+        shutil.copy2(src / f, tmp / f)
+    tmp.rename(dst)
+
+
+def _models(folder: Path) -> list[str]:
+    if not folder.is_dir():
+        return []
+    return sorted(p.name for p in folder.iterdir() if not p.name.startswith(".") and finished_checkpoint(p))
+
+
+def save_run(
+    out: Path, committed: Path, difference: Callable[[dict, dict], str], say: Callable[[str], None] = print
+) -> dict:
+    """OUT's small results into COMMITTED (see the module's docstring); returns what was written.
+    ``difference(committed_cfg, run_cfg)``: the frozen setting in which two runs' reproduce.json
+    differ, "" if none (``mpa.evaluation.reproduce.frozen_difference``): a committed run of
+    other settings is refused. A committed checkpoint is never replaced: one of the same name
+    with other weights means another run (refused). A dataset's fingerprint stays the first one
+    committed (the data the earlier models trained on); a regeneration's other one is said."""
+    from mpa.counterfactual.generate import content_fingerprint
+    from mpa.storage.atomic import write_text
+    from mpa.storage.jsonfile import read_json
+
+    out, committed = Path(out), Path(committed)
+    if not (out / "reproduce.json").is_file():
+        raise InputError(f"{out}: no reproduce.json; expected an `mpa reproduce --out` folder")
+    run = committed / RUN
+    if (run / "reproduce.json").is_file():
+        problem = difference(
+            read_json(run / "reproduce.json", "committed reproduce configuration", kind=dict),
+            read_json(out / "reproduce.json", "reproduce configuration", kind=dict),
+        )
+        if problem:
+            raise InputError(f"{run / 'reproduce.json'}: the committed run differs from {out}: {problem}")
+    written: dict = {"models": [], "data": [], "validation": 0, "selection": False}
+    for name in _models(out / "models"):
+        check_name(name, "checkpoint name", out / "models")
+        dst = run / "models" / name
+        if dst.exists():
+            if not _same_files(out / "models" / name, dst):
+                raise InputError(
+                    f"{dst}: a committed checkpoint of this name holds other weights than {out / 'models' / name}; "
+                    "the committed run is another one (commit into another folder)"
+                )
+            continue
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        copy_checkpoint(out / "models" / name, dst)
+        written["models"].append(name)
+    for manifest in sorted((out / "data").glob("*/manifest.json")):
+        folder = manifest.parent.name
+        check_name(folder, "dataset folder", out / "data")
+        fp = content_fingerprint(manifest.parent)
+        dst = run / "data" / f"{folder}.json"
+        if dst.is_file():
+            old = read_json(dst, "committed data fingerprint", kind=dict)
+            if old.get("content_sha256") != fp["content_sha256"]:
+                say(f"note: {folder} differs from its committed fingerprint (kept: the data earlier models trained on)")
+            continue
+        write_text(dst, json.dumps(fp, indent=1))
+        written["data"].append(folder)
+    for name in ("reproduce.json", "selection.json"):
+        if (out / name).is_file():
+            write_text(run / name, (out / name).read_text())
+    written["selection"] = (out / "selection.json").is_file()
+    written["validation"] = _save_episodes(out / "validation", committed / "validation.csv")
+    return written
+
+
+def _save_episodes(folder: Path, dst: Path) -> int:
+    """COMMITTED/validation.csv: the finished episodes of an eval folder, with the committed rows
+    of the same checkpoints it lacks (rows of other checkpoints go); returns the rows written."""
+    from mpa.evaluation.committed import finished_rows, read_committed
+    from mpa.evaluation.tables import episodes_csv
+    from mpa.storage.atomic import write_text
+
+    new = finished_rows(folder)
+    if not new:
+        return 0
+    runs = {r["models_sha256"] for r in new}
+    key = lambda r: (r["agent"], r["scene"], r["seed"], r["max_steps"])  # noqa: E731
+    keys = {key(r) for r in new}
+    old = [r for r in (read_committed(dst) if dst.is_file() else []) if r["models_sha256"] in runs]
+    rows = new + [r for r in old if key(r) not in keys]
+    write_text(dst, episodes_csv(rows))
+    return len(rows)
+
+
+def restore_run(out: Path, committed: Path, names: list[str], say: Callable[[str], None]) -> list[str]:
+    """The committed checkpoints among ``names`` that OUT/models lacks, copied there, and a
+    committed selection OUT lacks; returns the names copied. The caller has checked that the
+    committed run has this run's frozen settings."""
+    from mpa.storage.atomic import write_text
+
+    run = Path(committed) / RUN
+    copied = []
+    for name in names:
+        src, dst = run / "models" / name, Path(out) / "models" / name
+        if (dst / "config.json").is_file() or not finished_checkpoint(src):
+            continue
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        copy_checkpoint(src, dst)
+        copied.append(name)
+    if copied:
+        say(f"from {run}: {', '.join(copied)} (trained in an earlier session)")
+    if (run / "selection.json").is_file() and not (Path(out) / "selection.json").is_file():
+        write_text(Path(out) / "selection.json", (run / "selection.json").read_text())
+        say(f"from {run}: the frozen selection")
+    return copied
+
+
+def check_regenerated(out: Path, committed: Path, folder: Path, say: Callable[[str], None]) -> bool | None:
+    """Compare the dataset ``folder`` (OUT/data/FOLDER) with the committed fingerprint of the
+    one the committed models trained on: True (the same data), False (different: said and
+    recorded in OUT/regenerated.json), None (nothing committed to compare with)."""
+    from mpa.counterfactual.generate import content_fingerprint
+    from mpa.storage.atomic import write_text
+    from mpa.storage.jsonfile import read_json
+
+    ref = Path(committed) / RUN / "data" / f"{Path(folder).name}.json"
+    if not ref.is_file():
+        return None
+    want = read_json(ref, "committed data fingerprint", kind=dict).get("content_sha256")
+    got = content_fingerprint(folder)["content_sha256"]
+    path = Path(out) / REGENERATED
+    record = read_json(path, "regeneration record", kind=dict) if path.is_file() else {}
+    record[Path(folder).name] = {"committed": want, "regenerated": got, "same": want == got}
+    write_text(path, json.dumps(record, indent=1, sort_keys=True))
+    if want != got:
+        say(
+            f"warning: {folder} generated again differs from the data the committed models trained on "
+            f"({ref}); the models trained from now on use the new data ({path})"
+        )
+    return want == got

@@ -1,0 +1,141 @@
+"""A reproduce run across working sessions: its small results (checkpoints, data fingerprints,
+validation episodes) are committed, and a fresh machine goes on from them, training nothing
+twice and regenerating only the data a missing model needs."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from dataclasses import replace
+
+import pytest
+
+from mpa.counterfactual.generate import GenerateConfig, content_fingerprint, generate
+from mpa.errors import FormatError, InputError
+from mpa.evaluation.committed import finished_rows, read_committed
+from mpa.evaluation.reproduce import frozen_difference, quick_config, reproduce
+from mpa.evaluation.run import evaluate
+from mpa.evaluation.run_state import RUN, check_regenerated, save_run
+from mpa.evaluation.tables import write_tables
+from mpa.registry import make_agent
+from mpa.scene.catalog import resolve_scene
+
+STRAIGHT = resolve_scene("straight_lead")
+CFG = GenerateConfig(horizon=2, beams=1, frame_stride=60, cameras=False)
+
+
+def test_the_content_fingerprint_follows_the_data_not_where_it_lies(tmp_path):
+    moved = tmp_path / "elsewhere" / "straight_lead"
+    shutil.copytree(STRAIGHT, moved)
+    a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
+    generate([STRAIGHT], a, CFG, make_agent=make_agent)
+    generate([moved], b, CFG, make_agent=make_agent)  # the same scene from another folder
+    generate([STRAIGHT], c, replace(CFG, seed=1), make_agent=make_agent)
+    # the manifests differ (they name the scene's folder), the data does not
+    assert (a / "manifest.json").read_bytes() != (b / "manifest.json").read_bytes()
+    fa, fb, fc = (content_fingerprint(x) for x in (a, b, c))
+    assert fa == fb and fa["transitions"] > 0 and fa["shards"] == 1
+    assert fc["content_sha256"] != fa["content_sha256"]  # another seed, other data
+    # a shard whose checksums are gone cannot be fingerprinted (it could not be read either)
+    meta = a / "shards" / "straight_lead" / "zarr.json"
+    doc = json.loads(meta.read_text())
+    del doc["attributes"]["arrays"]
+    meta.write_text(json.dumps(doc))
+    with pytest.raises(FormatError, match="arrays"):
+        content_fingerprint(a)
+
+
+def test_a_regenerated_dataset_is_compared_with_the_committed_one(tmp_path):
+    out, committed = tmp_path / "out", tmp_path / "committed"
+    data = out / "data" / "ad-mlp"
+    generate([STRAIGHT], data, CFG, make_agent=make_agent)
+    said = []
+    assert check_regenerated(out, committed, data, said.append) is None  # nothing committed
+    (committed / RUN / "data").mkdir(parents=True)
+    ref = committed / RUN / "data" / "ad-mlp.json"
+    ref.write_text(json.dumps(content_fingerprint(data)))
+    assert check_regenerated(out, committed, data, said.append) is True and not said
+    ref.write_text(json.dumps({"content_sha256": "0" * 64}))
+    assert check_regenerated(out, committed, data, said.append) is False
+    assert "differs from the data the committed models trained on" in said[0]
+    record = json.loads((out / "regenerated.json").read_text())
+    assert record["ad-mlp"]["same"] is False and record["ad-mlp"]["committed"] == "0" * 64
+
+
+def test_the_finished_episodes_of_a_stopped_evaluation_are_its_rows(tmp_path):
+    scenes = [("straight_lead", str(STRAIGHT), "validation")]
+    rows = evaluate(["route-follower"], scenes, [0, 1], tmp_path / "eval", max_steps=20)
+    write_tables(tmp_path / "eval", rows, ["route-follower"])
+    key = lambda r: r["seed"]  # noqa: E731
+    assert sorted(finished_rows(tmp_path / "eval"), key=key) == read_committed(tmp_path / "eval" / "episodes.csv")
+    metrics = next((tmp_path / "eval").rglob("seed1/metrics.json"))
+    metrics.write_text(json.dumps({**json.loads(metrics.read_text()), "hdscore": "high"}))
+    with pytest.raises(FormatError, match="hdscore") as err:
+        finished_rows(tmp_path / "eval")
+    assert str(metrics) in str(err.value)
+
+
+def _files(folder):
+    return {p.relative_to(folder): p.read_bytes() for p in sorted(folder.rglob("*.safetensors"))}
+
+
+@pytest.mark.slow
+def test_a_run_goes_on_on_a_fresh_machine_from_its_committed_models(tmp_path):
+    cfg = quick_config(
+        bases=("ad-mlp",),
+        baselines=(),
+        train_scene_dirs=(str(STRAIGHT),),
+        members=1,
+        onpolicy_rounds=2,
+        onpolicy_agent=("",),
+    )
+    first, committed = tmp_path / "session1", tmp_path / "docs_results"
+    reproduce(first, cfg, [], until="onpolicy")
+    written = save_run(first, committed, frozen_difference)
+    assert written["models"] == ["adapter-ad-mlp", "value", "value-dagger", "value-dagger2"]
+    assert written["data"] == ["ad-mlp", "onpolicy-ad-mlp", "onpolicy2-ad-mlp"]
+    assert save_run(first, committed, frozen_difference)["models"] == []  # again: nothing new
+    # the session stopped before round 2's Q model was committed
+    shutil.rmtree(committed / RUN / "models" / "value-dagger2")
+    second = tmp_path / "session2"
+    said = []
+    on = replace(cfg, benchmark=replace(cfg.benchmark, committed=str(committed)))
+    reproduce(second, on, [], until="onpolicy", say=said.append)
+    assert any("adapter-ad-mlp, value, value-dagger (trained in an earlier session)" in s for s in said)
+    assert not any(s.startswith("training") and "value-dagger," in s for s in said)  # not trained again
+    # the data round 2's Q model trains on was made again (the expert data and both rounds),
+    # the same as the first session's: same code, seed and models give the same data
+    record = json.loads((second / "regenerated.json").read_text())
+    assert set(record) == {"ad-mlp", "onpolicy-ad-mlp", "onpolicy2-ad-mlp"}
+    assert all(r["same"] for r in record.values()), record
+    # and so the same Q model: training is reproducible from its seed
+    assert _files(second / "models") == _files(first / "models")
+    # a run with every model committed needs no data at all
+    third = tmp_path / "session3"
+    save_run(second, committed, frozen_difference)
+    reproduce(third, on, [], until="onpolicy")
+    assert not (third / "data").exists() and _files(third / "models") == _files(first / "models")
+    # refusals: a committed run of other settings, a checkpoint of the same name with other weights
+    other = tmp_path / "other"
+    reproduce(other, replace(cfg, tail=3, onpolicy=False), [], until="models")
+    with pytest.raises(InputError, match="'tail'"):
+        save_run(other, committed, frozen_difference)
+    with pytest.raises(InputError, match="'tail'"):
+        reproduce(other, replace(on, tail=3, onpolicy=False), [], until="models")
+    weights = second / "models" / "value" / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[:-1] + b"\0")
+    with pytest.raises(InputError, match="other weights"):
+        save_run(second, committed, frozen_difference)
+
+
+def test_the_commit_command_refuses_a_folder_that_is_no_run(tmp_path):
+    (tmp_path / "notes").mkdir()
+    proc = subprocess.run(
+        [sys.executable, "-m", "bench.commit_run", "--run", str(tmp_path / "notes"), "--to", str(tmp_path / "c")],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 2 and "no reproduce.json" in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "c").exists()
