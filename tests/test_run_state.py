@@ -90,6 +90,8 @@ def test_a_run_goes_on_on_a_fresh_machine_from_its_committed_models(tmp_path):
         members=1,
         onpolicy_rounds=2,
         onpolicy_agent=("",),
+        selection_candidates=("", "+paper"),
+        validation_scenes=(("intersection_left", str(resolve_scene("intersection_left")), "validation"),),
     )
     first, committed = tmp_path / "session1", tmp_path / "docs_results"
     reproduce(first, cfg, [], until="onpolicy")
@@ -117,6 +119,17 @@ def test_a_run_goes_on_on_a_fresh_machine_from_its_committed_models(tmp_path):
     save_run(second, committed, frozen_difference)
     reproduce(third, on, [], until="onpolicy")
     assert not (third / "data").exists() and _files(third / "models") == _files(first / "models")
+    # the selection's episodes are committed too: a session that stops before the choice is
+    # written leaves its finished episodes, and the next one runs none of them again
+    chosen = reproduce(third, on, [], until="selection")["selection"]
+    assert save_run(third, committed, frozen_difference)["validation"] == 6  # 6 candidates, 1 scene
+    (committed / RUN / "selection.json").unlink()
+    fourth = tmp_path / "session4"
+    again = reproduce(fourth, on, [], until="selection")["selection"]
+    assert not list((fourth / "validation").rglob("record.json"))  # every episode imported
+    assert {k: v for k, v in again.items() if k != "frozen_utc"} == {
+        k: v for k, v in chosen.items() if k != "frozen_utc"
+    }
     # refusals: a committed run of other settings, a checkpoint of the same name with other weights
     other = tmp_path / "other"
     reproduce(other, replace(cfg, tail=3, onpolicy=False), [], until="models")
