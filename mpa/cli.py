@@ -1111,9 +1111,7 @@ def reproduce_cmd(
             cfg = quick_config(seed=seed, workers=workers, **method)
             limit = 2
         else:
-            bench = BenchmarkConfig(
-                seeds=tuple(seeds), workers=workers, max_steps=max_steps, seed=seed, committed=str(committed or "")
-            )
+            bench = BenchmarkConfig(seeds=tuple(seeds), workers=workers, max_steps=max_steps, seed=seed)
             cfg = ReproduceConfig(
                 train_scenes=train_scenes,
                 train_adversarial_scenes=train_adversarial_scenes,
@@ -1134,6 +1132,8 @@ def reproduce_cmd(
             cfg = dataclasses.replace(cfg, baselines=() if list(baselines) == ["none"] else tuple(baselines))
         if members is not None:  # also with --quick
             cfg = dataclasses.replace(cfg, members=members)
+        if committed:  # also with --quick
+            cfg = dataclasses.replace(cfg, benchmark=dataclasses.replace(cfg.benchmark, committed=str(committed)))
         from mpa.storage.outputs import claim_output
 
         claim_output(out, "mpa reproduce", legacy=("reproduce.json",))  # before any work

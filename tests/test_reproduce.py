@@ -216,6 +216,11 @@ def test_reproduce_cli_picks_baselines_and_training_seeds(tmp_path, monkeypatch)
         False,
         1,
     )
+    # --committed (earlier sessions' results) reaches the run, with --quick too
+    for extra in ([], ["--quick"]):
+        r = CliRunner().invoke(app, [*base, *extra, "--committed", str(tmp_path / "results")])
+        assert r.exit_code == 0, r.output
+        assert seen.pop("cfg").benchmark.committed == str(tmp_path / "results")
     # --onpolicy-agent repeated: one driver per round
     drivers = ["--onpolicy-rounds", "3", "--onpolicy-agent", "", "--onpolicy-agent", "+paper"]
     r = CliRunner().invoke(app, [*base, *drivers])
