@@ -193,8 +193,13 @@ def _run_models(cfg: ReproduceConfig) -> list[str]:
     return names
 
 
+def _untrained(models: Path, names: list[str]) -> list[str]:
+    """The names among ``names`` without a finished checkpoint in ``models`` (one with its config)."""
+    return [n for n in names if not (models / n / "config.json").is_file()]
+
+
 def _missing_models(out: Path, cfg: ReproduceConfig) -> list[str]:
-    return [n for n in _run_models(cfg) if not (out / "models" / n / "config.json").is_file()]
+    return _untrained(out / "models", _run_models(cfg))
 
 
 def generate_data(out: Path, cfg: ReproduceConfig, say: Callable[[str], None]) -> dict[str, Path]:
@@ -297,7 +302,8 @@ def _train(todo: list[TrainJob], models: Path, cfg: ReproduceConfig, say: Callab
     """The jobs not finished yet, ``cfg.workers`` at a time."""
     from mpa.parallel import run_tasks
 
-    todo = [j for j in todo if not (models / j.name / "config.json").is_file()]
+    untrained = set(_untrained(models, [j.name for j in todo]))
+    todo = [j for j in todo if j.name in untrained]
     if todo:
         say(f"training {', '.join(j.name for j in todo)}{what}, {cfg.workers} at a time")
         run_tasks(run_train_job, todo, str(models), workers=cfg.workers, progress=lambda n: say(f"trained {n}"))
@@ -371,7 +377,7 @@ def onpolicy_rounds(
 
 
 def _missing_values(models: Path, cfg: ReproduceConfig, round_: int) -> list[str]:
-    return [n for n in value_names(cfg, dagger_value(round_)) if not (models / n / "config.json").is_file()]
+    return _untrained(models, value_names(cfg, dagger_value(round_)))
 
 
 def onpolicy_driver(cfg: ReproduceConfig, base: str, round_: int = 1) -> str:
