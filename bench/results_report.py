@@ -65,28 +65,16 @@ def commit_episodes(benchmark: Path, results: Path = RESULTS) -> list[Path]:
     """docs/results/PART.csv from each part's episodes.csv (and the validation's, for a
     reproduce run's benchmark folder). The rows an earlier session committed for the same run
     (same checkpoints) are kept where this folder lacks them; rows of other checkpoints go."""
-    from mpa.evaluation.committed import read_committed
-    from mpa.evaluation.tables import episodes_csv
+    from mpa.evaluation.committed import merge_committed, read_committed
 
-    results.mkdir(parents=True, exist_ok=True)
-    written = []
     sources = {p.parent.name: p for p in sorted(benchmark.glob("*/episodes.csv"))}
     validation = benchmark.parent / "validation" / "episodes.csv"
     if validation.is_file():
         sources["validation"] = validation
+    written = []
     for part, src in sources.items():
-        dst = results / f"{part}.csv"
-        new = read_committed(src)
-        runs = {r["models_sha256"] for r in new}
-        keys = {(r["agent"], r["scene"], r["seed"], r["max_steps"]) for r in new}
-        # earlier sessions' episodes of the same run (same checkpoints) stay; other runs' go
-        old = [
-            r
-            for r in (read_committed(dst) if dst.is_file() else [])
-            if r["models_sha256"] in runs and (r["agent"], r["scene"], r["seed"], r["max_steps"]) not in keys
-        ]
-        dst.write_text(episodes_csv(old + new))
-        written.append(dst)
+        if merge_committed(read_committed(src), results / f"{part}.csv"):
+            written.append(results / f"{part}.csv")
     return written
 
 

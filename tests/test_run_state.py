@@ -8,7 +8,7 @@ import json
 import shutil
 import subprocess
 import sys
-from dataclasses import replace
+from dataclasses import asdict, replace
 
 import pytest
 
@@ -16,7 +16,7 @@ from mpa.counterfactual.generate import GenerateConfig, content_fingerprint, gen
 from mpa.errors import FormatError, InputError
 from mpa.evaluation.committed import finished_rows, read_committed
 from mpa.evaluation.reproduce import frozen_difference, quick_config, reproduce
-from mpa.evaluation.run import evaluate
+from mpa.evaluation.run import METRICS, evaluate
 from mpa.evaluation.run_state import RUN, check_regenerated, save_run
 from mpa.evaluation.tables import write_tables
 from mpa.registry import make_agent
@@ -75,6 +75,41 @@ def test_the_finished_episodes_of_a_stopped_evaluation_are_its_rows(tmp_path):
     with pytest.raises(FormatError, match="hdscore") as err:
         finished_rows(tmp_path / "eval")
     assert str(metrics) in str(err.value)
+
+
+def test_a_benchmark_stopped_half_way_commits_its_finished_episodes(tmp_path):
+    scenes = [("straight_lead", str(STRAIGHT), "in_domain")]
+    committed = tmp_path / "docs_results"
+
+    def session(name, seeds, stop_after=None):
+        out = tmp_path / name
+        out.mkdir()
+        (out / "reproduce.json").write_text(json.dumps(asdict(quick_config()), default=list))
+        main = out / "benchmark" / "main"
+        csv = committed / "main.csv"
+        rows = evaluate(["route-follower"], scenes, seeds, main, max_steps=20, committed=csv if csv.is_file() else None)
+        if stop_after is not None:  # the machine went with the session: only these episodes finished
+            for path in main.rglob("metrics.json"):
+                if json.loads(path.read_text())["seed"] not in stop_after:
+                    path.unlink()
+        return out, rows
+
+    first, _ = session("s1", [0, 1], stop_after={0})
+    assert not (first / "benchmark" / "main" / "episodes.csv").exists()  # the part never finished
+    assert save_run(first, committed, frozen_difference)["episodes"] == {"main": 1, "ablations": 0}
+    assert [r["seed"] for r in read_committed(committed / "main.csv")] == [0]
+    assert not (committed / "ablations.csv").exists()
+    # the next session imports seed 0 and runs seed 1 and 2 only
+    second, rows = session("s2", [0, 1, 2])
+    assert sum(1 for _ in (second / "benchmark" / "main").rglob("record.json")) == 2
+    assert save_run(second, committed, frozen_difference)["episodes"]["main"] == 3
+    whole, one_session = session("s3", [0, 1, 2])  # everything imported now
+    assert not list((whole / "benchmark" / "main").rglob("record.json"))
+    key = lambda r: r["seed"]  # noqa: E731
+    cols = ("seed", "steps", "termination", *METRICS)
+    assert [[r[c] for c in cols] for r in sorted(one_session, key=key)] == [
+        [r[c] for c in cols] for r in sorted(rows, key=key)
+    ]
 
 
 def _files(folder):

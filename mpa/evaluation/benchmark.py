@@ -23,6 +23,7 @@ from mpa.registry import BASE_POLICIES as BASES
 from mpa.sim.rewards import PrincipleWeights, check_weights
 
 PARTS = ("main", "ablations", "samples", "guidance", "modes", "steps")
+TABLE_PARTS = PARTS[:2]  # the parts that are tables of agents (the rest: studies)
 
 
 @dataclass(frozen=True)
@@ -138,7 +139,7 @@ def run_benchmark(out: Path, scenes: list[tuple[str, str, str]], cfg: BenchmarkC
     out = claim_output(Path(out), "mpa benchmark", legacy=("report.md", "main", "ablations", "studies"))
     say = say or (lambda _msg: None)
     sections: list[str] = []
-    for part in ("main", "ablations"):
+    for part in TABLE_PARTS:
         if part not in cfg.parts:
             continue
         p = PRESETS[part]

@@ -146,3 +146,23 @@ def import_committed(out: Path, jobs: list, committed: Path, fingerprint: str) -
         write_text(target, json.dumps({**row, "imported_from": str(committed)}, indent=1))
         report["imported"] += 1
     return report
+
+
+def merge_committed(new: list[dict], dst: Path) -> int:
+    """DST (a committed episodes CSV) rewritten with the episodes ``new`` and those DST already
+    holds of the same checkpoints that ``new`` lacks (an earlier session's share of the run);
+    rows of other checkpoints go (another run). Returns the rows written; without new rows
+    nothing is written (0)."""
+    from mpa.evaluation.tables import episodes_csv
+    from mpa.storage.atomic import write_text
+
+    if not new:
+        return 0
+    runs = {r["models_sha256"] for r in new}
+    key = lambda r: (r["agent"], r["scene"], r["seed"], r["max_steps"])  # noqa: E731
+    keys = {key(r) for r in new}
+    old = [r for r in (read_committed(dst) if Path(dst).is_file() else []) if r["models_sha256"] in runs]
+    rows = new + [r for r in old if key(r) not in keys]
+    Path(dst).parent.mkdir(parents=True, exist_ok=True)
+    write_text(Path(dst), episodes_csv(rows))
+    return len(rows)

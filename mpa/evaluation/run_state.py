@@ -9,6 +9,7 @@ committed, is small:
     COMMITTED/run/data/FOLDER.json   every dataset's content fingerprint, as the models trained on it
     COMMITTED/run/selection.json     the frozen choice, once made
     COMMITTED/validation.csv         the selection's finished validation episodes
+    COMMITTED/main.csv, ablations.csv  the benchmark tables' finished episodes
 
 ``save_run`` writes it (``python -m bench.commit_run --run OUT``). ``mpa reproduce --committed
 COMMITTED`` takes it back: the committed checkpoints go to OUT/models where it lacks them, so no
@@ -24,6 +25,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from mpa.errors import InputError
+from mpa.evaluation.benchmark import TABLE_PARTS
 from mpa.storage.names import check_name
 
 RUN = "run"
@@ -87,7 +89,7 @@ def save_run(
         )
         if problem:
             raise InputError(f"{run / 'reproduce.json'}: the committed run differs from {out}: {problem}")
-    written: dict = {"models": [], "data": [], "validation": 0, "selection": False}
+    written: dict = {"models": [], "data": [], "validation": 0, "selection": False, "episodes": {}}
     for name in _models(out / "models"):
         check_name(name, "checkpoint name", out / "models")
         dst = run / "models" / name
@@ -118,26 +120,18 @@ def save_run(
             write_text(run / name, (out / name).read_text())
     written["selection"] = (out / "selection.json").is_file()
     written["validation"] = _save_episodes(out / "validation", committed / "validation.csv")
+    # the benchmark's tables as far as they ran: `mpa reproduce --committed` runs only the rest
+    for part in TABLE_PARTS:
+        written["episodes"][part] = _save_episodes(out / "benchmark" / part, committed / f"{part}.csv")
     return written
 
 
 def _save_episodes(folder: Path, dst: Path) -> int:
-    """COMMITTED/validation.csv: the finished episodes of an eval folder, with the committed rows
-    of the same checkpoints it lacks (rows of other checkpoints go); returns the rows written."""
-    from mpa.evaluation.committed import finished_rows, read_committed
-    from mpa.evaluation.tables import episodes_csv
-    from mpa.storage.atomic import write_text
+    """DST (a committed episodes CSV): the finished episodes of the eval folder ``folder``, with
+    the committed rows of the same checkpoints it lacks; returns the rows written."""
+    from mpa.evaluation.committed import finished_rows, merge_committed
 
-    new = finished_rows(folder)
-    if not new:
-        return 0
-    runs = {r["models_sha256"] for r in new}
-    key = lambda r: (r["agent"], r["scene"], r["seed"], r["max_steps"])  # noqa: E731
-    keys = {key(r) for r in new}
-    old = [r for r in (read_committed(dst) if dst.is_file() else []) if r["models_sha256"] in runs]
-    rows = new + [r for r in old if key(r) not in keys]
-    write_text(dst, episodes_csv(rows))
-    return len(rows)
+    return merge_committed(finished_rows(folder), dst)
 
 
 def restore_run(out: Path, committed: Path, names: list[str], say: Callable[[str], None]) -> list[str]:
