@@ -3,9 +3,10 @@
     python -m bench.commit_run --run out/reproduce [--to docs/results]
 
 Writes TO/run/ (the run's reproduce.json, every finished checkpoint, each dataset's content
-fingerprint, the selection once frozen), TO/validation.csv (the finished validation
-episodes) and TO/main.csv, TO/ablations.csv (the benchmark tables' finished episodes); ``mpa reproduce --out NEW --committed docs/results`` on a fresh machine takes them
-back, trains nothing twice and regenerates only the data a missing model needs
+fingerprint, the selection once frozen), TO/validation.csv (the finished validation episodes)
+and TO/main.csv, TO/ablations.csv (the benchmark tables' finished episodes). ``mpa reproduce
+--out NEW --committed docs/results`` on a fresh machine takes them back, trains nothing twice,
+regenerates only the data a missing model needs and runs only the episodes not committed
 (``mpa.evaluation.run_state``)."""
 
 from __future__ import annotations
