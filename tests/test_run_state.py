@@ -96,7 +96,7 @@ def test_a_benchmark_stopped_half_way_commits_its_finished_episodes(tmp_path):
 
     first, _ = session("s1", [0, 1], stop_after={0})
     assert not (first / "benchmark" / "main" / "episodes.csv").exists()  # the part never finished
-    assert save_run(first, committed, frozen_difference)["episodes"] == {"main": 1, "ablations": 0}
+    assert save_run(first, committed, frozen_difference)["episodes"] == {"main": 1}
     assert [r["seed"] for r in read_committed(committed / "main.csv")] == [0]
     assert not (committed / "ablations.csv").exists()
     # the next session imports seed 0 and runs seed 1 and 2 only

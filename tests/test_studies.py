@@ -158,3 +158,66 @@ def test_generation_horizon_is_bounded_by_the_plan():
     assert GenerateConfig(horizon=12, depth=2).beam().horizon == 2 and GenerateConfig(horizon=3).beam().horizon == 3
     with pytest.raises(InputError, match="1..12"):
         GenerateConfig(horizon=13)
+
+
+def test_a_study_goes_on_from_its_committed_checkpoints_and_episodes(tmp_path):
+    """As a reproduce run's benchmark across sessions (``bench.commit_run``): a study's
+    checkpoints, data fingerprints and episodes are committed; the next session trains only
+    the missing checkpoint, generates only its point's data (the same as before), and runs no
+    episode again."""
+    from dataclasses import asdict, replace
+
+    from mpa.evaluation.reproduce import frozen_difference, quick_config
+    from mpa.evaluation.run_state import save_run
+
+    cfg = StudyConfig(
+        base="ad-mlp",
+        values=(1, 2),
+        adapter_epochs=1,
+        value_epochs=1,
+        beams=1,
+        steps_depth=1,
+        steps_frame_stride=30,
+        scene_dirs=(str(resolve_scene("straight_lead")),),
+    )
+    committed = tmp_path / "docs_results"
+
+    def session(name, c):
+        out = tmp_path / name
+        out.mkdir()
+        (out / "reproduce.json").write_text(json.dumps(asdict(quick_config()), default=list))
+        said = []
+        result = run_study("steps", out / "benchmark" / "studies" / "steps", c, SCENES, [0], 4, say=said.append)
+        return out, result, said
+
+    first, result, _ = session("s1", cfg)
+    written = save_run(first, committed, frozen_difference, say=lambda _m: None)["studies"]["steps"]
+    assert written == {
+        "models": ["adapter-ad-mlp-T1", "adapter-ad-mlp-T2", "value-T1", "value-T2"],
+        "data": ["T1", "T2"],
+        "episodes": 2,
+    }
+    import shutil
+
+    shutil.rmtree(committed / "run" / "studies" / "steps" / "models" / "value-T2")  # the session stopped first
+    second, again, said = session("s2", replace(cfg, committed=str(committed)))
+    root = second / "benchmark" / "studies" / "steps"
+    assert "T=1: counterfactual data" not in said and "T=2: counterfactual data" in said
+    assert not (root / "data" / "T1").exists()
+    assert json.loads((root / "regenerated.json").read_text())["T2"]["same"] is True
+    old = first / "benchmark" / "studies" / "steps" / "models" / "value-T2" / "model.safetensors"
+    assert (root / "models" / "value-T2" / "model.safetensors").read_bytes() == old.read_bytes()
+    # its fingerprint is another (a checkpoint trained again, if to the same weights, is not the
+    # one the committed episodes ran with), so both episodes run again, to the same numbers
+    assert any("0 episodes from" in m and "2 made with other checkpoints" in m for m in said)
+    assert again["splits"] == result["splits"]
+    # committed again: a session with every checkpoint committed needs no data and runs nothing
+    written = save_run(second, committed, frozen_difference, say=lambda _m: None)["studies"]["steps"]
+    assert written["models"] == ["value-T2"]
+    third, last, said = session("s3", replace(cfg, committed=str(committed)))
+    root = third / "benchmark" / "studies" / "steps"
+    assert not (root / "data").exists() and not list((root / "eval").rglob("record.json"))
+    assert any("2 episodes from" in m for m in said) and last["splits"] == result["splits"]
+    # a session with other settings is refused: the committed checkpoints were made with these
+    with pytest.raises(InputError, match="field 'tail'"):
+        session("s4", replace(cfg, committed=str(committed), tail=3))

@@ -186,6 +186,7 @@ def run_benchmark(out: Path, scenes: list[tuple[str, str, str]], cfg: BenchmarkC
             tail_counts=cfg.tail_counts,
             training_seeds=cfg.study_training_seeds,
             data=cfg.study_data if name == "modes" else (),
+            committed=cfg.committed,
         )
         if cfg.quick:
             scfg = quick_training(scfg)

@@ -10,12 +10,17 @@ committed, is small:
     COMMITTED/run/selection.json     the frozen choice, once made
     COMMITTED/validation.csv         the selection's finished validation episodes
     COMMITTED/main.csv, ablations.csv  the benchmark tables' finished episodes
+    COMMITTED/run/studies/NAME/      a study's checkpoints (models/), data fingerprints (data/)
+                                     and the settings they were made with (settings.json)
+    COMMITTED/studies/NAME.csv       a study's finished episodes
 
 ``save_run`` writes it (``python -m bench.commit_run --run OUT``). ``mpa reproduce --committed
 COMMITTED`` takes it back: the committed checkpoints go to OUT/models where it lacks them, so no
 model is trained twice; only the data a missing model still needs is generated again, and each
 regenerated dataset is compared with the fingerprint of the one the committed models trained on
-(OUT/regenerated.json; a difference is said, and the run goes on with the new data)."""
+(OUT/regenerated.json; a difference is said, and the run goes on with the new data). A
+study does the same in its folder (``restore_study``): it trains only the points' missing
+checkpoints, generates a point's data only for them, and runs only the episodes not committed."""
 
 from __future__ import annotations
 
@@ -25,10 +30,10 @@ from collections.abc import Callable
 from pathlib import Path
 
 from mpa.errors import InputError
-from mpa.evaluation.benchmark import TABLE_PARTS
 from mpa.storage.names import check_name
 
 RUN = "run"
+STUDIES = "studies"
 REGENERATED = "regenerated.json"
 CHECKPOINT_FILES = ("config.json", "model.safetensors")
 
@@ -74,7 +79,6 @@ def save_run(
     other settings is refused. A committed checkpoint is never replaced: one of the same name
     with other weights means another run (refused). A dataset's fingerprint stays the first one
     committed (the data the earlier models trained on); a regeneration's other one is said."""
-    from mpa.counterfactual.generate import content_fingerprint
     from mpa.storage.atomic import write_text
     from mpa.storage.jsonfile import read_json
 
@@ -89,40 +93,80 @@ def save_run(
         )
         if problem:
             raise InputError(f"{run / 'reproduce.json'}: the committed run differs from {out}: {problem}")
-    written: dict = {"models": [], "data": [], "validation": 0, "selection": False, "episodes": {}}
-    for name in _models(out / "models"):
-        check_name(name, "checkpoint name", out / "models")
-        dst = run / "models" / name
-        if dst.exists():
-            if not _same_files(out / "models" / name, dst):
-                raise InputError(
-                    f"{dst}: a committed checkpoint of this name holds other weights than {out / 'models' / name}; "
-                    "the committed run is another one (commit into another folder)"
-                )
-            continue
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        copy_checkpoint(out / "models" / name, dst)
-        written["models"].append(name)
-    for manifest in sorted((out / "data").glob("*/manifest.json")):
-        folder = manifest.parent.name
-        check_name(folder, "dataset folder", out / "data")
-        fp = content_fingerprint(manifest.parent)
-        dst = run / "data" / f"{folder}.json"
-        if dst.is_file():
-            old = read_json(dst, "committed data fingerprint", kind=dict)
-            if old.get("content_sha256") != fp["content_sha256"]:
-                say(f"note: {folder} differs from its committed fingerprint (kept: the data earlier models trained on)")
-            continue
-        write_text(dst, json.dumps(fp, indent=1))
-        written["data"].append(folder)
+    written: dict = {
+        "models": _save_checkpoints(out / "models", run / "models"),
+        "data": _save_fingerprints(out / "data", run / "data", say),
+    }
     for name in ("reproduce.json", "selection.json"):
         if (out / name).is_file():
             write_text(run / name, (out / name).read_text())
     written["selection"] = (out / "selection.json").is_file()
     written["validation"] = _save_episodes(out / "validation", committed / "validation.csv")
-    # the benchmark's tables as far as they ran: `mpa reproduce --committed` runs only the rest
-    for part in TABLE_PARTS:
-        written["episodes"][part] = _save_episodes(out / "benchmark" / part, committed / f"{part}.csv")
+    # the benchmark as far as it ran (`mpa reproduce --committed` runs only the rest): each
+    # table's episodes, and each study's checkpoints, data fingerprints, settings and episodes
+    bench = out / "benchmark"
+    parts = sorted(p.parent.name for p in bench.glob("*/episodes") if p.parent.name != STUDIES)
+    written["episodes"] = {part: _save_episodes(bench / part, committed / f"{part}.csv") for part in parts}
+    written["studies"] = {}
+    for root in sorted(p for p in (bench / STUDIES).glob("*") if (p / "settings.json").is_file()):
+        check_name(root.name, "study name", bench / STUDIES)
+        models, csv = study_committed(committed, root.name)
+        write_text(models.parent / "settings.json", (root / "settings.json").read_text())
+        written["studies"][root.name] = {
+            "models": _save_checkpoints(root / "models", models),
+            "data": _save_fingerprints(root / "data", models.parent / "data", say),
+            "episodes": _save_episodes(root / "eval", csv),
+        }
+    return written
+
+
+def study_committed(committed: Path, study: str) -> tuple[Path, Path]:
+    """Where a run's study ``study`` is committed: its checkpoints (COMMITTED/run/studies/NAME/
+    models, beside its settings.json and data fingerprints) and its episodes
+    (COMMITTED/studies/NAME.csv)."""
+    check_name(study, "study name", committed)
+    return Path(committed) / RUN / STUDIES / study / "models", Path(committed) / STUDIES / f"{study}.csv"
+
+
+def _save_checkpoints(src: Path, dst: Path) -> list[str]:
+    """Every finished checkpoint of ``src`` that ``dst`` lacks, copied there; returns their names.
+    One of the same name with other weights is refused (another run)."""
+    copied = []
+    for name in _models(src):
+        check_name(name, "checkpoint name", src)
+        if (dst / name).exists():
+            if not _same_files(src / name, dst / name):
+                raise InputError(
+                    f"{dst / name}: a committed checkpoint of this name holds other weights than {src / name}; "
+                    "the committed run is another one (commit into another folder)"
+                )
+            continue
+        dst.mkdir(parents=True, exist_ok=True)
+        copy_checkpoint(src / name, dst / name)
+        copied.append(name)
+    return copied
+
+
+def _save_fingerprints(src: Path, dst: Path, say: Callable[[str], None]) -> list[str]:
+    """DST/FOLDER.json: the content fingerprint of every finished dataset SRC/FOLDER that DST
+    lacks (the first one stays: the data earlier models trained on); returns the folders."""
+    from mpa.counterfactual.generate import content_fingerprint
+    from mpa.storage.atomic import write_text
+    from mpa.storage.jsonfile import read_json
+
+    written = []
+    for manifest in sorted(src.glob("*/manifest.json")):
+        folder = manifest.parent.name
+        check_name(folder, "dataset folder", src)
+        fp = content_fingerprint(manifest.parent)
+        ref = dst / f"{folder}.json"
+        if ref.is_file():
+            old = read_json(ref, "committed data fingerprint", kind=dict)
+            if old.get("content_sha256") != fp["content_sha256"]:
+                say(f"note: {folder} differs from its committed fingerprint (kept: the data earlier models trained on)")
+            continue
+        write_text(ref, json.dumps(fp, indent=1))
+        written.append(folder)
     return written
 
 
@@ -134,6 +178,22 @@ def _save_episodes(folder: Path, dst: Path) -> int:
     return merge_committed(finished_rows(folder), dst)
 
 
+def restore_checkpoints(src: Path, dst: Path, names: list[str] | None, say: Callable[[str], None]) -> list[str]:
+    """The finished checkpoints of SRC (those among ``names``; None: all) that DST lacks, copied
+    there; returns their names."""
+    copied = []
+    for name in _models(src) if names is None else names:
+        check_name(name, "checkpoint name", src)
+        if (dst / name / "config.json").is_file() or not finished_checkpoint(src / name):
+            continue
+        dst.mkdir(parents=True, exist_ok=True)
+        copy_checkpoint(src / name, dst / name)
+        copied.append(name)
+    if copied:
+        say(f"from {src}: {', '.join(copied)} (trained in an earlier session)")
+    return copied
+
+
 def restore_run(out: Path, committed: Path, names: list[str], say: Callable[[str], None]) -> list[str]:
     """The committed checkpoints among ``names`` that OUT/models lacks, copied there, and a
     committed selection OUT lacks; returns the names copied. The caller has checked that the
@@ -141,31 +201,39 @@ def restore_run(out: Path, committed: Path, names: list[str], say: Callable[[str
     from mpa.storage.atomic import write_text
 
     run = Path(committed) / RUN
-    copied = []
-    for name in names:
-        src, dst = run / "models" / name, Path(out) / "models" / name
-        if (dst / "config.json").is_file() or not finished_checkpoint(src):
-            continue
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        copy_checkpoint(src, dst)
-        copied.append(name)
-    if copied:
-        say(f"from {run}: {', '.join(copied)} (trained in an earlier session)")
+    copied = restore_checkpoints(run / "models", Path(out) / "models", names, say)
     if (run / "selection.json").is_file() and not (Path(out) / "selection.json").is_file():
         write_text(Path(out) / "selection.json", (run / "selection.json").read_text())
         say(f"from {run}: the frozen selection")
     return copied
 
 
-def check_regenerated(out: Path, committed: Path, folder: Path, say: Callable[[str], None]) -> bool | None:
+def restore_study(root: Path, committed: Path, study: str, say: Callable[[str], None]) -> Path | None:
+    """A study's committed state into its folder ROOT: the settings its checkpoints were made
+    with (where ROOT has none yet, so that ``check_study_settings`` refuses other ones) and
+    the checkpoints ROOT/models lacks. Returns the committed episodes CSV, if there is one."""
+    from mpa.storage.atomic import write_text
+
+    models, csv = study_committed(committed, study)
+    settings = models.parent / "settings.json"
+    if settings.is_file() and not (Path(root) / "settings.json").is_file():
+        write_text(Path(root) / "settings.json", settings.read_text())
+    restore_checkpoints(models, Path(root) / "models", None, say)
+    return csv if csv.is_file() else None
+
+
+def check_regenerated(
+    out: Path, committed: Path, folder: Path, say: Callable[[str], None], fingerprints: Path | None = None
+) -> bool | None:
     """Compare the dataset ``folder`` (OUT/data/FOLDER) with the committed fingerprint of the
-    one the committed models trained on: True (the same data), False (different: said and
-    recorded in OUT/regenerated.json), None (nothing committed to compare with)."""
+    one the committed models trained on (in ``fingerprints``, default COMMITTED/run/data):
+    True (the same data), False (different: said and recorded in OUT/regenerated.json), None
+    (nothing committed to compare with)."""
     from mpa.counterfactual.generate import content_fingerprint
     from mpa.storage.atomic import write_text
     from mpa.storage.jsonfile import read_json
 
-    ref = Path(committed) / RUN / "data" / f"{Path(folder).name}.json"
+    ref = Path(fingerprints or Path(committed) / RUN / "data") / f"{Path(folder).name}.json"
     if not ref.is_file():
         return None
     want = read_json(ref, "committed data fingerprint", kind=dict).get("content_sha256")

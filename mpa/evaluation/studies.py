@@ -89,6 +89,9 @@ class StudyConfig:
     tail: int = 0  # braking-check steps of the study's new data (mpa.counterfactual.returns)
     tail_counts: str = TAIL_COUNTS[0]
     training_seeds: tuple[int, ...] = (0,)  # each point trained (steps, modes) and run once per seed
+    # a committed results folder (mpa.evaluation.run_state): the checkpoints and episodes an
+    # earlier session committed for this study count as made
+    committed: str = ""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "weights", check_weights(self.weights, "study weights"))
@@ -188,9 +191,30 @@ def _generate(out: Path, base: str, horizon: int, cfg: StudyConfig, progress, de
     return out
 
 
+def _point_data(study: str, root: Path, cfg: StudyConfig, v, say: Callable[[str], None]) -> list[Path]:
+    """The counterfactual data a point's checkpoints train on (generated where missing; data
+    generated again is compared with the committed fingerprint of the one earlier sessions'
+    checkpoints trained on, ``mpa.evaluation.run_state``)."""
+    if study == "modes" and cfg.data:
+        return [Path(d) for d in cfg.data]
+    folder = root / "data" / (f"T{v}" if study == "steps" else "T5")
+    fresh = not (folder / "manifest.json").is_file()
+    if study == "steps":
+        say(f"T={v}: counterfactual data")
+        _generate(folder, cfg.base, v, cfg, None, cfg.steps_depth, cfg.steps_frame_stride)
+    else:
+        _generate(folder, cfg.base, 5, cfg, None)
+    if fresh and cfg.committed:
+        from mpa.evaluation.run_state import check_regenerated, study_committed
+
+        committed_models, _ = study_committed(Path(cfg.committed), study)
+        check_regenerated(root, Path(cfg.committed), folder, say, fingerprints=committed_models.parent / "data")
+    return [folder]
+
+
 def prepare(study: str, root: Path, cfg: StudyConfig, progress: Callable[[str], None] | None = None) -> tuple:
-    """Data and checkpoints of the study's points (skipping finished ones); returns the model
-    folders to search."""
+    """Data and checkpoints of the study's points (skipping finished ones: a point whose
+    checkpoints all exist needs no data); returns the model folders to search."""
     from mpa.method.adapter import AdapterConfig
     from mpa.method.agent import member_name
     from mpa.method.diffusion import DiffusionConfig
@@ -203,33 +227,34 @@ def prepare(study: str, root: Path, cfg: StudyConfig, progress: Callable[[str], 
         return tuple(cfg.models)
     say = progress or (lambda _msg: None)
     for v in study_values(s, cfg):
-        if study == "steps":
-            say(f"T={v}: counterfactual data")
-            data = [_generate(root / "data" / f"T{v}", cfg.base, v, cfg, None, cfg.steps_depth, cfg.steps_frame_stride)]
-            adapter_name, modes = f"adapter-{cfg.base}-T{v}", None
-        else:
-            data = [Path(d) for d in cfg.data] or [_generate(root / "data" / "T5", cfg.base, 5, cfg, None)]
-            adapter_name, modes = f"adapter-{cfg.base}-N{v}", v
-        for n in cfg.training_seeds:  # seed cfg.seed + n, as `mpa reproduce` trains its members
+        adapter_name = f"adapter-{cfg.base}-T{v}" if study == "steps" else f"adapter-{cfg.base}-N{v}"
+        names = (f"value-T{v}", adapter_name) if study == "steps" else (adapter_name,)
+        todo = [  # seed cfg.seed + n, as `mpa reproduce` trains its members; each seed's Q first
+            (n, models / member_name(name, n))
+            for n in cfg.training_seeds
+            for name in names
+            if not (models / member_name(name, n) / "config.json").is_file()
+        ]
+        if not todo:
+            continue
+        data = _point_data(study, root, cfg, v, say)
+        for n, out in todo:
             tag = f"{s.x_label} {v}" + (f", training seed {n}" if n else "")
-            value_dir = models / member_name(f"value-T{v}", n)
-            if study == "steps" and not (value_dir / "config.json").is_file():
+            if out.name.startswith("value-"):
                 say(f"{tag}: Q model")
                 vcfg = TrainConfig(epochs=cfg.value_epochs, batch_size=256, lr=1e-3, seed=cfg.seed + n)
-                train_value(data, value_dir, vcfg, collision_weight=10.0, device="cpu")
-            adapter_dir = models / member_name(adapter_name, n)
-            if not (adapter_dir / "config.json").is_file():
-                say(f"{tag}: adapter")
-                a = None
-                if modes is not None:
-                    from mpa.policies.agent import policy_assets
-                    from mpa.policies.models import load_policy
+                train_value(data, out, vcfg, collision_weight=10.0, device="cpu")
+                continue
+            say(f"{tag}: adapter")
+            a = None
+            if study == "modes":
+                from mpa.policies.agent import policy_assets
+                from mpa.policies.models import load_policy
 
-                    pol = load_policy(policy_assets() / cfg.base, device="cpu")
-                    diffusion = DiffusionConfig(modes=modes)
-                    a = AdapterConfig(base=pol.cfg.name, latent_dim=pol.cfg.latent_dim, diffusion=diffusion)
-                acfg = TrainConfig(epochs=cfg.adapter_epochs, batch_size=64, lr=1e-3, seed=cfg.seed + n)
-                train_adapter(cfg.base, data, adapter_dir, acfg, adapter_cfg=a, weights=cfg.weights, device="cpu")
+                pol = load_policy(policy_assets() / cfg.base, device="cpu")
+                a = AdapterConfig(base=pol.cfg.name, latent_dim=pol.cfg.latent_dim, diffusion=DiffusionConfig(modes=v))
+            acfg = TrainConfig(epochs=cfg.adapter_epochs, batch_size=64, lr=1e-3, seed=cfg.seed + n)
+            train_adapter(cfg.base, data, out, acfg, adapter_cfg=a, weights=cfg.weights, device="cpu")
     return (models, *cfg.models)
 
 
@@ -305,10 +330,27 @@ def run_study(
     from mpa.storage.outputs import claim_output
 
     root = claim_output(Path(root), "mpa study", legacy=("study.json", "eval"))
+    episodes = None  # the committed episodes CSV of this study
+    if cfg.committed:  # an earlier session's checkpoints and episodes of this study
+        from mpa.evaluation.run_state import restore_study
+
+        episodes = restore_study(root, Path(cfg.committed), study, say or (lambda _msg: None))
     check_study_settings(root, cfg)
     models = prepare(study, root, cfg, say)
     agents = [agent_for(study, cfg.base, v, cfg.variant, n) for v in values for n in cfg.training_seeds]
-    rows = evaluate(agents, scenes, seeds, root / "eval", cfg.workers, None, max_steps, progress, models)
+    rows = evaluate(
+        agents,
+        scenes,
+        seeds,
+        root / "eval",
+        cfg.workers,
+        None,
+        max_steps,
+        progress,
+        models,
+        committed=episodes,
+        say=say,
+    )
     summary = write_tables(root / "eval", rows, agents)
     table = collect(study, cfg.base, values, summary, cfg.variant)
     result = {
