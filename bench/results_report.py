@@ -4,6 +4,7 @@
     python -m bench.results_report --benchmark out/benchmark [--seed 0]
     python -m bench.results_report --replot   # only the main / ablation figures, from docs/results.md's tables
     python -m bench.results_report --rebuild  # every table and figure of docs/results/ from its episode CSVs
+                                              # (the studies' too, from docs/results/studies/NAME.csv)
 
 The first form also copies each part's episodes.csv to docs/results/PART.csv (and a reproduce
 run's validation episodes to docs/results/validation.csv): the committed per-episode results,
@@ -99,6 +100,29 @@ def rebuild(results: Path = RESULTS) -> list[Path]:
         agents = [a for a in order if a in present] + [a for a in present if a not in order]
         write_tables(results / part, rows, agents)
         written.append(results / part)
+    written += rebuild_studies(results)
+    return written
+
+
+def rebuild_studies(results: Path = RESULTS) -> list[Path]:
+    """Each finished study's tables, study.json and study.png again from its committed
+    episodes (docs/results/studies/NAME.csv) and points (docs/results/run/studies/NAME/study.json),
+    into docs/results/studies/NAME/."""
+    from mpa.evaluation.committed import read_committed
+    from mpa.evaluation.run_state import study_committed
+    from mpa.evaluation.studies import finish_study
+    from mpa.storage.jsonfile import read_json
+
+    written = []
+    for csv_path in sorted((results / "studies").glob("*.csv")):
+        models, _ = study_committed(results, csv_path.stem)
+        if not (models.parent / "study.json").is_file():
+            print(f"{csv_path}: the study has not finished (no {models.parent / 'study.json'}); skipped")
+            continue
+        spec = read_json(models.parent / "study.json", "committed study", kind=dict)
+        spec.pop("splits", None)
+        finish_study(results / "studies" / csv_path.stem, spec, read_committed(csv_path))
+        written.append(results / "studies" / csv_path.stem)
     return written
 
 

@@ -197,6 +197,13 @@ def test_a_study_goes_on_from_its_committed_checkpoints_and_episodes(tmp_path):
         "data": ["T1", "T2"],
         "episodes": 2,
     }
+    # the study's table and figure are rebuilt from the committed episodes alone
+    from bench.results_report import rebuild_studies
+
+    assert rebuild_studies(committed) == [committed / "studies" / "steps"]
+    rebuilt = json.loads((committed / "studies" / "steps" / "study.json").read_text())
+    assert rebuilt == json.loads((first / "benchmark" / "studies" / "steps" / "study.json").read_text())
+    assert (committed / "studies" / "steps" / "study.png").read_bytes()[:4] == b"\x89PNG"
     import shutil
 
     shutil.rmtree(committed / "run" / "studies" / "steps" / "models" / "value-T2")  # the session stopped first

@@ -10,8 +10,9 @@ committed, is small:
     COMMITTED/run/selection.json     the frozen choice, once made
     COMMITTED/validation.csv         the selection's finished validation episodes
     COMMITTED/main.csv, ablations.csv  the benchmark tables' finished episodes
-    COMMITTED/run/studies/NAME/      a study's checkpoints (models/), data fingerprints (data/)
-                                     and the settings they were made with (settings.json)
+    COMMITTED/run/studies/NAME/      a study's checkpoints (models/), data fingerprints (data/),
+                                     the settings they were made with (settings.json) and,
+                                     once it finished, its points and agents (study.json)
     COMMITTED/studies/NAME.csv       a study's finished episodes
 
 ``save_run`` writes it (``python -m bench.commit_run --run OUT``). ``mpa reproduce --committed
@@ -111,7 +112,9 @@ def save_run(
     for root in sorted(p for p in (bench / STUDIES).glob("*") if (p / "settings.json").is_file()):
         check_name(root.name, "study name", bench / STUDIES)
         models, csv = study_committed(committed, root.name)
-        write_text(models.parent / "settings.json", (root / "settings.json").read_text())
+        for name in ("settings.json", "study.json"):  # study.json: what rebuilds its figure from csv
+            if (root / name).is_file():
+                write_text(models.parent / name, (root / name).read_text())
         written["studies"][root.name] = {
             "models": _save_checkpoints(root / "models", models),
             "data": _save_fingerprints(root / "data", models.parent / "data", say),

@@ -320,14 +320,12 @@ def run_study(
     say: Callable[[str], None] | None = None,
 ) -> dict:
     from mpa.evaluation.run import evaluate
-    from mpa.evaluation.tables import write_tables
-    from mpa.storage.atomic import write_text
+    from mpa.storage.outputs import claim_output
 
     if study not in STUDIES:
         raise InputError(f"unknown study {study!r}; known: {', '.join(STUDIES)}")
     s = STUDIES[study]
     values = study_values(s, cfg)
-    from mpa.storage.outputs import claim_output
 
     root = claim_output(Path(root), "mpa study", legacy=("study.json", "eval"))
     episodes = None  # the committed episodes CSV of this study
@@ -351,9 +349,7 @@ def run_study(
         committed=episodes,
         say=say,
     )
-    summary = write_tables(root / "eval", rows, agents)
-    table = collect(study, cfg.base, values, summary, cfg.variant)
-    result = {
+    spec = {
         "study": study,
         "title": s.title,
         "base": cfg.base,
@@ -365,10 +361,23 @@ def run_study(
         "seeds": list(seeds),
         "scenes": [sc[0] for sc in scenes],
         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.__dict__.items()},
-        "splits": table,
     }
+    return finish_study(root, spec, rows)
+
+
+def finish_study(root: Path, spec: dict, rows: list[dict]) -> dict:
+    """ROOT/eval's tables, ROOT/study.json and ROOT/study.png from the study's episodes
+    (``rows``); ``spec``: study.json's fields but "splits". The last step of :func:`run_study`,
+    and of a rebuild from committed episodes (``bench.results_report --rebuild``)."""
+    from mpa.evaluation.tables import write_tables
+    from mpa.storage.atomic import write_text
+
+    summary = write_tables(root / "eval", rows, spec["agents"])
+    values = tuple(spec["values"])
+    table = collect(spec["study"], spec["base"], values, summary, spec["variant"])
+    result = {**spec, "splits": table}
     write_text(root / "study.json", json.dumps(result, indent=1))
-    plot(s, values, table, cfg.base, root / "study.png")
+    plot(STUDIES[spec["study"]], values, table, spec["base"], root / "study.png")
     return result
 
 
