@@ -91,19 +91,23 @@ def test_modes_study_trains_each_point_per_training_seed_with_the_runs_weights(t
         StudyConfig(variant="paper")
 
 
+# a small steps study: T = 1, 2 on one scene, one-epoch trainings
+SMALL_STEPS = StudyConfig(
+    base="ad-mlp",
+    values=(1, 2),
+    adapter_epochs=1,
+    value_epochs=1,
+    beams=1,
+    steps_depth=1,
+    steps_frame_stride=30,
+    scene_dirs=(str(resolve_scene("straight_lead")),),
+)
+
+
 def test_steps_study_generates_data_per_horizon(tmp_path):
-    cfg = StudyConfig(
-        base="ad-mlp",
-        values=(1, 2),
-        adapter_epochs=1,
-        value_epochs=1,
-        beams=1,
-        steps_depth=1,
-        steps_frame_stride=30,
-        scene_dirs=(str(resolve_scene("straight_lead")),),
-        tail=4,
-        tail_counts="obstacles_ahead",
-    )
+    from dataclasses import replace
+
+    cfg = replace(SMALL_STEPS, tail=4, tail_counts="obstacles_ahead")
     result = run_study("steps", tmp_path / "s", cfg, SCENES, [0], max_steps=4)
     for t in (1, 2):
         manifest = json.loads((tmp_path / "s" / "data" / f"T{t}" / "manifest.json").read_text())
@@ -170,16 +174,7 @@ def test_a_study_goes_on_from_its_committed_checkpoints_and_episodes(tmp_path):
     from mpa.evaluation.reproduce import frozen_difference, quick_config
     from mpa.evaluation.run_state import save_run
 
-    cfg = StudyConfig(
-        base="ad-mlp",
-        values=(1, 2),
-        adapter_epochs=1,
-        value_epochs=1,
-        beams=1,
-        steps_depth=1,
-        steps_frame_stride=30,
-        scene_dirs=(str(resolve_scene("straight_lead")),),
-    )
+    cfg = SMALL_STEPS
     committed = tmp_path / "docs_results"
 
     def session(name, c):
