@@ -274,6 +274,17 @@ def _checkpoint_out(target: Path) -> Path:
     return target
 
 
+def _epoch_list(text: str, option: str) -> tuple[int, ...]:
+    """Comma-separated positive epochs ('' for none), or an MPAError naming the option."""
+    try:
+        epochs = tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise MPAError(f"{option}: comma-separated epochs such as 20,40, not {text!r}") from None
+    if any(e < 1 for e in epochs):
+        raise MPAError(f"{option}: epochs must be >= 1, not {text!r}")
+    return epochs
+
+
 def _weights(text: str, option: str = "--weights") -> tuple[float, float, float, float]:
     """ROUTE,DIST,COLLISION,SPEED: 4 comma-separated finite non-negative numbers."""
     from mpa.sim.rewards import check_weights
@@ -416,6 +427,9 @@ def train_baseline_cmd(
     lr: float = typer.Option(1e-3, help="learning rate"),
     device: str = typer.Option("auto", help="auto (CUDA when present), cpu or cuda; torchrun for several GPUs"),
     weights: str = typer.Option("1,1,20,1", help=A_STAR_WEIGHTS_HELP),
+    snapshots: str = typer.Option(
+        "", help="epochs (comma-separated, fewer than --epochs) after which the model is saved too, as OUT-epE"
+    ),
     seed: int = typer.Option(0, min=0, max=MAX_SEED, help="random seed"),
 ) -> None:
     """Train a baseline on the counterfactual data."""
@@ -429,10 +443,14 @@ def train_baseline_cmd(
         target = _checkpoint_out(out or _policy_assets() / name)
         cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=_positive(lr, "--lr"), seed=seed)
         a_star = _weights(weights)
+        epochs_saved = _epoch_list(snapshots, "--snapshots")
+        snaps = {e: _checkpoint_out(target.with_name(f"{target.name}-ep{e}")) for e in epochs_saved}
     except MPAError as exc:
         _fail(exc)
     info = _train_run(
-        name, epochs, lambda p: train_baseline(name, data, target, cfg, progress=p, weights=a_star, device=device)
+        name,
+        epochs,
+        lambda p: train_baseline(name, data, target, cfg, progress=p, weights=a_star, device=device, snapshots=snaps),
     )
     typer.echo(json.dumps({"checkpoint": str(target), "epochs": info["epochs_run"]}))
 
@@ -1077,7 +1095,14 @@ def reproduce_cmd(
     ),
     adapter_epochs: int = typer.Option(60, min=1, max=100_000, help="adapter epochs"),
     value_epochs: int = typer.Option(8, min=1, max=100_000, help="Q model epochs"),
-    baseline_epochs: int = typer.Option(20, min=1, max=100_000, help="baseline epochs"),
+    baseline_epochs: int = typer.Option(
+        60, min=1, max=100_000, help="the baselines' training budget in epochs (about MPA's minutes per training seed)"
+    ),
+    baseline_snapshots: str = typer.Option(
+        "20,40",
+        help="epochs (comma-separated, fewer than --baseline-epochs; '': none) after which a baseline is "
+        "saved too; the validation chooses among them and the budget",
+    ),
     limit: int = typer.Option(0, min=0, help="benchmark: at most this many scenes per split (0: all)"),
     seeds: list[int] = typer.Option([0, 1, 2], "--seeds", min=0, max=MAX_SEED, help="episode seeds of the tables"),
     seed: int = typer.Option(0, min=0, max=MAX_SEED, help="seed of data generation and training"),
@@ -1118,6 +1143,7 @@ def reproduce_cmd(
                 adapter_epochs=adapter_epochs,
                 value_epochs=value_epochs,
                 baseline_epochs=baseline_epochs,
+                baseline_snapshots=_epoch_list(baseline_snapshots, "--baseline-snapshots"),
                 max_steps=max_steps,
                 benchmark=bench,
                 workers=workers,

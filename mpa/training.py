@@ -77,9 +77,11 @@ def fit(
     validate: Callable[[torch.nn.Module], dict] | None = None,
     progress: Callable[[dict], None] | None = None,
     device: str | None = None,
+    after_epoch: Callable[[torch.nn.Module, list[dict]], None] | None = None,
 ) -> list[dict]:
     """Train ``model`` on ``n`` examples; ``make_batch(indices)`` returns a dict of tensors.
-    Returns the per-epoch history (mean of every logged component, plus validation)."""
+    Returns the per-epoch history (mean of every logged component, plus validation).
+    ``after_epoch(model, history)`` runs after each epoch, the model in eval mode (snapshots)."""
     torch.manual_seed(cfg.seed)
     rank, world = _world()
     if device is not None:
@@ -132,6 +134,9 @@ def fit(
         history.append(row)
         if progress:
             progress(row)
+        if after_epoch is not None:
+            model.eval()
+            after_epoch(model, history)
         over = torch.tensor(float((time.time() - start) / 60.0 > cfg.max_minutes), device=dev)
         if world > 1:  # rank 0 decides, so every rank stops after the same epoch
             dist.broadcast(over, 0)

@@ -56,6 +56,30 @@ def test_policy_baselines_fine_tune_the_base_policy(cf_data, tmp_path):
         assert all(torch.equal(tuned[k], v) for k, v in ltf.items()) == same
 
 
+@pytest.mark.parametrize("name", ["ad-mlp-cf", "diffusion"])
+def test_baseline_snapshots_do_not_change_the_run(cf_data, tmp_path, name):
+    """A snapshot is the model after that epoch of the run: its history is the run's first
+    epochs, and saving it leaves the run itself alone (the final weights equal those of the same
+    run without snapshots, byte for byte)."""
+    from mpa.method.train import train_baseline
+
+    cfg = TrainConfig(epochs=3, batch_size=16)
+    train_baseline(name, [cf_data], tmp_path / "plain", cfg, device="cpu")
+    snaps = {1: tmp_path / "ep1", 2: tmp_path / "ep2"}
+    train_baseline(name, [cf_data], tmp_path / "final", cfg, device="cpu", snapshots=snaps)
+    weights = {k: (tmp_path / k / "model.safetensors").read_bytes() for k in ("plain", "final", "ep1", "ep2")}
+    assert weights["final"] == weights["plain"]
+    assert len({weights["final"], weights["ep1"], weights["ep2"]}) == 3
+    final = json.loads((tmp_path / "final" / "history.json").read_text())
+    for e, folder in snaps.items():
+        training = json.loads((folder / "config.json").read_text())["training"]
+        assert training["epochs_run"] == e and training["config"]["epochs"] == 3
+        assert json.loads((folder / "history.json").read_text()) == final[:e]
+    with pytest.raises(InputError, match="snapshot epochs"):  # a snapshot must come before the end
+        train_baseline(name, [cf_data], tmp_path / "bad", cfg, device="cpu", snapshots={3: tmp_path / "ep3"})
+    assert not (tmp_path / "bad").exists()
+
+
 def test_training_writes_checkpoints_and_loss_curves(trained):
     for sub in ("mpa/adapter-ad-mlp", "mpa/value", "policies/ad-mlp-cf", "policies/bc-safe", "policies/diffusion"):
         folder = trained / sub
@@ -231,3 +255,15 @@ def test_an_adapter_without_the_braking_check_learns_the_plain_a_star(tmp_path):
     )
     assert r.exit_code == 0, r.output
     assert json.loads((tmp_path / "cli" / "config.json").read_text())["training"]["braking_check"] is False
+
+
+def test_train_baseline_cli_saves_snapshots_beside_the_checkpoint(cf_data, tmp_path):
+    out = tmp_path / "ad-mlp-cf"
+    args = ["train", "baseline", "ad-mlp-cf", "--data", str(cf_data), "--out", str(out), "--epochs", "2"]
+    r = CliRunner().invoke(app, [*args, "--snapshots", "1"])
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "ad-mlp-cf-ep1" / "config.json").read_text())["training"]["epochs_run"] == 1
+    for bad, says in (("2", "snapshot epochs [2]"), ("one", "comma-separated epochs")):
+        r = CliRunner().invoke(app, [*args[:5], "--out", str(tmp_path / "other"), "--epochs", "2", "--snapshots", bad])
+        assert r.exit_code == 2 and says in r.output and "Traceback" not in r.output, (bad, r.output)
+    assert not (tmp_path / "other").exists()

@@ -31,6 +31,11 @@ def test_quick_reproduce_rebuilds_models_chooses_on_validation_then_benchmarks(t
     # the models step alone, two trainings at a time: no selection yet
     partial = reproduce(tmp_path, replace(cfg, workers=2), bench_scenes, until="models")
     assert set(partial) == {"data", "models"} and not (tmp_path / "selection.json").exists()
+    # the baseline trained for its budget (2 epochs), with a snapshot after 1; none chosen yet
+    budget, snapshot = (tmp_path / "models" / f"epochs-{e}" / "bc-safe" for e in (2, 1))
+    assert json.loads((budget / "config.json").read_text())["training"]["epochs_run"] == 2
+    assert json.loads((snapshot / "config.json").read_text())["training"]["epochs_run"] == 1
+    assert not (tmp_path / "models" / "bc-safe").exists()
     assert not (tmp_path / "data" / "onpolicy-ad-mlp").exists()  # the on-policy round comes after
     result = reproduce(tmp_path, cfg, bench_scenes)
     manifest = tmp_path / "data" / "ad-mlp" / "manifest.json"
@@ -68,6 +73,21 @@ def test_quick_reproduce_rebuilds_models_chooses_on_validation_then_benchmarks(t
     assert sel["chosen"] == max(options, key=lambda v: means[v])
     # and the paper configuration's row: the best of its candidates (its Q model of each round)
     assert sel["paper_chosen"] == max(("+paper", "+paper" + dagger), key=lambda v: means[v])
+    # the baseline's epochs were chosen on validation too: the better of its two checkpoints,
+    # from their own validation episodes, is the one the benchmark ran
+    chosen = json.loads((tmp_path / "baseline_selection.json").read_text())
+    assert chosen == result["baseline_selection"] and chosen["budget_epochs"] == 2
+    means = {}
+    for e in (1, 2):
+        folder = tmp_path / "validation-baselines" / "bc-safe" / f"epochs-{e}"
+        ep = [dict(json.loads(p.read_text()), split="validation") for p in folder.rglob("metrics.json")]
+        assert [r["scene"] for r in ep] == ["intersection_left"]
+        means[e] = summarize(ep)["bc-safe"]["validation"]["hdscore"]["mean"]
+        assert chosen["candidates"]["bc-safe"][str(e)] == pytest.approx(means[e])
+    best = 2 if means[2] > means[1] else 1
+    assert chosen["chosen"] == {"bc-safe": best}
+    picked = tmp_path / "models" / f"epochs-{best}" / "bc-safe" / "model.safetensors"
+    assert (tmp_path / "models" / "bc-safe" / "model.safetensors").read_bytes() == picked.read_bytes()
     # the benchmark ran after the choice, with the rebuilt models
     main = json.loads((tmp_path / "benchmark" / "main" / "summary.json").read_text())["agents"]
     paper = f"mpa:ad-mlp{sel['paper_chosen']}"
@@ -81,9 +101,10 @@ def test_quick_reproduce_rebuilds_models_chooses_on_validation_then_benchmarks(t
     assert json.loads(episode.read_text())["models"] == [str(tmp_path / "models")]
     # a second run resumes: nothing is retrained, the frozen choice stays
     before = {p: p.stat().st_mtime_ns for p in (tmp_path / "models").rglob("config.json")}
-    before[tmp_path / "selection.json"] = (tmp_path / "selection.json").stat().st_mtime_ns
+    for name in ("selection.json", "baseline_selection.json"):
+        before[tmp_path / name] = (tmp_path / name).stat().st_mtime_ns
     again = reproduce(tmp_path, cfg, bench_scenes)
-    assert again["selection"] == sel
+    assert again["selection"] == sel and again["baseline_selection"] == chosen
     assert all(p.stat().st_mtime_ns == t for p, t in before.items())
 
 
@@ -93,8 +114,13 @@ def test_shipped_models_round_trip_and_seed_a_run_without_data(tmp_path, monkeyp
     under policies/), and a new run seeded from assets/ trains nothing and needs no data."""
     from bench.ship_models import main as ship
 
-    cfg = quick_config(
-        bases=("ad-mlp",), baselines=("ad-mlp-cf",), train_scene_dirs=(STRAIGHT,), members=1, onpolicy=False
+    cfg = quick_config(  # without snapshots the budget's checkpoint is the baseline: nothing to choose
+        bases=("ad-mlp",),
+        baselines=("ad-mlp-cf",),
+        baseline_snapshots=(),
+        train_scene_dirs=(STRAIGHT,),
+        members=1,
+        onpolicy=False,
     )
     run = tmp_path / "run"
     reproduce(run, cfg, [], until="models")
@@ -202,7 +228,19 @@ def test_reproduce_cli_picks_baselines_and_training_seeds(tmp_path, monkeypatch)
     assert [j.name for j in rep.train_jobs(cfg, {"ltf": tmp_path})] == ["value", "adapter-ltf"]
     r = CliRunner().invoke(app, [*base, "--baselines", "bc-safe", "--baselines", "diffusion"])
     assert r.exit_code == 0, r.output
-    assert seen.pop("cfg").baselines == ("bc-safe", "diffusion") and seen == {}
+    cfg = seen.pop("cfg")
+    assert cfg.baselines == ("bc-safe", "diffusion") and seen == {}
+    # the baselines' budget and the snapshots the validation chooses among (default 60; 20, 40)
+    assert (cfg.baseline_epochs, cfg.baseline_snapshots) == (60, (20, 40))
+    assert rep.baseline_epochs_choices(cfg) == (20, 40, 60)
+    job = [j for j in rep.train_jobs(cfg, {"ltf": tmp_path}) if j.name == "bc-safe"][0]
+    assert job.path == "epochs-60/bc-safe" and job.snapshots == ((20, "epochs-20/bc-safe"), (40, "epochs-40/bc-safe"))
+    r = CliRunner().invoke(app, [*base, "--baseline-epochs", "30", "--baseline-snapshots", "25,10,25"])
+    assert r.exit_code == 0, r.output
+    assert seen.pop("cfg").baseline_snapshots == (10, 25)
+    for bad, says in (("30", "fewer than baseline_epochs"), ("1,x", "comma-separated epochs"), ("0", ">= 1")):
+        r = CliRunner().invoke(app, [*base, "--baseline-epochs", "30", "--baseline-snapshots", bad])
+        assert r.exit_code == 2 and says in r.output and "Traceback" not in r.output, (bad, r.output)
     # --quick keeps the --members, braking check and weights it is given
     quick = [*base, "--quick", "--members", "1", "--tail", "28", "--tail-counts", "obstacles_ahead"]
     r = CliRunner().invoke(app, [*quick, "--weights", "0.25,1,20,1", "--no-onpolicy"])
@@ -298,3 +336,23 @@ def test_per_round_drivers_and_a_run_goes_on_with_more_rounds(tmp_path):
     _check_resume(path, replace(two, onpolicy_rounds=1))
     with pytest.raises(InputError, match="field 'onpolicy_agent'"):
         _check_resume(path, replace(two, onpolicy_rounds=3, onpolicy_agent=("", "+paper")))
+
+
+def test_the_training_budget_table_adds_an_adapter_and_every_rounds_q_model(tmp_path):
+    """bench.bench_training_budget on a hand-made run: MPA's minutes per training seed are its
+    adapter's plus each Q model's (hand-summed), the baselines' their budget checkpoint's."""
+    from bench.bench_training_budget import budgets
+
+    run = tmp_path / "run"
+    cfg = {"bases": ["ltf"], "members": 2, "onpolicy_rounds": 2, "baselines": ["bc-safe"], "baseline_epochs": 60}
+    (run / "models").mkdir(parents=True)
+    (run / "reproduce.json").write_text(json.dumps(cfg))
+    minutes = {"adapter-ltf": 3, "value": 30, "value-dagger": 26, "value-dagger2": 25, "adapter-ltf-e1": 4}
+    minutes |= {"value-e1": 31, "value-dagger-e1": 27, "epochs-60/bc-safe": 80, "epochs-20/bc-safe": 27}
+    for name, m in minutes.items():
+        (run / "models" / name).mkdir(parents=True)
+        (run / "models" / name / "config.json").write_text(json.dumps({"training": {"minutes": m, "epochs_run": 1}}))
+    got = budgets(run)
+    assert got["mpa"]["ltf, training seed 0"]["minutes"] == 3 + 30 + 26 + 25
+    assert got["mpa"]["ltf, training seed 1"]["minutes"] is None  # value-dagger2-e1 is not trained yet
+    assert got["baselines"]["bc-safe"] == {"budget": {"minutes": 80, "epochs": 1}, "chosen": None}

@@ -178,6 +178,38 @@ def test_a_run_goes_on_on_a_fresh_machine_from_its_committed_models(tmp_path):
         save_run(second, committed, frozen_difference)
 
 
+@pytest.mark.slow
+def test_the_baselines_checkpoints_and_their_chosen_epochs_go_on_across_sessions(tmp_path):
+    """The baselines' budget checkpoints and snapshots are committed (run/models/epochs-E): a
+    fresh machine chooses among them without their data; the choice, once committed, is kept."""
+    cfg = quick_config(
+        bases=("ad-mlp",),
+        baselines=("ad-mlp-cf",),
+        train_scene_dirs=(str(STRAIGHT),),
+        members=1,
+        onpolicy=False,
+        selection_candidates=("",),
+        validation_scenes=(("intersection_left", str(resolve_scene("intersection_left")), "validation"),),
+    )
+    first, committed = tmp_path / "session1", tmp_path / "docs_results"
+    on = replace(cfg, benchmark=replace(cfg.benchmark, committed=str(committed)))
+    reproduce(first, cfg, [], until="models")
+    written = save_run(first, committed, frozen_difference)
+    assert written["snapshots"] == {"epochs-1": ["ad-mlp-cf"], "epochs-2": ["ad-mlp-cf"]}
+    second = tmp_path / "session2"
+    chosen = reproduce(second, on, [], until="selection")["baseline_selection"]
+    assert not (second / "data").exists()  # every checkpoint came back: no data needed
+    assert _files(second / "models" / "epochs-1") == _files(first / "models" / "epochs-1")
+    e = chosen["chosen"]["ad-mlp-cf"]
+    assert _files(second / "models" / "ad-mlp-cf") == _files(second / "models" / f"epochs-{e}" / "ad-mlp-cf")
+    assert set(chosen["candidates"]["ad-mlp-cf"]) == {"1", "2"}
+    save_run(second, committed, frozen_difference)
+    assert json.loads((committed / RUN / "baseline_selection.json").read_text()) == chosen
+    third = tmp_path / "session3"
+    assert reproduce(third, on, [], until="selection")["baseline_selection"] == chosen
+    assert not (third / "validation-baselines").exists()  # the committed choice: nothing evaluated again
+
+
 def test_the_commit_command_refuses_a_folder_that_is_no_run(tmp_path):
     (tmp_path / "notes").mkdir()
     proc = subprocess.run(

@@ -5,7 +5,9 @@
                             (nominal ``train`` scenes and adversarial ``train_adversarial`` ones)
       models/adapter-BASE/  the residual adapter of each base
       models/value/         the Q model, on the data of every base (value-e1, ...: ensemble members)
-      models/BASELINE/      ad-mlp-cf, bc-safe, diffusion on the same data
+      models/epochs-E/BASELINE/  ad-mlp-cf, bc-safe, diffusion on the same data: each trained for
+                            the budget (``baseline_epochs``, E), snapshots after fewer epochs
+      models/BASELINE/      the snapshot the validation chose (``select_baselines``)
       data/onpolicy-BASE/   on-policy data (DAgger): mpa:BASE+paper with the models above drives
                             the training scenes; the candidates it ranks, scored by the simulator
       models/value-dagger/  the Q model on both kinds of data (value-dagger-e1, ...: members)
@@ -13,6 +15,8 @@
       models/value-daggerR/ Q model, and the Q model on the expert data and rounds 1..R
       validation/           the selection candidates on the validation split (an eval folder)
       selection.json        the choice (the MPA options of the validated row) and its evidence
+      validation-baselines/ the baselines' snapshots on the validation split; baseline_selection.json
+                            the epochs chosen for each baseline and the evidence
       benchmark/            `mpa benchmark` with these models, run once the choice is frozen
       reproduce.json        the configuration
 
@@ -81,7 +85,11 @@ class ReproduceConfig:
     # members) and adapter-BASE, adapter-BASE-e1, ...; the main table's MPA rows use each pair
     # (mpa:BASE+train_seed=N) so their intervals hold the spread between trainings
     members: int = 3
-    baseline_epochs: int = 20
+    # the baselines' training budget, in epochs: about the minutes of MPA's per training seed (an
+    # adapter and its three Q models, docs/benchmarks.md) for bc-safe and diffusion; the
+    # validation chooses among the budget and the snapshots after fewer epochs
+    baseline_epochs: int = 60
+    baseline_snapshots: tuple[int, ...] = (20, 40)
     onpolicy: bool = True  # a round of on-policy data and the Q models trained on it (value-dagger)
     # the options of the MPA agent that drives the on-policy rounds (mpa:BASE+...; "": the default
     # variant): one for every round, or one per round, the last driving the rounds after it
@@ -110,6 +118,13 @@ class ReproduceConfig:
         if not self.selection_candidates:
             raise InputError("the selection needs at least one candidate")
         check_tail_counts(self.tail_counts, "tail_counts (--tail-counts)")
+        snaps = tuple(sorted(set(self.baseline_snapshots)))
+        if any(not 1 <= e < self.baseline_epochs for e in snaps):
+            raise InputError(
+                f"baseline_snapshots {list(snaps)}: each must be 1..{self.baseline_epochs - 1} "
+                f"(fewer than baseline_epochs, {self.baseline_epochs})"
+            )
+        object.__setattr__(self, "baseline_snapshots", snaps)
         if self.members < 1:
             raise InputError(f"members (training seeds) must be >= 1, not {self.members}")
         if self.onpolicy_stride < 1:
@@ -163,7 +178,8 @@ def quick_config(seed: int = 0, workers: int = 1, **overrides) -> ReproduceConfi
         value_epochs=1,
         onpolicy_stride=40,
         members=2,
-        baseline_epochs=1,
+        baseline_epochs=2,
+        baseline_snapshots=(1,),
         validation_seeds=(seed,),
         validation_limit=2,
         max_steps=5,
@@ -199,7 +215,20 @@ def _untrained(models: Path, names: list[str]) -> list[str]:
 
 
 def _missing_models(out: Path, cfg: ReproduceConfig) -> list[str]:
-    return _untrained(out / "models", _run_models(cfg))
+    """The run's checkpoints still to train (a baseline trained for its budget, not chosen yet, counts as trained)."""
+    models = out / "models"
+    budget_trained = set(cfg.baselines) - set(_untrained(models / epochs_folder(cfg), list(cfg.baselines)))
+    return [n for n in _untrained(models, _run_models(cfg)) if n not in budget_trained]
+
+
+def epochs_folder(cfg: ReproduceConfig, epochs: int | None = None) -> str:
+    """The models subfolder of the baselines after ``epochs`` (default: the budget) epochs."""
+    return f"epochs-{cfg.baseline_epochs if epochs is None else epochs}"
+
+
+def baseline_epochs_choices(cfg: ReproduceConfig) -> tuple[int, ...]:
+    """The epochs the validation chooses a baseline's checkpoint among (the snapshots, then the budget)."""
+    return (*cfg.baseline_snapshots, cfg.baseline_epochs)
 
 
 def generate_data(out: Path, cfg: ReproduceConfig, say: Callable[[str], None]) -> dict[str, Path]:
@@ -266,6 +295,12 @@ class TrainJob:
     collision_weight: float = 0.0
     lr: float = 1e-3
     weights: tuple[float, ...] = PrincipleWeights.default_tuple()  # a*'s (adapters, policy baselines)
+    folder: str = ""  # the checkpoint's folder under models (default: its name)
+    snapshots: tuple[tuple[int, str], ...] = ()  # (epoch, folder under models): baselines' snapshots
+
+    @property
+    def path(self) -> str:
+        return self.folder or self.name
 
 
 def _baseline_lr(name: str) -> float:
@@ -283,10 +318,24 @@ def train_jobs(cfg: ReproduceConfig, data: dict[str, Path]) -> list[TrainJob]:
         for b in cfg.bases
         for n in adapter_names(cfg, b)[i : i + 1]
     ]
-    jobs += [  # the policy baselines fine-tune a base policy: a tenth of the from-scratch rate
-        TrainJob("baseline", n, every, cfg.baseline_epochs, 32, cfg.seed, lr=_baseline_lr(n), weights=cfg.weights)
-        for n in cfg.baselines
-    ]
+    for n in cfg.baselines:  # the policy baselines fine-tune a base policy: a tenth of the from-scratch rate
+        # without snapshots there is nothing to choose: the budget's checkpoint is the baseline
+        snaps = tuple((e, f"{epochs_folder(cfg, e)}/{n}") for e in cfg.baseline_snapshots)
+        folder = f"{epochs_folder(cfg)}/{n}" if snaps else ""
+        jobs.append(
+            TrainJob(
+                "baseline",
+                n,
+                every,
+                cfg.baseline_epochs,
+                32,
+                cfg.seed,
+                lr=_baseline_lr(n),
+                weights=cfg.weights,
+                folder=folder,
+                snapshots=snaps,
+            )
+        )
     return jobs
 
 
@@ -302,8 +351,8 @@ def _train(todo: list[TrainJob], models: Path, cfg: ReproduceConfig, say: Callab
     """The jobs not finished yet, ``cfg.workers`` at a time."""
     from mpa.parallel import run_tasks
 
-    untrained = set(_untrained(models, [j.name for j in todo]))
-    todo = [j for j in todo if j.name in untrained]
+    # a job is done with its checkpoint, or with the chosen one (a baseline's, in models/NAME)
+    todo = [j for j in todo if _untrained(models, [j.path, j.name]) == [j.path, j.name]]
     if todo:
         say(f"training {', '.join(j.name for j in todo)}{what}, {cfg.workers} at a time")
         run_tasks(run_train_job, todo, str(models), workers=cfg.workers, progress=lambda n: say(f"trained {n}"))
@@ -314,7 +363,7 @@ def run_train_job(job: TrainJob, models: str) -> str:
     from mpa.method.train import train_adapter, train_baseline, train_value
     from mpa.training import TrainConfig
 
-    out = Path(models) / job.name
+    out = Path(models) / job.path
     tcfg = TrainConfig(epochs=job.epochs, batch_size=job.batch_size, lr=job.lr, seed=job.seed)
     data = [Path(d) for d in job.data]
     if job.kind == "adapter":
@@ -322,7 +371,8 @@ def run_train_job(job: TrainJob, models: str) -> str:
     elif job.kind == "value":
         train_value(data, out, tcfg, collision_weight=job.collision_weight, device="cpu")
     else:
-        train_baseline(job.name, data, out, tcfg, weights=job.weights, device="cpu")
+        snapshots = {e: Path(models) / f for e, f in job.snapshots}
+        train_baseline(job.name, data, out, tcfg, weights=job.weights, device="cpu", snapshots=snapshots)
     return job.name
 
 
@@ -496,6 +546,63 @@ def select(out: Path, cfg: ReproduceConfig, models: Path, say: Callable[[str], N
     return result
 
 
+def select_baselines(out: Path, cfg: ReproduceConfig, models: Path, say: Callable[[str], None]) -> dict:
+    """Each baseline's checkpoint after each of ``baseline_epochs_choices`` epochs on the
+    validation scenes; the one with the best HDScore (ties: fewer epochs) becomes
+    models/NAME, the checkpoint the benchmark runs. Writes OUT/baseline_selection.json (the
+    epochs chosen, every candidate's mean, the scenes and seeds) and returns it; a baseline
+    chosen before keeps its choice."""
+    from mpa.evaluation.run import evaluate
+    from mpa.evaluation.run_state import BASELINE_SELECTION, copy_checkpoint
+    from mpa.evaluation.tables import summarize
+    from mpa.storage.atomic import write_text
+    from mpa.storage.jsonfile import read_json
+
+    path = out / BASELINE_SELECTION
+    result = read_json(path, "baseline selection", kind=dict) if path.is_file() else {}
+    chosen = dict(result.get("chosen", {}))
+    evidence = dict(result.get("candidates", {}))
+    scenes = validation_scenes(cfg)
+    for name in cfg.baselines:
+        if name in chosen or (models / name / "config.json").is_file():
+            continue
+        epochs = baseline_epochs_choices(cfg)
+        say(f"baseline selection: {name} after {', '.join(map(str, epochs))} epochs x {len(scenes)} validation scenes")
+        means = {}
+        for e in epochs:
+            rows = evaluate(
+                [name],
+                scenes,
+                list(cfg.validation_seeds),
+                out / "validation-baselines" / name / epochs_folder(cfg, e),
+                cfg.workers,
+                max_steps=cfg.max_steps,
+                models=(str(models / epochs_folder(cfg, e)),),
+                batch=cfg.benchmark.batch,
+                say=say,
+            )
+            means[str(e)] = summarize(rows)[name]["validation"][SELECTION_METRIC]["mean"]
+        chosen[name] = max(epochs, key=lambda e: means[str(e)])  # the first (fewest epochs) of ties
+        evidence[name] = means
+        result = {
+            "chosen": chosen,
+            "metric": SELECTION_METRIC,
+            "split": "validation",
+            "scenes": [s[0] for s in scenes],
+            "seeds": list(cfg.validation_seeds),
+            "budget_epochs": cfg.baseline_epochs,
+            "candidates": evidence,
+            "rule": "per baseline, the epochs with the largest validation HDScore (ties: the fewest)",
+            "frozen_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        }
+        write_text(path, json.dumps(result, indent=1))  # the choice first: a resumed run copies it
+    for name in cfg.baselines:
+        if name in chosen and not (models / name / "config.json").is_file():
+            copy_checkpoint(models / epochs_folder(cfg, int(chosen[name])) / name, models / name)
+            say(f"baseline {name}: the checkpoint after {chosen[name]} epochs (chosen on validation)")
+    return result
+
+
 def paper_choice(evidence: dict) -> str:
     """The paper configuration's row among the selection's candidates (the ``+paper`` ones, which
     differ by their Q model: first round, each on-policy round): the best validation mean, the
@@ -585,6 +692,8 @@ def reproduce(
     if until == "onpolicy":
         return reached
     reached["selection"] = selection = select(out, cfg, models, say)
+    if cfg.baselines:
+        reached["baseline_selection"] = select_baselines(out, cfg, models, say)
     if until == "selection":
         return reached
     say(f"selection frozen: mpa:BASE{selection['chosen']}; the benchmark")

@@ -7,7 +7,10 @@ committed, is small:
     COMMITTED/run/reproduce.json     the run's configuration (later sessions go on with its settings)
     COMMITTED/run/models/NAME/       every finished checkpoint (config.json with provenance, weights)
     COMMITTED/run/data/FOLDER.json   every dataset's content fingerprint, as the models trained on it
-    COMMITTED/run/selection.json     the frozen choice, once made
+    COMMITTED/run/models/epochs-E/NAME/  the baselines' checkpoints after E epochs (the budget and
+                                     the snapshots the validation chooses among)
+    COMMITTED/run/selection.json     the frozen choice, once made (baseline_selection.json: the
+                                     baselines' epochs)
     COMMITTED/validation.csv         the selection's finished validation episodes
     COMMITTED/main.csv, ablations.csv  the benchmark tables' finished episodes
     COMMITTED/run/studies/NAME/      a study's checkpoints (models/), data fingerprints (data/),
@@ -37,6 +40,9 @@ RUN = "run"
 STUDIES = "studies"
 REGENERATED = "regenerated.json"
 CHECKPOINT_FILES = ("config.json", "model.safetensors")
+BASELINE_SELECTION = "baseline_selection.json"
+SNAPSHOTS = "epochs-*"  # OUT/models/epochs-E: checkpoints after E epochs (the baselines')
+CHOICES = ("selection.json", BASELINE_SELECTION)  # a run's frozen choices
 
 
 def finished_checkpoint(folder: Path) -> bool:
@@ -96,9 +102,10 @@ def save_run(
             raise InputError(f"{run / 'reproduce.json'}: the committed run differs from {out}: {problem}")
     written: dict = {
         "models": _save_checkpoints(out / "models", run / "models"),
+        "snapshots": {d.name: _save_checkpoints(d, run / "models" / d.name) for d in _snapshot_folders(out / "models")},
         "data": _save_fingerprints(out / "data", run / "data", say),
     }
-    for name in ("reproduce.json", "selection.json"):
+    for name in ("reproduce.json", *CHOICES):
         if (out / name).is_file():
             write_text(run / name, (out / name).read_text())
     written["selection"] = (out / "selection.json").is_file()
@@ -121,6 +128,14 @@ def save_run(
             "episodes": _save_episodes(root / "eval", csv),
         }
     return written
+
+
+def _snapshot_folders(models: Path) -> list[Path]:
+    """The epochs-E folders of a models folder (names checked: they become paths)."""
+    folders = sorted(p for p in Path(models).glob(SNAPSHOTS) if p.is_dir())
+    for p in folders:
+        check_name(p.name, "snapshot folder", models)
+    return folders
 
 
 def study_committed(committed: Path, study: str) -> tuple[Path, Path]:
@@ -205,9 +220,13 @@ def restore_run(out: Path, committed: Path, names: list[str], say: Callable[[str
 
     run = Path(committed) / RUN
     copied = restore_checkpoints(run / "models", Path(out) / "models", names, say)
-    if (run / "selection.json").is_file() and not (Path(out) / "selection.json").is_file():
-        write_text(Path(out) / "selection.json", (run / "selection.json").read_text())
-        say(f"from {run}: the frozen selection")
+    for folder in _snapshot_folders(run / "models"):
+        got = restore_checkpoints(folder, Path(out) / "models" / folder.name, None, say)
+        copied += [f"{folder.name}/{n}" for n in got]
+    for name in CHOICES:
+        if (run / name).is_file() and not (Path(out) / name).is_file():
+            write_text(Path(out) / name, (run / name).read_text())
+            say(f"from {run}: the frozen {name}")
     return copied
 
 

@@ -178,10 +178,12 @@ def train_baseline(
     progress=None,
     weights=None,
     device: str = "auto",
+    snapshots: dict[int, Path] | None = None,
 ) -> dict:
     """ad-mlp-cf / bc-safe (policy checkpoints: the base policy ad-mlp / ltf fine-tuned on the
     best safe candidate a* of every state; ad-mlp-cf on every state's a*) or diffusion (a DDIM
-    planner, trained from scratch)."""
+    planner, trained from scratch). ``snapshots`` {epoch: folder}: the model as it is after that
+    epoch of this run, saved there too (what a validation chooses the epochs from)."""
     from mpa.policies.agent import policy_assets
     from mpa.policies.models import load_policy, save_policy
 
@@ -205,14 +207,8 @@ def train_baseline(
         model = DiffusionPlanner(DiffusionPlannerConfig(image_hw=hw, seed=cfg.seed))
         model.set_normalizer(ego, best)
         arrays = {"images": images, "ego": ego, "best": best}
-        history = fit(
-            model,
-            len(keep),
-            _rows(arrays),
-            cfg,
-            progress=progress,
-            device=device,
-        )
+        save = _snapshot_saver(snapshots, cfg, lambda m, hist, folder: _finish(m, folder, hist, name, extra, start))
+        history = fit(model, len(keep), _rows(arrays), cfg, progress=progress, device=device, after_epoch=save)
         return _finish(model, out, history, name, extra, start)
     # the paper's BC baselines fine-tune the base policy: start from its weights and normalizer
     base = policy_assets() / FINE_TUNED_FROM[name]
@@ -222,6 +218,17 @@ def train_baseline(
     extra["fine_tuned_from"] = str(base)
     arrays = {"images": images, "ego": ego, "target": best}
 
+    def finish(model, history: list[dict], folder: Path) -> dict:
+        if not is_main_process():
+            return extra
+        history = [{k: v for k, v in r.items() if k != "loss"} for r in history]
+        info = {**extra, "epochs_run": len(history), "history": history, "minutes": (time.time() - start) / 60}
+        save_policy(model, folder, info)
+        loss_curve_png(history, folder / "loss.png", name)
+        (folder / "history.json").write_text(json.dumps(history, indent=1))
+        return info
+
+    save = _snapshot_saver(snapshots, cfg, finish)
     history = fit(
         policy,
         len(keep),
@@ -230,15 +237,28 @@ def train_baseline(
         loss_fn=_l2_only,  # imitation of a*; counterfactual data has no auxiliary targets
         progress=progress,
         device=device,
+        after_epoch=save,
     )
-    if not is_main_process():
-        return extra
-    history = [{k: v for k, v in r.items() if k != "loss"} for r in history]
-    info = {**extra, "epochs_run": len(history), "history": history, "minutes": (time.time() - start) / 60}
-    save_policy(policy, out, info)
-    loss_curve_png(history, out / "loss.png", name)
-    (out / "history.json").write_text(json.dumps(history, indent=1))
-    return info
+    return finish(policy, history, out)
+
+
+def _snapshot_saver(snapshots: dict[int, Path] | None, cfg: TrainConfig, finish):
+    """The ``after_epoch`` hook that saves the model after each epoch of ``snapshots``
+    through ``finish(model, history, folder)`` (None without snapshots)."""
+    if not snapshots:
+        return None
+    wrong = [e for e in snapshots if not 1 <= e < cfg.epochs]
+    if wrong:
+        raise InputError(
+            f"snapshot epochs {sorted(wrong)}: each must be 1..{cfg.epochs - 1} (the run has {cfg.epochs})"
+        )
+
+    def save(model, history: list[dict]) -> None:
+        folder = snapshots.get(len(history))
+        if folder is not None:
+            finish(model, list(history), Path(folder))
+
+    return save
 
 
 def _rows(arrays: dict[str, np.ndarray]):
