@@ -48,7 +48,7 @@ def budgets(run: Path) -> dict:
             adapter = adapter_names(cfg, base)[i]
             parts = {adapter: _minutes(models / adapter), **qs}
             done = all(v is not None for v in parts.values())
-            total = sum(v["minutes"] for v in parts.values() if v) if done else None
+            total = round(sum(v["minutes"] for v in parts.values() if v), 2) if done else None
             mpa[f"{base}, training seed {i}"] = {"parts": parts, "minutes": total}
     epochs = raw.get("baseline_epochs", 20)
     baselines = {}

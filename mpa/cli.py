@@ -1096,7 +1096,7 @@ def reproduce_cmd(
     adapter_epochs: int = typer.Option(60, min=1, max=100_000, help="adapter epochs"),
     value_epochs: int = typer.Option(8, min=1, max=100_000, help="Q model epochs"),
     baseline_epochs: int = typer.Option(
-        60, min=1, max=100_000, help="the baselines' training budget in epochs (about MPA's minutes per training seed)"
+        70, min=1, max=100_000, help="the baselines' training budget in epochs (about MPA's minutes per training seed)"
     ),
     baseline_snapshots: str = typer.Option(
         "20,40",

@@ -230,11 +230,11 @@ def test_reproduce_cli_picks_baselines_and_training_seeds(tmp_path, monkeypatch)
     assert r.exit_code == 0, r.output
     cfg = seen.pop("cfg")
     assert cfg.baselines == ("bc-safe", "diffusion") and seen == {}
-    # the baselines' budget and the snapshots the validation chooses among (default 60; 20, 40)
-    assert (cfg.baseline_epochs, cfg.baseline_snapshots) == (60, (20, 40))
-    assert rep.baseline_epochs_choices(cfg) == (20, 40, 60)
+    # the baselines' budget and the snapshots the validation chooses among (default 70; 20, 40)
+    assert (cfg.baseline_epochs, cfg.baseline_snapshots) == (70, (20, 40))
+    assert rep.baseline_epochs_choices(cfg) == (20, 40, 70)
     job = [j for j in rep.train_jobs(cfg, {"ltf": tmp_path}) if j.name == "bc-safe"][0]
-    assert job.path == "epochs-60/bc-safe" and job.snapshots == ((20, "epochs-20/bc-safe"), (40, "epochs-40/bc-safe"))
+    assert job.path == "epochs-70/bc-safe" and job.snapshots == ((20, "epochs-20/bc-safe"), (40, "epochs-40/bc-safe"))
     r = CliRunner().invoke(app, [*base, "--baseline-epochs", "30", "--baseline-snapshots", "25,10,25"])
     assert r.exit_code == 0, r.output
     assert seen.pop("cfg").baseline_snapshots == (10, 25)

@@ -88,7 +88,7 @@ class ReproduceConfig:
     # the baselines' training budget, in epochs: about the minutes of MPA's per training seed (an
     # adapter and its three Q models, docs/benchmarks.md) for bc-safe and diffusion; the
     # validation chooses among the budget and the snapshots after fewer epochs
-    baseline_epochs: int = 60
+    baseline_epochs: int = 70
     baseline_snapshots: tuple[int, ...] = (20, 40)
     onpolicy: bool = True  # a round of on-policy data and the Q models trained on it (value-dagger)
     # the options of the MPA agent that drives the on-policy rounds (mpa:BASE+...; "": the default
