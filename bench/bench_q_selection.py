@@ -4,6 +4,8 @@ train-town scenes none of the models saw): unsafe-pick rate, regret, rank correl
     python -m bench.bench_q_selection --data out/cf_sc_ltf_v2 --value assets/mpa/value --value out/value_v3 --seed 0
     python -m bench.bench_q_selection --data out/cfa_val_r3 --value out/r3/models/value-dagger2 --members 3 \
         --weights 0.25,1,20,1 --out bench/results_q_selection_r3.json
+    python -m bench.bench_q_selection --data out/cfa_val_r3 --value out/r3/models/value-dagger2 --members 3 \
+        --weights 0.25,1,20,1 --ctol 0 --ctol 0.05 --ctol 0.1 --ctol 0.2 --ctol 0.4 --out bench/results_q_ctol_r3.json
 """
 
 from __future__ import annotations
@@ -27,6 +29,9 @@ def main(
         "1,1,20,1", help="principle weights R,D,C,S the Q totals are ranked by (a run's --weights)"
     ),
     cores: int = typer.Option(1, min=1, max=256, help="cores this check may use (torch's threads)"),
+    ctol: list[float] = typer.Option(
+        [0.0], "--ctol", min=0.0, help="collision tolerances D to rank with (repeat; 0: the paper's weighted sum)"
+    ),
 ) -> None:
     from mpa.threads import configure
 
@@ -47,14 +52,17 @@ def main(
     torch.manual_seed(seed)
     results = {}
     for v in value:
-        results[str(v)] = selection_quality(load_model(v, "value", device="cpu"), data, weights=w)
-        print(v, json.dumps(results[str(v)]))
-        if members > 1:
-            folders = [v] + [v.with_name(f"{v.name}-e{i}") for i in range(1, members)]
-            ensemble = [load_model(f, "value", device="cpu") for f in folders]
-            key = f"{v} (ensemble of {members}, pessimism {pessimism})"
-            results[key] = selection_quality(ensemble, data, weights=w, pessimism=pessimism)
-            print(key, json.dumps(results[key]))
+        single = load_model(v, "value", device="cpu")
+        folders = [v] + [v.with_name(f"{v.name}-e{i}") for i in range(1, members)]
+        ensemble = [load_model(f, "value", device="cpu") for f in folders] if members > 1 else None
+        for d in ctol:
+            tag = f", ctol {d:g}" if d else ""
+            results[f"{v}{tag}"] = selection_quality(single, data, weights=w, collision_tolerance=d)
+            print(f"{v}{tag}", json.dumps(results[f"{v}{tag}"]), flush=True)
+            if ensemble:
+                key = f"{v} (ensemble of {members}, pessimism {pessimism}){tag}"
+                results[key] = selection_quality(ensemble, data, weights=w, pessimism=pessimism, collision_tolerance=d)
+                print(key, json.dumps(results[key]), flush=True)
     write_text(out, json.dumps({"data": [str(d) for d in data], "weights": list(w), "results": results}, indent=1))
 
 

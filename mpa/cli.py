@@ -408,6 +408,8 @@ def train_value_cmd(
     lr: float = typer.Option(1e-3, help="learning rate"),
     device: str = typer.Option("auto", help="auto (CUDA when present), cpu or cuda; torchrun for several GPUs"),
     resume: bool = typer.Option(True, "--resume/--no-resume", help=RESUME_HELP),
+    init: Path = typer.Option(None, help="a Q checkpoint folder to start from (a fine-tune; its settings are kept)"),
+    max_minutes: float = typer.Option(60.0, help="time budget: the training stops after the epoch that passes it"),
     seed: int = typer.Option(0, min=0, max=MAX_SEED, help="random seed"),
 ) -> None:
     """Train the four-principle Q model on the counterfactual transitions."""
@@ -416,7 +418,15 @@ def train_value_cmd(
 
     try:
         target = _checkpoint_out(out or _method_assets() / "value")
-        cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=_positive(lr, "--lr"), seed=seed)
+        if init is not None and init.resolve() == target.resolve():
+            raise MPAError(f"--init {init} is the --out folder: a fine-tune writes a new checkpoint")
+        cfg = TrainConfig(
+            epochs=epochs,
+            batch_size=batch_size,
+            lr=_positive(lr, "--lr"),
+            seed=seed,
+            max_minutes=_positive(max_minutes, "--max-minutes"),
+        )
         if not (math.isfinite(collision_weight) and collision_weight >= 0):
             raise MPAError(f"--collision-weight must be a finite number >= 0, got {collision_weight!r}")
     except MPAError as exc:
@@ -434,6 +444,7 @@ def train_value_cmd(
             collision_weight=collision_weight,
             braking_check=braking_check,
             resume=_state_file(target, resume),
+            init=init,
         ),
     )
     typer.echo(json.dumps({"checkpoint": str(target), "epochs": info["epochs_run"], "last": info["history"][-1]}))

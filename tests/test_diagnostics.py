@@ -45,6 +45,8 @@ def test_selection_quality_of_a_perfect_and_an_inverted_q(monkeypatch):
     # inverted: picks plan 1 (unsafe; regret 5 - (9 - 20) = 16) and plan 5 (regret 3)
     assert bad["unsafe_pick_rate"] == 0.5 and bad["mean_regret"] == (16 + 3) / 2
     assert bad["states_with_unsafe_candidates"] == 1 and bad["unsafe_pick_rate_where_both"] == 1.0
+    # state 0's collision values: safe plans 0 and 2 at 0, unsafe plan 1 at -1 (inverted: +1)
+    assert good["collision_head_auc_where_both"] == 1.0 and bad["collision_head_auc_where_both"] == 0.0
     # an ensemble of the perfect and the inverted Q: their mean ranks every plan alike (ties: the
     # first candidate); pessimism then prefers the plan the two disagree on least
     mixed = selection_quality([ReturnsAsQ(returns), ReturnsAsQ(returns, -1.0)], ["x"])
@@ -84,3 +86,67 @@ def test_among_safe_candidates_a_noisy_collision_head_decides_the_ranking(monkey
     assert abs(safe["weighted_spread_predicted"]["collision"] - 20 * np.std([0, 0.1, 0.2, 0.3])) < 1e-5
     assert safe["weighted_spread_true"]["collision"] == 0
     assert abs(safe["weighted_spread_predicted"]["route"] - safe["weighted_spread_true"]["route"]) < 1e-6
+
+
+def test_a_collision_tolerance_ranks_the_safe_candidates_by_progress_and_can_pick_an_unsafe_one(monkeypatch):
+    """The noisy-head case above with tolerances (collision values 0, -.1, -.2, -.3, best 0):
+    D = 0.35 counts all four as safe (totals = route: exact ranking, no regret); D = 0.15
+    counts the first two as safe and the others 0.05 and 0.15 beyond (totals 1, 2, 2, 1: the
+    first best is route 2, regret 2). And the price: in the first test's state 0, plan 1
+    (route 9, collision -1) against plan 0 (route 5, safe): at D = 0.9 it pays 20 x 0.1 = 2 and
+    wins (7 > 5); at D = 0.7 it pays 6 and loses (3 < 5)."""
+    true = np.array([[1, 0, 0, 0], [2, 0, 0, 0], [3, 0, 0, 0], [4, 0, 0, 0]], np.float32)
+    predicted = true.copy()
+    predicted[:, 2] = [0.0, -0.1, -0.2, -0.3]
+    plans = np.zeros((4, 6, 2), np.float32)
+    plans[:, 0, 0] = np.arange(4)
+    data = {
+        "state": np.zeros(4, int),
+        "plan": plans,
+        "returns": true,
+        "collided": np.zeros(4, bool),
+        "state_images": np.zeros((1, 6, 4, 4, 3), np.uint8),
+        "state_features": np.zeros((1, 29), np.float32),
+    }
+    monkeypatch.setattr("mpa.method.diagnostics.load_counterfactual", lambda dirs: data)
+    w = (1, 1, 20, 1)
+    wide = selection_quality(ReturnsAsQ(predicted), ["x"], weights=w, collision_tolerance=0.35)
+    assert wide["mean_regret"] == 0
+    assert abs(wide["among_safe"]["rank_correlation_of_the_ranking"] - 1) < 1e-9
+    assert abs(wide["among_safe"]["rank_correlation_of_the_total"] + 1) < 1e-9  # the plain sum, unchanged
+    narrow = selection_quality(ReturnsAsQ(predicted), ["x"], weights=w, collision_tolerance=0.15)
+    assert abs(narrow["mean_regret"] - 2.0) < 1e-6
+
+    returns = np.array([[5, 0, 0, 0], [9, 0, -1, 0]], np.float32)
+    plans = np.zeros((2, 6, 2), np.float32)
+    plans[:, 0, 0] = np.arange(2)
+    data.update(state=np.zeros(2, int), plan=plans, returns=returns, collided=np.zeros(2, bool))
+    risky = selection_quality(ReturnsAsQ(returns), ["x"], weights=w, collision_tolerance=0.9)
+    assert risky["unsafe_pick_rate"] == 1.0 and risky["mean_regret"] == 5 - (9 - 20)
+    assert selection_quality(ReturnsAsQ(returns), ["x"], weights=w, collision_tolerance=0.7)["unsafe_pick_rate"] == 0
+
+
+def test_tolerant_totals_against_a_loop():
+    """The vectorized rule against its definition, candidate by candidate."""
+    from mpa.method.diagnostics import tolerant_totals
+
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(3, 5, 7, 4))
+    w = np.array([0.25, 1, 20, 1])
+    got = tolerant_totals(q, w, 0.3)
+    for idx in np.ndindex(3, 5):
+        best = q[idx][:, 2].max()
+        for k in range(7):
+            row = q[idx][k].copy()
+            row[2] = min(0.0, row[2] - best + 0.3)
+            assert abs(got[idx][k] - row @ w) < 1e-12
+    plain = tolerant_totals(q, w, 0.0)
+    assert np.array_equal(plain, q @ w)
+
+
+def test_the_collision_heads_auc_counts_ties_half():
+    from mpa.method.diagnostics import _auc
+
+    # pairs (safe, unsafe): (0, 0) tie, (0, -1) right, twice over
+    assert _auc(np.array([0.0, 0.0]), np.array([0.0, -1.0])) == 0.75
+    assert _auc(np.array([-2.0]), np.array([-1.0, 0.0])) == 0.0

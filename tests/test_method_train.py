@@ -410,3 +410,41 @@ def test_a_reproduce_job_goes_on_from_its_state_file(cf_data, tmp_path):
     state.unlink()
     assert run_train_job(job, str(tmp_path)) == "ad-mlp-cf"
     assert (tmp_path / "epochs-2" / "ad-mlp-cf" / "config.json").is_file() and not state.exists()
+
+
+def test_a_q_fine_tune_starts_from_its_init_weights_and_keeps_its_normalizer(trained, cf_data, tmp_path, monkeypatch):
+    """At a learning rate of 1e-12 a fine-tune moves no weight measurably: it equals its init
+    (a fresh training of the same run would not), records the init, and keeps the init's
+    normalizer although its data's returns are twice the init's (a fresh normalizer would
+    differ); --init equal to --out is refused."""
+    from safetensors.torch import load_file
+
+    import mpa.method.train as train
+    from mpa.method.train import train_value
+
+    load = train.load_counterfactual
+
+    def doubled(dirs):
+        data = dict(load(dirs))
+        data["returns"] = 2 * data["returns"]
+        return data
+
+    monkeypatch.setattr(train, "load_counterfactual", doubled)
+    init = trained / "mpa" / "value"
+    out = tmp_path / "value-ft"
+    info = train_value([cf_data], out, TrainConfig(epochs=1, batch_size=16, lr=1e-12), device="cpu", init=init)
+    assert info["epochs_run"] == 1
+    a, b = load_file(init / "model.safetensors"), load_file(out / "model.safetensors")
+    assert a.keys() == b.keys() and all(torch.allclose(a[k], b[k], atol=1e-9, rtol=0) for k in a)
+    fresh = tmp_path / "value-fresh"
+    train_value([cf_data], fresh, TrainConfig(epochs=1, batch_size=16, lr=1e-12), device="cpu")
+    c = load_file(fresh / "model.safetensors")
+    assert any(not torch.allclose(a[k], c[k]) for k in a if "encoder" not in k)  # a fresh start differs
+    assert json.loads((out / "config.json").read_text())["training"]["init"] == str(init)
+    for name in ("ret_mean", "ret_std", "ego_mean", "ego_std", "plan_scale"):
+        assert torch.equal(a[name], b[name])
+    assert not torch.equal(a["ret_std"], c["ret_std"])  # the doubled returns' own normalizer
+    r = CliRunner().invoke(
+        app, ["train", "value", "--data", str(cf_data), "--out", str(out), "--init", str(out), "--epochs", "1"]
+    )
+    assert r.exit_code == 2 and "--init" in r.output and "Traceback" not in r.output, r.output

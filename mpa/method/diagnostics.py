@@ -3,8 +3,9 @@ candidate its weighted Q picks against the one the stored (true) returns pick.
 
 Reported per dataset: the share of states where Q's pick collides or leaves the road within T
 although a safe candidate exists (over all states, and over the states that have both), the
-mean regret (true weighted return of the best candidate minus that of Q's pick), and the rank
-correlation of Q and the true totals within states."""
+mean regret (true weighted return of the best candidate minus that of Q's pick), the rank
+correlation of Q and the true totals within states, and how well the collision head alone
+separates a state's safe candidates from its unsafe ones (AUC)."""
 
 from __future__ import annotations
 
@@ -14,11 +15,16 @@ import torch
 from mpa.method.data import load_counterfactual
 from mpa.sim.rewards import Principle, PrincipleWeights
 
+COLLISION = int(Principle.COLLISION)
+
 
 @torch.no_grad()
-def selection_quality(value, data_dirs, weights=None, batch_states: int = 32, pessimism: float = 0.0) -> dict:
+def selection_quality(
+    value, data_dirs, weights=None, batch_states: int = 32, pessimism: float = 0.0, collision_tolerance: float = 0.0
+) -> dict:
     """``value``: a Q model, or a list of them ranked as an ensemble (MPA's ``ensemble=N``: the
-    mean of the members' weighted totals minus ``pessimism`` times their std)."""
+    mean of the members' weighted totals minus ``pessimism`` times their std).
+    ``collision_tolerance``: rank by ``tolerant_totals`` instead of the weighted sum."""
     members = list(value) if isinstance(value, (list, tuple)) else [value]
     data = load_counterfactual(list(data_dirs))
     w = np.asarray(PrincipleWeights().as_array() if weights is None else weights, float)
@@ -27,8 +33,9 @@ def selection_quality(value, data_dirs, weights=None, batch_states: int = 32, pe
     bounds = np.flatnonzero(np.diff(st[order])) + 1
     groups = [g for g in np.split(order, bounds) if len(g) > 1]
     true_total = data["returns"] @ w
-    unsafe = data["collided"] | (data["returns"][:, int(Principle.COLLISION)] < 0)
+    unsafe = data["collided"] | (data["returns"][:, COLLISION] < 0)
     picks_unsafe, regrets, corr, with_safe, mixed, mixed_unsafe = 0, [], [], 0, 0, 0
+    separation = []  # per state with both kinds: the collision head's AUC, safe against unsafe
     among_safe = _AmongSafe()
     for m in members:
         m.eval()
@@ -45,11 +52,11 @@ def selection_quality(value, data_dirs, weights=None, batch_states: int = 32, pe
             q = m(tokens, bev, torch.as_tensor(data["state_features"][states]), torch.as_tensor(plans)).numpy()
             per_member.append(q)
         per_member = np.stack(per_member)
-        totals = per_member @ w
         q_mean = per_member.mean(0)
-        ranked = totals.mean(0) - (pessimism * totals.std(0) if len(members) > 1 else 0.0)
         for i, g in enumerate(chunk):
-            pred = ranked[i, : len(g)]
+            # only the state's own candidates (not the padding): the tolerance is relative to their best
+            totals = tolerant_totals(per_member[:, i, : len(g)], w, collision_tolerance)
+            pred = totals.mean(0) - (pessimism * totals.std(0) if len(members) > 1 else 0.0)
             pick = g[int(np.argmax(pred))]
             safe = ~unsafe[g]
             if safe.any():
@@ -58,11 +65,13 @@ def selection_quality(value, data_dirs, weights=None, batch_states: int = 32, pe
                 if not safe.all():  # the states where the choice decides safety
                     mixed += 1
                     mixed_unsafe += bool(unsafe[pick])
+                    c = per_member[:, i, : len(g), COLLISION].mean(0)
+                    separation.append(_auc(c[safe], c[~safe]))
             regrets.append(float(true_total[g].max() - true_total[pick]))
             if np.std(pred) > 0 and np.std(true_total[g]) > 0:
                 corr.append(_rank_corr(pred, true_total[g]))
             if safe.sum() >= 3:  # how the safe candidates are ordered, principle by principle
-                among_safe.add(q_mean[i, : len(g)][safe], data["returns"][g][safe], w)
+                among_safe.add(q_mean[i, : len(g)][safe], data["returns"][g][safe], w, pred[safe])
     return {
         "states": len(groups),
         "states_with_a_safe_candidate": with_safe,
@@ -72,8 +81,31 @@ def selection_quality(value, data_dirs, weights=None, batch_states: int = 32, pe
         "states_with_unsafe_candidates": int(sum(unsafe[g].any() for g in groups)),
         "states_with_safe_and_unsafe_candidates": mixed,
         "unsafe_pick_rate_where_both": mixed_unsafe / max(mixed, 1),
+        "collision_head_auc_where_both": float(np.mean(separation)) if separation else None,
         "among_safe": among_safe.summary(),
     }
+
+
+def tolerant_totals(q: np.ndarray, weights, collision_tolerance: float = 0.0) -> np.ndarray:
+    """(..., K) weighted totals of per-principle values ``q`` (..., K, 4) in which a candidate's
+    collision value counts as min(0, q_k - max_j q_j + D), j over the K candidates of its state:
+    within D of the safest candidate it counts as safe as that one, beyond, the collision weight
+    applies to the excess. An alternative to the paper's sum that the offline check measures
+    (docs/method.md): where no candidate collides, the collision head's values still differ by
+    noise, which the collision weight (20) turns into ranking decisions. D = 0 is the paper's
+    ranking (a per-state shift of the term changes no argmax); D large drops the principle."""
+    q = np.array(q, float)
+    if collision_tolerance > 0:
+        c = q[..., COLLISION]
+        q[..., COLLISION] = np.minimum(0.0, c - c.max(-1, keepdims=True) + collision_tolerance)
+    return q @ np.asarray(weights, float)
+
+
+def _auc(safe: np.ndarray, unsafe: np.ndarray) -> float:
+    """The share of (safe, unsafe) pairs whose predicted collision value is higher for the safe
+    one (ties count half): 1 separates them, 0.5 is chance."""
+    diff = safe[:, None] - unsafe[None, :]
+    return float(np.mean((diff > 0) + 0.5 * (diff == 0)))
 
 
 def _rank_corr(a: np.ndarray, b: np.ndarray) -> float:
@@ -94,17 +126,21 @@ class _AmongSafe:
         self.spread_true: list[np.ndarray] = []
         self.total_corr: list[float] = []
         self.total_without_collision_corr: list[float] = []
+        self.ranking_corr: list[float] = []
 
-    def add(self, q: np.ndarray, returns: np.ndarray, w: np.ndarray) -> None:
+    def add(self, q: np.ndarray, returns: np.ndarray, w: np.ndarray, ranking: np.ndarray) -> None:
+        """``ranking``: what the selection ranks these candidates by (the weighted totals, or
+        the ensemble's / tolerance's version of them)."""
         for j, name in enumerate(self.corr):
             if np.std(q[:, j]) > 0 and np.std(returns[:, j]) > 0:
                 self.corr[name].append(_rank_corr(q[:, j], returns[:, j]))
         self.spread_q.append((q * w).std(0))
         self.spread_true.append((returns * w).std(0))
         true = returns @ w
-        c = int(Principle.COLLISION)
+        c = COLLISION
         for pred, out in (
             (q @ w, self.total_corr),
+            (ranking, self.ranking_corr),
             (np.delete(q, c, 1) @ np.delete(w, c), self.total_without_collision_corr),
         ):
             if np.std(pred) > 0 and np.std(true) > 0:
@@ -123,4 +159,5 @@ class _AmongSafe:
             "weighted_spread_true": dict(zip(names, np.mean(self.spread_true, 0).tolist())) if self.spread_true else {},
             "rank_correlation_of_the_total": mean(self.total_corr),
             "rank_correlation_of_the_total_without_collision": mean(self.total_without_collision_corr),
+            "rank_correlation_of_the_ranking": mean(self.ranking_corr),
         }

@@ -12,7 +12,7 @@ import torch
 from mpa.errors import InputError
 from mpa.method.adapter import AdapterConfig, ResidualAdapter
 from mpa.method.baselines import BASELINES, DiffusionPlanner, DiffusionPlannerConfig
-from mpa.method.checkpoint import save_model
+from mpa.method.checkpoint import load_model, save_model
 from mpa.method.data import batched, load_counterfactual, per_state, without_braking_check
 from mpa.method.qmodel import QConfig, QModel
 from mpa.sim.rewards import PrincipleWeights, check_weights
@@ -130,11 +130,13 @@ def train_value(
     device: str = "auto",
     braking_check: bool = True,
     resume: Path | None = None,
+    init: Path | None = None,
 ) -> dict:
     """The Q model on every stored transition (colliding ones included: they teach the
     collision head). The frozen encoder's tokens are computed once per state. ``braking_check``
     False: it learns the plain T-step returns of data generated with ``--tail``. ``resume``: as
-    for `train_adapter`."""
+    for `train_adapter`. ``init``: a Q checkpoint folder whose weights the training starts from
+    (a fine-tune, recorded in the config); its model settings are kept."""
     clock = Resume(None if resume is None else Path(resume))
     torch.manual_seed(cfg.seed)
     data = load_counterfactual(data_dirs)
@@ -143,9 +145,14 @@ def train_value(
     policy, folder = _base_policy(encoder)
     if policy.cfg.name != "ltf":
         raise InputError(f"the Q model's frozen encoder comes from an ltf checkpoint, {folder} is {policy.cfg.name}")
-    qc = q_cfg or QConfig(image_hw=tuple(policy.cfg.image_hw), token_dim=policy.cfg.width, bev_grid=policy.cfg.bev_grid)
-    model = QModel(qc)
-    model.encoder.load_from_policy(policy)
+    if init is not None:
+        model = load_model(init, "value", device="cpu")
+    else:
+        qc = q_cfg or QConfig(
+            image_hw=tuple(policy.cfg.image_hw), token_dim=policy.cfg.width, bev_grid=policy.cfg.bev_grid
+        )
+        model = QModel(qc)
+        model.encoder.load_from_policy(policy)
     model.eval()
     tokens, bev = [], []
     for i in range(0, len(data["state_images"]), 64):  # the frozen encoder, once per state
@@ -153,7 +160,8 @@ def train_value(
         tokens.append(t.numpy())
         bev.append(b.numpy().astype(np.float16))
     tokens, bev = np.concatenate(tokens), np.concatenate(bev)
-    model.set_normalizer(data["state_features"], data["plan"], data["returns"])
+    if init is None:  # a fine-tune keeps the normalizer its weights were trained with
+        model.set_normalizer(data["state_features"], data["plan"], data["returns"])
     st = data["state"]
     feats, plans, returns = data["state_features"], data["plan"], data["returns"]
 
@@ -175,6 +183,7 @@ def train_value(
         "data": [str(d) for d in data_dirs],
         "transitions": int(len(st)),
         "config": cfg.__dict__,
+        **({"init": str(init)} if init is not None else {}),
     }
     clock.identity = _identity("value", extra, data_dirs)
     history = fit(model, len(st), make_batch, cfg, progress=progress, device=device, resume=clock)
