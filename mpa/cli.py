@@ -410,6 +410,9 @@ def train_value_cmd(
     resume: bool = typer.Option(True, "--resume/--no-resume", help=RESUME_HELP),
     init: Path = typer.Option(None, help="a Q checkpoint folder to start from (a fine-tune; its settings are kept)"),
     max_minutes: float = typer.Option(60.0, help="time budget: the training stops after the epoch that passes it"),
+    within_state_weight: float = typer.Option(
+        0.0, help="> 0: batches of whole states, plus this weight times the loss on differences within a state"
+    ),
     seed: int = typer.Option(0, min=0, max=MAX_SEED, help="random seed"),
 ) -> None:
     """Train the four-principle Q model on the counterfactual transitions."""
@@ -429,6 +432,8 @@ def train_value_cmd(
         )
         if not (math.isfinite(collision_weight) and collision_weight >= 0):
             raise MPAError(f"--collision-weight must be a finite number >= 0, got {collision_weight!r}")
+        if not (math.isfinite(within_state_weight) and within_state_weight >= 0):
+            raise MPAError(f"--within-state-weight must be a finite number >= 0, got {within_state_weight!r}")
     except MPAError as exc:
         _fail(exc)
     info = _train_run(
@@ -445,6 +450,7 @@ def train_value_cmd(
             braking_check=braking_check,
             resume=_state_file(target, resume),
             init=init,
+            within_state_weight=within_state_weight,
         ),
     )
     typer.echo(json.dumps({"checkpoint": str(target), "epochs": info["epochs_run"], "last": info["history"][-1]}))

@@ -117,6 +117,91 @@ def test_q_model_fits_synthetic_returns():
     assert r2[2] > 0.5, r2  # the step-like collision-style target
 
 
+def _grouped_case(seed=0):
+    """A small Q model and a batch of 3 states x up to 4 candidates (the last state has 2),
+    with a colliding candidate in each of the first two states."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    cfg = QConfig(token_dim=16, bev_grid=2, hidden=16)
+    model = QModel(cfg)
+    s, k = 3, 4
+    plans = (rng.normal(0, 1, (s, k, 6, 2)) * [4.0, 1.0] + np.arange(1, 7)[:, None] * [3.0, 0.0]).astype(np.float32)
+    returns = rng.normal(0, 1, (s, k, 4)).astype(np.float32)
+    returns[..., 2] = 0.0
+    returns[0, 1, 2] = returns[1, 3, 2] = -1.0
+    mask = np.ones((s, k), bool)
+    mask[2, 2:] = False
+    ego = rng.normal(0, 1, (s, cfg.ego_dim)).astype(np.float32)
+    model.set_normalizer(ego, plans.reshape(-1, 6, 2), returns.reshape(-1, 4))
+    batch = {
+        "tokens": torch.as_tensor(rng.normal(0, 1, (s, 4, 16)).astype(np.float32)),
+        "bev": torch.as_tensor(rng.uniform(0, 1, (s, 6, 32, 32)).astype(np.float32)),
+        "ego": torch.as_tensor(ego),
+        "plan": torch.as_tensor(plans),
+        "returns": torch.as_tensor(returns),
+        "mask": torch.as_tensor(mask),
+        "collision_weight": torch.tensor(10.0),
+    }
+    return model, batch
+
+
+def test_grouped_q_losses_equal_the_pointwise_ones_transition_by_transition():
+    model, batch = _grouped_case()
+    grouped = model.losses(batch)
+    rows, cols = np.nonzero(batch["mask"].numpy())
+    flat = {
+        "tokens": batch["tokens"][rows],
+        "bev": batch["bev"][rows],
+        "ego": batch["ego"][rows],
+        "plan": batch["plan"][rows, cols],
+        "returns": batch["returns"][rows, cols],
+        "collision_weight": batch["collision_weight"],
+    }
+    pointwise = model.losses(flat)
+    for key in ("loss", "q_route", "q_dist", "q_collision", "q_speed"):  # weight 0: no within-state term
+        assert torch.allclose(grouped[key], pointwise[key], rtol=1e-5, atol=1e-6), key
+    # the padding is not read: other values there change nothing
+    padded = dict(batch, plan=batch["plan"].clone(), returns=batch["returns"].clone())
+    padded["plan"][2, 2:] += 50.0
+    padded["returns"][2, 2:] = -7.0
+    assert torch.equal(model.losses(padded)["loss"], grouped["loss"])
+
+
+def test_the_within_state_loss_sees_only_differences_within_a_state():
+    """Targets equal to the model's own prediction plus a different constant per state: the
+    within-state term is zero while the pointwise term is not; adding a constant per state to
+    any targets leaves the within-state term as it was."""
+    model, batch = _grouped_case(1)
+    with torch.no_grad():
+        pred = model._normalized(batch["tokens"], batch["bev"], batch["ego"], batch["plan"])
+    offset = torch.tensor([3.0, -2.0, 0.5])[:, None, None]
+    exact = dict(batch, returns=(pred + offset) * model.ret_std + model.ret_mean, within_state_weight=torch.tensor(1.0))
+    exact.pop("collision_weight")
+    out = model.losses(exact)
+    assert float(out["within_state"]) < 1e-10 and float(out["loss"].detach()) > 1.0
+    weighted = dict(batch, within_state_weight=torch.tensor(2.0))
+    base = model.losses(weighted)
+    assert float(base["within_state"]) > 0.01
+    assert torch.allclose(base["loss"], model.losses(batch)["loss"] + 2.0 * base["within_state"], rtol=1e-6)
+    shifted = dict(weighted, returns=batch["returns"] + offset * model.ret_std)
+    moved = model.losses(shifted)
+    assert torch.allclose(moved["within_state"], base["within_state"], rtol=1e-5)
+    assert not torch.allclose(moved["q_route"], base["q_route"], rtol=1e-3)
+
+
+def test_state_table_lists_each_states_transitions_in_order():
+    from mpa.method.data import state_table
+
+    state = np.array([2, 0, 2, 5, 0, 2])
+    table = state_table(state)
+    assert table.tolist() == [[1, 4, -1], [0, 2, 5], [3, -1, -1]]
+    rng = np.random.default_rng(0)
+    state = rng.integers(0, 40, 500)
+    table = state_table(state)
+    for row, sid in zip(table, np.unique(state)):
+        assert row[row >= 0].tolist() == np.flatnonzero(state == sid).tolist()
+
+
 def test_q_lookup_reads_the_raster_where_the_plan_goes(engine_state):
     """The cost-map read-out against the BEV observer's own pixel geometry: a car 12 m ahead
     lights the vehicles channel for a plan through it, not for one 6 m to the side."""

@@ -448,3 +448,21 @@ def test_a_q_fine_tune_starts_from_its_init_weights_and_keeps_its_normalizer(tra
         app, ["train", "value", "--data", str(cf_data), "--out", str(out), "--init", str(out), "--epochs", "1"]
     )
     assert r.exit_code == 2 and "--init" in r.output and "Traceback" not in r.output, r.output
+
+
+def test_a_q_trained_on_whole_states_records_its_batches(cf_data, tmp_path):
+    """--within-state-weight: batches of whole states (about --batch-size transitions), the
+    within-state loss logged per epoch, the setting and the states per batch in the config."""
+    from mpa.method.data import load_counterfactual, state_table
+
+    out = tmp_path / "value-ws"
+    args = ["train", "value", "--data", str(cf_data), "--out", str(out), "--epochs", "2", "--batch-size", "40"]
+    r = CliRunner().invoke(app, [*args, "--within-state-weight", "1"])
+    assert r.exit_code == 0, r.output
+    training = json.loads((out / "config.json").read_text())["training"]
+    st = load_counterfactual([cf_data])["state"]
+    assert training["within_state_weight"] == 1.0
+    assert training["states_per_batch"] == max(1, round(40 * len(state_table(st)) / len(st)))
+    assert all(row["within_state"] > 0 for row in training["history"])
+    r = CliRunner().invoke(app, [*args, "--within-state-weight", "-1", "--no-resume"])
+    assert r.exit_code == 2 and "--within-state-weight" in r.output and "Traceback" not in r.output

@@ -89,6 +89,18 @@ def per_state(data: dict[str, np.ndarray], weights=None) -> dict[str, np.ndarray
     return {"base_plan": base, "best": best, "best_safe": safe & has, "has_transitions": has}
 
 
+def state_table(state: np.ndarray) -> np.ndarray:
+    """(S, K) the transition indices of each state that has any, in stored order, padded with
+    -1 to the largest count K (states in increasing id)."""
+    state = np.asarray(state)
+    order = np.argsort(state, kind="stable")
+    ids, first, counts = np.unique(state[order], return_index=True, return_counts=True)
+    table = np.full((len(ids), counts.max() if len(ids) else 0), -1, np.int64)
+    col = np.arange(len(order)) - np.repeat(first, counts)  # rank of each transition within its state
+    table[np.repeat(np.arange(len(ids)), counts), col] = order
+    return table
+
+
 @torch.no_grad()
 def batched(fn, arrays: list[np.ndarray], batch_size: int = 64) -> np.ndarray:
     """fn over aligned numpy arrays in batches (torch in, numpy out)."""

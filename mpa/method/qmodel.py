@@ -167,6 +167,12 @@ class QModel(nn.Module):
         return self._normalized(tokens, bev, ego, plans, rowwise=True) * self.ret_std + self.ret_mean
 
     def losses(self, batch: dict) -> dict[str, torch.Tensor]:
+        """Squared errors of the normalized returns, per principle, colliding transitions weighed
+        up on the collision head. A batch of states (``plan`` (S, K, H, 2) with ``mask`` (S, K):
+        every candidate of each state) adds ``within_state_weight`` times the error of each
+        candidate's difference from its state's mean (``grouped_losses``)."""
+        if batch["plan"].dim() == 4:
+            return self.grouped_losses(batch)
         pred = self._normalized(batch["tokens"], batch["bev"], batch["ego"], batch["plan"][:, None])[:, 0]
         target = (batch["returns"] - self.ret_mean) / self.ret_std
         err = (pred - target) ** 2
@@ -176,5 +182,34 @@ class QModel(nn.Module):
             err = torch.cat([err[:, :c], err[:, c : c + 1] * w[:, None] / w.mean(), err[:, c + 1 :]], 1)
         per = err.mean(0)
         out = {"loss": per.sum()}
+        out.update({f"q_{name}": per[i].detach() for i, name in enumerate(PRINCIPLE_NAMES)})
+        return out
+
+    def grouped_losses(self, batch: dict) -> dict[str, torch.Tensor]:
+        """The losses of a batch of states: ``plan`` (S, K, H, 2), ``returns`` (S, K, 4), ``mask``
+        (S, K) true where a candidate is there. The pointwise term equals ``losses`` on the same
+        transitions one by one. The within-state term compares each candidate's value minus its
+        state's mean, predicted and true: the only part a selection within a state uses. A
+        pointwise error spends the model on what differs between states; where no candidate
+        collides, this term asks for equal collision values, where some do, for their gap."""
+        mask = batch["mask"].float()
+        pred = self._normalized(batch["tokens"], batch["bev"], batch["ego"], batch["plan"])  # (S, K, 4)
+        target = (batch["returns"] - self.ret_mean) / self.ret_std
+        target = torch.where(mask[..., None] > 0, target, torch.zeros_like(target))  # padding: finite
+        n = mask.sum()
+        w = mask[..., None].repeat(1, 1, len(PRINCIPLE_NAMES))
+        if "collision_weight" in batch:  # as in ``losses``: colliding transitions weighed up
+            c = int(Principle.COLLISION)
+            wc = mask * (1.0 + batch["collision_weight"] * (batch["returns"][..., c] < 0).float())
+            w[..., c] = wc * n / wc.sum()
+        per = (((pred - target) ** 2) * w).sum((0, 1)) / n
+        count = mask.sum(1, keepdim=True).clamp(min=1.0)[..., None]  # (S, 1, 1)
+
+        def centred(x):
+            return x - (x * mask[..., None]).sum(1, keepdim=True) / count
+
+        within = (((centred(pred) - centred(target)) ** 2) * mask[..., None]).sum((0, 1)) / n
+        weight = batch.get("within_state_weight", torch.tensor(0.0))
+        out = {"loss": per.sum() + weight * within.sum(), "within_state": within.sum().detach()}
         out.update({f"q_{name}": per[i].detach() for i, name in enumerate(PRINCIPLE_NAMES)})
         return out

@@ -4,6 +4,7 @@ the generic trainer (`mpa.training.fit`)."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,7 @@ from mpa.errors import InputError
 from mpa.method.adapter import AdapterConfig, ResidualAdapter
 from mpa.method.baselines import BASELINES, DiffusionPlanner, DiffusionPlannerConfig
 from mpa.method.checkpoint import load_model, save_model
-from mpa.method.data import batched, load_counterfactual, per_state, without_braking_check
+from mpa.method.data import batched, load_counterfactual, per_state, state_table, without_braking_check
 from mpa.method.qmodel import QConfig, QModel
 from mpa.sim.rewards import PrincipleWeights, check_weights
 from mpa.training import TrainConfig, fit, is_main_process, loss_curve_png
@@ -131,12 +132,15 @@ def train_value(
     braking_check: bool = True,
     resume: Path | None = None,
     init: Path | None = None,
+    within_state_weight: float = 0.0,
 ) -> dict:
     """The Q model on every stored transition (colliding ones included: they teach the
     collision head). The frozen encoder's tokens are computed once per state. ``braking_check``
     False: it learns the plain T-step returns of data generated with ``--tail``. ``resume``: as
     for `train_adapter`. ``init``: a Q checkpoint folder whose weights the training starts from
-    (a fine-tune, recorded in the config); its model settings are kept."""
+    (a fine-tune, recorded in the config); its model settings are kept. ``within_state_weight``
+    > 0: batches of whole states (about ``batch_size`` transitions each) and the loss on each
+    candidate's difference from its state's mean added with this weight (``QModel.grouped_losses``)."""
     clock = Resume(None if resume is None else Path(resume))
     torch.manual_seed(cfg.seed)
     data = load_counterfactual(data_dirs)
@@ -185,8 +189,31 @@ def train_value(
         "config": cfg.__dict__,
         **({"init": str(init)} if init is not None else {}),
     }
+    n, fit_cfg, batch_fn = len(st), cfg, make_batch
+    if within_state_weight > 0:
+        table = state_table(st)  # (S, K) each state's transitions, -1 padding
+
+        def state_batch(idx):
+            rows = table[idx]
+            mask = rows >= 0
+            r = np.where(mask, rows, rows.max(1, keepdims=True))  # padding repeats a real row (masked out)
+            s = st[r[:, 0]]
+            return {
+                "tokens": torch.as_tensor(tokens[s]),
+                "bev": torch.as_tensor(bev[s].astype(np.float32)),
+                "ego": torch.as_tensor(feats[s]),
+                "plan": torch.as_tensor(plans[r]),
+                "returns": torch.as_tensor(returns[r]),
+                "mask": torch.as_tensor(mask),
+                "within_state_weight": torch.tensor(within_state_weight),
+                **({"collision_weight": torch.tensor(collision_weight)} if collision_weight else {}),
+            }
+
+        per_batch = max(1, round(cfg.batch_size * len(table) / len(st)))  # states for ~batch_size transitions
+        n, fit_cfg, batch_fn = len(table), replace(cfg, batch_size=per_batch), state_batch
+        extra.update(within_state_weight=within_state_weight, states_per_batch=per_batch)
     clock.identity = _identity("value", extra, data_dirs)
-    history = fit(model, len(st), make_batch, cfg, progress=progress, device=device, resume=clock)
+    history = fit(model, n, batch_fn, fit_cfg, progress=progress, device=device, resume=clock)
     return _done(_finish(model, out, history, "Q model", extra, clock), clock)
 
 
