@@ -33,7 +33,14 @@ def _minutes(folder: Path) -> dict | None:
 
 def budgets(run: Path) -> dict:
     """MPA's minutes per (training seed, base) and the baselines' per checkpoint of ``run``."""
-    from mpa.evaluation.reproduce import ReproduceConfig, adapter_names, dagger_value, epochs_folder, value_names
+    from mpa.evaluation.reproduce import (
+        FINAL_VALUE,
+        ReproduceConfig,
+        adapter_names,
+        dagger_value,
+        epochs_folder,
+        value_names,
+    )
     from mpa.storage.jsonfile import read_json
 
     raw = read_json(run / "reproduce.json", "reproduce configuration", kind=dict)
@@ -41,6 +48,8 @@ def budgets(run: Path) -> dict:
     cfg = ReproduceConfig(bases=tuple(raw["bases"]), members=members)
     models = run / "models"
     q_firsts = ["value", *(dagger_value(r) for r in range(1, rounds + 1))]
+    if rounds and raw.get("final_value_within_state_weight", ReproduceConfig().final_value_within_state_weight):
+        q_firsts.append(FINAL_VALUE)
     mpa = {}
     for i in range(members):
         qs = {value_names(cfg, q)[i]: _minutes(models / value_names(cfg, q)[i]) for q in q_firsts}

@@ -1145,6 +1145,10 @@ def reproduce_cmd(
     ),
     adapter_epochs: int = typer.Option(60, min=1, max=100_000, help="adapter epochs"),
     value_epochs: int = typer.Option(8, min=1, max=100_000, help="Q model epochs"),
+    final_q_within_state_weight: float = typer.Option(
+        4.0,
+        help="the final Q models (value-final): their within-state loss weight, on all the run's data (0: none)",
+    ),
     baseline_epochs: int = typer.Option(
         70, min=1, max=100_000, help="the baselines' training budget in epochs (about MPA's minutes per training seed)"
     ),
@@ -1181,6 +1185,7 @@ def reproduce_cmd(
             tail=tail,
             tail_counts=tail_counts,
             weights=_weights(weights),
+            final_value_within_state_weight=final_q_within_state_weight,
         )
         if quick:
             cfg = quick_config(seed=seed, workers=workers, **method)

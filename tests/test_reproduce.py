@@ -48,6 +48,8 @@ def test_quick_reproduce_rebuilds_models_chooses_on_validation_then_benchmarks(t
         "bc-safe",
         "value-dagger",
         "value-dagger-e1",
+        "value-final",
+        "value-final-e1",
     ):
         prov = json.loads((tmp_path / "models" / name / "config.json").read_text())["training"]["provenance"]
         assert prov["data"][0] == {"path": str(tmp_path / "data" / "ad-mlp"), "manifest_sha256": digest}, name
@@ -60,19 +62,24 @@ def test_quick_reproduce_rebuilds_models_chooses_on_validation_then_benchmarks(t
     prov = json.loads((tmp_path / "models" / "value-dagger" / "config.json").read_text())["training"]["provenance"]
     assert [d["path"] for d in prov["data"]] == [str(tmp_path / "data" / "ad-mlp"), str(onpolicy)]
     assert prov["data"][1]["manifest_sha256"] == hashlib.sha256((onpolicy / "manifest.json").read_bytes()).hexdigest()
+    # the final Q models: the last round's data, on whole states with the within-state loss
+    final_training = json.loads((tmp_path / "models" / "value-final" / "config.json").read_text())["training"]
+    assert final_training["provenance"]["data"] == prov["data"]
+    assert final_training["within_state_weight"] == cfg.final_value_within_state_weight > 0
     # the choice is the best validation mean, from the validation episodes themselves
     sel = json.loads((tmp_path / "selection.json").read_text())
     assert sel == result["selection"] and sel["split"] == "validation" and sel["scenes"] == ["intersection_left"]
     rows = [json.loads(p.read_text()) for p in (tmp_path / "validation").rglob("metrics.json")]
     summary = summarize([dict(r, split="validation") for r in rows])
     ens, dagger = "+ensemble=2+pessimism=1", "+value=value-dagger"  # the ensemble of the 2 Q models joins,
-    options = ("", "+paper", ens, dagger, "+paper" + dagger, ens + dagger)  # and the on-policy Q models
+    final = "+value=value-final"  # the on-policy Q models, and the final ones (whole states)
+    options = ("", "+paper", ens, dagger, "+paper" + dagger, ens + dagger, final, "+paper" + final, ens + final)
     means = {v: summary[f"mpa:ad-mlp{v}"]["validation"]["hdscore"]["mean"] for v in options}
     for v in options:
         assert sel["candidates"][v or "(default)"]["mean"] == pytest.approx(means[v])
     assert sel["chosen"] == max(options, key=lambda v: means[v])
     # and the paper configuration's row: the best of its candidates (its Q model of each round)
-    assert sel["paper_chosen"] == max(("+paper", "+paper" + dagger), key=lambda v: means[v])
+    assert sel["paper_chosen"] == max(("+paper", "+paper" + dagger, "+paper" + final), key=lambda v: means[v])
     # the baseline's epochs were chosen on validation too: the better of its two checkpoints,
     # from their own validation episodes, is the one the benchmark ran
     chosen = json.loads((tmp_path / "baseline_selection.json").read_text())
@@ -345,6 +352,7 @@ def test_the_training_budget_table_adds_an_adapter_and_every_rounds_q_model(tmp_
 
     run = tmp_path / "run"
     cfg = {"bases": ["ltf"], "members": 2, "onpolicy_rounds": 2, "baselines": ["bc-safe"], "baseline_epochs": 60}
+    cfg["final_value_within_state_weight"] = 0  # no final Q models (the next run has them)
     (run / "models").mkdir(parents=True)
     (run / "reproduce.json").write_text(json.dumps(cfg))
     minutes = {"adapter-ltf": 3, "value": 30, "value-dagger": 26, "value-dagger2": 25, "adapter-ltf-e1": 4}
@@ -356,3 +364,12 @@ def test_the_training_budget_table_adds_an_adapter_and_every_rounds_q_model(tmp_
     assert got["mpa"]["ltf, training seed 0"]["minutes"] == 3 + 30 + 26 + 25
     assert got["mpa"]["ltf, training seed 1"]["minutes"] is None  # value-dagger2-e1 is not trained yet
     assert got["baselines"]["bc-safe"] == {"budget": {"minutes": 80, "epochs": 1}, "chosen": None}
+    # a run with the final Q models (a run file without the setting has them: its default)
+    del cfg["final_value_within_state_weight"]
+    (run / "reproduce.json").write_text(json.dumps(cfg))
+    assert budgets(run)["mpa"]["ltf, training seed 0"]["minutes"] is None  # value-final is not trained yet
+    (run / "models" / "value-final").mkdir()
+    (run / "models" / "value-final" / "config.json").write_text(
+        json.dumps({"training": {"minutes": 9, "epochs_run": 1}})
+    )
+    assert budgets(run)["mpa"]["ltf, training seed 0"]["minutes"] == 3 + 30 + 26 + 25 + 9

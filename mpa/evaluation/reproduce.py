@@ -13,6 +13,8 @@
       models/value-dagger/  the Q model on both kinds of data (value-dagger-e1, ...: members)
       data/onpolicyR-BASE/  with --onpolicy-rounds: round R (2, 3, ...) driven with round R-1's
       models/value-daggerR/ Q model, and the Q model on the expert data and rounds 1..R
+      models/value-final/   the final Q models: from scratch on the expert data and every round,
+                            on whole states with the within-state loss (value-final-e1, ...)
       validation/           the selection candidates on the validation split (an eval folder)
       selection.json        the choice (the MPA options of the validated row) and its evidence
       validation-baselines/ the baselines' snapshots on the validation split; baseline_selection.json
@@ -50,6 +52,7 @@ SELECTION_CANDIDATES = ("", "+paper", "+margin=0", "+margin=3")
 SELECTION_METRIC = "hdscore"
 STEPS = ("data", "models", "onpolicy", "selection", "benchmark")  # the run's steps, in order (``until``)
 DAGGER_VALUE = "value-dagger"  # the Q model trained on the expert and the on-policy data
+FINAL_VALUE = "value-final"  # the Q model on all of the run's data with the within-state loss
 MAX_ONPOLICY_ROUNDS = 8
 
 
@@ -98,6 +101,11 @@ class ReproduceConfig:
     # successor learns on the expert data and on every round's states so far
     onpolicy_rounds: int = 1
     onpolicy_stride: int = 4  # a state every this many steps of its drive
+    # the final Q models (value-final, -e1, ...; with on-policy rounds): after the rounds, from
+    # scratch on the expert data and every round's, trained on whole states with this weight on the loss of the
+    # differences within a state (QModel.grouped_losses; the weight chosen on validation states,
+    # docs/method.md); 0: no final Q models
+    final_value_within_state_weight: float = 4.0
     selection_candidates: tuple[str, ...] = SELECTION_CANDIDATES
     validation_seeds: tuple[int, ...] = (0,)
     validation_limit: int = 0  # at most this many validation scenes (0: all)
@@ -127,6 +135,9 @@ class ReproduceConfig:
         object.__setattr__(self, "baseline_snapshots", snaps)
         if self.members < 1:
             raise InputError(f"members (training seeds) must be >= 1, not {self.members}")
+        w = self.final_value_within_state_weight
+        if not (isinstance(w, (int, float)) and 0 <= w < float("inf")):
+            raise InputError(f"final_value_within_state_weight must be a finite number >= 0, not {w!r}")
         if self.onpolicy_stride < 1:
             raise InputError(f"onpolicy_stride must be >= 1, not {self.onpolicy_stride}")
         if not 1 <= self.onpolicy_rounds <= MAX_ONPOLICY_ROUNDS:
@@ -206,7 +217,14 @@ def _run_models(cfg: ReproduceConfig) -> list[str]:
     names = [n for b in cfg.bases for n in adapter_names(cfg, b)] + value_names(cfg) + list(cfg.baselines)
     for r in range(1, cfg.onpolicy_rounds + 1) if cfg.onpolicy else ():
         names += value_names(cfg, dagger_value(r))
+    if has_final_values(cfg):
+        names += value_names(cfg, FINAL_VALUE)
     return names
+
+
+def has_final_values(cfg: ReproduceConfig) -> bool:
+    """Whether the run trains the final Q models (after its on-policy rounds)."""
+    return bool(cfg.onpolicy and cfg.final_value_within_state_weight)
 
 
 def _untrained(models: Path, names: list[str]) -> list[str]:
@@ -293,6 +311,7 @@ class TrainJob:
     seed: int
     base: str = ""
     collision_weight: float = 0.0
+    within_state_weight: float = 0.0  # Q models: > 0 trains on whole states (QModel.grouped_losses)
     lr: float = 1e-3
     weights: tuple[float, ...] = PrincipleWeights.default_tuple()  # a*'s (adapters, policy baselines)
     folder: str = ""  # the checkpoint's folder under models (default: its name)
@@ -339,10 +358,19 @@ def train_jobs(cfg: ReproduceConfig, data: dict[str, Path]) -> list[TrainJob]:
     return jobs
 
 
-def value_jobs(cfg: ReproduceConfig, first: str, data: tuple[str, ...]) -> list[TrainJob]:
+def value_jobs(cfg: ReproduceConfig, first: str, data: tuple[str, ...], within_state_weight: float = 0.0):
     """The Q models ``first``, ``first-e1``, ...: an ensemble's members differ by their seed only."""
     return [
-        TrainJob("value", n, data, cfg.value_epochs, 256, cfg.seed + i, collision_weight=cfg.value_collision_weight)
+        TrainJob(
+            "value",
+            n,
+            data,
+            cfg.value_epochs,
+            256,
+            cfg.seed + i,
+            collision_weight=cfg.value_collision_weight,
+            within_state_weight=within_state_weight,
+        )
         for i, n in enumerate(value_names(cfg, first))
     ]
 
@@ -371,7 +399,15 @@ def run_train_job(job: TrainJob, models: str) -> str:
     if job.kind == "adapter":
         train_adapter(job.base, data, out, tcfg, weights=job.weights, device="cpu", resume=resume)
     elif job.kind == "value":
-        train_value(data, out, tcfg, collision_weight=job.collision_weight, device="cpu", resume=resume)
+        train_value(
+            data,
+            out,
+            tcfg,
+            collision_weight=job.collision_weight,
+            device="cpu",
+            resume=resume,
+            within_state_weight=job.within_state_weight,
+        )
     else:
         snapshots = {e: Path(models) / f for e, f in job.snapshots}
         train_baseline(job.name, data, out, tcfg, weights=job.weights, device="cpu", snapshots=snapshots, resume=resume)
@@ -403,7 +439,8 @@ def adapter_names(cfg: ReproduceConfig, base: str) -> list[str]:
 def candidates(cfg: ReproduceConfig) -> tuple[str, ...]:
     """The selection's candidates, with the pessimistic ensemble where the members exist, and
     with the on-policy Q model of every round (``value=value-dagger``, ``value-dagger2``, ...)
-    in the default and the paper's form (the ensemble with the last round's). The
+    in the default and the paper's form (the ensemble with the last round's), and the final Q
+    models (``value=value-final``) in all three forms. The
     paper-configuration candidates select with the run's weights (``paper_weights``)."""
     from mpa.method.agent import paper_weights
 
@@ -414,6 +451,9 @@ def candidates(cfg: ReproduceConfig) -> tuple[str, ...]:
         extra += (dagger, f"+paper{dagger}")
         if r == cfg.onpolicy_rounds:
             extra += tuple(f"{e}{dagger}" for e in ensemble)
+    if has_final_values(cfg):
+        final = f"+value={FINAL_VALUE}"
+        extra += (final, f"+paper{final}", *(f"{e}{final}" for e in ensemble))
     return tuple(dict.fromkeys(paper_weights(o, cfg.weights) for o in (*cfg.selection_candidates, *extra)))
 
 
@@ -424,12 +464,33 @@ def onpolicy_rounds(
     later round's Q models, which train on it, are still missing (as in a session that goes on
     from committed checkpoints without the data)."""
     missing = [r for r in range(1, cfg.onpolicy_rounds + 1) if _missing_values(models, cfg, r)]
+    if _missing_final(models, cfg):  # the final Q models train on every round's data
+        missing.append(cfg.onpolicy_rounds)
     for r in range(1, max(missing, default=0) + 1):
         onpolicy_round(out, cfg, data, models, say, r)
 
 
 def _missing_values(models: Path, cfg: ReproduceConfig, round_: int) -> list[str]:
     return _untrained(models, value_names(cfg, dagger_value(round_)))
+
+
+def _missing_final(models: Path, cfg: ReproduceConfig) -> list[str]:
+    return _untrained(models, value_names(cfg, FINAL_VALUE)) if has_final_values(cfg) else []
+
+
+def final_values(out: Path, cfg: ReproduceConfig, data: dict[str, Path], models: Path, say: Callable[[str], None]):
+    """OUT/models/value-final, -e1, ...: the Q models the selection's ``+value=value-final``
+    candidates rank with, from scratch on the expert data and every on-policy round's (the last
+    round's Q data, in its order), trained on whole states with the within-state loss. Why: a
+    pointwise loss leaves the collision head unable to order a state's own candidates
+    (docs/method.md); the rounds' Q models keep the loss they drove their rounds with."""
+    if not _missing_final(models, cfg):
+        return
+    rounds = range(1, cfg.onpolicy_rounds + 1)
+    dirs = tuple(str(data[b]) for b in cfg.bases)
+    dirs += tuple(str(out / "data" / onpolicy_folder(r, b)) for r in rounds for b in cfg.bases)
+    jobs = value_jobs(cfg, FINAL_VALUE, dirs, within_state_weight=cfg.final_value_within_state_weight)
+    _train(jobs, models, cfg, say, " on every round's data, on whole states")
 
 
 def onpolicy_driver(cfg: ReproduceConfig, base: str, round_: int = 1) -> str:
@@ -691,6 +752,7 @@ def reproduce(
         return reached
     if cfg.onpolicy:
         onpolicy_rounds(out, cfg, data, models, say)
+        final_values(out, cfg, data, models, say)
     if until == "onpolicy":
         return reached
     reached["selection"] = selection = select(out, cfg, models, say)
