@@ -373,3 +373,31 @@ def test_the_training_budget_table_adds_an_adapter_and_every_rounds_q_model(tmp_
         json.dumps({"training": {"minutes": 9, "epochs_run": 1}})
     )
     assert budgets(run)["mpa"]["ltf, training seed 0"]["minutes"] == 3 + 30 + 26 + 25 + 9
+
+
+def test_a_checkpoint_a_time_budget_stopped_early_is_trained_again(tmp_path, monkeypatch):
+    """A run's trainings are budgeted in epochs only (no wall-clock cap, which stops a training
+    early on a busy machine); a checkpoint of an older run that such a cap stopped before its
+    epochs is trained again, a finished one or a chosen baseline is not."""
+    import mpa.evaluation.reproduce as R
+    from mpa.evaluation.reproduce import TrainJob, run_train_job
+
+    models = tmp_path / "models"
+    jobs = [
+        TrainJob("baseline", "bc-safe", ("d",), 70, 32, 0, folder="epochs-70/bc-safe"),
+        TrainJob("baseline", "diffusion", ("d",), 70, 32, 0, folder="epochs-70/diffusion"),
+        TrainJob("value", "value", ("d",), 8, 256, 0),
+    ]
+    for path, run in (("epochs-70/bc-safe", 5), ("epochs-70/diffusion", 7), ("diffusion", 7), ("value", 8)):
+        (models / path).mkdir(parents=True)
+        (models / path / "config.json").write_text(json.dumps({"training": {"epochs_run": run}}))
+    started, said = [], []
+    monkeypatch.setattr("mpa.parallel.run_tasks", lambda fn, todo, *a, **k: started.extend(todo))
+    R._train(jobs, models, quick_config(), said.append)
+    assert [j.name for j in started] == ["bc-safe"]  # diffusion was chosen already, value is finished
+    assert any("stopped before its 70 epochs" in m and "bc-safe" in m for m in said)
+    # and the trainings it runs have no time budget
+    seen = {}
+    monkeypatch.setattr("mpa.method.train.train_value", lambda data, out, tcfg, **kw: seen.update(cfg=tcfg))
+    run_train_job(TrainJob("value", "value-x", (str(tmp_path),), 1, 8, 0), str(models))
+    assert seen["cfg"].max_minutes is None and seen["cfg"].epochs == 1

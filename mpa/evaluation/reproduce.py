@@ -380,10 +380,25 @@ def _train(todo: list[TrainJob], models: Path, cfg: ReproduceConfig, say: Callab
     from mpa.parallel import run_tasks
 
     # a job is done with its checkpoint, or with the chosen one (a baseline's, in models/NAME)
-    todo = [j for j in todo if _untrained(models, [j.path, j.name]) == [j.path, j.name]]
+    early = [j for j in todo if _untrained(models, [j.name]) == [j.name] and _stopped_early(models, j)]
+    for j in early:
+        say(f"{models / j.path}: stopped before its {j.epochs} epochs by a time budget; trained again")
+    todo = [j for j in todo if _untrained(models, [j.path, j.name]) == [j.path, j.name] or j in early]
     if todo:
         say(f"training {', '.join(j.name for j in todo)}{what}, {cfg.workers} at a time")
         run_tasks(run_train_job, todo, str(models), workers=cfg.workers, progress=lambda n: say(f"trained {n}"))
+
+
+def _stopped_early(models: Path, job: TrainJob) -> bool:
+    """Whether ``job``'s checkpoint ran fewer epochs than the job's: a wall-clock budget of
+    before the run's trainings were budgeted in epochs only stopped it (a wrong checkpoint)."""
+    from mpa.storage.jsonfile import read_json
+
+    path = models / job.path / "config.json"
+    if not path.is_file():
+        return False
+    training = read_json(path, "checkpoint configuration", kind=dict).get("training", {})
+    return int(training.get("epochs_run", job.epochs)) < job.epochs
 
 
 def run_train_job(job: TrainJob, models: str) -> str:
@@ -394,7 +409,8 @@ def run_train_job(job: TrainJob, models: str) -> str:
 
     out = Path(models) / job.path
     resume = state_file(out)  # a job a stop interrupted goes on after its last finished epoch
-    tcfg = TrainConfig(epochs=job.epochs, batch_size=job.batch_size, lr=job.lr, seed=job.seed)
+    # budgeted in epochs only: a wall-clock cap would stop a training early on a busy machine
+    tcfg = TrainConfig(epochs=job.epochs, batch_size=job.batch_size, lr=job.lr, seed=job.seed, max_minutes=None)
     data = [Path(d) for d in job.data]
     if job.kind == "adapter":
         train_adapter(job.base, data, out, tcfg, weights=job.weights, device="cpu", resume=resume)

@@ -243,7 +243,9 @@ def prepare(study: str, root: Path, cfg: StudyConfig, progress: Callable[[str], 
             tag = f"{s.x_label} {v}" + (f", training seed {n}" if n else "")
             if out.name.startswith("value-"):
                 say(f"{tag}: Q model")
-                vcfg = TrainConfig(epochs=cfg.value_epochs, batch_size=256, lr=1e-3, seed=cfg.seed + n)
+                vcfg = TrainConfig(
+                    epochs=cfg.value_epochs, batch_size=256, lr=1e-3, seed=cfg.seed + n, max_minutes=None
+                )
                 train_value(data, out, vcfg, collision_weight=10.0, device="cpu", resume=state_file(out))
                 continue
             say(f"{tag}: adapter")
@@ -254,7 +256,7 @@ def prepare(study: str, root: Path, cfg: StudyConfig, progress: Callable[[str], 
 
                 pol = load_policy(policy_assets() / cfg.base, device="cpu")
                 a = AdapterConfig(base=pol.cfg.name, latent_dim=pol.cfg.latent_dim, diffusion=DiffusionConfig(modes=v))
-            acfg = TrainConfig(epochs=cfg.adapter_epochs, batch_size=64, lr=1e-3, seed=cfg.seed + n)
+            acfg = TrainConfig(epochs=cfg.adapter_epochs, batch_size=64, lr=1e-3, seed=cfg.seed + n, max_minutes=None)
             train_adapter(
                 cfg.base, data, out, acfg, adapter_cfg=a, weights=cfg.weights, device="cpu", resume=state_file(out)
             )

@@ -32,7 +32,10 @@ class TrainConfig:
     aux_weight: float = 0.5  # base policies: weight of the auxiliary losses
     seed: int = 0
     grad_clip: float = 5.0
-    max_minutes: float = 60.0  # a budget check only: stops between epochs
+    # a wall-clock budget, checked between epochs (None: none). Where it stops depends on the
+    # machine's load, so a run that must be reproducible (mpa reproduce, the studies) has none
+    # and is budgeted in epochs
+    max_minutes: float | None = 60.0
 
 
 def resolve_device(device: str = "auto") -> torch.device:
@@ -148,7 +151,8 @@ def fit(
             after_epoch(model, history)
         if resume is not None and resume.path is not None and rank == 0:
             save_state(resume, parts, history, time.time() - start)
-        over = torch.tensor(float((time.time() - start) / 60.0 > cfg.max_minutes), device=dev)
+        elapsed = (time.time() - start) / 60.0
+        over = torch.tensor(float(cfg.max_minutes is not None and elapsed > cfg.max_minutes), device=dev)
         if world > 1:  # rank 0 decides, so every rank stops after the same epoch
             dist.broadcast(over, 0)
         if over:
