@@ -409,7 +409,9 @@ def train_value_cmd(
     device: str = typer.Option("auto", help="auto (CUDA when present), cpu or cuda; torchrun for several GPUs"),
     resume: bool = typer.Option(True, "--resume/--no-resume", help=RESUME_HELP),
     init: Path = typer.Option(None, help="a Q checkpoint folder to start from (a fine-tune; its settings are kept)"),
-    max_minutes: float = typer.Option(60.0, help="time budget: the training stops after the epoch that passes it"),
+    max_minutes: float = typer.Option(
+        None, help="a time budget: the training stops after the epoch that passes it (default: none, epochs only)"
+    ),
     within_state_weight: float = typer.Option(
         0.0, help="> 0: batches of whole states, plus this weight times the loss on differences within a state"
     ),
@@ -428,7 +430,7 @@ def train_value_cmd(
             batch_size=batch_size,
             lr=_positive(lr, "--lr"),
             seed=seed,
-            max_minutes=_positive(max_minutes, "--max-minutes"),
+            max_minutes=None if max_minutes is None else _positive(max_minutes, "--max-minutes"),
         )
         if not (math.isfinite(collision_weight) and collision_weight >= 0):
             raise MPAError(f"--collision-weight must be a finite number >= 0, got {collision_weight!r}")

@@ -497,3 +497,20 @@ def test_gradient_guidance_moves_samples_up_the_score():
     assert score(guided).mean() > score(plain).mean() + 1.0
     c = MPAConfig.parse("mpa:ltf+guide=0.3")
     assert c.guidance == 0.3
+
+
+def test_a_training_runs_its_epochs_unless_given_a_time_budget():
+    """No wall-clock cap by default (where it stops would depend on the machine's load); an
+    explicit budget stops after the epoch that passes it."""
+    model = torch.nn.Linear(2, 1)
+    x = torch.randn(8, 2)
+
+    def batch(idx):
+        return {"x": x[idx]}
+
+    def loss(m, b):
+        return {"loss": m(b["x"]).pow(2).mean()}
+
+    assert TrainConfig().max_minutes is None
+    assert len(fit(model, 8, batch, TrainConfig(epochs=3, batch_size=4), loss_fn=loss)) == 3
+    assert len(fit(model, 8, batch, TrainConfig(epochs=3, batch_size=4, max_minutes=1e-9), loss_fn=loss)) == 1

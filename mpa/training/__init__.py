@@ -32,10 +32,10 @@ class TrainConfig:
     aux_weight: float = 0.5  # base policies: weight of the auxiliary losses
     seed: int = 0
     grad_clip: float = 5.0
-    # a wall-clock budget, checked between epochs (None: none). Where it stops depends on the
-    # machine's load, so a run that must be reproducible (mpa reproduce, the studies) has none
-    # and is budgeted in epochs
-    max_minutes: float | None = 60.0
+    # a wall-clock budget, checked between epochs (None: none, the default). Where it stops
+    # depends on the machine's load, so a training that must be reproducible is budgeted in
+    # epochs only
+    max_minutes: float | None = None
 
 
 def resolve_device(device: str = "auto") -> torch.device:
