@@ -62,10 +62,14 @@ def test_quick_reproduce_rebuilds_models_chooses_on_validation_then_benchmarks(t
     prov = json.loads((tmp_path / "models" / "value-dagger" / "config.json").read_text())["training"]["provenance"]
     assert [d["path"] for d in prov["data"]] == [str(tmp_path / "data" / "ad-mlp"), str(onpolicy)]
     assert prov["data"][1]["manifest_sha256"] == hashlib.sha256((onpolicy / "manifest.json").read_bytes()).hexdigest()
-    # the final Q models: the last round's data, on whole states with the within-state loss
-    final_training = json.loads((tmp_path / "models" / "value-final" / "config.json").read_text())["training"]
-    assert final_training["provenance"]["data"] == prov["data"]
-    assert final_training["within_state_weight"] == cfg.final_value_within_state_weight > 0
+    # the final Q models: each seed's last-round Q trained on, on that round's data, on whole
+    # states with the within-state loss
+    for name, start in (("value-final", "value-dagger"), ("value-final-e1", "value-dagger-e1")):
+        final_training = json.loads((tmp_path / "models" / name / "config.json").read_text())["training"]
+        assert final_training["provenance"]["data"] == prov["data"]
+        assert final_training["within_state_weight"] == cfg.final_value_within_state_weight > 0
+        assert final_training["init"] == str(tmp_path / "models" / start)
+        assert final_training["epochs_run"] == cfg.final_value_epochs
     # the choice is the best validation mean, from the validation episodes themselves
     sel = json.loads((tmp_path / "selection.json").read_text())
     assert sel == result["selection"] and sel["split"] == "validation" and sel["scenes"] == ["intersection_left"]

@@ -101,11 +101,14 @@ class ReproduceConfig:
     # successor learns on the expert data and on every round's states so far
     onpolicy_rounds: int = 1
     onpolicy_stride: int = 4  # a state every this many steps of its drive
-    # the final Q models (value-final, -e1, ...; with on-policy rounds): after the rounds, from
-    # scratch on the expert data and every round's, trained on whole states with this weight on the loss of the
-    # differences within a state (QModel.grouped_losses; the weight chosen on validation states,
-    # docs/method.md); 0: no final Q models
+    # the final Q models (value-final, -e1, ...; with on-policy rounds): the last round's Q
+    # models (the same training seed each) trained on, on the expert data and every round's, for
+    # final_value_epochs more epochs at final_value_lr, on whole states with this weight on the
+    # loss of the differences within a state (QModel.grouped_losses). The configuration measured
+    # on validation states (docs/method.md); weight 0: no final Q models
     final_value_within_state_weight: float = 4.0
+    final_value_epochs: int = 6
+    final_value_lr: float = 5e-4
     selection_candidates: tuple[str, ...] = SELECTION_CANDIDATES
     validation_seeds: tuple[int, ...] = (0,)
     validation_limit: int = 0  # at most this many validation scenes (0: all)
@@ -138,6 +141,11 @@ class ReproduceConfig:
         w = self.final_value_within_state_weight
         if not (isinstance(w, (int, float)) and 0 <= w < float("inf")):
             raise InputError(f"final_value_within_state_weight must be a finite number >= 0, not {w!r}")
+        if self.final_value_epochs < 1 or not 0 < self.final_value_lr < float("inf"):
+            raise InputError(
+                f"final_value_epochs must be >= 1 and final_value_lr a positive number, not "
+                f"{self.final_value_epochs!r} / {self.final_value_lr!r}"
+            )
         if self.onpolicy_stride < 1:
             raise InputError(f"onpolicy_stride must be >= 1, not {self.onpolicy_stride}")
         if not 1 <= self.onpolicy_rounds <= MAX_ONPOLICY_ROUNDS:
@@ -187,6 +195,7 @@ def quick_config(seed: int = 0, workers: int = 1, **overrides) -> ReproduceConfi
         frame_stride=40,
         adapter_epochs=1,
         value_epochs=1,
+        final_value_epochs=1,
         onpolicy_stride=40,
         members=2,
         baseline_epochs=2,
@@ -312,6 +321,7 @@ class TrainJob:
     base: str = ""
     collision_weight: float = 0.0
     within_state_weight: float = 0.0  # Q models: > 0 trains on whole states (QModel.grouped_losses)
+    init: str = ""  # a checkpoint folder under models the training starts from (a fine-tune)
     lr: float = 1e-3
     weights: tuple[float, ...] = PrincipleWeights.default_tuple()  # a*'s (adapters, policy baselines)
     folder: str = ""  # the checkpoint's folder under models (default: its name)
@@ -423,6 +433,7 @@ def run_train_job(job: TrainJob, models: str) -> str:
             device="cpu",
             resume=resume,
             within_state_weight=job.within_state_weight,
+            init=Path(models) / job.init if job.init else None,
         )
     else:
         snapshots = {e: Path(models) / f for e, f in job.snapshots}
@@ -496,16 +507,21 @@ def _missing_final(models: Path, cfg: ReproduceConfig) -> list[str]:
 
 def final_values(out: Path, cfg: ReproduceConfig, data: dict[str, Path], models: Path, say: Callable[[str], None]):
     """OUT/models/value-final, -e1, ...: the Q models the selection's ``+value=value-final``
-    candidates rank with, from scratch on the expert data and every on-policy round's (the last
-    round's Q data, in its order), trained on whole states with the within-state loss. Why: a
-    pointwise loss leaves the collision head unable to order a state's own candidates
+    candidates rank with: each of the last round's Q models trained on, on the expert data and
+    every on-policy round's (that round's Q data, in its order), on whole states with the
+    within-state loss. Why: a pointwise loss leaves the collision head unable to order a state's
+    own candidates, and the same loss from scratch for the rounds' epochs underfits the rest
     (docs/method.md); the rounds' Q models keep the loss they drove their rounds with."""
     if not _missing_final(models, cfg):
         return
     rounds = range(1, cfg.onpolicy_rounds + 1)
     dirs = tuple(str(data[b]) for b in cfg.bases)
     dirs += tuple(str(out / "data" / onpolicy_folder(r, b)) for r in rounds for b in cfg.bases)
-    jobs = value_jobs(cfg, FINAL_VALUE, dirs, within_state_weight=cfg.final_value_within_state_weight)
+    last = value_names(cfg, dagger_value(cfg.onpolicy_rounds))  # each seed's member starts from its own
+    jobs = [
+        replace(job, epochs=cfg.final_value_epochs, lr=cfg.final_value_lr, init=start)
+        for job, start in zip(value_jobs(cfg, FINAL_VALUE, dirs, cfg.final_value_within_state_weight), last)
+    ]
     _train(jobs, models, cfg, say, " on every round's data, on whole states")
 
 
