@@ -57,11 +57,9 @@ def test_selection_quality_of_a_perfect_and_an_inverted_q(monkeypatch):
     assert careful["mean_regret"] == 0 and careful["unsafe_pick_rate"] == 0
 
 
-def test_among_safe_candidates_a_noisy_collision_head_decides_the_ranking(monkeypatch):
-    """Four safe candidates whose true route returns are 1..4: a Q right about the route but
-    whose collision head falls by 0.1 per candidate (no candidate collides) ranks them exactly
-    backwards at collision weight 20 (totals 1, 0, -1, -2); without that term its ranking is
-    exact. The spreads say why: 20 x std(0, .1, .2, .3) = 2.236 against the route's 1.118."""
+def _noisy_collision_head(monkeypatch):
+    """One state, four safe candidates with true route returns 1..4; the predicted returns are
+    right but for a collision head that falls by 0.1 per candidate. Returns (predicted, data)."""
     true = np.array([[1, 0, 0, 0], [2, 0, 0, 0], [3, 0, 0, 0], [4, 0, 0, 0]], np.float32)
     predicted = true.copy()
     predicted[:, 2] = [0.0, -0.1, -0.2, -0.3]
@@ -76,6 +74,15 @@ def test_among_safe_candidates_a_noisy_collision_head_decides_the_ranking(monkey
         "state_features": np.zeros((1, 29), np.float32),
     }
     monkeypatch.setattr("mpa.method.diagnostics.load_counterfactual", lambda dirs: data)
+    return predicted, data
+
+
+def test_among_safe_candidates_a_noisy_collision_head_decides_the_ranking(monkeypatch):
+    """Four safe candidates whose true route returns are 1..4: a Q right about the route but
+    whose collision head falls by 0.1 per candidate (no candidate collides) ranks them exactly
+    backwards at collision weight 20 (totals 1, 0, -1, -2); without that term its ranking is
+    exact. The spreads say why: 20 x std(0, .1, .2, .3) = 2.236 against the route's 1.118."""
+    predicted, data = _noisy_collision_head(monkeypatch)
     out = selection_quality(ReturnsAsQ(predicted), ["x"], weights=(1, 1, 20, 1))
     safe = out["among_safe"]
     assert safe["states"] == 1 and out["mean_regret"] == 3.0  # picks route 1 where 4 was there
@@ -95,20 +102,7 @@ def test_a_collision_tolerance_ranks_the_safe_candidates_by_progress_and_can_pic
     first best is route 2, regret 2). And the price: in the first test's state 0, plan 1
     (route 9, collision -1) against plan 0 (route 5, safe): at D = 0.9 it pays 20 x 0.1 = 2 and
     wins (7 > 5); at D = 0.7 it pays 6 and loses (3 < 5)."""
-    true = np.array([[1, 0, 0, 0], [2, 0, 0, 0], [3, 0, 0, 0], [4, 0, 0, 0]], np.float32)
-    predicted = true.copy()
-    predicted[:, 2] = [0.0, -0.1, -0.2, -0.3]
-    plans = np.zeros((4, 6, 2), np.float32)
-    plans[:, 0, 0] = np.arange(4)
-    data = {
-        "state": np.zeros(4, int),
-        "plan": plans,
-        "returns": true,
-        "collided": np.zeros(4, bool),
-        "state_images": np.zeros((1, 6, 4, 4, 3), np.uint8),
-        "state_features": np.zeros((1, 29), np.float32),
-    }
-    monkeypatch.setattr("mpa.method.diagnostics.load_counterfactual", lambda dirs: data)
+    predicted, data = _noisy_collision_head(monkeypatch)
     w = (1, 1, 20, 1)
     wide = selection_quality(ReturnsAsQ(predicted), ["x"], weights=w, collision_tolerance=0.35)
     assert wide["mean_regret"] == 0

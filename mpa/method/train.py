@@ -169,16 +169,19 @@ def train_value(
     st = data["state"]
     feats, plans, returns = data["state_features"], data["plan"], data["returns"]
 
-    def make_batch(idx):
-        s = st[idx]
+    def batch_of(s, rows, **more):  # states s (their tokens, raster, ego) with the candidates rows
         return {
             "tokens": torch.as_tensor(tokens[s]),
             "bev": torch.as_tensor(bev[s].astype(np.float32)),
             "ego": torch.as_tensor(feats[s]),
-            "plan": torch.as_tensor(plans[idx]),
-            "returns": torch.as_tensor(returns[idx]),
+            "plan": torch.as_tensor(plans[rows]),
+            "returns": torch.as_tensor(returns[rows]),
+            **more,
             **({"collision_weight": torch.tensor(collision_weight)} if collision_weight else {}),
         }
+
+    def make_batch(idx):
+        return batch_of(st[idx], idx)
 
     extra = {
         "encoder": str(folder),
@@ -197,17 +200,8 @@ def train_value(
             rows = table[idx]
             mask = rows >= 0
             r = np.where(mask, rows, rows.max(1, keepdims=True))  # padding repeats a real row (masked out)
-            s = st[r[:, 0]]
-            return {
-                "tokens": torch.as_tensor(tokens[s]),
-                "bev": torch.as_tensor(bev[s].astype(np.float32)),
-                "ego": torch.as_tensor(feats[s]),
-                "plan": torch.as_tensor(plans[r]),
-                "returns": torch.as_tensor(returns[r]),
-                "mask": torch.as_tensor(mask),
-                "within_state_weight": torch.tensor(within_state_weight),
-                **({"collision_weight": torch.tensor(collision_weight)} if collision_weight else {}),
-            }
+            weight = torch.tensor(within_state_weight)
+            return batch_of(st[r[:, 0]], r, mask=torch.as_tensor(mask), within_state_weight=weight)
 
         per_batch = max(1, round(cfg.batch_size * len(table) / len(st)))  # states for ~batch_size transitions
         n, fit_cfg, batch_fn = len(table), replace(cfg, batch_size=per_batch), state_batch
