@@ -131,7 +131,7 @@ def test_a_run_goes_on_on_a_fresh_machine_from_its_committed_models(tmp_path):
     first, committed = tmp_path / "session1", tmp_path / "docs_results"
     reproduce(first, cfg, [], until="onpolicy")
     written = save_run(first, committed, frozen_difference)
-    assert written["models"] == ["adapter-ad-mlp", "value", "value-dagger", "value-dagger2"]
+    assert written["models"] == ["adapter-ad-mlp", "value", "value-dagger", "value-dagger2", "value-final"]
     assert written["data"] == ["ad-mlp", "onpolicy-ad-mlp", "onpolicy2-ad-mlp"]
     assert save_run(first, committed, frozen_difference)["models"] == []  # again: nothing new
     # the session stopped before round 2's Q model was committed
@@ -140,7 +140,7 @@ def test_a_run_goes_on_on_a_fresh_machine_from_its_committed_models(tmp_path):
     said = []
     on = replace(cfg, benchmark=replace(cfg.benchmark, committed=str(committed)))
     reproduce(second, on, [], until="onpolicy", say=said.append)
-    assert any("adapter-ad-mlp, value, value-dagger (trained in an earlier session)" in s for s in said)
+    assert any("adapter-ad-mlp, value, value-dagger, value-final (trained in an earlier session)" in s for s in said)
     assert not any(s.startswith("training") and "value-dagger," in s for s in said)  # not trained again
     # the data round 2's Q model trains on was made again (the expert data and both rounds),
     # the same as the first session's: same code, seed and models give the same data
@@ -157,7 +157,7 @@ def test_a_run_goes_on_on_a_fresh_machine_from_its_committed_models(tmp_path):
     # the selection's episodes are committed too: a session that stops before the choice is
     # written leaves its finished episodes, and the next one runs none of them again
     chosen = reproduce(third, on, [], until="selection")["selection"]
-    assert save_run(third, committed, frozen_difference)["validation"] == 6  # 6 candidates, 1 scene
+    assert save_run(third, committed, frozen_difference)["validation"] == 8  # 8 candidates, 1 scene
     (committed / RUN / "selection.json").unlink()
     fourth = tmp_path / "session4"
     again = reproduce(fourth, on, [], until="selection")["selection"]
