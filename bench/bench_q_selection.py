@@ -11,6 +11,7 @@ train-town scenes none of the models saw): unsafe-pick rate, regret, rank correl
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import typer
@@ -52,9 +53,13 @@ def main(
     torch.manual_seed(seed)
     results = {}
     for v in value:
-        single = load_model(v, "value", device="cpu")
         folders = [v] + [v.with_name(f"{v.name}-e{i}") for i in range(1, members)]
-        ensemble = [load_model(f, "value", device="cpu") for f in folders] if members > 1 else None
+        try:
+            single = load_model(v, "value", device="cpu")
+            ensemble = [load_model(f, "value", device="cpu") for f in folders] if members > 1 else None
+        except MPAError as exc:  # a missing or broken checkpoint (e.g. an ensemble member): exit 2
+            print(f"error: {exc}", file=sys.stderr)
+            raise SystemExit(2) from None
         for d in ctol:
             tag = f", ctol {d:g}" if d else ""
             results[f"{v}{tag}"] = selection_quality(single, data, weights=w, collision_tolerance=d)

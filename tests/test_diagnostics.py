@@ -144,3 +144,17 @@ def test_the_collision_heads_auc_counts_ties_half():
     # pairs (safe, unsafe): (0, 0) tie, (0, -1) right, twice over
     assert _auc(np.array([0.0, 0.0]), np.array([0.0, -1.0])) == 0.75
     assert _auc(np.array([-2.0]), np.array([-1.0, 0.0])) == 0.0
+
+
+def test_the_offline_check_names_a_missing_checkpoint_and_exits_2(tmp_path):
+    import typer
+    from typer.testing import CliRunner
+
+    from bench.bench_q_selection import main
+
+    app = typer.Typer()
+    app.command()(main)
+    missing = tmp_path / "value-x"
+    r = CliRunner().invoke(app, ["--data", str(tmp_path), "--value", str(missing), "--out", str(tmp_path / "o.json")])
+    assert r.exit_code == 2 and str(missing / "config.json") in r.output and "Traceback" not in r.output, r.output
+    assert not (tmp_path / "o.json").exists()
