@@ -36,6 +36,26 @@ BURN = "import time\nend = time.time() + {s}\nwhile time.time() < end:\n    pass
 DEMO = ("straight_lead", "intersection_left")
 
 
+def act_times(scene, agent: str, seeds: list[int], steps: int, models=(), clock=time.perf_counter) -> list[float]:
+    """``clock`` time of each of ``steps`` decisions (``act``) of ``agent`` driving the worlds
+    ``seeds`` of the scene loaded from folder ``scene``, each decision's plans then stepped."""
+    from mpa.registry import make_agent
+    from mpa.scene.io import load_scene
+    from mpa.sim.engine import Engine
+
+    engine = Engine(load_scene(scene))
+    state = engine.reset_worlds(seeds)
+    driver = make_agent(agent, seed=seeds[0], models=tuple(models))
+    driver.reset(engine, state, seeds=seeds)
+    times = []
+    for _ in range(steps):
+        t0 = clock()
+        decision = driver.act(engine, state)
+        times.append(clock() - t0)
+        state = engine.step_plans(state, decision.plan)[0]
+    return times
+
+
 def _decision_child(agent: str, batch: int, steps: int, seed: int) -> dict:
     """In this process: mean act() time per world-step over steps 2..steps."""
     from mpa.threads import configure
@@ -43,22 +63,9 @@ def _decision_child(agent: str, batch: int, steps: int, seed: int) -> dict:
     configure()
     import numpy as np
 
-    from mpa.registry import make_agent
     from mpa.scene.catalog import resolve_scene
-    from mpa.scene.io import load_scene
-    from mpa.sim.engine import Engine
 
-    engine = Engine(load_scene(resolve_scene(DEMO[0])))
-    seeds = [seed + i for i in range(batch)]
-    state = engine.reset_worlds(seeds)
-    driver = make_agent(agent, seed=seed)
-    driver.reset(engine, state, seeds=seeds)
-    times = []
-    for _ in range(steps):
-        t0 = time.perf_counter()
-        d = driver.act(engine, state)
-        times.append(time.perf_counter() - t0)
-        state, _ = engine.step_plans(state, d.plan)
+    times = act_times(resolve_scene(DEMO[0]), agent, [seed + i for i in range(batch)], steps)
     per_world = float(np.mean(times[2:])) / batch
     return {"agent": agent, "batch": batch, "ms_per_world_step": 1e3 * per_world}
 

@@ -29,25 +29,13 @@ def main(
     from mpa.threads import configure
 
     configure(1)  # before torch loads
-    from mpa.registry import make_agent
-    from mpa.scene.io import load_scene
-    from mpa.sim.engine import Engine
+    from bench.bench_eval import act_times
     from mpa.storage.atomic import write_text
 
     rows = []
     for name in agent:
         for b in batch:
-            engine = Engine(load_scene(scene))
-            seeds = list(range(seed, seed + b))
-            state = engine.reset_worlds(seeds)
-            driver = make_agent(name, seed=seed, models=tuple(models))
-            driver.reset(engine, state, seeds=seeds)
-            times = []
-            for _ in range(steps):
-                t0 = time.process_time()
-                decision = driver.act(engine, state)
-                times.append(time.process_time() - t0)
-                state = engine.step_plans(state, decision.plan)[0]
+            times = act_times(scene, name, list(range(seed, seed + b)), steps, models, clock=time.process_time)
             row = {"agent": name, "batch": b, "cpu_s_per_world_step": sum(times[1:]) / (len(times) - 1) / b}
             rows.append(row)
             print(json.dumps(row))
