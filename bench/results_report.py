@@ -91,9 +91,12 @@ def rebuild(results: Path = RESULTS) -> list[Path]:
         rows = read_committed(csv_path)
         if not rows:
             continue
-        runs = {r["models_sha256"] for r in rows}
-        if len(runs) > 1:  # one table is one run's checkpoints
-            raise SystemExit(f"{csv_path}: episodes of {len(runs)} runs (models_sha256 {sorted(runs)}); keep one")
+        runs: dict[str, set[str]] = {}
+        for r in rows:
+            runs.setdefault(r["agent"], set()).add(r["models_sha256"])
+        mixed = {a: sorted(f) for a, f in runs.items() if len(f) > 1}
+        if mixed:  # one table row is one agent's checkpoints
+            raise SystemExit(f"{csv_path}: an agent's episodes of several runs (models_sha256 {mixed}); keep one")
         part = csv_path.stem
         present = list(dict.fromkeys(r["agent"] for r in rows))
         order = PRESETS[part]["agents"]() if part in PRESETS else []

@@ -3,6 +3,8 @@ shape against the model built from the config (a clear error naming the file and
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import torch
@@ -134,6 +136,21 @@ def read_checkpoint_config(cfg_path: Path, kind: str, cfg_cls: type, check=None,
     return cfg
 
 
+_RECORDERS: list[list[Path]] = []  # the open recording_loads() lists
+
+
+@contextmanager
+def recording_loads() -> Iterator[list[Path]]:
+    """A list that gains every checkpoint folder :func:`load_checkpoint` loads inside the block
+    (resolved), so that a caller can tell which checkpoints an agent is made of."""
+    folders: list[Path] = []
+    _RECORDERS.append(folders)
+    try:
+        yield folders
+    finally:
+        _RECORDERS.remove(folders)
+
+
 def load_checkpoint(
     folder: str | Path,
     kind: str,
@@ -153,4 +170,7 @@ def load_checkpoint(
         if not p.is_file():
             raise FormatError(p, None, f"missing file of the {kind} checkpoint")
     cfg = read_checkpoint_config(cfg_path, kind, cfg_cls, check, rebuild)
-    return build_and_load(build, cfg, cfg_path, weights, label(cfg) if label else kind, device)
+    model = build_and_load(build, cfg, cfg_path, weights, label(cfg) if label else kind, device)
+    for folders in _RECORDERS:
+        folders.append(folder.resolve())
+    return model

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from mpa.errors import FormatError
-from mpa.evaluation.committed import import_committed, models_fingerprint, read_committed
+from mpa.evaluation.committed import agent_fingerprint, import_committed, read_committed
 from mpa.evaluation.run import evaluate, plan_jobs
 from mpa.evaluation.tables import summarize, write_tables
 from mpa.resources import assets_dir
@@ -30,30 +30,35 @@ def _run(out, seeds, committed=None, max_steps=30):
     return rows, said
 
 
-def test_fingerprint_follows_the_checkpoint_bytes_not_the_folders(tmp_path, monkeypatch):
-    a, b = tmp_path / "a", tmp_path / "b"
-    for root in (a, b):
-        (root / "value").mkdir(parents=True)
-        (root / "value" / "model.safetensors").write_bytes(b"weights")
-        (root / "value" / "config.json").write_text("{}")
-    assert models_fingerprint((str(a),)) == models_fingerprint((str(b),)) != models_fingerprint()
-    (b / "value" / "model.safetensors").write_bytes(b"retrained")
-    assert models_fingerprint((str(a),)) != models_fingerprint((str(b),))
-    # a shipped checkpoint changed: every run's fingerprint changes
+def test_an_agents_fingerprint_is_the_checkpoints_it_loads(tmp_path, monkeypatch):
     fake = tmp_path / "assets"
-    shutil.copytree(assets_dir("policies").parent, fake)
+    shutil.copytree(assets_dir("policies"), fake / "policies")
+    shutil.copytree(assets_dir("mpa"), fake / "mpa")
     monkeypatch.setenv("MPA_ASSETS", str(fake))
-    same = models_fingerprint()
+    ltf, mpa_ltf = agent_fingerprint("ltf"), agent_fingerprint("mpa:ltf")
+    assert len({ltf, mpa_ltf, agent_fingerprint("vad"), agent_fingerprint("route-follower")}) == 4
+    # a model folder the agent does not load (a newly trained Q) leaves its fingerprint as it was
+    run = tmp_path / "run"
+    shutil.copytree(fake / "mpa" / "value", run / "value-final")
+    assert agent_fingerprint("mpa:ltf", (str(run),)) == mpa_ltf
+    final = agent_fingerprint("mpa:ltf+value=value-final", (str(run),))
+    assert final != mpa_ltf  # the same bytes under another name: the folder's name is hashed too
+    assert final != agent_fingerprint("mpa:ltf+value=value-dagger")
+    # the same checkpoints elsewhere on disk give the same fingerprint; changed bytes another
+    moved = tmp_path / "elsewhere"
+    shutil.copytree(run, moved)
+    assert agent_fingerprint("mpa:ltf+value=value-final", (str(moved),)) == final
     config = fake / "policies" / "ltf" / "config.json"
-    config.write_text(config.read_text() + " ")
-    assert models_fingerprint() != same
+    config.write_text(config.read_text() + " ")  # the base policy that both agents load
+    assert agent_fingerprint("ltf") != ltf and agent_fingerprint("mpa:ltf") != mpa_ltf
+    assert agent_fingerprint("vad") == agent_fingerprint("vad")
 
 
 def test_a_later_session_runs_only_what_the_committed_csv_lacks(tmp_path):
     first, _ = _run(tmp_path / "s1", [0, 1])
     csv = tmp_path / "s1" / "episodes.csv"
     rows = read_committed(csv)
-    assert {r["seed"] for r in rows} == {0, 1} and all(r["models_sha256"] == models_fingerprint() for r in rows)
+    assert {r["seed"] for r in rows} == {0, 1} and all(r["models_sha256"] == agent_fingerprint(AGENT[0]) for r in rows)
     assert all(r["code"] for r in rows)  # the commit each episode ran on
     # a fresh folder (the next session): the two committed episodes are not run again, seed 2 is
     again, said = _run(tmp_path / "s2", [0, 1, 2], committed=csv)
@@ -74,11 +79,12 @@ def test_a_later_session_runs_only_what_the_committed_csv_lacks(tmp_path):
 def test_rows_of_other_checkpoints_or_settings_are_not_taken(tmp_path):
     _run(tmp_path / "s1", [0])
     csv = tmp_path / "s1" / "episodes.csv"
-    jobs = plan_jobs(AGENT, SCENES, [0], 30, (), "0" * 16)  # a run with other checkpoints
-    report = import_committed(tmp_path / "s2", jobs, csv, "0" * 16)
+    jobs = plan_jobs(AGENT, SCENES, [0], 30, (), {AGENT[0]: "0" * 16})  # a run with other checkpoints
+    report = import_committed(tmp_path / "s2", jobs, csv)
     assert report == {"imported": 0, "other_checkpoints": 1, "not_in_run": 0}
-    jobs = plan_jobs(AGENT, SCENES, [0], 31, (), models_fingerprint())  # another step limit: another run
-    assert import_committed(tmp_path / "s3", jobs, csv, models_fingerprint())["not_in_run"] == 1
+    mine = {AGENT[0]: agent_fingerprint(AGENT[0])}
+    jobs = plan_jobs(AGENT, SCENES, [0], 31, (), mine)  # another step limit: another run
+    assert import_committed(tmp_path / "s3", jobs, csv)["not_in_run"] == 1
     assert not (tmp_path / "s2" / "episodes").exists() and not (tmp_path / "s3" / "episodes").exists()
     # an episode folder of this run made with other checkpoints is refused on resume
     metrics = tmp_path / "s1" / "episodes" / "route-follower" / "straight_lead" / "seed0" / "metrics.json"
@@ -102,9 +108,9 @@ def test_bad_committed_files_name_the_file_line_and_column(tmp_path):
     with pytest.raises(FormatError, match="line 2, hdscore"):
         read_committed(bad)
     bad.write_text(good + good.splitlines()[1] + "\n")  # the same episode twice
-    jobs = plan_jobs(AGENT, SCENES, [0], 30, (), models_fingerprint())
+    jobs = plan_jobs(AGENT, SCENES, [0], 30, (), {AGENT[0]: agent_fingerprint(AGENT[0])})
     with pytest.raises(FormatError, match="twice"):
-        import_committed(tmp_path / "s2", jobs, bad, models_fingerprint())
+        import_committed(tmp_path / "s2", jobs, bad)
     demo = str(resolve_scene("straight_lead").parent)
     cmd = [sys.executable, "-m", "mpa.cli", "eval", "--agents", "route-follower", "--scenes", demo]
     proc = subprocess.run(
@@ -132,7 +138,80 @@ def test_the_report_commits_episodes_and_rebuilds_the_tables_from_them(tmp_path)
     _run(tmp_path / "one", [0, 1, 2])
     assert table == (tmp_path / "one" / "tables.md").read_text()  # the table of one session's run
     # episodes of other checkpoints replace, not join, the committed run
-    rows = (tmp_path / "later" / "main" / "episodes.csv").read_text().replace(models_fingerprint(), "e" * 16)
+    rows = (tmp_path / "later" / "main" / "episodes.csv").read_text().replace(agent_fingerprint(AGENT[0]), "e" * 16)
     (tmp_path / "later" / "main" / "episodes.csv").write_text(rows)
     commit_episodes(tmp_path / "later", results)
     assert [(r["seed"], r["models_sha256"]) for r in read_committed(csv)] == [(2, "e" * 16)]
+
+
+def row(agent, seed, fingerprint):
+    metrics = dict.fromkeys(("rc", "nc", "dac", "ttc", "com", "hdscore"), 50.0)
+    return {"agent": agent, "scene": "s", "split": "validation", "seed": seed, "steps": 5, "termination": "",
+            "max_steps": 200, "models_sha256": fingerprint, "code": "c", **metrics}  # fmt: skip
+
+
+def test_a_merge_replaces_only_the_retrained_agents_rows(tmp_path):
+    from mpa.evaluation.committed import merge_committed
+
+    csv = tmp_path / "validation.csv"
+    merge_committed([row("a", 0, "1" * 16), row("a", 1, "1" * 16), row("b", 0, "2" * 16)], csv)
+    # a later session: b retrained (another fingerprint), c new, a not run at all
+    merge_committed([row("b", 1, "3" * 16), row("c", 0, "4" * 16)], csv)
+    got = sorted((r["agent"], r["seed"], r["models_sha256"][0]) for r in read_committed(csv))
+    assert got == [("a", 0, "1"), ("a", 1, "1"), ("b", 1, "3"), ("c", 0, "4")]
+    assert merge_committed([], csv) == 0 and len(read_committed(csv)) == 4
+
+
+def _old_run_wide_fingerprint(models):
+    """The fingerprint episodes recorded before the per-agent one (the definition as it was)."""
+    import hashlib
+
+    from mpa.provenance import sha256_file
+
+    roots = [(f"assets/{kind}", assets_dir(kind)) for kind in ("policies", "mpa")]
+    roots += [(f"models{i}", m) for i, m in enumerate(models)]
+    h = hashlib.sha256()
+    for role, root in roots:
+        for f in sorted(p for p in root.glob("*/*") if p.name in ("model.safetensors", "config.json")):
+            h.update(f"{role}/{f.parent.name}/{f.name} {sha256_file(f)}\n".encode())
+    return h.hexdigest()[:16]
+
+
+def test_the_migration_keeps_only_rows_whose_checkpoints_are_proven_unchanged(tmp_path, monkeypatch):
+    from bench.migrate_fingerprints import migrate
+    from mpa.evaluation.tables import episodes_csv
+
+    fake, run = tmp_path / "assets", tmp_path / "run"
+    shutil.copytree(assets_dir("policies"), fake / "policies")
+    (fake / "mpa").mkdir()
+    for name in ("adapter-ltf", "adapter-ltf-e1", "value"):
+        shutil.copytree(assets_dir("mpa") / name, run / name)
+    monkeypatch.setenv("MPA_ASSETS", str(fake))
+    before = _old_run_wide_fingerprint([run])  # episodes of the first stage
+    shutil.copytree(run / "value", run / "value-final")  # a model trained later
+    after = _old_run_wide_fingerprint([run])
+    final = "mpa:ltf+value=value-final"
+    rows = [row("mpa:ltf", 0, before), row(final, 0, after), row(final, 1, before), row("ltf", 0, "0" * 16)]
+    csv = tmp_path / "validation.csv"
+    csv.write_text(episodes_csv(rows))
+    got, report = migrate(csv, run)
+    mine = {a: agent_fingerprint(a, (str(run),)) for a in ("mpa:ltf", final)}
+    # value-final cannot have been loaded by an episode made before it existed: that row stays
+    by_row = {(r["agent"], r["seed"]): r["models_sha256"] for r in got}
+    assert by_row == {
+        ("mpa:ltf", 0): mine["mpa:ltf"],
+        (final, 0): mine[final],
+        (final, 1): before,
+        ("ltf", 0): "0" * 16,
+    }
+    assert (report["migrated"], report["unproven"]) == (2, 2)
+    # a checkpoint changed since: no subset of today's files gives the old fingerprint
+    config = run / "adapter-ltf-e1" / "config.json"
+    config.write_text(config.read_text() + " ")
+    assert migrate(csv, run)[1]["migrated"] == 0
+    proc = subprocess.run(
+        [sys.executable, "-m", "bench.migrate_fingerprints", "--csv", str(csv), "--models", str(run), "--to", str(csv)],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 2 and "new file" in proc.stderr and csv.read_text() == episodes_csv(rows)

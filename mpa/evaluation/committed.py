@@ -13,10 +13,12 @@ the rest. A row made with other checkpoints is not an episode of this run and is
 episodes have no record, frames or HUGSIM files: the tables, which read only metrics, are the
 same as from a run in one session.
 
-The checkpoint fingerprint (:func:`models_fingerprint`) is the sha256 over every checkpoint file
-(``model.safetensors``, ``config.json``) in ``assets/policies``, ``assets/mpa`` and the run's
-model folders, each under its role and name. Code changes are not part of it (the commit is
-recorded per row, and the report lists the commits its rows came from)."""
+The checkpoint fingerprint (:func:`agent_fingerprint`) is an agent's own: the sha256 over the
+files (``model.safetensors``, ``config.json``) of the checkpoints that building the agent loads,
+each under its folder's name. Training or adding another model leaves the episodes of the agents
+that do not load it valid; retraining one a row's agent loads makes that row another run's. Code
+changes are not part of it (the commit is recorded per row, and the report lists the commits its
+rows came from)."""
 
 from __future__ import annotations
 
@@ -31,20 +33,29 @@ CHECKPOINT_FILES = ("model.safetensors", "config.json")
 KEY_COLUMNS = ("agent", "scene", "seed", "max_steps", "models_sha256")
 
 
-def models_fingerprint(models: tuple[str, ...] = ()) -> str:
-    """16 hex digits: the checkpoints every agent of a run can load (shipped and ``models``)."""
+def checkpoint_fingerprint(folders: list[Path]) -> str:
+    """16 hex digits: the sha256 over the checkpoint files of ``folders``, each under its
+    folder's name (so the same checkpoints give the same fingerprint on any machine)."""
     from mpa.provenance import sha256_file
-    from mpa.resources import assets_dir
 
-    roots = [(f"assets/{kind}", assets_dir(kind)) for kind in ("policies", "mpa")]
-    roots += [(f"models{i}", Path(m)) for i, m in enumerate(models)]
-    h = hashlib.sha256()
-    for role, root in roots:
-        if not root.is_dir():
-            continue
-        for f in sorted(p for p in root.glob("*/*") if p.name in CHECKPOINT_FILES and p.is_file()):
-            h.update(f"{role}/{f.parent.name}/{f.name} {sha256_file(f)}\n".encode())
-    return h.hexdigest()[:16]
+    lines = {
+        f"{Path(d).name}/{f.name} {sha256_file(f)}"
+        for d in folders
+        for f in (Path(d) / n for n in CHECKPOINT_FILES)
+        if f.is_file()
+    }
+    return hashlib.sha256("".join(f"{line}\n" for line in sorted(lines)).encode()).hexdigest()[:16]
+
+
+def agent_fingerprint(agent: str, models: tuple[str, ...] = ()) -> str:
+    """16 hex digits: the checkpoints that building ``agent`` loads (``models`` searched before
+    the shipped assets, as the evaluation does)."""
+    from mpa.registry import make_agent
+    from mpa.weights import recording_loads
+
+    with recording_loads() as folders:
+        make_agent(agent, models=tuple(models))
+    return checkpoint_fingerprint(folders)
 
 
 def read_committed(path: Path) -> list[dict]:
@@ -112,9 +123,10 @@ def finished_rows(folder: Path) -> list[dict]:
     return rows
 
 
-def import_committed(out: Path, jobs: list, committed: Path, fingerprint: str) -> dict:
-    """Write metrics.json for every job without one that a committed row finishes; returns
-    {"imported", "other_checkpoints", "not_in_run"} row counts."""
+def import_committed(out: Path, jobs: list, committed: Path) -> dict:
+    """Write metrics.json for every job without one that a committed row of the same checkpoints
+    (the job's ``models_sha256``) finishes; returns {"imported", "other_checkpoints",
+    "not_in_run"} row counts."""
     import json
 
     from mpa.episodes.writer import METRICS_JSON
@@ -122,27 +134,25 @@ def import_committed(out: Path, jobs: list, committed: Path, fingerprint: str) -
     from mpa.storage.atomic import write_text
 
     rows = read_committed(committed)
-    by_key = {}
+    by_key: dict[tuple, list[dict]] = {}
     for r in rows:
         key = (r["agent"], r["scene"], r["seed"], r["max_steps"])
-        if key in by_key and by_key[key]["models_sha256"] == r["models_sha256"]:
+        if any(o["models_sha256"] == r["models_sha256"] for o in by_key.get(key, [])):
             raise FormatError(committed, "rows", f"episode {key[:3]} is listed twice")
-        if r["models_sha256"] == fingerprint or key not in by_key:
-            by_key[key] = r
+        by_key.setdefault(key, []).append(r)
     report = {"imported": 0, "other_checkpoints": 0, "not_in_run": len(rows)}
     for job in jobs:
-        r = by_key.get((job.agent, job.scene, job.seed, job.max_steps))
-        if r is None:
-            continue
-        report["not_in_run"] -= 1
-        if r["models_sha256"] != fingerprint:
-            report["other_checkpoints"] += 1
+        listed = by_key.get((job.agent, job.scene, job.seed, job.max_steps), [])
+        report["not_in_run"] -= len(listed)
+        same = [r for r in listed if r["models_sha256"] == job.models_sha256]
+        report["other_checkpoints"] += len(listed) - len(same)
+        if not same:
             continue
         target = episode_dir(Path(out), job) / METRICS_JSON
         if target.is_file():
             continue
         target.parent.mkdir(parents=True, exist_ok=True)
-        row = {**r, "split": job.split, "path": job.path, "models": list(job.models)}
+        row = {**same[0], "split": job.split, "path": job.path, "models": list(job.models)}
         write_text(target, json.dumps({**row, "imported_from": str(committed)}, indent=1))
         report["imported"] += 1
     return report
@@ -150,19 +160,22 @@ def import_committed(out: Path, jobs: list, committed: Path, fingerprint: str) -
 
 def merge_committed(new: list[dict], dst: Path) -> int:
     """DST (a committed episodes CSV) rewritten with the episodes ``new`` and those DST already
-    holds of the same checkpoints that ``new`` lacks (an earlier session's share of the run);
-    rows of other checkpoints go (another run). Returns the rows written; without new rows
-    nothing is written (0)."""
+    holds that ``new`` lacks (an earlier session's share of the run), except an agent's rows made
+    with other checkpoints than that agent's rows in ``new`` (a retrained model: another run).
+    Returns the rows written; without new rows nothing is written (0)."""
     from mpa.evaluation.tables import episodes_csv
     from mpa.storage.atomic import write_text
 
     if not new:
         return 0
-    runs = {r["models_sha256"] for r in new}
+    runs: dict[str, set[str]] = {}
+    for r in new:
+        runs.setdefault(r["agent"], set()).add(r["models_sha256"])
     key = lambda r: (r["agent"], r["scene"], r["seed"], r["max_steps"])  # noqa: E731
     keys = {key(r) for r in new}
-    old = [r for r in (read_committed(dst) if Path(dst).is_file() else []) if r["models_sha256"] in runs]
-    rows = new + [r for r in old if key(r) not in keys]
+    old = read_committed(dst) if Path(dst).is_file() else []
+    kept = [r for r in old if key(r) not in keys and r["models_sha256"] in runs.get(r["agent"], {r["models_sha256"]})]
+    rows = new + kept
     Path(dst).parent.mkdir(parents=True, exist_ok=True)
     write_text(Path(dst), episodes_csv(rows))
     return len(rows)

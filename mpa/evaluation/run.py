@@ -41,7 +41,7 @@ class EvalJob:
     seed: int
     max_steps: int = 200
     models: tuple[str, ...] = ()  # checkpoint folders searched before assets/ (scaling studies)
-    models_sha256: str = ""  # the fingerprint of every checkpoint the run can load (mpa.evaluation.committed)
+    models_sha256: str = ""  # the fingerprint of the checkpoints the agent loads (mpa.evaluation.committed)
 
 
 def safe_agent_dir(agent: str) -> str:
@@ -140,15 +140,18 @@ def _stored_row(path: Path, job: EvalJob) -> dict:
     return {**row, "split": job.split, "path": job.path}
 
 
-def check_agents(agents: list[str], models: tuple[str, ...] = ()) -> None:
-    """Every agent name resolves and its checkpoints load, before any episode runs."""
-    from mpa.registry import make_agent
+def check_agents(agents: list[str], models: tuple[str, ...] = ()) -> dict[str, str]:
+    """Every agent name resolves and its checkpoints load, before any episode runs; returns each
+    agent's checkpoint fingerprint (``mpa.evaluation.committed.agent_fingerprint``)."""
+    from mpa.evaluation.committed import agent_fingerprint
 
+    fingerprints = {}
     for a in agents:
         try:
-            make_agent(a, models=models)
+            fingerprints[a] = agent_fingerprint(a, models)
         except KeyError as exc:
             raise InputError(str(exc).strip("'\"")) from exc
+    return fingerprints
 
 
 def plan_jobs(
@@ -157,11 +160,13 @@ def plan_jobs(
     seeds: list[int],
     max_steps: int,
     models: tuple = (),
-    fingerprint: str = "",
+    fingerprints: dict[str, str] | None = None,
 ) -> list[EvalJob]:
+    """Every (agent, scene, seed) job; ``fingerprints``: agent -> its checkpoints' fingerprint."""
     models = tuple(str(m) for m in models)
+    fingerprints = fingerprints or {}
     return [
-        EvalJob(a, sid, path, split, s, max_steps, models, fingerprint)
+        EvalJob(a, sid, path, split, s, max_steps, models, fingerprints.get(a, ""))
         for a in agents
         for sid, path, split in scenes
         for s in seeds
@@ -195,7 +200,7 @@ def evaluate(
         check_name(a, "agent name")
     for sid, _path, _split in scenes:
         check_name(sid, "scene id")
-    check_agents(agents, tuple(str(m) for m in models))
+    fingerprints = check_agents(agents, tuple(str(m) for m in models))
     if committed is not None:
         from mpa.evaluation.committed import read_committed
 
@@ -226,12 +231,11 @@ def evaluate(
             }
         ),
     )
-    from mpa.evaluation.committed import import_committed, models_fingerprint
+    from mpa.evaluation.committed import import_committed
 
-    fingerprint = models_fingerprint(tuple(str(m) for m in models))
-    jobs = plan_jobs(agents, scenes, seeds, max_steps, models, fingerprint)
+    jobs = plan_jobs(agents, scenes, seeds, max_steps, models, fingerprints)
     if committed is not None:
-        report = import_committed(out, jobs, Path(committed), fingerprint)
+        report = import_committed(out, jobs, Path(committed))
         if say:
             say(
                 f"{report['imported']} episodes from {committed}; {report['other_checkpoints']} made with other "

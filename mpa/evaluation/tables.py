@@ -37,7 +37,7 @@ EPISODE_COLUMNS = (
     "termination",
     *METRICS,
     "max_steps",
-    "models_sha256",  # the checkpoints (mpa.evaluation.committed.models_fingerprint)
+    "models_sha256",  # the checkpoints (mpa.evaluation.committed.agent_fingerprint)
     "code",  # the commit the episode ran on ("-dirty": with uncommitted changes)
 )
 
