@@ -219,3 +219,43 @@ def test_the_commit_command_refuses_a_folder_that_is_no_run(tmp_path):
     )
     assert proc.returncode == 2 and "no reproduce.json" in proc.stderr and "Traceback" not in proc.stderr
     assert not (tmp_path / "c").exists()
+
+
+def test_a_training_longer_than_a_session_goes_on_from_its_committed_state(tmp_path):
+    """A checkpoint still training at commit time leaves its training state in the committed
+    run; a fresh machine's run takes it back (where it has no state of its own) and goes on
+    from that epoch; once the checkpoint is committed, its state goes from the committed run."""
+    from mpa.evaluation.run_state import restore_run
+
+    out, committed, said = tmp_path / "out", tmp_path / "docs_results", []
+    (out / "models" / "epochs-70").mkdir(parents=True)
+    (out / "reproduce.json").write_text("{}")
+    state = out / "models" / "epochs-70" / ".bc-safe.training.safetensors"
+    kept = committed / RUN / "models" / "epochs-70" / state.name
+    state.write_bytes(b"after epoch 5")
+
+    def commit():
+        return save_run(out, committed, lambda a, b: "", say=said.append)["training_states"]
+
+    assert commit() == ["epochs-70/bc-safe"] and kept.read_bytes() == b"after epoch 5"
+    assert commit() == []  # nothing further on
+    state.write_bytes(b"after epoch 9")
+    assert commit() == ["epochs-70/bc-safe"] and kept.read_bytes() == b"after epoch 9"
+    fresh = tmp_path / "fresh"
+    restore_run(fresh, committed, [], said.append)
+    assert (fresh / "models" / "epochs-70" / state.name).read_bytes() == b"after epoch 9"
+    (fresh / "models" / "epochs-70" / state.name).write_bytes(b"after epoch 10")  # its own, further on
+    restore_run(fresh, committed, [], said.append)
+    assert (fresh / "models" / "epochs-70" / state.name).read_bytes() == b"after epoch 10"
+    # the training ends: the checkpoint is committed and its state leaves the committed run
+    done = out / "models" / "epochs-70" / "bc-safe"
+    done.mkdir()
+    (done / "config.json").write_text(json.dumps({"training": {"provenance": {"seed": 0}}}))
+    (done / "model.safetensors").write_bytes(b"weights")
+    state.unlink()
+    commit()
+    assert not kept.exists() and (committed / RUN / "models" / "epochs-70" / "bc-safe" / "model.safetensors").is_file()
+    later = tmp_path / "later"
+    restore_run(later, committed, [], said.append)
+    assert (later / "models" / "epochs-70" / "bc-safe" / "model.safetensors").read_bytes() == b"weights"
+    assert not (later / "models" / "epochs-70" / state.name).exists()

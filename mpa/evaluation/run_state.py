@@ -9,6 +9,9 @@ committed, is small:
     COMMITTED/run/data/FOLDER.json   every dataset's content fingerprint, as the models trained on it
     COMMITTED/run/models/epochs-E/NAME/  the baselines' checkpoints after E epochs (the budget and
                                      the snapshots the validation chooses among)
+    COMMITTED/run/models/[epochs-E/].NAME.training.safetensors  the training state of a checkpoint
+                                     still training (``mpa.training.state``): a training longer than a
+                                     session goes on from its last finished epoch
     COMMITTED/run/selection.json     the frozen choice, once made (baseline_selection.json: the
                                      baselines' epochs)
     COMMITTED/validation.csv         the selection's finished validation episodes
@@ -104,7 +107,10 @@ def save_run(
         "models": _save_checkpoints(out / "models", run / "models"),
         "snapshots": {d.name: _save_checkpoints(d, run / "models" / d.name) for d in _snapshot_folders(out / "models")},
         "data": _save_fingerprints(out / "data", run / "data", say),
+        "training_states": _save_states(out / "models", run / "models"),
     }
+    for d in _snapshot_folders(out / "models"):
+        written["training_states"] += [f"{d.name}/{n}" for n in _save_states(d, run / "models" / d.name)]
     for name in ("reproduce.json", *CHOICES):
         if (out / name).is_file():
             write_text(run / name, (out / name).read_text())
@@ -165,6 +171,58 @@ def _save_checkpoints(src: Path, dst: Path) -> list[str]:
     return copied
 
 
+STATE_SUFFIX = ".training.safetensors"  # mpa.training.state.state_file: .NAME.training.safetensors
+
+
+def _states(folder: Path) -> dict[str, Path]:
+    """checkpoint name -> its training state file in ``folder`` (names checked: they become paths)."""
+    found = {}
+    for p in sorted(Path(folder).glob(f".*{STATE_SUFFIX}")) if Path(folder).is_dir() else []:
+        name = p.name[1 : -len(STATE_SUFFIX)]
+        check_name(name, "checkpoint name of a training state", folder)
+        found[name] = p
+    return found
+
+
+def _save_states(src: Path, dst: Path) -> list[str]:
+    """The training state of every checkpoint still training in ``src`` into ``dst`` (replacing
+    the one an earlier commit wrote there: this one is further on); a committed state whose
+    checkpoint is committed now is removed (it has served). Returns the names copied."""
+    from mpa.storage.atomic import write_bytes
+
+    copied = []
+    for name, state in _states(src).items():
+        if finished_checkpoint(src / name):
+            continue  # finished after the last epoch's state was written
+        target = dst / state.name
+        data = state.read_bytes()
+        if not target.is_file() or target.read_bytes() != data:
+            dst.mkdir(parents=True, exist_ok=True)
+            write_bytes(target, data)
+            copied.append(name)
+    for name, state in _states(dst).items():
+        if finished_checkpoint(dst / name):
+            state.unlink()
+    return copied
+
+
+def _restore_states(src: Path, dst: Path, say: Callable[[str], None]) -> list[str]:
+    """The committed training state of every checkpoint that ``dst`` has neither finished nor
+    begun (no state of its own), copied there: its training goes on from that epoch."""
+    from mpa.storage.atomic import write_bytes
+
+    copied = []
+    for name, state in _states(src).items():
+        if finished_checkpoint(dst / name) or (dst / state.name).is_file():
+            continue
+        dst.mkdir(parents=True, exist_ok=True)
+        write_bytes(dst / state.name, state.read_bytes())
+        copied.append(name)
+    if copied:
+        say(f"from {src}: the training states of {', '.join(copied)} (trained for part of their epochs)")
+    return copied
+
+
 def _save_fingerprints(src: Path, dst: Path, say: Callable[[str], None]) -> list[str]:
     """DST/FOLDER.json: the content fingerprint of every finished dataset SRC/FOLDER that DST
     lacks (the first one stays: the data earlier models trained on); returns the folders."""
@@ -220,9 +278,11 @@ def restore_run(out: Path, committed: Path, names: list[str], say: Callable[[str
 
     run = Path(committed) / RUN
     copied = restore_checkpoints(run / "models", Path(out) / "models", names, say)
+    _restore_states(run / "models", Path(out) / "models", say)
     for folder in _snapshot_folders(run / "models"):
         got = restore_checkpoints(folder, Path(out) / "models" / folder.name, None, say)
         copied += [f"{folder.name}/{n}" for n in got]
+        _restore_states(folder, Path(out) / "models" / folder.name, say)
     for name in CHOICES:
         if (run / name).is_file() and not (Path(out) / name).is_file():
             write_text(Path(out) / name, (run / name).read_text())
