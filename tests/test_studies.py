@@ -209,9 +209,11 @@ def test_a_study_goes_on_from_its_committed_checkpoints_and_episodes(tmp_path):
     assert json.loads((root / "regenerated.json").read_text())["T2"]["same"] is True
     old = first / "benchmark" / "studies" / "steps" / "models" / "value-T2" / "model.safetensors"
     assert (root / "models" / "value-T2" / "model.safetensors").read_bytes() == old.read_bytes()
-    # its fingerprint is another (a checkpoint trained again, if to the same weights, is not the
-    # one the committed episodes ran with), so both episodes run again, to the same numbers
-    assert any("0 episodes from" in m and "2 made with other checkpoints" in m for m in said)
+    # the T=2 agent's fingerprint is another (a checkpoint trained again, if to the same weights,
+    # is not the one the committed episode ran with): that episode runs again, to the same
+    # numbers; the T=1 agent loads only committed checkpoints, and its episode is taken
+    assert any("1 episodes from" in m and "1 made with other checkpoints" in m for m in said)
+    assert len(list((root / "eval").rglob("record.json"))) == 1
     assert again["splits"] == result["splits"]
     # committed again: a session with every checkpoint committed needs no data and runs nothing
     written = save_run(second, committed, frozen_difference, say=lambda _m: None)["studies"]["steps"]
