@@ -102,9 +102,26 @@ def rebuild(results: Path = RESULTS) -> list[Path]:
         order = PRESETS[part]["agents"]() if part in PRESETS else []
         agents = [a for a in order if a in present] + [a for a in present if a not in order]
         write_tables(results / part, rows, agents)
+        selection = results / "run" / "selection.json"
+        if part == "validation" and selection.is_file():  # the choice's evidence, with intervals
+            write_selection(results / part, rows, selection)
         written.append(results / part)
     written += rebuild_studies(results)
     return written
+
+
+def write_selection(folder: Path, rows: list[dict], selection: Path) -> Path:
+    """FOLDER/selection.md: the frozen selection's candidates with intervals over scenes
+    (``mpa.evaluation.reproduce.selection_markdown``), the bases those of the committed run."""
+    from mpa.evaluation.reproduce import selection_markdown
+    from mpa.storage.atomic import write_text
+    from mpa.storage.jsonfile import read_json
+
+    chosen = read_json(selection, "selection", kind=dict)
+    run = read_json(selection.parent / "reproduce.json", "reproduce configuration", kind=dict)
+    path = folder / "selection.md"
+    write_text(path, selection_markdown(rows, chosen, tuple(run["bases"])))
+    return path
 
 
 def rebuild_studies(results: Path = RESULTS) -> list[Path]:

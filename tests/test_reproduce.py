@@ -405,3 +405,32 @@ def test_a_checkpoint_a_time_budget_stopped_early_is_trained_again(tmp_path, mon
     monkeypatch.setattr("mpa.method.train.train_value", lambda data, out, tcfg, **kw: seen.update(cfg=tcfg))
     run_train_job(TrainJob("value", "value-x", (str(tmp_path),), 1, 8, 0), str(models))
     assert seen["cfg"].max_minutes is None and seen["cfg"].epochs == 1
+
+
+def test_the_selection_report_gives_means_over_bases_and_paired_differences():
+    """Hand-made episodes: per scene the bases' mean, then the mean over scenes; the paired
+    difference per scene; a scene that not every base drove is left out."""
+    import re
+
+    from mpa.evaluation.reproduce import selection_markdown
+
+    def ep(agent, scene, hd):
+        return {"agent": agent, "scene": scene, "split": "validation", "seed": 0, "hdscore": hd}
+
+    scores = {"": ([10, 20, 30], [30, 40, 50]), "+paper": ([0, 0, 0], [10, 20, 30])}
+    rows = [
+        ep(f"mpa:{b}{v}", f"s{i}", hd)
+        for v, per_base in scores.items()
+        for b, values in zip(("a", "b"), per_base)
+        for i, hd in enumerate(values)
+    ]
+    rows += [ep("mpa:a", "s9", 100.0), ep("mpa:a+paper", "s9", 100.0)]  # base b never drove s9
+    selection = {"chosen": "", "paper_chosen": "+paper", "candidates": {"(default)": {}, "+paper": {}}, "seeds": [0]}
+    text = selection_markdown(rows, selection, ("a", "b"))
+    default = next(line for line in text.splitlines() if line.startswith("| `(default)`"))
+    paper = next(line for line in text.splitlines() if line.startswith("| `+paper`"))
+    assert default.startswith("| `(default)` | 3 | 30.0 [") and paper.startswith("| `+paper` | 3 | 10.0 [")
+    # default - paper per scene: 15, 20, 25 -> +20.0, its interval inside [15, 25]
+    low, high = map(float, re.search(r"\+20\.0 \[([-+.\d]+), ([-+.\d]+)\]", default).groups())
+    assert 15 <= low <= 20 <= high <= 25
+    assert "-20.0 [" in paper and paper.endswith("| - |")

@@ -698,6 +698,58 @@ def select_baselines(out: Path, cfg: ReproduceConfig, models: Path, say: Callabl
     return result
 
 
+def selection_markdown(rows: list[dict], selection: dict, bases: tuple[str, ...]) -> str:
+    """The selection's evidence with intervals, from its validation episodes: per candidate, the
+    HDScore mean over the bases (each scene: the bases' mean over its seeds), its 95 % bootstrap
+    interval over scenes, and its paired difference to the chosen candidate and to the paper's
+    configuration row (scenes resampled together). Only scenes that every base drove count."""
+    import numpy as np
+
+    from mpa.evaluation.tables import bootstrap_interval, scene_means
+
+    split = selection.get("split", "validation")
+    per_option: dict[str, dict[str, float]] = {}
+    for v in selection["candidates"]:
+        option = "" if v == "(default)" else v
+        by_base = [
+            scene_means([r for r in rows if r["agent"] == f"mpa:{b}{option}" and r["split"] == split], "hdscore")
+            for b in bases
+        ]
+        common = set.intersection(*(set(m) for m in by_base)) if by_base else set()
+        per_option[v] = {s: float(np.mean([m[s] for m in by_base])) for s in common}
+
+    def key(v: str) -> str:
+        return v or "(default)"
+
+    def cell(values, sign: str = "+") -> str:
+        if not len(values):
+            return "-"
+        low, high = bootstrap_interval(values)
+        return f"{np.mean(values):{sign}.1f} [{low:{sign}.1f}, {high:{sign}.1f}]"
+
+    def paired(v: str, ref: str) -> str:
+        a, b = per_option[key(v)], per_option[key(ref)]
+        common = sorted(set(a) & set(b))
+        return "-" if v == ref else cell([a[s] - b[s] for s in common])
+
+    chosen, paper = selection["chosen"], selection.get("paper_chosen", "")
+    lines = [
+        f"Selection on the {split} split (HDScore; seeds {selection.get('seeds')}). Mean over the bases "
+        f"{', '.join(bases)}, 95 % bootstrap interval over scenes; differences paired over scenes.",
+        "",
+        f"Chosen: `{key(chosen)}`; the paper's configuration row: `{key(paper) if paper else '-'}`.",
+        "",
+        "| candidate | scenes | mean [95 % CI] | minus chosen | minus paper row |",
+        "|---|---|---|---|---|",
+    ]
+    for v, values in per_option.items():
+        option = "" if v == "(default)" else v
+        mean = cell(list(values.values()), sign="")
+        vs_paper = paired(option, paper) if paper else "-"
+        lines.append(f"| `{v}` | {len(values)} | {mean} | {paired(option, chosen)} | {vs_paper} |")
+    return "\n".join(lines) + "\n"
+
+
 def paper_choice(evidence: dict) -> str:
     """The paper configuration's row among the selection's candidates (the ``+paper`` ones, which
     differ by their Q model: first round, each on-policy round): the best validation mean, the
