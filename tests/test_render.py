@@ -158,3 +158,67 @@ def test_frames_rendered_together_equal_frames_rendered_alone():
             for field in ("rgb", "depth", "semantic", "alpha"):
                 assert np.array_equal(getattr(view, field), getattr(alone[name], field)), (name, field)
     assert any((v.depth > 0).any() for views in together for v in views.values())
+
+
+def _spread_cloud(rng, n=3000):
+    """Splats over a 160 m square, small to very large (some wider than a chunk), a cluster
+    around the origin where the cameras stand (in front of and behind their near plane)."""
+    far = np.column_stack([rng.uniform(-80, 80, (n, 2)), rng.uniform(-1, 8, n)])
+    close = rng.normal(0, 0.6, (n // 10, 3)) + [0, 0, 1.5]
+    means = np.vstack([far, close])
+    m = len(means)
+    scales = np.exp(rng.uniform(np.log(0.01), np.log(4.0), (m, 3)))
+    q = rng.normal(size=(m, 4))
+    return cloud_of(
+        means,
+        scales,
+        rng.uniform(0, 1, (m, 3)),
+        rng.uniform(0.02, 1.0, m),
+        rng.integers(0, 10, m),
+        q / np.linalg.norm(q, axis=1, keepdims=True),
+    )
+
+
+def _random_camera(rng, height=24, width=40):
+    from scipy.spatial.transform import Rotation
+
+    from mpa.render.cameras import Camera
+
+    R = Rotation.random(random_state=int(rng.integers(1 << 31))).as_matrix()
+    position = np.r_[rng.uniform(-20, 20, 2), rng.uniform(0, 3)]
+    f = width / 2 / np.tan(np.radians(rng.uniform(30, 120)) / 2)
+    return Camera("random", R, -R @ position, f, f * rng.uniform(0.8, 1.2), width / 2, height / 2, width, height)
+
+
+def test_chunk_culling_skips_only_splats_the_projection_culls_and_keeps_the_images():
+    """Every splat the full projection keeps lies in a chunk the cull keeps (random cameras of
+    any orientation, fields of view 30-120 degrees); rendering with and without the chunks
+    gives the same images, bit for bit, for those cameras and for the rig."""
+    from mpa.render import _raster_kernel as K
+    from mpa.render.culling import SplatChunks
+    from mpa.render.rasterizer import NEAR, packed_covariances
+
+    rng = np.random.default_rng(3)
+    cloud = _spread_cloud(rng)
+    cov = packed_covariances(cloud)
+    chunks = SplatChunks.build(cloud.means, cov)
+    n = len(cloud)
+    uv, depth, conic, radius = np.empty((n, 2)), np.empty(n), np.empty((n, 3)), np.empty(n, np.int64)
+    culled = 0
+    cameras = [_random_camera(rng) for _ in range(40)]
+    for cam in cameras:
+        view = (np.ascontiguousarray(cam.R), np.ascontiguousarray(cam.t), cam.fx, cam.fy, cam.cx, cam.cy)
+        K.project(cloud.means, cov, *view, cam.width, cam.height, NEAR, uv, depth, conic, radius)
+        kept = chunks.rows_in_view(*view, cam.width, cam.height, NEAR)
+        assert set(np.flatnonzero(radius > 0)) <= set(kept)
+        culled += n - len(kept)
+    assert culled > 0.3 * n * len(cameras)  # the test would pass with no culling at all otherwise
+    with_chunks, without = SplatRenderer(cloud), SplatRenderer(cloud, cull_chunks=False)
+    for a, b in zip(with_chunks.render_views([(cameras, None)])[0], without.render_views([(cameras, None)])[0]):
+        for field in ("rgb", "depth", "semantic", "alpha"):
+            assert np.array_equal(getattr(a, field), getattr(b, field))
+    dynamic = random_cloud(rng, 30)
+    poses = [(np.r_[rng.uniform(-30, 30, 2), rng.uniform(-np.pi, np.pi)], dynamic) for _ in range(4)]
+    for a, b in zip(with_chunks.render_rigs(poses, 24, 40), without.render_rigs(poses, 24, 40)):
+        for name in a:
+            assert np.array_equal(a[name].rgb, b[name].rgb) and np.array_equal(a[name].depth, b[name].depth)

@@ -87,6 +87,18 @@ def project(means, cov3d, R, t, fx, fy, cx, cy, width, height, near, uv, depth, 
 
 
 @njit(cache=True, parallel=True)
+def project_chunked(keep, chunk_of, means, cov3d, R, t, fx, fy, cx, cy, width, height, near, uv, depth, conic, radius):
+    """:func:`project` where the first ``len(chunk_of)`` gaussians (the static ones) are projected
+    only if their chunk is kept (``keep[chunk_of[i]]``); a skipped one gets radius 0."""
+    n_static = chunk_of.shape[0]
+    for i in prange(means.shape[0]):
+        radius[i] = 0
+        if i < n_static and not keep[chunk_of[i]]:
+            continue
+        _project_one(means, cov3d, R, t, fx, fy, cx, cy, width, height, near, i, uv, depth, conic, radius)
+
+
+@njit(cache=True, parallel=True)
 def gather_view(order, uv, depth, conic, radius, opacity, colors, semantic, rows, rows_sem, at):
     """Write the splats ``order`` (one camera's visible ones, in depth order) as rows
     ``at:at + len(order)`` of the (m, ROW) row table (u, v, conic a, b, c, opacity, radius, depth,

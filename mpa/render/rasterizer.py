@@ -59,11 +59,16 @@ class SplatRenderer:
     instead of concatenating the scene's ~10^5 static ones (a lock keeps one frame in the
     buffers at a time)."""
 
-    def __init__(self, static: GaussianCloud, background: np.ndarray = SKY_RGB):
+    def __init__(self, static: GaussianCloud, background: np.ndarray = SKY_RGB, cull_chunks: bool = True):
+        from mpa.render.culling import SplatChunks
+
         self.static = static
         self.background = np.asarray(background, float)
         self._n = len(static)
-        self._buffers = self._arrays(static, packed_covariances(static), 0)
+        cov = packed_covariances(static)
+        self._buffers = self._arrays(static, cov, 0)
+        # a camera projects only the static splats of the chunks it may see (same images)
+        self._chunks = SplatChunks.build(static.means, cov) if cull_chunks and self._n else None
         self._lock = threading.Lock()
         self._work = _Workspace()
 
@@ -113,7 +118,12 @@ class SplatRenderer:
             for cam in cams:
                 R = np.ascontiguousarray(cam.R, dtype=np.float64)
                 t = np.ascontiguousarray(cam.t, dtype=np.float64)
-                K.project(means, cov, R, t, cam.fx, cam.fy, cam.cx, cam.cy, w, h, NEAR, uv, depth, conic, radius)
+                view = (R, t, cam.fx, cam.fy, cam.cx, cam.cy, w, h, NEAR)
+                if self._chunks is None:
+                    K.project(means, cov, *view, uv, depth, conic, radius)
+                else:
+                    keep = self._chunks.visible_chunks(*view)
+                    K.project_chunked(keep, self._chunks.chunk_of, means, cov, *view, uv, depth, conic, radius)
                 visible = np.flatnonzero(radius > 0)
                 order = visible[np.argsort(depth[visible], kind="stable")]
                 # the projection arrays are reused by the next camera: gather this one's rows now
