@@ -225,3 +225,28 @@ def test_a_study_goes_on_from_its_committed_checkpoints_and_episodes(tmp_path):
     # a session with other settings is refused: the committed checkpoints were made with these
     with pytest.raises(InputError, match="field 'tail'"):
         session("s4", replace(cfg, committed=str(committed), tail=3))
+
+
+def test_a_study_point_trains_the_checkpoints_its_agents_load():
+    """The steps point trains its own Q model and adapter per training seed; with an ensemble
+    variant the point's agents load ENSEMBLE Q members (the same for every training seed), so
+    the point trains all of them; the modes point trains adapters only, and the samples study
+    nothing."""
+    from mpa.evaluation.studies import point_checkpoints
+
+    assert point_checkpoints("steps", "ltf", 5, "", (0, 1)) == [
+        ("value-T5", 0),
+        ("adapter-ltf-T5", 0),
+        ("value-T5-e1", 1),
+        ("adapter-ltf-T5-e1", 1),
+    ]
+    variant = "+ensemble=3+pessimism=1+value=value-final"
+    assert point_checkpoints("steps", "ltf", 5, variant, (0, 1)) == [
+        ("value-T5", 0),
+        ("adapter-ltf-T5", 0),
+        ("value-T5-e1", 1),
+        ("adapter-ltf-T5-e1", 1),
+        ("value-T5-e2", 2),
+    ]
+    assert point_checkpoints("modes", "vad", 4, variant, (0, 1)) == [("adapter-vad-N4", 0), ("adapter-vad-N4-e1", 1)]
+    assert point_checkpoints("samples", "vad", 20, variant, (0,)) == []

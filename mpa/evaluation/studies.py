@@ -212,11 +212,28 @@ def _point_data(study: str, root: Path, cfg: StudyConfig, v, say: Callable[[str]
     return [folder]
 
 
+def point_checkpoints(study: str, base: str, v, variant: str, training_seeds: tuple[int, ...]) -> list[tuple[str, int]]:
+    """(folder, member index) of every checkpoint the study trains for point ``v``: those its
+    agents load (one per training seed; with an ensemble ``variant``, all of the point's Q
+    members), each seed's Q model before its adapter. Member N trains with seed + N, as `mpa reproduce` trains its."""
+    from mpa.method.agent import MPAConfig
+
+    found: dict[str, int] = {}
+    for n in training_seeds:
+        agent = MPAConfig.parse(agent_for(study, base, v, variant, n))
+        if study == "steps":
+            own = agent.value_folders
+            for i, folder in enumerate(own):
+                found.setdefault(folder, i if len(own) > 1 else n)
+        if study in ("steps", "modes"):
+            found.setdefault(agent.adapter_folder, n)
+    return sorted(found.items(), key=lambda item: (item[1], not item[0].startswith("value-")))
+
+
 def prepare(study: str, root: Path, cfg: StudyConfig, progress: Callable[[str], None] | None = None) -> tuple:
     """Data and checkpoints of the study's points (skipping finished ones: a point whose
     checkpoints all exist needs no data); returns the model folders to search."""
     from mpa.method.adapter import AdapterConfig
-    from mpa.method.agent import member_name
     from mpa.method.diffusion import DiffusionConfig
     from mpa.method.train import train_adapter, train_value
     from mpa.training import TrainConfig
@@ -228,13 +245,10 @@ def prepare(study: str, root: Path, cfg: StudyConfig, progress: Callable[[str], 
         return tuple(cfg.models)
     say = progress or (lambda _msg: None)
     for v in study_values(s, cfg):
-        adapter_name = f"adapter-{cfg.base}-T{v}" if study == "steps" else f"adapter-{cfg.base}-N{v}"
-        names = (f"value-T{v}", adapter_name) if study == "steps" else (adapter_name,)
-        todo = [  # seed cfg.seed + n, as `mpa reproduce` trains its members; each seed's Q first
-            (n, models / member_name(name, n))
-            for n in cfg.training_seeds
-            for name in names
-            if not (models / member_name(name, n) / "config.json").is_file()
+        todo = [  # seed cfg.seed + n, as `mpa reproduce` trains its members
+            (n, models / folder)
+            for folder, n in point_checkpoints(study, cfg.base, v, cfg.variant, cfg.training_seeds)
+            if not (models / folder / "config.json").is_file()
         ]
         if not todo:
             continue
