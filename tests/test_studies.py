@@ -250,3 +250,21 @@ def test_a_study_point_trains_the_checkpoints_its_agents_load():
     ]
     assert point_checkpoints("modes", "vad", 4, variant, (0, 1)) == [("adapter-vad-N4", 0), ("adapter-vad-N4-e1", 1)]
     assert point_checkpoints("samples", "vad", 20, variant, (0,)) == []
+
+
+def test_the_guidance_study_ranks_with_one_q_model_under_an_ensemble_variant():
+    """Gradient guidance steers by one Q model: with an ensemble variant every guidance point
+    drops the ensemble (all three alike, so they differ by the guidance only) and each agent
+    name is a valid MPA configuration; other studies keep the ensemble."""
+    from mpa.method.agent import MPAConfig
+
+    variant = "+ensemble=3+pessimism=1+value=value-final"
+    names = [agent_for("guidance", "ltf", v, variant) for v in ("none", "Q-argmax", "gradient+argmax")]
+    assert names == [
+        "mpa:ltf+value=value-final+no-q",
+        "mpa:ltf+value=value-final",
+        "mpa:ltf+value=value-final+guide=0.3",
+    ]
+    assert [MPAConfig.parse(n).ensemble for n in names] == [1, 1, 1]
+    assert MPAConfig.parse(names[2]).guidance == 0.3
+    assert agent_for("samples", "ltf", 5, variant) == f"mpa:ltf{variant}+k=5"

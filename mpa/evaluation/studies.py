@@ -62,9 +62,18 @@ def agent_for(study: str, base: str, v, variant: str = "", train_seed: int = 0) 
         point = f"+k={v}"
     elif study == "guidance":
         point = {"none": "+no-q", "Q-argmax": "", "gradient+argmax": f"+guide={GUIDANCE_SCALE}"}[v]
+        variant = single_q(variant)
     else:
         raise InputError(f"unknown study {study!r}; known: {', '.join(STUDIES)}")
     return f"mpa:{base}{variant}{point}" + (f"+train_seed={train_seed}" if train_seed else "")
+
+
+def single_q(variant: str) -> str:
+    """MPA options without an ensemble (``ensemble=N``, ``pessimism=P``): gradient guidance
+    steers by one Q model, so every point of the guidance study ranks with the variant's first
+    Q member alone, and the points differ by the guidance only."""
+    kept = [o for o in variant.split("+")[1:] if not o.startswith(("ensemble=", "pessimism="))]
+    return "".join(f"+{o}" for o in kept)
 
 
 @dataclass(frozen=True)
