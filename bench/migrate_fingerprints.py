@@ -28,8 +28,7 @@ from pathlib import Path
 import typer
 
 from mpa.errors import MPAError
-
-CHECKPOINT_FILES = ("model.safetensors", "config.json")
+from mpa.evaluation.committed import CHECKPOINT_FILES
 
 
 def _checkpoint_lines(role: str, root: Path) -> dict[Path, list[str]]:
