@@ -5,7 +5,10 @@
                                                        # goes on from the models, without the data
 
 Adapters and Q models live in ``assets/mpa``, the baselines in ``assets/policies`` (beside the
-base policies, which reproduce does not retrain). Only checkpoints of a finished training (a
+base policies, which reproduce does not retrain). ``--from`` ships every model the run's
+``reproduce.json`` names (each base's adapters, the Q models of every round and training seed,
+the baselines); ``--prune`` also removes shipped ones the run did not train, so that assets/
+holds one run's models only. Only checkpoints of a finished training (a
 ``config.json`` with a recorded provenance) are copied; each one is copied whole to a temporary
 folder beside its destination and then renamed over it, so a reader never sees half a model."""
 
@@ -17,21 +20,43 @@ import shutil
 import sys
 from pathlib import Path
 
-from mpa.errors import InputError
+from mpa.errors import FormatError, InputError
 from mpa.evaluation.run_state import finished_checkpoint
-from mpa.method.agent import member_name
-from mpa.registry import BASE_POLICIES, BASELINES
+from mpa.registry import BASELINES
 from mpa.resources import assets_dir
 from mpa.storage.outputs import claim_output
 
 
-def shipped_names(members: int = 3) -> dict[str, str]:
-    """checkpoint name -> assets kind: every training seed's adapters and Q models (NAME, NAME-e1, ...)."""
-    firsts = [f"adapter-{b}" for b in BASE_POLICIES]
-    firsts += ["value", "value-dagger"]  # the Q models on expert data, and on expert + on-policy data
-    names = {member_name(first, i): "mpa" for first in firsts for i in range(members)}
-    names |= {n: "policies" for n in BASELINES}
-    return names
+def run_names(run: Path) -> dict[str, str]:
+    """checkpoint name -> assets kind of every model the run at ``run`` trains (its
+    ``reproduce.json``: each base's adapters, every Q model of each round and of each training
+    seed, the baselines); an InputError naming the file when it is not a run's."""
+    from mpa.checks import config_from_dict
+    from mpa.evaluation.reproduce import ReproduceConfig, run_models
+    from mpa.storage.jsonfile import read_json
+
+    path = run / "reproduce.json"
+    try:
+        raw = read_json(path, "reproduce configuration", kind=dict)
+    except FormatError as exc:
+        raise InputError(f"{exc}; expected an `mpa reproduce --out` folder") from None
+    try:
+        cfg = config_from_dict(ReproduceConfig, raw)
+    except InputError as exc:
+        raise InputError(f"{path}: {exc}") from None
+    return {n: "policies" if n in BASELINES else "mpa" for n in run_models(cfg)}
+
+
+def shipped(kind: str) -> list[Path]:
+    """The shipped checkpoints of assets/KIND that a run trains: every adapter and Q model
+    (``mpa``), the baselines (``policies``, beside the base policies, which no run retrains)."""
+    folders = sorted(p for p in assets_dir(kind).glob("*") if p.is_dir())
+    return [p for p in folders if kind == "mpa" or p.name in BASELINES]
+
+
+def stale(names: dict[str, str]) -> list[Path]:
+    """Shipped checkpoints that are not among the run's ``names`` (an earlier run's models)."""
+    return [p for kind in ("mpa", "policies") for p in shipped(kind) if p.name not in names]
 
 
 def _copy(src: Path, dst: Path) -> None:
@@ -53,32 +78,42 @@ def main(argv: list[str] | None = None) -> int:
     way.add_argument("--from", dest="src", type=Path, help="a reproduce run (--out) whose models go to assets/")
     way.add_argument("--to", dest="dst", type=Path, help="a reproduce run (--out) to seed with the shipped models")
     ap.add_argument(
-        "--members",
-        type=int,
-        default=3,
-        help="training seeds of every MPA model (value, value-e1, ..., adapter-BASE-e1, ...)",
+        "--prune",
+        action="store_true",
+        help="with --from: also remove the shipped adapters, Q models and baselines the run did not train",
     )
     args = ap.parse_args(argv)
-    names = shipped_names(args.members)
     try:
         if args.dst:  # a run folder of `mpa reproduce` (or a new one): never a foreign folder
             claim_output(args.dst, "mpa reproduce", legacy=("reproduce.json",))
-        elif not (args.src / "models").is_dir():
-            raise InputError(f"{args.src / 'models'}: no models folder; expected an `mpa reproduce --out` folder")
+            pairs = [(p, args.dst / "models" / p.name) for kind in ("mpa", "policies") for p in shipped(kind)]
+        else:
+            if not (args.src / "models").is_dir():
+                raise InputError(f"{args.src / 'models'}: no models folder; expected an `mpa reproduce --out` folder")
+            names = run_names(args.src)
+            pairs = [(args.src / "models" / n, assets_dir(kind) / n) for n, kind in names.items()]
     except InputError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     copied = []
-    for name, kind in names.items():
-        shipped = assets_dir(kind) / name
-        src, dst = (args.src / "models" / name, shipped) if args.src else (shipped, args.dst / "models" / name)
+    for src, dst in pairs:
         if not finished_checkpoint(src):
-            print(f"skip {name}: {src} is not a finished checkpoint with provenance", file=sys.stderr)
+            print(f"skip {src.name}: {src} is not a finished checkpoint with provenance", file=sys.stderr)
             continue
         dst.parent.mkdir(parents=True, exist_ok=True)
         _copy(src, dst)
-        copied.append(name)
-    print(json.dumps({"copied": copied}))
+        copied.append(src.name)
+    removed = []
+    if args.src and copied:
+        old = stale(names)
+        if old and not args.prune:
+            print(
+                f"not trained by {args.src} (--prune removes them): {', '.join(p.name for p in old)}", file=sys.stderr
+            )
+        for p in old if args.prune else ():
+            shutil.rmtree(p)
+            removed.append(p.name)
+    print(json.dumps({"copied": copied, "removed": removed}))
     return 0 if copied else 2
 
 

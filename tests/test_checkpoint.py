@@ -146,3 +146,21 @@ def test_every_shipped_checkpoint_is_in_the_one_format():
         assert meta["format"] == CHECKPOINT_FORMAT, f
         assert meta["kind"] in ("policy", "adapter", "value", "diffusion-planner"), f
         assert set(meta) <= {"format", "kind", "config", "training"}, f
+
+
+def test_the_shipped_adapters_q_models_and_baselines_are_the_committed_runs():
+    """assets/ holds one `mpa reproduce` run's models (``bench.ship_models --from OUT --prune``):
+    every shipped adapter, Q model and baseline is byte for byte the committed run's checkpoint
+    (docs/results/run/models), and records the provenance of a clean checkout."""
+    from mpa.registry import BASELINES
+
+    run = REPO / "docs" / "results" / "run" / "models"
+    shipped = sorted((REPO / "assets" / "mpa").glob("*/config.json"))
+    shipped += [REPO / "assets" / "policies" / n / "config.json" for n in BASELINES]
+    assert len(shipped) >= 3 * 3 + 4 * 3 + len(BASELINES)  # 3 bases' adapters, 4 Q models, 3 seeds each
+    for config in shipped:
+        name = config.parent.name
+        for f in ("config.json", "model.safetensors"):
+            assert (config.parent / f).read_bytes() == (run / name / f).read_bytes(), f"{name}/{f}"
+        code = json.loads(config.read_text())["training"]["provenance"]["code"]
+        assert not code["dirty"] and len(code["commit"]) == 40, name

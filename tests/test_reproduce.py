@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
 from dataclasses import asdict, replace
 
 import numpy as np
@@ -120,7 +121,7 @@ def test_quick_reproduce_rebuilds_models_chooses_on_validation_then_benchmarks(t
 
 
 @pytest.mark.slow
-def test_shipped_models_round_trip_and_seed_a_run_without_data(tmp_path, monkeypatch):
+def test_shipped_models_round_trip_and_seed_a_run_without_data(tmp_path, monkeypatch, capsys):
     """bench.ship_models: a run's checkpoints go to assets/ (adapters and Q under mpa/, baselines
     under policies/), and a new run seeded from assets/ trains nothing and needs no data."""
     from bench.ship_models import main as ship
@@ -136,7 +137,15 @@ def test_shipped_models_round_trip_and_seed_a_run_without_data(tmp_path, monkeyp
     run = tmp_path / "run"
     reproduce(run, cfg, [], until="models")
     monkeypatch.setenv("MPA_ASSETS", str(tmp_path / "assets"))
+    earlier = tmp_path / "assets" / "mpa" / "value-old"  # an earlier run's model
+    shutil.copytree(run / "models" / "value", earlier)
+    base = tmp_path / "assets" / "policies" / "ad-mlp"  # a base policy: no run trains it
+    shutil.copytree(run / "models" / "ad-mlp-cf", base)
     assert ship(["--from", str(run)]) == 0
+    assert earlier.is_dir() and "value-old" in capsys.readouterr().err  # kept, and said
+    assert ship(["--from", str(run), "--prune"]) == 0
+    assert not earlier.exists() and base.is_dir()  # pruned; the base policy stays
+    assert json.loads(capsys.readouterr().out)["removed"] == ["value-old"]
     for kind, name in (("mpa", "adapter-ad-mlp"), ("mpa", "value"), ("policies", "ad-mlp-cf")):
         shipped = (tmp_path / "assets" / kind / name / "model.safetensors").read_bytes()
         assert shipped == (run / "models" / name / "model.safetensors").read_bytes()

@@ -221,7 +221,7 @@ def _scene_dirs(cfg: ReproduceConfig) -> list[Path]:
     return dirs
 
 
-def _run_models(cfg: ReproduceConfig) -> list[str]:
+def run_models(cfg: ReproduceConfig) -> list[str]:
     """Every checkpoint the run trains."""
     names = [n for b in cfg.bases for n in adapter_names(cfg, b)] + value_names(cfg) + list(cfg.baselines)
     for r in range(1, cfg.onpolicy_rounds + 1) if cfg.onpolicy else ():
@@ -245,7 +245,7 @@ def _missing_models(out: Path, cfg: ReproduceConfig) -> list[str]:
     """The run's checkpoints still to train (a baseline trained for its budget, not chosen yet, counts as trained)."""
     models = out / "models"
     budget_trained = set(cfg.baselines) - set(_untrained(models / epochs_folder(cfg), list(cfg.baselines)))
-    return [n for n in _untrained(models, _run_models(cfg)) if n not in budget_trained]
+    return [n for n in _untrained(models, run_models(cfg)) if n not in budget_trained]
 
 
 def epochs_folder(cfg: ReproduceConfig, epochs: int | None = None) -> str:
@@ -809,7 +809,7 @@ def _restore_committed(out: Path, cfg: ReproduceConfig, say: Callable[[str], Non
     committed = Path(cfg.benchmark.committed)
     if (committed / RUN / "reproduce.json").is_file():
         _check_resume(committed / RUN / "reproduce.json", cfg)
-        restore_run(out, committed, _run_models(cfg), say)
+        restore_run(out, committed, run_models(cfg), say)
 
 
 def reproduce(
