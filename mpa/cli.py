@@ -992,7 +992,8 @@ def eval_cmd(
                 models=tuple(models or ()),
                 batch=batch,
                 committed=committed,
-                say=lambda msg: bar.describe(msg),
+                say=lambda msg: bar.describe(f"mpa eval; {msg}"),
+                count=bar.count,
             )
         summary = write_tables(out, rows, list(agents))
     except MPAError as exc:
@@ -1099,6 +1100,7 @@ def benchmark_cmd(
                 cfg,
                 progress=lambda r: bar.advance(),
                 say=lambda msg: bar.describe(msg),
+                count=bar.count,
             )
     except MPAError as exc:
         _fail(exc)
@@ -1225,7 +1227,7 @@ def reproduce_cmd(
             scenes += _eval_scenes([split], None, limit)
         with ProgressReport("reproduce", total=None) as bar:
             result = reproduce(
-                out, cfg, scenes, say=lambda msg: bar.describe(msg), progress=lambda r: bar.advance(), until=until
+                out, cfg, scenes, say=bar.describe, progress=lambda r: bar.advance(), until=until, count=bar.count
             )
     except MPAError as exc:
         _fail(exc)
@@ -1315,6 +1317,7 @@ def study_cmd(
                 max_steps,
                 progress=lambda r: bar.advance(),
                 say=lambda msg: bar.describe(f"study {name}: {msg}"),
+                count=bar.count,
             )
     except MPAError as exc:
         _fail(exc)

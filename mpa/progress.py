@@ -21,7 +21,8 @@ def _clock(seconds: float) -> str:
 
 
 class ProgressReport:
-    """``advance(n)`` after each unit of work; ``describe(text)`` renames the current phase.
+    """``advance(n)`` after each unit of work; ``describe(text)`` renames the current phase;
+    ``count(total, done)`` gives a phase its size and what was done before it.
 
     In a terminal (``interactive``, default: stderr is a TTY) a rich progress bar; otherwise a
     line on ``stream`` (default stderr) at most every ``every`` seconds and one at the end:
@@ -41,7 +42,8 @@ class ProgressReport:
         self.stream = stream if stream is not None else sys.stderr
         self.interactive = self.stream.isatty() if interactive is None else interactive
         self.transient = transient
-        self.done = 0
+        self.done = self._base = 0
+        self._counted = False
         self._bar = None
         self._task = None
         self._start = self._last = 0.0
@@ -73,8 +75,23 @@ class ProgressReport:
             self._last = now
             self._line()
 
+    def count(self, total: int, done: int = 0) -> None:
+        """The current phase has ``total`` units, ``done`` of them finished before it: the count
+        starts there, and the rate and time left count only the units done from now on."""
+        self.total, self.done, self._base, self._counted = total, done, done, True
+        self._start = self._last = time.monotonic()
+        if self._bar is not None:
+            self._bar.update(self._task, total=total, completed=done)
+        else:
+            self._line()
+
     def describe(self, text: str) -> None:
         self.label = text
+        if self._counted:  # the counted phase (``count``) is over: the new one has no count yet
+            self.total, self.done, self._base, self._counted = None, 0, 0, False
+            self._start = time.monotonic()
+            if self._bar is not None:
+                self._bar.update(self._task, total=None, completed=0)
         if self._bar is not None:
             self._bar.update(self._task, description=text)
         else:
@@ -86,7 +103,7 @@ class ProgressReport:
             state = f"done in {_clock(elapsed)}" if final else f"{_clock(elapsed)} so far"
             print(f"{self.label} ({state})", file=self.stream, flush=True)
             return
-        rate = self.done / elapsed
+        rate = (self.done - self._base) / elapsed
         unit = f" {self.unit}" if self.unit else ""
         count = f"{self.done}/{self.total}" if self.total else f"{self.done}"
         parts = [f"{rate:.3g}{unit}/s"]

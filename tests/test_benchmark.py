@@ -135,7 +135,7 @@ def test_the_studies_measure_the_runs_method(tmp_path, monkeypatch):
 
     seen = {}
 
-    def fake_study(name, root, cfg, scenes, seeds, max_steps, progress, say):
+    def fake_study(name, root, cfg, scenes, seeds, max_steps, progress, say, count=None):
         seen[name] = cfg
         return {"title": name, "study": name, "splits": {}, "seeds": seeds, "x_label": name, "values": []}
 

@@ -24,10 +24,20 @@ AGENT = ["route-follower"]
 
 
 def _run(out, seeds, committed=None, max_steps=30):
-    said = []
-    rows = evaluate(AGENT, SCENES, seeds, out, max_steps=max_steps, committed=committed, say=said.append)
+    said, ran = [], []
+    rows = evaluate(
+        AGENT,
+        SCENES,
+        seeds,
+        out,
+        max_steps=max_steps,
+        committed=committed,
+        say=said.append,
+        count=lambda total, done: said.append(f"count {done}/{total}"),
+        progress=lambda row: ran.append(row["seed"]),
+    )
     write_tables(out, rows, AGENT)
-    return rows, said
+    return rows, said + [f"ran {ran}"]
 
 
 def test_an_agents_fingerprint_is_the_checkpoints_it_loads(tmp_path, monkeypatch):
@@ -63,6 +73,7 @@ def test_a_later_session_runs_only_what_the_committed_csv_lacks(tmp_path):
     # a fresh folder (the next session): the two committed episodes are not run again, seed 2 is
     again, said = _run(tmp_path / "s2", [0, 1, 2], committed=csv)
     assert "2 episodes from" in said[0]
+    assert said[1:] == ["count 2/3", "ran [2]"]  # progress follows only the episode run now
     episodes = tmp_path / "s2" / "episodes" / "route-follower" / "straight_lead"
     assert not (episodes / "seed0" / "record.json").exists() and (episodes / "seed2" / "record.json").is_file()
     assert json.loads((episodes / "seed0" / "metrics.json").read_text())["imported_from"] == str(csv)

@@ -211,3 +211,23 @@ def test_scenes_run_splits_and_layouts_in_turn_and_rows_come_back_in_job_order(t
     assert [(r["agent"], r["scene"], r["seed"]) for r in rows] == [
         (a, s[0], seed) for a in AGENTS for s in scenes for seed in (0, 1)
     ]
+
+
+def test_a_counted_phase_rates_only_what_it_does_now():
+    """``count(total, done)``: a resumed phase starts at what was finished before; its rate and
+    time left count only the units done since, and the next phase (describe) has no count."""
+    import io
+
+    from mpa.progress import ProgressReport
+
+    out = io.StringIO()
+    with ProgressReport("benchmark", every=0.0, stream=out, interactive=False) as p:
+        p.describe("main: 2 agents x 3 scenes x 1 seeds")
+        p.count(100, 90)
+        p._start -= 10.0  # 10 s into the phase ...
+        p.advance(5)  # ... 5 episodes run: 0.5/s, 5 left: ETA 0:10
+        p.describe("study samples")
+    lines = out.getvalue().splitlines()
+    assert lines[1] == "main: 2 agents x 3 scenes x 1 seeds: 90/100 (0/s)"
+    assert lines[2].startswith("main: 2 agents x 3 scenes x 1 seeds: 95/100 (0.5/s, ETA 0:10)")
+    assert lines[3].startswith("study samples (") and "so far" in lines[3]

@@ -146,7 +146,9 @@ def _committed(cfg: BenchmarkConfig, part: str) -> Path | None:
     return path if path is not None and path.is_file() else None
 
 
-def run_benchmark(out: Path, scenes: list[tuple[str, str, str]], cfg: BenchmarkConfig, progress=None, say=None) -> str:
+def run_benchmark(
+    out: Path, scenes: list[tuple[str, str, str]], cfg: BenchmarkConfig, progress=None, say=None, count=None
+) -> str:
     """Runs the chosen parts over ``scenes`` ((id, path, split) of in_domain / unseen /
     safety_critical) and writes OUT/report.md; returns its text."""
     from mpa.evaluation.presets import PRESETS
@@ -165,7 +167,8 @@ def run_benchmark(out: Path, scenes: list[tuple[str, str, str]], cfg: BenchmarkC
         if not chosen:
             splits = PRESETS[part]["splits"]
             raise InputError(f"benchmark part {part!r}: no scenes of the splits {', '.join(splits)}")
-        say(f"{part}: {len(agents)} agents x {len(chosen)} scenes x {len(seeds)} seeds")
+        label = f"{part}: {len(agents)} agents x {len(chosen)} scenes x {len(seeds)} seeds"
+        say(label)
         rows = evaluate(
             agents,
             chosen,
@@ -178,7 +181,8 @@ def run_benchmark(out: Path, scenes: list[tuple[str, str, str]], cfg: BenchmarkC
             models=tuple(cfg.models),
             batch=cfg.batch,
             committed=_committed(cfg, part),
-            say=say,
+            say=lambda msg, label=label: say(f"{label}; {msg}"),  # the phase keeps its name
+            count=count,
         )
         write_tables(out / part, rows, agents)
         tables[part] = _table_section(out / part, part)
@@ -209,7 +213,7 @@ def run_benchmark(out: Path, scenes: list[tuple[str, str, str]], cfg: BenchmarkC
         if cfg.quick:
             scfg = quick_training(scfg)
         result = run_study(
-            name, out / "studies" / name, scfg, study_scenes, list(cfg.study_seeds), cfg.max_steps, progress, say
+            name, out / "studies" / name, scfg, study_scenes, list(cfg.study_seeds), cfg.max_steps, progress, say, count
         )
         sections.append(_study_section(result, f"studies/{name}/study.png"))
     head = [

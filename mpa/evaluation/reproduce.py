@@ -819,6 +819,7 @@ def reproduce(
     say: Callable[[str], None] | None = None,
     progress=None,
     until: str = "benchmark",
+    count=None,
 ) -> dict:
     """Data -> models -> selection on validation -> benchmark, stopping after step ``until`` (one
     of :data:`STEPS`); returns what was reached: {"data", "models", "selection", "report"}."""
@@ -855,7 +856,7 @@ def reproduce(
         return reached
     say(f"selection frozen: mpa:BASE{selection['chosen']}; the benchmark")
     bench = benchmark_config(cfg, selection, models)
-    reached["report"] = run_benchmark(out / "benchmark", benchmark_scenes, bench, progress=progress, say=say)
+    reached["report"] = run_benchmark(out / "benchmark", benchmark_scenes, bench, progress, say, count)
     return reached
 
 

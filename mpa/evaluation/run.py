@@ -203,12 +203,15 @@ def evaluate(
     batch: int = DEFAULT_BATCH,
     committed: Path | None = None,
     say: Callable[[str], None] | None = None,
+    count: Callable[[int, int], None] | None = None,
 ) -> list[dict]:
     """All episodes; returns their metric rows in job order. ``models``: checkpoint folders
     searched before assets/ (agent options ``adapter=NAME`` / ``value=NAME``). ``batch``: at most
     this many episodes of one scene run as the worlds of one engine (records as when run alone).
     ``committed``: an ``episodes.csv`` of an earlier session whose episodes of this run (same
-    checkpoints, ``mpa.evaluation.committed``) count as finished."""
+    checkpoints, ``mpa.evaluation.committed``) count as finished. ``count(total, finished)``:
+    told once before any episode runs (the finished ones: of an earlier session, stored or
+    imported); ``progress(row)`` then follows each episode that runs now."""
     from mpa.storage.atomic import write_text
 
     if not agents or not scenes or not seeds:
@@ -253,20 +256,26 @@ def evaluate(
     jobs = plan_jobs(agents, scenes, seeds, max_steps, models, fingerprints)
     if committed is not None:
         report = import_committed(out, jobs, Path(committed))
+        left_out = [
+            (report["other_checkpoints"], "made with other checkpoints"),
+            (report["not_in_run"], "of other runs"),
+        ]
         if say:
-            say(
-                f"{report['imported']} episodes from {committed}; {report['other_checkpoints']} made with other "
-                f"checkpoints and {report['not_in_run']} of other runs left out"
-            )
+            said = ", ".join(f"{n} {why}" for n, why in left_out if n)
+            say(f"{report['imported']} episodes from {committed}" + (f" ({said} left out)" if said else ""))
     from mpa.parallel import run_tasks
 
     # the batches run scene by scene in priority order (the rows still come back in job order)
     rank = scene_priority(scenes)
     batches = sorted(batch_jobs(jobs, batch), key=lambda b: rank[b[0].scene])
+    finished = {(j.agent, j.scene, j.seed) for j in jobs if (episode_dir(out, j) / "metrics.json").is_file()}
+    if count:
+        count(len(jobs), len(finished))
 
     def each_row(rows: list[dict]) -> None:
         for r in rows:
-            progress(r)
+            if (r["agent"], r["scene"], r["seed"]) not in finished:
+                progress(r)
 
     done = run_tasks(
         run_jobs, batches, str(out), workers=workers, ray_address=ray_address, progress=each_row if progress else None

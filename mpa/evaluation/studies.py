@@ -346,6 +346,7 @@ def run_study(
     max_steps: int = 200,
     progress=None,
     say: Callable[[str], None] | None = None,
+    count: Callable[[int, int], None] | None = None,
 ) -> dict:
     from mpa.evaluation.run import evaluate
     from mpa.storage.outputs import claim_output
@@ -376,6 +377,7 @@ def run_study(
         models,
         committed=episodes,
         say=say,
+        count=count,
     )
     spec = {
         "study": study,
