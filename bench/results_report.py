@@ -43,8 +43,8 @@ def tables_from_markdown(text: str, start: str, end: str) -> dict:
     return out
 
 
-def replot(results: Path = REPO / "docs" / "results.md") -> None:
-    """docs/figures/benchmark_{main,ablations}.png again from the tables in docs/results.md
+def replot(results: Path = REPO / "docs" / "results_old_protocol.md") -> None:
+    """docs/figures/benchmark_{main,ablations}.png again from the tables of the old protocol's run
     (the benchmark folder they came from is not kept: only its small results are committed)."""
     from mpa.evaluation.figures import metric_bars
 
@@ -146,6 +146,98 @@ def rebuild_studies(results: Path = RESULTS) -> list[Path]:
     return written
 
 
+# The paper's numbers this comparison can quote (HDScore of VAD and of MPA on VAD, Table 2):
+# {split: (base, MPA)}. Its other cells are not available offline, so they are left out, not guessed.
+PAPER_VAD = {"unseen": (29.3, 61.2), "safety_critical": (16.0, 74.7)}
+TARGET_GAIN = 15.0  # issue 17: +paper beats its base by this on unseen and safety-critical, CI above 0
+
+
+def paper_comparison(rows: list[dict], selection: dict, bases: tuple[str, ...], weights) -> str:
+    """Markdown: per split and base, the base's HDScore, MPA's in the validated variant and in
+    the paper's configuration (the selection's names), each MPA row's paired difference to the
+    base over the scenes both drove, and the paper's VAD cells beside ours."""
+    from mpa.evaluation.tables import SPLIT_TITLES, paired_difference, row_name, summarize
+    from mpa.method.agent import paper_weights
+
+    summary = summarize(rows)
+    lines = [
+        "| split | base policy | its HDScore | validated variant | minus base | paper's configuration | minus base "
+        "| the paper: VAD -> MPA on VAD |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+
+    def cell(agent: str, split: str) -> str:
+        e = summary.get(agent, {}).get(split)
+        if not e:
+            return "-"
+        m = e["hdscore"]
+        ci = f" [{m['ci'][0]:.1f}, {m['ci'][1]:.1f}]" if m["ci"][0] == m["ci"][0] else ""
+        return f"{m['mean']:.1f}{ci} ({e['scenes']} scenes)"
+
+    def diff(agent: str, base: str, split: str) -> str:
+        d = paired_difference(rows, agent, base, split)
+        if not d["scenes"]:
+            return "-"
+        ci = f" [{d['low']:+.1f}, {d['high']:+.1f}]" if d["low"] == d["low"] else ""
+        return f"{d['mean']:+.1f}{ci}"
+
+    for split in SPLIT_TITLES:
+        if not any(r["split"] == split for r in rows):
+            continue
+        for b in bases:
+            chosen = row_name(paper_weights(f"mpa:{b}{selection['chosen']}", weights))
+            paper = row_name(paper_weights(f"mpa:{b}{selection['paper_chosen']}", weights))
+            theirs = PAPER_VAD.get(split) if b == "vad" else None
+            quoted = f"{theirs[0]} -> {theirs[1]} ({theirs[1] - theirs[0]:+.1f})" if theirs else ""
+            lines.append(
+                f"| {SPLIT_TITLES[split]} | {b} | {cell(b, split)} | {cell(chosen, split)} | {diff(chosen, b, split)} "
+                f"| {cell(paper, split)} | {diff(paper, b, split)} | {quoted} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def results_page(results: Path = RESULTS, intro: Path = REPO / "docs" / "results_intro.md") -> Path:
+    """docs/results.md from the committed results alone: the hand-written intro, the comparison
+    with the paper, then the main and ablation tables and their paired differences as rebuilt
+    (``rebuild``), each table saying on how many scenes its rows stand."""
+    from bench.benchmark_progress import markdown as progress_markdown
+    from bench.benchmark_progress import progress
+    from mpa.evaluation.committed import read_committed
+    from mpa.storage.atomic import write_text
+    from mpa.storage.jsonfile import read_json
+
+    parts = [intro.read_text().rstrip(), ""]
+    run = results / "run"
+    if (run / "selection.json").is_file():
+        parts += ["## How far the benchmark has run", "", progress_markdown(progress(results)).rstrip(), ""]
+    main_csv = results / "main.csv"
+    if main_csv.is_file() and (run / "selection.json").is_file():
+        cfg = read_json(run / "reproduce.json", "reproduce configuration", kind=dict)
+        selection = read_json(run / "selection.json", "selection", kind=dict)
+        parts += [
+            "## Side by side with the paper (HDScore, mean over scenes [95 % bootstrap interval])",
+            "",
+            "Differences are paired over the scenes both agents drove, with their 95 % bootstrap "
+            f"interval. Issue 17's target: the paper's configuration beats ltf and vad by at least {TARGET_GAIN:.0f} "
+            "on unseen nominal and safety-critical, the interval above 0. Rebuilt from "
+            "`docs/results/main.csv` by `python -m bench.results_report --rebuild`.",
+            "",
+            paper_comparison(read_committed(main_csv), selection, tuple(cfg["bases"]), cfg["weights"]),
+        ]
+    for part, title in (("main", "Main tables (Tables 1 and 2)"), ("ablations", "Ablations (Table 3)")):
+        folder = results / part
+        if (folder / "tables.md").is_file():
+            parts += [f"## {title}", "", f"From `docs/results/{part}.csv`.", ""]
+            if (folder / "hdscore.png").is_file():
+                parts += [f"![HDScore per agent and split, 95 % intervals](results/{part}/hdscore.png)", ""]
+            parts += [(folder / "tables.md").read_text().rstrip(), ""]
+            if (folder / "differences.md").is_file():
+                parts += [(folder / "differences.md").read_text().rstrip(), ""]
+    page = REPO / "docs" / "results.md"
+    write_text(page, "\n".join(parts).rstrip() + "\n")
+    return page
+
+
 def main(
     benchmark: Path = typer.Option(Path("out/benchmark"), help="a `mpa benchmark` folder"),
     seed: int = typer.Option(0, help="unused: the numbers come from the benchmark folder (kept for the CLI rule)"),
@@ -159,6 +251,7 @@ def main(
     if rebuild_only:
         for folder in rebuild():
             print(f"wrote {folder.relative_to(REPO)}/")
+        print(f"wrote {results_page().relative_to(REPO)}")
         return
     for path in commit_episodes(benchmark):
         print(f"wrote {path.relative_to(REPO)}")

@@ -158,3 +158,17 @@ def test_the_offline_check_names_a_missing_checkpoint_and_exits_2(tmp_path):
     r = CliRunner().invoke(app, ["--data", str(tmp_path), "--value", str(missing), "--out", str(tmp_path / "o.json")])
     assert r.exit_code == 2 and str(missing / "config.json") in r.output and "Traceback" not in r.output, r.output
     assert not (tmp_path / "o.json").exists()
+
+
+def test_a_points_lateral_offset_from_the_route_by_hand():
+    """bench.bc_target_report: the route is the ego (origin) then its landmarks, linear in x."""
+    from bench.bc_target_report import lateral_from_route
+
+    straight = np.array([[[8.0 * k, 1.0] for k in range(1, 6)]])  # y = 1 from x = 8 on
+    bend = np.array([[[8.0, 0.0], [16.0, 8.0], [24.0, 16.0], [32.0, 24.0], [40.0, 32.0]]])  # y = x - 8 beyond 8
+    marks = np.concatenate([straight, bend, bend[:, ::-1]])  # the last: landmarks out of order
+    points = np.array([[4.0, 3.0], [12.0, 4.0], [50.0, 30.0]])
+    got = lateral_from_route(points, marks)
+    # y at x=4: halfway between the origin's 0 and the first landmark's 1 -> 3 - 0.5; at x=12 on
+    # the bend: 4 -> 0; beyond the last landmark (x=40, y=32) the route's y holds -> 30 - 32
+    np.testing.assert_allclose(got, [2.5, 0.0, -2.0])
