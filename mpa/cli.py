@@ -472,21 +472,26 @@ def train_baseline_cmd(
         "", help="epochs (comma-separated, fewer than --epochs) after which the model is saved too, as OUT-epE"
     ),
     resume: bool = typer.Option(True, "--resume/--no-resume", help=RESUME_HELP),
+    target: str = typer.Option(
+        "a-star", help="what bc-safe / ad-mlp-cf imitate: a-star, or base-if-safe (the base plan where it is safe)"
+    ),
     seed: int = typer.Option(0, min=0, max=MAX_SEED, help="random seed"),
 ) -> None:
     """Train a baseline on the counterfactual data."""
     from mpa.method.baselines import BASELINES
-    from mpa.method.train import train_baseline
+    from mpa.method.train import BC_TARGETS, train_baseline
     from mpa.training import TrainConfig
 
     if name not in BASELINES:
         _fail(MPAError(f"unknown baseline {name!r}; known: {', '.join(BASELINES)}"))
     try:
-        target = _checkpoint_out(out or _policy_assets() / name)
+        if target not in BC_TARGETS:
+            raise MPAError(f"--target must be one of {', '.join(BC_TARGETS)}, got {target!r}")
+        folder = _checkpoint_out(out or _policy_assets() / name)
         cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=_positive(lr, "--lr"), seed=seed)
         a_star = _weights(weights)
         epochs_saved = _epoch_list(snapshots, "--snapshots")
-        snaps = {e: _checkpoint_out(target.with_name(f"{target.name}-ep{e}")) for e in epochs_saved}
+        snaps = {e: _checkpoint_out(folder.with_name(f"{folder.name}-ep{e}")) for e in epochs_saved}
     except MPAError as exc:
         _fail(exc)
     info = _train_run(
@@ -495,16 +500,17 @@ def train_baseline_cmd(
         lambda p: train_baseline(
             name,
             data,
-            target,
+            folder,
             cfg,
             progress=p,
             weights=a_star,
             device=device,
             snapshots=snaps,
-            resume=_state_file(target, resume),
+            resume=_state_file(folder, resume),
+            target=target,
         ),
     )
-    typer.echo(json.dumps({"checkpoint": str(target), "epochs": info["epochs_run"]}))
+    typer.echo(json.dumps({"checkpoint": str(folder), "epochs": info["epochs_run"]}))
 
 
 @train_app.command("base")

@@ -480,8 +480,11 @@ def test_best_candidate_follows_the_weights_and_skips_collisions():
     # the weights); state 1: plan 4 collided in its first step
     assert t["best"][0, 0, 0] == 1 and t["best"][1, 0, 0] == 3
     assert t["best_safe"].tolist() == [True, True, False] and t["has_transitions"].tolist() == [True, True, False]
+    assert t["base_safe"].tolist() == [True, False, False]  # state 1 has no transition of its base plan
     t = per_state(data, weights=[1, 0.1, 0, 1])
     assert t["best"][0, 0, 0] == 0  # 10 - 0.6 > 5
+    data["collided"][0] = True  # state 0's base plan (plan 0) collides: not a safe target
+    assert per_state(data, weights=[1, 1, 20, 1])["base_safe"].tolist() == [False, False, False]
 
 
 def test_gradient_guidance_moves_samples_up_the_score():

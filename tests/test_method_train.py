@@ -466,3 +466,27 @@ def test_a_q_trained_on_whole_states_records_its_batches(cf_data, tmp_path):
     assert all(row["within_state"] > 0 for row in training["history"])
     r = CliRunner().invoke(app, [*args, "--within-state-weight", "-1", "--no-resume"])
     assert r.exit_code == 2 and "--within-state-weight" in r.output and "Traceback" not in r.output
+
+
+def test_the_base_if_safe_target_is_the_base_plan_where_that_is_safe(cf_data, tmp_path):
+    """ad-mlp-cf on ad-mlp's own data with a zero learning rate: the loss is ad-mlp's distance to
+    its targets. With ``base-if-safe`` the targets of the states whose base plan is safe are what
+    ad-mlp planned there, so the loss is a* 's only on the rest; with a* it is a*'s everywhere."""
+    from mpa.method.data import load_counterfactual, per_state
+    from mpa.method.train import train_baseline
+
+    table = per_state(load_counterfactual([cf_data]), np.array([1.0, 1.0, 20.0, 1.0]))
+    assert table["base_safe"].any()
+    losses = {}
+    for target in ("a-star", "base-if-safe"):
+        cfg = TrainConfig(epochs=1, batch_size=16, lr=0.0)
+        info = train_baseline("ad-mlp-cf", [cf_data], tmp_path / target, cfg, device="cpu", target=target)
+        assert info["target"] == target
+        losses[target] = info["history"][0]["l2"]
+    moved = np.abs(table["best"] - table["base_plan"]).max((1, 2)) > 1e-3
+    assert losses["a-star"] > 0.1 and (table["base_safe"] & moved).any()
+    # here every state's base plan is safe: the targets are ad-mlp's own plans (as stored, to
+    # float precision of the re-rendered inputs), a* is metres away
+    assert table["base_safe"].all() and losses["base-if-safe"] < 0.05 < 1.0 < losses["a-star"]
+    with pytest.raises(InputError, match="imitation target"):
+        train_baseline("ad-mlp-cf", [cf_data], tmp_path / "x", TrainConfig(epochs=1), device="cpu", target="best")

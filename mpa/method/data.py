@@ -60,12 +60,13 @@ def without_braking_check(data: dict[str, np.ndarray], dirs: list[Path]) -> dict
 
 
 def per_state(data: dict[str, np.ndarray], weights=None) -> dict[str, np.ndarray]:
-    """(S, ...) per-state table: base_plan, best, best_safe, has_transitions.
+    """(S, ...) per-state table: base_plan, best, best_safe, base_safe, has_transitions.
 
     ``best`` is a* of the state: with ``weights`` the stored transition with the largest
     weighted return among those that neither collide nor leave the drivable area within the T
     steps of their returns (so a* follows the selection weights, not those the beam search
-    ranked by); without, the a* stored at generation. ``best_safe``: that a* is safe."""
+    ranked by); without, the a* stored at generation. ``best_safe``: that a* is safe.
+    ``base_safe``: the state's base plan is among its transitions, and safe (the same test)."""
     s = data["state"]
     n = len(data["state_ego"])
     horizon = data["plan"].shape[1]
@@ -86,7 +87,11 @@ def per_state(data: dict[str, np.ndarray], weights=None) -> dict[str, np.ndarray
         first = order[np.unique(s[order], return_index=True)[1]]
         best[s[first]] = data["plan"][first]
         safe[s[first]] = np.isfinite(totals[first])
-    return {"base_plan": base, "best": best, "best_safe": safe & has, "has_transitions": has}
+    unsafe_any = data["collided"] | (data["returns"][:, int(Principle.COLLISION)] < 0)
+    is_base = np.abs(data["plan"] - data["base_plan"]).max((1, 2)) < 1e-3
+    base_safe = np.zeros(n, bool)
+    base_safe[s[is_base & ~unsafe_any]] = True
+    return {"base_plan": base, "best": best, "best_safe": safe & has, "base_safe": base_safe, "has_transitions": has}
 
 
 def state_table(state: np.ndarray) -> np.ndarray:

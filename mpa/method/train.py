@@ -47,6 +47,9 @@ def _finish(model, out: Path, history: list[dict], title: str, extra: dict, cloc
     return info
 
 
+BC_TARGETS = ("a-star", "base-if-safe")  # what the policy baselines imitate (train_baseline)
+
+
 def _a_star_table(data: dict, weights) -> tuple[tuple[float, ...], dict]:
     """The checked a* weights (default 1 / 1 / 20 / 1) and the per-state table they choose a* by."""
     weights = check_weights(PrincipleWeights.default_tuple() if weights is None else weights, "a* weights")
@@ -225,12 +228,15 @@ def train_baseline(
     device: str = "auto",
     snapshots: dict[int, Path] | None = None,
     resume: Path | None = None,
+    target: str = "a-star",
 ) -> dict:
     """ad-mlp-cf / bc-safe (policy checkpoints: the base policy ad-mlp / ltf fine-tuned on the
     best safe candidate a* of every state; ad-mlp-cf on every state's a*) or diffusion (a DDIM
     planner, trained from scratch). ``snapshots`` {epoch: folder}: the model as it is after that
     epoch of this run, saved there too (what a validation chooses the epochs from). ``resume``:
-    as for `train_adapter` (a resumed run does not write its earlier snapshots again)."""
+    as for `train_adapter` (a resumed run does not write its earlier snapshots again).
+    ``target``: ``a-star`` (the paper's) or ``base-if-safe``: the state's own base plan where
+    it is safe, a* only where it is not (the smallest change that makes the targets safe)."""
     from mpa.policies.agent import policy_assets
     from mpa.policies.models import load_policy, save_policy
 
@@ -239,7 +245,12 @@ def train_baseline(
     clock = Resume(None if resume is None else Path(resume))
     torch.manual_seed(cfg.seed)
     data = load_counterfactual(data_dirs)
+    if target not in BC_TARGETS:
+        raise InputError(f"unknown imitation target {target!r}; known: {', '.join(BC_TARGETS)}")
     weights, table = _a_star_table(data, weights)
+    if target == "base-if-safe":
+        table["best"] = np.where(table["base_safe"][:, None, None], table["base_plan"], table["best"])
+        table["best_safe"] = table["best_safe"] | table["base_safe"]
     keep = np.flatnonzero(table["best_safe"] if name != "ad-mlp-cf" else table["has_transitions"])
     images, ego, best = data["state_images"][keep], data["state_features"][keep], table["best"][keep]
     hw = tuple(images.shape[2:4])
@@ -249,6 +260,7 @@ def train_baseline(
         "config": cfg.__dict__,
         "baseline": name,
         "a_star_weights": list(weights),
+        "target": target,
     }
     if name == "diffusion":
         model = DiffusionPlanner(DiffusionPlannerConfig(image_hw=hw, seed=cfg.seed))
