@@ -66,6 +66,7 @@ def target_report(data: dict, weights) -> dict:
     return {
         "states": int(len(table["best_safe"])),
         "states_with_safe_a_star": int(len(keep)),
+        "base_plan_safe_share": round(float(table["base_safe"][table["has_transitions"]].mean()), 4),
         "a_star_is_the_base_plan_share": round(float((np.abs(best - base).max((1, 2)) < 0.05).mean()), 4),
         "final_waypoint_distance_m": {
             "mean": round(float(np.linalg.norm(final, axis=1).mean()), 2),
