@@ -76,21 +76,21 @@ def per_state(data: dict[str, np.ndarray], weights=None) -> dict[str, np.ndarray
     has = np.zeros(n, bool)
     has[s] = True
     safe = np.zeros(n, bool)
+    # collides or leaves the drivable area within the T steps of its return
+    unsafe = data["collided"] | (data["returns"][:, int(Principle.COLLISION)] < 0)
     if weights is None:
         best[s] = data["best"]
         is_best = np.abs(data["plan"] - data["best"]).sum((1, 2)) < 1e-4
         np.logical_or.at(safe, s[is_best & ~data["collided"]], True)
     else:
-        unsafe = data["collided"] | (data["returns"][:, int(Principle.COLLISION)] < 0)
         totals = np.where(unsafe, -np.inf, data["returns"] @ np.asarray(weights, float))
         order = np.lexsort((-totals, s))  # by state, best first
         first = order[np.unique(s[order], return_index=True)[1]]
         best[s[first]] = data["plan"][first]
         safe[s[first]] = np.isfinite(totals[first])
-    unsafe_any = data["collided"] | (data["returns"][:, int(Principle.COLLISION)] < 0)
     is_base = np.abs(data["plan"] - data["base_plan"]).max((1, 2)) < 1e-3
     base_safe = np.zeros(n, bool)
-    base_safe[s[is_base & ~unsafe_any]] = True
+    base_safe[s[is_base & ~unsafe]] = True
     return {"base_plan": base, "best": best, "best_safe": safe & has, "base_safe": base_safe, "has_transitions": has}
 
 
