@@ -24,7 +24,7 @@ def main(
 ) -> None:
     import torch
 
-    from mpa.registry import make_agent
+    from mpa.registry import BASELINES, make_agent
     from mpa.scene.catalog import resolve_scene
     from mpa.scene.io import load_scene
     from mpa.sim.engine import Engine
@@ -65,7 +65,7 @@ def main(
     training = {}
     for folder in [
         *(REPO / "assets" / "mpa").iterdir(),
-        *(REPO / "assets" / "policies" / n for n in ("ad-mlp-cf", "bc-safe", "diffusion")),
+        *(REPO / "assets" / "policies" / n for n in BASELINES),
     ]:
         cfg = folder / "config.json"
         if cfg.is_file():

@@ -45,7 +45,8 @@ def budgets(run: Path) -> dict:
 
     raw = read_json(run / "reproduce.json", "reproduce configuration", kind=dict)
     members, rounds = int(raw.get("members", 1)), int(raw.get("onpolicy_rounds", 1)) if raw.get("onpolicy", True) else 0
-    cfg = ReproduceConfig(bases=tuple(raw["bases"]), members=members)
+    epochs = int(raw.get("baseline_epochs", 20))
+    cfg = ReproduceConfig(bases=tuple(raw["bases"]), members=members, baseline_epochs=epochs, baseline_snapshots=())
     models = run / "models"
     q_firsts = ["value", *(dagger_value(r) for r in range(1, rounds + 1))]
     if rounds and raw.get("final_value_within_state_weight", ReproduceConfig().final_value_within_state_weight):
@@ -59,10 +60,9 @@ def budgets(run: Path) -> dict:
             done = all(v is not None for v in parts.values())
             total = round(sum(v["minutes"] for v in parts.values() if v), 2) if done else None
             mpa[f"{base}, training seed {i}"] = {"parts": parts, "minutes": total}
-    epochs = raw.get("baseline_epochs", 20)
     baselines = {}
     for name in raw.get("baselines", []):
-        budget = _minutes(models / epochs_folder(cfg, epochs) / name)
+        budget = _minutes(models / epochs_folder(cfg, name=name) / name)  # its own budget's checkpoint
         baselines[name] = {"budget": budget or _minutes(models / name), "chosen": _minutes(models / name)}
     return {"run": str(run), "workers": raw.get("workers"), "mpa": mpa, "baselines": baselines}
 

@@ -460,7 +460,7 @@ def train_value_cmd(
 
 @train_app.command("baseline")
 def train_baseline_cmd(
-    name: str = typer.Argument(..., help="ad-mlp-cf, bc-safe or diffusion"),
+    name: str = typer.Argument(..., help="ad-mlp-cf, ad-mlp-cf-anchored, bc-safe, bc-safe-anchored or diffusion"),
     data: list[Path] = typer.Option(..., help=DATA_HELP),
     out: Path = typer.Option(None, help="checkpoint folder (default: assets/policies/NAME)"),
     epochs: int = typer.Option(20, min=1, max=100_000, help="epochs"),
@@ -473,7 +473,9 @@ def train_baseline_cmd(
     ),
     resume: bool = typer.Option(True, "--resume/--no-resume", help=RESUME_HELP),
     target: str = typer.Option(
-        "a-star", help="what bc-safe / ad-mlp-cf imitate: a-star, or base-if-safe (the base plan where it is safe)"
+        "",
+        help="what a policy baseline imitates: a-star, or base-if-safe (the base plan where it is safe); "
+        "default: the baseline's own (the -anchored ones: base-if-safe, the others: a-star)",
     ),
     seed: int = typer.Option(0, min=0, max=MAX_SEED, help="random seed"),
 ) -> None:
@@ -485,7 +487,7 @@ def train_baseline_cmd(
     if name not in BASELINES:
         _fail(MPAError(f"unknown baseline {name!r}; known: {', '.join(BASELINES)}"))
     try:
-        if target not in BC_TARGETS:
+        if target and target not in BC_TARGETS:
             raise MPAError(f"--target must be one of {', '.join(BC_TARGETS)}, got {target!r}")
         folder = _checkpoint_out(out or _policy_assets() / name)
         cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=_positive(lr, "--lr"), seed=seed)
@@ -507,7 +509,7 @@ def train_baseline_cmd(
             device=device,
             snapshots=snaps,
             resume=_state_file(folder, resume),
-            target=target,
+            target=target or None,
         ),
     )
     typer.echo(json.dumps({"checkpoint": str(folder), "epochs": info["epochs_run"]}))
@@ -1062,6 +1064,9 @@ def benchmark_cmd(
     committed: Path = typer.Option(
         None, help="a folder of PART.csv (earlier sessions' episodes.csv, e.g. docs/results): episodes counted as run"
     ),
+    baselines: list[str] = typer.Option(
+        None, "--baselines", help="the main table's baseline rows (one or more; 'none': none; default all)"
+    ),
 ) -> None:
     """The paper's tables, ablations and scaling studies in one resumable run; OUT/report.md."""
     from mpa.evaluation.benchmark import PARTS, BenchmarkConfig, run_benchmark
@@ -1092,6 +1097,7 @@ def benchmark_cmd(
             ablation_limit=ablation_limit,
             study_limit=study_limit,
             committed=str(committed or ""),
+            **({"baselines": () if list(baselines) == ["none"] else tuple(baselines)} if baselines else {}),
         )
         from mpa.storage.outputs import claim_output
 

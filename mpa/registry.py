@@ -4,6 +4,7 @@ list and the HUGSIM bridge read.
     route-follower            privileged: follows the route with IDM on ground truth
     ad-mlp | ltf | vad        the base policies (``mpa.policies.models.POLICY_NAMES``), assets/policies/NAME
     ad-mlp-cf | bc-safe       baselines trained on counterfactual data, assets/policies/NAME
+    ad-mlp-cf-anchored | bc-safe-anchored   the same, imitating the base plan where it is safe
     diffusion                 the diffusion-planner baseline, assets/policies/diffusion
     mpa:BASE[+OPTION...]      the MPA agent (``mpa.method.agent``), assets/mpa/{adapter-BASE, value}
     oracle:AGENT              the privileged oracle wrapped around any agent (``mpa.counterfactual.oracle``)
@@ -24,7 +25,8 @@ from mpa.policies.models import POLICY_NAMES
 from mpa.storage.names import check_name
 
 BASE_POLICIES = POLICY_NAMES
-POLICY_BASELINES = ("ad-mlp-cf", "bc-safe")  # the base-policy architecture on counterfactual data
+# the base-policy architecture on counterfactual data (mpa.method.train.POLICY_BASELINE_SPECS)
+POLICY_BASELINES = ("ad-mlp-cf", "ad-mlp-cf-anchored", "bc-safe", "bc-safe-anchored")
 BASELINES = (*POLICY_BASELINES, "diffusion")
 MPA_PREFIX, ORACLE_PREFIX = "mpa:", "oracle:"
 ORACLE_TAIL_PREFIX = "oracle-tail:"  # the oracle whose values include the braking tail

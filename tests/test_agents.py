@@ -199,3 +199,14 @@ def test_the_selection_oracle_ranks_mpas_samples_and_base_plan_with_the_papers_w
     np.testing.assert_allclose(d.q_true[0], q)
     np.testing.assert_allclose(d.totals[0], q @ w)  # the route weight is on
     assert d.chosen[0] == int(np.argmax(q @ w))
+
+
+def test_the_trainer_and_the_registry_know_the_same_baselines():
+    from mpa.method import baselines
+    from mpa.method.train import BC_TARGETS, POLICY_BASELINE_SPECS
+    from mpa.registry import BASE_POLICIES, BASELINES, POLICY_BASELINES
+
+    assert baselines.BASELINES == BASELINES
+    assert tuple(POLICY_BASELINE_SPECS) == POLICY_BASELINES
+    for spec in POLICY_BASELINE_SPECS.values():
+        assert spec.fine_tuned_from in BASE_POLICIES and spec.states in ("safe", "all") and spec.target in BC_TARGETS

@@ -2,6 +2,7 @@
 table and study is produced, and the report's numbers are those of the results folders."""
 
 import json
+from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
@@ -51,6 +52,26 @@ def test_benchmark_bad_parts_and_missing_splits(tmp_path):
         run_benchmark(tmp_path, SCENES[:1], BenchmarkConfig(parts=("ablations",)))
     r = CliRunner().invoke(app, ["benchmark", "--parts", "figure9", "--out", str(tmp_path / "b")])
     assert r.exit_code == 2 and "unknown benchmark parts" in r.output
+    r = CliRunner().invoke(app, ["benchmark", "--baselines", "bc-unsafe", "--out", str(tmp_path / "c")])
+    assert r.exit_code == 2 and "unknown benchmark baselines ['bc-unsafe']" in r.output
+    assert not (tmp_path / "c").exists()
+
+
+def test_the_main_table_has_the_baselines_it_is_given():
+    """A run's benchmark rows are the baselines it trained, in the preset's order; by default
+    every registered one."""
+    from mpa.evaluation.benchmark import part_agents
+    from mpa.evaluation.reproduce import benchmark_config, quick_config
+    from mpa.registry import BASELINES
+
+    everything = part_agents("main", BenchmarkConfig())
+    assert [a for a in everything if a in BASELINES] == list(BASELINES)
+    two = part_agents("main", BenchmarkConfig(baselines=("diffusion", "bc-safe")))
+    assert [a for a in two if a in BASELINES] == ["bc-safe", "diffusion"]
+    assert [a for a in two if a not in BASELINES] == [a for a in everything if a not in BASELINES]
+    assert not any(a in BASELINES for a in part_agents("main", BenchmarkConfig(baselines=())))
+    run = benchmark_config(quick_config(baselines=("bc-safe-anchored",)), {"chosen": "", "candidates": {}}, Path("m"))
+    assert run.baselines == ("bc-safe-anchored",)
 
 
 def test_scene_limits_spread_over_layouts():

@@ -156,8 +156,10 @@ def test_the_shipped_adapters_q_models_and_baselines_are_the_committed_runs():
 
     run = REPO / "docs" / "results" / "run" / "models"
     shipped = sorted((REPO / "assets" / "mpa").glob("*/config.json"))
-    shipped += [REPO / "assets" / "policies" / n / "config.json" for n in BASELINES]
-    assert len(shipped) >= 3 * 3 + 4 * 3 + len(BASELINES)  # 3 bases' adapters, 4 Q models, 3 seeds each
+    baselines = [n for n in BASELINES if (REPO / "assets" / "policies" / n).is_dir()]  # a new one ships once trained
+    assert {"ad-mlp-cf", "bc-safe", "diffusion"} <= set(baselines)
+    shipped += [REPO / "assets" / "policies" / n / "config.json" for n in baselines]
+    assert len(shipped) >= 3 * 3 + 4 * 3 + len(baselines)  # 3 bases' adapters, 4 Q models, 3 seeds each
     for config in shipped:
         name = config.parent.name
         for f in ("config.json", "model.safetensors"):

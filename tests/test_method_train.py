@@ -4,6 +4,7 @@ data-parallel training equals one process with the summed batch."""
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -490,3 +491,20 @@ def test_the_base_if_safe_target_is_the_base_plan_where_that_is_safe(cf_data, tm
     assert table["base_safe"].all() and losses["base-if-safe"] < 0.05 < 1.0 < losses["a-star"]
     with pytest.raises(InputError, match="imitation target"):
         train_baseline("ad-mlp-cf", [cf_data], tmp_path / "x", TrainConfig(epochs=1), device="cpu", target="best")
+
+
+@pytest.mark.parametrize(
+    "name,plain,base", [("bc-safe-anchored", "bc-safe", "ltf"), ("ad-mlp-cf-anchored", "ad-mlp-cf", "ad-mlp")]
+)
+def test_an_anchored_baseline_is_its_plain_one_with_the_base_if_safe_target(cf_data, tmp_path, name, plain, base):
+    from mpa.method.train import train_baseline
+
+    cfg = TrainConfig(epochs=1, lr=0.0)
+    info = train_baseline(name, [cf_data], tmp_path / "a", cfg, device="cpu")
+    assert info["target"] == "base-if-safe" and Path(info["fine_tuned_from"]).name == base
+    default = train_baseline(plain, [cf_data], tmp_path / "b", cfg, device="cpu")
+    assert default["target"] == "a-star" and Path(default["fine_tuned_from"]).name == base
+    forced = train_baseline(plain, [cf_data], tmp_path / "c", cfg, device="cpu", target="base-if-safe")
+    assert forced["states"] == info["states"]  # the same states: the name only sets the default target
+    # and the same model: with a zero learning rate both are the base policy
+    assert (tmp_path / "a" / "model.safetensors").read_bytes() == (tmp_path / "c" / "model.safetensors").read_bytes()

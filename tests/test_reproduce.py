@@ -104,6 +104,7 @@ def test_quick_reproduce_rebuilds_models_chooses_on_validation_then_benchmarks(t
     main = json.loads((tmp_path / "benchmark" / "main" / "summary.json").read_text())["agents"]
     paper = f"mpa:ad-mlp{sel['paper_chosen']}"
     assert f"mpa:ad-mlp{sel['chosen']}" in main and paper in main and "bc-safe" in main
+    assert "diffusion" not in main  # a baseline the run did not train: no shipped model joins its tables
     # the MPA rows pool their two training seeds (adapter-ad-mlp-e1 with value-e1 is the second)
     assert main[paper]["unseen"]["training_seeds"] == [0, 1]
     assert main["bc-safe"]["unseen"]["training_seeds"] == [0]
@@ -443,3 +444,32 @@ def test_the_selection_report_gives_means_over_bases_and_paired_differences():
     low, high = map(float, re.search(r"\+20\.0 \[([-+.\d]+), ([-+.\d]+)\]", default).groups())
     assert 15 <= low <= 20 <= high <= 25
     assert "-20.0 [" in paper and paper.endswith("| - |")
+
+
+def test_a_baseline_with_its_own_schedule_trains_and_is_chosen_on_its_epochs(tmp_path):
+    """The -anchored rows train for their own 10 epochs with snapshots 1 and 3
+    (BASELINE_SCHEDULES), the others for the run's budget; the validation chooses each among its
+    own epochs; a run whose budget is shorter (--quick: 2) caps them at it."""
+    from mpa.evaluation.reproduce import baseline_epochs_choices, baseline_schedule, epochs_folder, train_jobs
+
+    cfg = quick_config(
+        bases=("ltf",),
+        baselines=("bc-safe", "bc-safe-anchored", "ad-mlp-cf-anchored"),
+        train_scene_dirs=(STRAIGHT,),
+        baseline_epochs=70,
+        baseline_snapshots=(20, 40),
+    )
+    jobs = {j.name: j for j in train_jobs(cfg, {"ltf": tmp_path / "data"}) if j.kind == "baseline"}
+    for name in ("bc-safe-anchored", "ad-mlp-cf-anchored"):
+        anchored = jobs[name]
+        assert anchored.epochs == 10
+        assert anchored.snapshots == ((1, f"epochs-1/{name}"), (3, f"epochs-3/{name}"))
+        assert anchored.folder == f"epochs-10/{name}"
+        assert baseline_epochs_choices(cfg, name) == (1, 3, 10)
+    plain = jobs["bc-safe"]
+    assert plain.epochs == 70 and plain.folder == "epochs-70/bc-safe"
+    assert [e for e, _ in plain.snapshots] == [20, 40] and baseline_epochs_choices(cfg, "bc-safe") == (20, 40, 70)
+    assert epochs_folder(cfg, name="bc-safe-anchored") == "epochs-10" and epochs_folder(cfg, 3) == "epochs-3"
+    assert epochs_folder(cfg, name="bc-safe") == epochs_folder(cfg) == "epochs-70"
+    quick = quick_config()  # a budget of 2 epochs, a snapshot after 1
+    assert baseline_schedule(quick, "bc-safe-anchored") == (2, (1,)) == baseline_schedule(quick, "bc-safe")

@@ -20,6 +20,7 @@ from mpa.counterfactual.returns import TAIL_COUNTS, check_tail_counts
 from mpa.errors import InputError
 from mpa.evaluation.run import DEFAULT_BATCH
 from mpa.registry import BASE_POLICIES as BASES
+from mpa.registry import BASELINES
 from mpa.sim.rewards import PrincipleWeights, check_weights
 
 PARTS = ("main", "ablations", "samples", "guidance", "modes", "steps")
@@ -43,6 +44,8 @@ class BenchmarkConfig:
     train_scene_dirs: tuple[str, ...] = ()  # studies' data from these scenes instead of the train split
     train_scenes: int = 0
     models: tuple[str, ...] = ()  # checkpoint folders searched before assets/ (`mpa reproduce`'s)
+    # the main table's baseline rows: a run's own (`mpa reproduce` trains them), else every shipped one
+    baselines: tuple[str, ...] = BASELINES
     selection: str = ""  # the validated MPA options: the main table's default rows are mpa:BASE+this
     # the validated options of the paper configuration's rows (main and ablations), e.g.
     # "+paper+route=0.25+value=value-dagger2": its Q model chosen on validation ("": plain +paper)
@@ -70,19 +73,22 @@ class BenchmarkConfig:
         check_train_seeds(self.training_seeds, "benchmark training seeds")
         check_train_seeds(self.study_training_seeds, "benchmark study training seeds")
         check_tail_counts(self.tail_counts, "benchmark tail_counts")
+        unknown = [b for b in self.baselines if b not in BASELINES]
+        if unknown:
+            raise InputError(f"unknown benchmark baselines {unknown}; known: {', '.join(BASELINES)}")
         if self.paper_variant and not self.paper_variant.startswith("+paper"):
             raise InputError(f"benchmark paper_variant must start with '+paper', not {self.paper_variant!r}")
 
 
 def part_agents(part: str, cfg: BenchmarkConfig) -> list[str]:
-    """The agents of a table: the preset's, the validated variant in place of the code's default
-    MPA row (main), the +paper rows in their validated form (``cfg.paper_variant``), they and the
-    selection oracles ranking with ``cfg.weights``, the main table's MPA rows once per training
-    seed."""
+    """The agents of a table: the preset's (of its baselines, ``cfg.baselines``), the validated
+    variant in place of the code's default MPA row (main), the +paper rows in their validated
+    form (``cfg.paper_variant``), they and the selection oracles ranking with ``cfg.weights``,
+    the main table's MPA rows once per training seed."""
     from mpa.evaluation.presets import PRESETS, selection_oracle
     from mpa.method.agent import paper_weights
 
-    agents = list(PRESETS[part]["agents"]())
+    agents = [a for a in PRESETS[part]["agents"]() if a not in BASELINES or a in cfg.baselines]
     if cfg.paper_variant:  # the paper configuration's rows with their validated Q model
         agents = [a.replace("+paper", cfg.paper_variant, 1) if a.startswith("mpa:") else a for a in agents]
     if part == "main" and cfg.selection:  # the validated variant replaces the code's default row

@@ -244,18 +244,37 @@ def _untrained(models: Path, names: list[str]) -> list[str]:
 def _missing_models(out: Path, cfg: ReproduceConfig) -> list[str]:
     """The run's checkpoints still to train (a baseline trained for its budget, not chosen yet, counts as trained)."""
     models = out / "models"
-    budget_trained = set(cfg.baselines) - set(_untrained(models / epochs_folder(cfg), list(cfg.baselines)))
+    budget_trained = {n for n in cfg.baselines if not _untrained(models / epochs_folder(cfg, name=n), [n])}
     return [n for n in _untrained(models, run_models(cfg)) if n not in budget_trained]
 
 
-def epochs_folder(cfg: ReproduceConfig, epochs: int | None = None) -> str:
-    """The models subfolder of the baselines after ``epochs`` (default: the budget) epochs."""
-    return f"epochs-{cfg.baseline_epochs if epochs is None else epochs}"
+# (epochs, snapshots) of a baseline that does not train for the run's budget: the -anchored rows
+# imitate mostly their own plans and drift from them within epochs (docs/results.md: bc-safe
+# with this target scored 70.9 on validation after 1 epoch, 65.9 after 3), so their validation
+# chooses among 1, 3 and 10 epochs (never more than the run's budget: a --quick run's is 2)
+BASELINE_SCHEDULES = {"ad-mlp-cf-anchored": (10, (1, 3)), "bc-safe-anchored": (10, (1, 3))}
 
 
-def baseline_epochs_choices(cfg: ReproduceConfig) -> tuple[int, ...]:
+def baseline_schedule(cfg: ReproduceConfig, name: str) -> tuple[int, tuple[int, ...]]:
+    """The epochs a baseline trains for and the snapshots saved on the way."""
+    if name not in BASELINE_SCHEDULES:
+        return cfg.baseline_epochs, cfg.baseline_snapshots
+    epochs, snapshots = BASELINE_SCHEDULES[name]
+    epochs = min(epochs, cfg.baseline_epochs)
+    return epochs, tuple(e for e in snapshots if e < epochs)
+
+
+def epochs_folder(cfg: ReproduceConfig, epochs: int | None = None, name: str | None = None) -> str:
+    """The models subfolder of the baselines after ``epochs`` (default: the budget of ``name``,
+    else the run's) epochs."""
+    budget = baseline_schedule(cfg, name)[0] if name else cfg.baseline_epochs
+    return f"epochs-{budget if epochs is None else epochs}"
+
+
+def baseline_epochs_choices(cfg: ReproduceConfig, name: str | None = None) -> tuple[int, ...]:
     """The epochs the validation chooses a baseline's checkpoint among (the snapshots, then the budget)."""
-    return (*cfg.baseline_snapshots, cfg.baseline_epochs)
+    epochs, snapshots = baseline_schedule(cfg, name) if name else (cfg.baseline_epochs, cfg.baseline_snapshots)
+    return (*snapshots, epochs)
 
 
 def generate_data(out: Path, cfg: ReproduceConfig, say: Callable[[str], None]) -> dict[str, Path]:
@@ -349,14 +368,15 @@ def train_jobs(cfg: ReproduceConfig, data: dict[str, Path]) -> list[TrainJob]:
     ]
     for n in cfg.baselines:  # the policy baselines fine-tune a base policy: a tenth of the from-scratch rate
         # without snapshots there is nothing to choose: the budget's checkpoint is the baseline
-        snaps = tuple((e, f"{epochs_folder(cfg, e)}/{n}") for e in cfg.baseline_snapshots)
-        folder = f"{epochs_folder(cfg)}/{n}" if snaps else ""
+        epochs, snapshots = baseline_schedule(cfg, n)
+        snaps = tuple((e, f"{epochs_folder(cfg, e)}/{n}") for e in snapshots)
+        folder = f"{epochs_folder(cfg, epochs)}/{n}" if snaps else ""
         jobs.append(
             TrainJob(
                 "baseline",
                 n,
                 every,
-                cfg.baseline_epochs,
+                epochs,
                 32,
                 cfg.seed,
                 lr=_baseline_lr(n),
@@ -666,7 +686,7 @@ def select_baselines(out: Path, cfg: ReproduceConfig, models: Path, say: Callabl
     for name in cfg.baselines:
         if name in chosen or (models / name / "config.json").is_file():
             continue
-        epochs = baseline_epochs_choices(cfg)
+        epochs = baseline_epochs_choices(cfg, name)
         say(f"baseline selection: {name} after {', '.join(map(str, epochs))} epochs x {len(scenes)} validation scenes")
         means = {}
         for e in epochs:
@@ -869,6 +889,7 @@ def benchmark_config(cfg: ReproduceConfig, selection: dict, models: Path):
         cfg.benchmark,
         weights=cfg.weights,
         models=(str(models),),
+        baselines=cfg.baselines,  # those the run trained: no shipped model joins its tables
         selection=selection["chosen"],
         # a selection of before this choice was recorded holds the evidence to make it
         paper_variant=selection.get("paper_chosen", paper_choice(selection["candidates"])),

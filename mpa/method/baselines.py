@@ -21,7 +21,13 @@ from mpa.method.diffusion import DiffusionConfig, MultiModeDenoiser
 from mpa.policies import features as F
 from mpa.policies.models import ImageBackbone, PolicyConfig
 
-BASELINES = ("ad-mlp-cf", "bc-safe", "diffusion")
+BASELINES = (
+    "ad-mlp-cf",
+    "ad-mlp-cf-anchored",
+    "bc-safe",
+    "bc-safe-anchored",
+    "diffusion",
+)  # as mpa.registry.BASELINES (tested)
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,7 @@ the generic trainer (`mpa.training.fit`)."""
 from __future__ import annotations
 
 import json
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -215,7 +215,23 @@ def train_value(
     return _done(_finish(model, out, history, "Q model", extra, clock), clock)
 
 
-FINE_TUNED_FROM = {"ad-mlp-cf": "ad-mlp", "bc-safe": "ltf"}  # the base policy each policy baseline starts from
+@dataclass(frozen=True)
+class PolicyBaselineSpec:
+    """A baseline made by fine-tuning a base policy on counterfactual data."""
+
+    fine_tuned_from: str  # the base policy whose weights and normalizer it starts from
+    states: str  # "safe": the states with a safe target; "all": every state with transitions
+    target: str = "a-star"  # its default imitation target (BC_TARGETS)
+
+
+# the -anchored rows imitate their base plan where that is safe, a* only where it is not: the
+# paper's a* pulls a policy off plans that were safe (docs/results.md, "what bc-safe imitates")
+POLICY_BASELINE_SPECS = {
+    "ad-mlp-cf": PolicyBaselineSpec("ad-mlp", "all"),
+    "ad-mlp-cf-anchored": PolicyBaselineSpec("ad-mlp", "all", "base-if-safe"),
+    "bc-safe": PolicyBaselineSpec("ltf", "safe"),
+    "bc-safe-anchored": PolicyBaselineSpec("ltf", "safe", "base-if-safe"),
+}
 
 
 def train_baseline(
@@ -228,15 +244,17 @@ def train_baseline(
     device: str = "auto",
     snapshots: dict[int, Path] | None = None,
     resume: Path | None = None,
-    target: str = "a-star",
+    target: str | None = None,
 ) -> dict:
-    """ad-mlp-cf / bc-safe (policy checkpoints: the base policy ad-mlp / ltf fine-tuned on the
-    best safe candidate a* of every state; ad-mlp-cf on every state's a*) or diffusion (a DDIM
+    """A policy baseline of ``POLICY_BASELINE_SPECS`` (ad-mlp-cf / bc-safe: the base policy
+    ad-mlp / ltf fine-tuned on the best safe candidate a* of every state; ad-mlp-cf on every
+    state's a*; their -anchored rows on the base-if-safe target) or diffusion (a DDIM
     planner, trained from scratch). ``snapshots`` {epoch: folder}: the model as it is after that
     epoch of this run, saved there too (what a validation chooses the epochs from). ``resume``:
     as for `train_adapter` (a resumed run does not write its earlier snapshots again).
     ``target``: ``a-star`` (the paper's) or ``base-if-safe``: the state's own base plan where
-    it is safe, a* only where it is not (the smallest change that makes the targets safe)."""
+    it is safe, a* only where it is not (the smallest change that makes the targets safe);
+    default: the baseline's own (``POLICY_BASELINE_SPECS``)."""
     from mpa.policies.agent import policy_assets
     from mpa.policies.models import load_policy, save_policy
 
@@ -245,13 +263,15 @@ def train_baseline(
     clock = Resume(None if resume is None else Path(resume))
     torch.manual_seed(cfg.seed)
     data = load_counterfactual(data_dirs)
+    spec = POLICY_BASELINE_SPECS.get(name)
+    target = target or (spec.target if spec else "a-star")
     if target not in BC_TARGETS:
         raise InputError(f"unknown imitation target {target!r}; known: {', '.join(BC_TARGETS)}")
     weights, table = _a_star_table(data, weights)
     if target == "base-if-safe":
         table["best"] = np.where(table["base_safe"][:, None, None], table["base_plan"], table["best"])
         table["best_safe"] = table["best_safe"] | table["base_safe"]
-    keep = np.flatnonzero(table["best_safe"] if name != "ad-mlp-cf" else table["has_transitions"])
+    keep = np.flatnonzero(table["has_transitions"] if spec and spec.states == "all" else table["best_safe"])
     images, ego, best = data["state_images"][keep], data["state_features"][keep], table["best"][keep]
     hw = tuple(images.shape[2:4])
     extra = {
@@ -273,7 +293,7 @@ def train_baseline(
         )
         return _done(_finish(model, out, history, name, extra, clock), clock)
     # the paper's BC baselines fine-tune the base policy: start from its weights and normalizer
-    base = policy_assets() / FINE_TUNED_FROM[name]
+    base = policy_assets() / spec.fine_tuned_from
     policy = load_policy(base)
     if tuple(policy.cfg.image_hw) != hw:
         raise InputError(f"{name}: the data's images are {hw}, the base policy {base} sees {policy.cfg.image_hw}")
