@@ -7,6 +7,7 @@ import hashlib
 import json
 import shutil
 from dataclasses import asdict, replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -473,3 +474,53 @@ def test_a_baseline_with_its_own_schedule_trains_and_is_chosen_on_its_epochs(tmp
     assert epochs_folder(cfg, name="bc-safe") == epochs_folder(cfg) == "epochs-70"
     quick = quick_config()  # a budget of 2 epochs, a snapshot after 1
     assert baseline_schedule(quick, "bc-safe-anchored") == (2, (1,)) == baseline_schedule(quick, "bc-safe")
+
+
+def test_a_baseline_added_to_a_run_later_is_chosen_and_the_frozen_choices_stay(tmp_path, monkeypatch):
+    """select_baselines on a run whose baselines were chosen before: the new one is chosen among
+    its own epochs (1, 3, 10), from its validation means; the old choices, their evidence,
+    budget and time are kept; the chosen snapshot becomes models/NAME."""
+    import mpa.evaluation.run as run
+    from mpa.evaluation.reproduce import select_baselines
+    from mpa.evaluation.tables import METRICS
+
+    score = {"epochs-1": 50.0, "epochs-3": 60.0, "epochs-10": 40.0}  # HDScore of each snapshot
+
+    def fake_evaluate(agents, scenes, seeds, out, *args, models=(), **kwargs):
+        value = score[Path(models[0]).name]
+        return [
+            {"agent": agents[0], "scene": s[0], "split": "validation", "seed": 0, **dict.fromkeys(METRICS, value)}
+            for s in scenes
+        ]
+
+    monkeypatch.setattr(run, "evaluate", fake_evaluate)
+    cfg = quick_config(
+        baselines=("bc-safe", "bc-safe-anchored"),
+        baseline_epochs=70,
+        baseline_snapshots=(20, 40),
+        validation_scenes=(("a", "p", "validation"), ("b", "p", "validation")),
+    )
+    models = tmp_path / "models"
+    for e in (1, 3, 10):
+        folder = models / f"epochs-{e}" / "bc-safe-anchored"
+        folder.mkdir(parents=True)
+        (folder / "config.json").write_text(json.dumps({"epochs": e}))
+        (folder / "model.safetensors").write_bytes(b"weights after %d" % e)
+    (models / "bc-safe").mkdir()  # chosen before, by an earlier session
+    (models / "bc-safe" / "config.json").write_text("{}")
+    frozen = {
+        "chosen": {"bc-safe": 20},
+        "candidates": {"bc-safe": {"20": 21.2, "40": 9.1, "70": 8.0}},
+        "budget_epochs": 70,
+        "frozen_utc": "2026-12-20T10:00:00Z",
+    }
+    (tmp_path / "baseline_selection.json").write_text(json.dumps(frozen))
+    result = select_baselines(tmp_path, cfg, models, say=lambda m: None)
+    assert result["chosen"] == {"bc-safe": 20, "bc-safe-anchored": 3}
+    assert result["candidates"]["bc-safe"] == frozen["candidates"]["bc-safe"]
+    assert result["candidates"]["bc-safe-anchored"] == {"1": 50.0, "3": 60.0, "10": 40.0}
+    assert result["budget_epochs_of"] == {"bc-safe": 70, "bc-safe-anchored": 10}
+    assert result["frozen_utc"] == result["frozen_utc_of"]["bc-safe"] == "2026-12-20T10:00:00Z"
+    assert result["frozen_utc_of"]["bc-safe-anchored"] > "2026-12-20T10:00:00Z"
+    assert (models / "bc-safe-anchored" / "model.safetensors").read_bytes() == b"weights after 3"
+    assert json.loads((tmp_path / "baseline_selection.json").read_text()) == result

@@ -708,6 +708,9 @@ def select_baselines(out: Path, cfg: ReproduceConfig, models: Path, say: Callabl
             means[str(e)] = summarize(rows)[name]["validation"][SELECTION_METRIC]["mean"]
         chosen[name] = max(epochs, key=lambda e: means[str(e)])  # the first (fewest epochs) of ties
         evidence[name] = means
+        now = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+        # a baseline added to a run later is chosen then: each choice keeps its own time and budget
+        earlier = [n for n in chosen if n != name]
         result = {
             "chosen": chosen,
             "metric": SELECTION_METRIC,
@@ -715,9 +718,19 @@ def select_baselines(out: Path, cfg: ReproduceConfig, models: Path, say: Callabl
             "scenes": [s[0] for s in scenes],
             "seeds": list(cfg.validation_seeds),
             "budget_epochs": cfg.baseline_epochs,
+            "budget_epochs_of": {
+                **{n: result.get("budget_epochs", cfg.baseline_epochs) for n in earlier},
+                **result.get("budget_epochs_of", {}),
+                name: baseline_schedule(cfg, name)[0],
+            },
             "candidates": evidence,
             "rule": "per baseline, the epochs with the largest validation HDScore (ties: the fewest)",
-            "frozen_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "frozen_utc": result.get("frozen_utc", now),  # the first choice's
+            "frozen_utc_of": {
+                **{n: result.get("frozen_utc", now) for n in earlier},
+                **result.get("frozen_utc_of", {}),
+                name: now,
+            },
         }
         write_text(path, json.dumps(result, indent=1))  # the choice first: a resumed run copies it
     for name in cfg.baselines:
