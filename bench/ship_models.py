@@ -8,7 +8,9 @@ Adapters and Q models live in ``assets/mpa``, the baselines in ``assets/policies
 base policies, which reproduce does not retrain). ``--from`` ships every model the run's
 ``reproduce.json`` names (each base's adapters, the Q models of every round and training seed,
 the baselines); ``--prune`` also removes shipped ones the run did not train, so that assets/
-holds one run's models only. Only checkpoints of a finished training (a
+holds one run's models only. The run's choice on validation ships too, as
+``assets/mpa/selection.json`` (its validated and paper variants: the registry lists
+``mpa:BASE`` + each, the benchmark's two MPA rows). Only checkpoints of a finished training (a
 ``config.json`` with a recorded provenance) are copied; each one is copied whole to a temporary
 folder beside its destination and then renamed over it, so a reader never sees half a model."""
 
@@ -59,6 +61,36 @@ def stale(names: dict[str, str]) -> list[Path]:
     return [p for kind in ("mpa", "policies") for p in shipped(kind) if p.name not in names]
 
 
+SELECTION_FIELDS = ("chosen", "paper_chosen", "metric", "split", "scenes", "seeds", "rule", "frozen_utc")
+
+
+def ship_selection(run: Path) -> bool:
+    """OUT/selection.json's choice -> assets/mpa/selection.json (a run without one removes a
+    shipped one: it belongs to another run's models). True when one was shipped."""
+    from mpa.registry import SHIPPED_SELECTION, shipped_variants
+    from mpa.resources import assets_root
+    from mpa.storage.atomic import write_text
+    from mpa.storage.jsonfile import read_json
+
+    dst = Path(assets_root()) / SHIPPED_SELECTION
+    src = run / "selection.json"
+    if not src.is_file():
+        dst.unlink(missing_ok=True)
+        return False
+    raw = read_json(src, "selection", kind=dict)
+    chosen = {k: raw[k] for k in SELECTION_FIELDS if k in raw}
+    for k in ("chosen", "paper_chosen"):
+        if not isinstance(chosen.get(k), str):
+            raise FormatError(src, k, f"expected the chosen MPA options, got {chosen.get(k)!r:.80}")
+    write_text(dst, json.dumps(chosen, indent=1))
+    try:
+        shipped_variants()  # what the registry will read: refuse options it cannot parse
+    except FormatError:
+        dst.unlink()
+        raise
+    return True
+
+
 def _copy(src: Path, dst: Path) -> None:
     tmp = dst.with_name(f".{dst.name}.shipping")
     if tmp.exists():
@@ -103,6 +135,13 @@ def main(argv: list[str] | None = None) -> int:
         dst.parent.mkdir(parents=True, exist_ok=True)
         _copy(src, dst)
         copied.append(src.name)
+    selection = False
+    if args.src and copied:
+        try:
+            selection = ship_selection(args.src)
+        except (FormatError, InputError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
     removed = []
     if args.src and copied:
         old = stale(names)
@@ -113,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         for p in old if args.prune else ():
             shutil.rmtree(p)
             removed.append(p.name)
-    print(json.dumps({"copied": copied, "removed": removed}))
+    print(json.dumps({"copied": copied, "removed": removed, "selection": selection}))
     return 0 if copied else 2
 
 

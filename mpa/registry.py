@@ -7,6 +7,7 @@ list and the HUGSIM bridge read.
     ad-mlp-cf-anchored | bc-safe-anchored   the same, imitating the base plan where it is safe
     diffusion                 the diffusion-planner baseline, assets/policies/diffusion
     mpa:BASE[+OPTION...]      the MPA agent (``mpa.method.agent``), assets/mpa/{adapter-BASE, value}
+                              (the variants the shipped run chose on validation: ``shipped_variants``)
     oracle:AGENT              the privileged oracle wrapped around any agent (``mpa.counterfactual.oracle``)
 
 Every agent implements the protocol of ``mpa.agents.base``; every checkpoint is a folder with
@@ -20,7 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mpa.agents.base import Agent
-from mpa.errors import InputError, UnknownName
+from mpa.errors import InputError, MPAError, UnknownName
 from mpa.policies.models import POLICY_NAMES
 from mpa.storage.names import check_name
 
@@ -135,9 +136,43 @@ def make_agent(name: str, seed: int = 0, models: tuple = ()) -> Agent:
     return entry(name).make(name, seed, tuple(models))
 
 
+SHIPPED_SELECTION = "mpa/selection.json"  # under assets/: the shipped run's choices (bench.ship_models)
+SHIPPED_VARIANTS = {"chosen": "validated", "paper_chosen": "paper"}  # its fields -> what they name
+
+
+def shipped_variants() -> dict[str, str]:
+    """The MPA options that the run whose models ship chose on its validation split, as
+    {"validated": "+ensemble=3+...", "paper": "+paper+..."} (the benchmark's two MPA rows, so
+    that ``mpa:BASE`` + each is the agent the tables report); {} when no selection ships. A
+    FormatError names the file and field of a selection that is not one."""
+    from mpa.errors import FormatError
+    from mpa.method.agent import MPAConfig
+    from mpa.resources import assets_root
+    from mpa.storage.jsonfile import read_json
+
+    path = Path(assets_root()) / SHIPPED_SELECTION
+    if not path.is_file():
+        return {}
+    raw = read_json(path, "shipped MPA selection", kind=dict)
+    out = {}
+    for field, what in SHIPPED_VARIANTS.items():
+        options = raw.get(field)
+        if not isinstance(options, str) or (options and not options.startswith("+")):
+            raise FormatError(path, field, f"expected MPA options such as '+paper', got {options!r:.80}")
+        try:
+            check_name(f"{MPA_PREFIX}{BASE_POLICIES[0]}{options}", "agent name")
+            MPAConfig.parse(f"{MPA_PREFIX}{BASE_POLICIES[0]}{options}")
+        except MPAError as exc:
+            raise FormatError(path, field, str(exc)) from None
+        out[what] = options
+    return out
+
+
 def installed_agents() -> list[str]:
     """The agents whose checkpoints are installed: the privileged driver, base policies,
-    baselines, and MPA for every base with an adapter (and the Q model)."""
+    baselines, and MPA for every base with an adapter (and the Q model), as ``mpa:BASE`` and as
+    each shipped variant (``shipped_variants``) whose checkpoints are all there."""
+    from mpa.method.agent import MPAConfig
     from mpa.resources import assets_root
 
     root = assets_root()
@@ -146,6 +181,13 @@ def installed_agents() -> list[str]:
         return (Path(root) / folder / "config.json").is_file()
 
     names = [n for n, e in ENTRIES.items() if all(have(c) for c in e.checkpoints)]
+    bases = [b for b in BASE_POLICIES if have(f"mpa/adapter-{b}")]
     if have("mpa/value"):
-        names += [f"{MPA_PREFIX}{b}" for b in BASE_POLICIES if have(f"mpa/adapter-{b}")]
+        names += [f"{MPA_PREFIX}{b}" for b in bases]
+    for options in dict.fromkeys(shipped_variants().values()):
+        for b in bases:
+            cfg = MPAConfig.parse(f"{MPA_PREFIX}{b}{options}")
+            needed = ([cfg.adapter_folder] if cfg.adapter else []) + (list(cfg.value_folders) if cfg.value else [])
+            if options and all(have(f"mpa/{n}") for n in needed):
+                names.append(f"{MPA_PREFIX}{b}{options}")
     return names

@@ -715,12 +715,17 @@ class ViewerApp:
         """The candidates that matter at this step (best, previous best, executed, base plan,
         inspected; for MPA also the simulator's Q of the best), with their weighted terms."""
         picks = [("best", f.best), ("previous", self._previous(f))]
-        if f.chosen >= 0 and f.chosen != f.best:
+        if f.chosen >= 0:
             picks.append(("executed", f.chosen))
         picks.append(("base plan", self._base_candidate(f)))
         if 0 <= int(self.inspect.value) < len(f.q):
             picks.append(("inspected", int(self.inspect.value)))
-        columns = [(f"{label} #{k}", k, False) for label, k in picks if 0 <= k < len(f.q)]
+        # one bar per candidate: the base plan is often what the agent executed ("executed = base plan #0")
+        labels: dict[int, list[str]] = {}
+        for label, k in picks:
+            if 0 <= k < len(f.q):
+                labels.setdefault(k, []).append(label)
+        columns = [(f"{' = '.join(names)} #{k}", k, False) for k, names in labels.items()]
         if f.q_true is not None and 0 <= f.best < len(f.q_true):
             columns.append((f"best #{f.best} (oracle Q)", f.best, True))
         bars = []

@@ -5,6 +5,7 @@ step together; an image costs the browser a decode."""
 
 from __future__ import annotations
 
+import textwrap
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,7 +47,8 @@ def breakdown_image(bars: list[Bar], size: tuple[int, int] = SIZE) -> np.ndarray
         up, down = up + np.maximum(v, 0), down + np.minimum(v, 0)
     ax.scatter(x, [b.total for b in bars], marker="D", s=36, color="black", zorder=3, label="total")
     ax.axhline(0.0, color="0.3", lw=0.8)
-    ax.set_xticks(x, [b.label for b in bars], fontsize=9)
+    # long labels ("executed = base plan #0", "best #12 (oracle Q)") wrap rather than overlap
+    ax.set_xticks(x, [textwrap.fill(b.label, 14, break_long_words=False) for b in bars], fontsize=9)
     ax.set_ylabel("weighted score w * Q", fontsize=9)
     ax.tick_params(axis="y", labelsize=9)
     ax.legend(fontsize=8, ncol=2, loc="upper center", bbox_to_anchor=(0.45, -0.13), frameon=False)

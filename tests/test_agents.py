@@ -1,5 +1,6 @@
 """The agent protocol, the registry and the one oracle."""
 
+import json
 import subprocess
 import sys
 
@@ -210,3 +211,48 @@ def test_the_trainer_and_the_registry_know_the_same_baselines():
     assert tuple(POLICY_BASELINE_SPECS) == POLICY_BASELINES
     for spec in POLICY_BASELINE_SPECS.values():
         assert spec.fine_tuned_from in BASE_POLICIES and spec.states in ("safe", "all") and spec.target in BC_TARGETS
+
+
+def test_the_shipped_runs_validated_variants_are_installed_agents(tmp_path, monkeypatch):
+    """bench.ship_models ships the run's choice (assets/mpa/selection.json); the registry then
+    lists mpa:BASE + the validated and the paper variant, for each base whose checkpoints are
+    all there; a selection that is not one is refused naming its file and field."""
+    from bench.ship_models import ship_selection
+    from mpa.errors import FormatError
+    from mpa.registry import shipped_variants
+
+    monkeypatch.setenv("MPA_ASSETS", str(tmp_path / "assets"))
+    for name in ("adapter-ltf", "adapter-vad", "value", "value-final", "value-final-e1"):
+        (tmp_path / "assets" / "mpa" / name).mkdir(parents=True)
+        (tmp_path / "assets" / "mpa" / name / "config.json").write_text("{}")
+    run = tmp_path / "run"
+    run.mkdir()
+    assert not ship_selection(run) and shipped_variants() == {}  # a run without a choice ships none
+    assert installed_agents() == ["route-follower", "mpa:ltf", "mpa:vad"]
+    validated, paper = "+ensemble=2+pessimism=1+value=value-final", "+paper+route=0.25+value=value-final"
+    choice = {"chosen": validated, "paper_chosen": paper, "split": "validation", "candidates": {"": {"mean": 1.0}}}
+    (run / "selection.json").write_text(json.dumps(choice))
+    assert ship_selection(run)
+    shipped = json.loads((tmp_path / "assets" / "mpa" / "selection.json").read_text())
+    assert shipped == {"chosen": validated, "paper_chosen": paper, "split": "validation"}  # no evidence copied
+    assert shipped_variants() == {"validated": validated, "paper": paper}
+    mpa = [a for a in installed_agents() if a.startswith("mpa:")]
+    assert mpa == [
+        "mpa:ltf",
+        "mpa:vad",
+        f"mpa:ltf{validated}",
+        f"mpa:vad{validated}",
+        f"mpa:ltf{paper}",
+        f"mpa:vad{paper}",
+    ]
+    (tmp_path / "assets" / "mpa" / "value-final-e1" / "config.json").unlink()  # the ensemble's second member
+    assert f"mpa:ltf{validated}" not in installed_agents() and f"mpa:ltf{paper}" in installed_agents()
+    for bad, field in (({**choice, "chosen": 3}, "chosen"), ({**choice, "paper_chosen": "+warp=9"}, "paper_chosen")):
+        (run / "selection.json").write_text(json.dumps(bad))
+        with pytest.raises(FormatError, match=field):
+            ship_selection(run)
+    (tmp_path / "assets" / "mpa" / "selection.json").write_text(json.dumps({"chosen": "../x", "paper_chosen": ""}))
+    with pytest.raises(FormatError, match="selection.json.*chosen"):
+        shipped_variants()
+    (run / "selection.json").unlink()
+    assert not ship_selection(run) and not (tmp_path / "assets" / "mpa" / "selection.json").exists()

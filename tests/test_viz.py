@@ -287,6 +287,15 @@ def test_a_weight_change_moves_the_choice_visibly(tmp_path):
         for b, k in zip(bars, (f.best, first)):
             np.testing.assert_allclose(b.terms, f.q[k] * np.array([50.0, 50.0, 0, 0]))
             assert b.terms.sum() == pytest.approx(b.total) and b.total == pytest.approx(f.totals[k])
+        base = app._base_candidate(f)
+        assert base not in (f.best, first)
+        original = f.chosen
+        f.chosen = base  # an agent that executed its base plan: one bar says both
+        labels = [b.label for b in app.chart_bars(f)]
+        assert f"executed = base plan #{base}" in labels and not any(x == f"base plan #{base}" for x in labels)
+        f.chosen = f.best
+        assert app.chart_bars(f)[0].label == f"best = executed #{f.best}"
+        f.chosen = original
         image = np.asarray(app.chart_image.image)
         assert image.shape == (*reversed(chart.SIZE), 3) and image.std() > 10  # drawn, not blank
         assert "m progress" in app.chart_md.content and f"**{bars[0].total:.2f}**" in app.chart_md.content
