@@ -156,8 +156,8 @@ def test_the_shipped_adapters_q_models_and_baselines_are_the_committed_runs():
 
     run = REPO / "docs" / "results" / "run" / "models"
     shipped = sorted((REPO / "assets" / "mpa").glob("*/config.json"))
-    baselines = [n for n in BASELINES if (REPO / "assets" / "policies" / n).is_dir()]  # a new one ships once trained
-    assert {"ad-mlp-cf", "bc-safe", "diffusion"} <= set(baselines)
+    baselines = [n for n in BASELINES if (REPO / "assets" / "policies" / n).is_dir()]
+    assert set(baselines) == set(BASELINES)  # every baseline the run trains
     shipped += [REPO / "assets" / "policies" / n / "config.json" for n in baselines]
     assert len(shipped) >= 3 * 3 + 4 * 3 + len(baselines)  # 3 bases' adapters, 4 Q models, 3 seeds each
     for config in shipped:
@@ -166,3 +166,7 @@ def test_the_shipped_adapters_q_models_and_baselines_are_the_committed_runs():
             assert (config.parent / f).read_bytes() == (run / name / f).read_bytes(), f"{name}/{f}"
         code = json.loads(config.read_text())["training"]["provenance"]["code"]
         assert not code["dirty"] and len(code["commit"]) == 40, name
+    # and so does its choice on validation: the variants the registry lists by name
+    chosen = json.loads((run.parent / "selection.json").read_text())
+    selection = json.loads((REPO / "assets" / "mpa" / "selection.json").read_text())
+    assert (selection["chosen"], selection["paper_chosen"]) == (chosen["chosen"], chosen["paper_chosen"])
