@@ -67,7 +67,7 @@ SELECTION_FIELDS = ("chosen", "paper_chosen", "metric", "split", "scenes", "seed
 def ship_selection(run: Path) -> bool:
     """OUT/selection.json's choice -> assets/mpa/selection.json (a run without one removes a
     shipped one: it belongs to another run's models). True when one was shipped."""
-    from mpa.registry import SHIPPED_SELECTION, shipped_variants
+    from mpa.registry import SHIPPED_SELECTION, check_variant
     from mpa.resources import assets_root
     from mpa.storage.atomic import write_text
     from mpa.storage.jsonfile import read_json
@@ -79,15 +79,9 @@ def ship_selection(run: Path) -> bool:
         return False
     raw = read_json(src, "selection", kind=dict)
     chosen = {k: raw[k] for k in SELECTION_FIELDS if k in raw}
-    for k in ("chosen", "paper_chosen"):
-        if not isinstance(chosen.get(k), str):
-            raise FormatError(src, k, f"expected the chosen MPA options, got {chosen.get(k)!r:.80}")
+    for k in ("chosen", "paper_chosen"):  # what the registry will read: checked before anything is written
+        check_variant(chosen.get(k), src, k)
     write_text(dst, json.dumps(chosen, indent=1))
-    try:
-        shipped_variants()  # what the registry will read: refuse options it cannot parse
-    except FormatError:
-        dst.unlink()
-        raise
     return True
 
 

@@ -145,8 +145,6 @@ def shipped_variants() -> dict[str, str]:
     {"validated": "+ensemble=3+...", "paper": "+paper+..."} (the benchmark's two MPA rows, so
     that ``mpa:BASE`` + each is the agent the tables report); {} when no selection ships. A
     FormatError names the file and field of a selection that is not one."""
-    from mpa.errors import FormatError
-    from mpa.method.agent import MPAConfig
     from mpa.resources import assets_root
     from mpa.storage.jsonfile import read_json
 
@@ -154,18 +152,23 @@ def shipped_variants() -> dict[str, str]:
     if not path.is_file():
         return {}
     raw = read_json(path, "shipped MPA selection", kind=dict)
-    out = {}
-    for field, what in SHIPPED_VARIANTS.items():
-        options = raw.get(field)
-        if not isinstance(options, str) or (options and not options.startswith("+")):
-            raise FormatError(path, field, f"expected MPA options such as '+paper', got {options!r:.80}")
-        try:
-            check_name(f"{MPA_PREFIX}{BASE_POLICIES[0]}{options}", "agent name")
-            MPAConfig.parse(f"{MPA_PREFIX}{BASE_POLICIES[0]}{options}")
-        except MPAError as exc:
-            raise FormatError(path, field, str(exc)) from None
-        out[what] = options
-    return out
+    return {what: check_variant(raw.get(field), path, field) for field, what in SHIPPED_VARIANTS.items()}
+
+
+def check_variant(options, path, field: str) -> str:
+    """``options`` if they are MPA options an agent name can carry ("" or "+..."), else a
+    FormatError naming ``path`` and ``field``."""
+    from mpa.errors import FormatError
+    from mpa.method.agent import MPAConfig
+
+    if not isinstance(options, str) or (options and not options.startswith("+")):
+        raise FormatError(path, field, f"expected MPA options such as '+paper', got {options!r:.80}")
+    try:
+        check_name(f"{MPA_PREFIX}{BASE_POLICIES[0]}{options}", "agent name")
+        MPAConfig.parse(f"{MPA_PREFIX}{BASE_POLICIES[0]}{options}")
+    except MPAError as exc:
+        raise FormatError(path, field, str(exc)) from None
+    return options
 
 
 def installed_agents() -> list[str]:
