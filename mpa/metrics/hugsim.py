@@ -228,13 +228,12 @@ def drivable_area_compliance(pf: PreparedFrames, cfg: ScoreConfig) -> MetricResu
     return MetricResult(per_point.min(1), np.ones(f, bool))
 
 
-def comfort(pf: PreparedFrames, cfg: ScoreConfig) -> MetricResult:
-    """HUGSIM's comfort check on the plan in the current ego frame (lateral accel is 0)."""
-    b = cfg.comfort
-    ego_pose = pf.ego_box[:, [OBJ_X, OBJ_Y, OBJ_YAW]]
-    xy = world_to_ego(pf.traj[..., :2], ego_pose)
-    yaw = pf.traj[..., 2] - ego_pose[:, None, 2]
-    dt = pf.dt[:, None]
+def comfort_checks(xy: np.ndarray, yaw: np.ndarray, mask: np.ndarray, dt: np.ndarray, b: ComfortBounds) -> np.ndarray:
+    """(N, 5) bool: which of HUGSIM's comfort checks each of N plans passes, in the order of
+    ``COMFORT_CHECKS``. xy: (N, P, 2) and yaw: (N, P) in the ego frame of the plan's first point;
+    mask: (N, P) valid points; dt: (N,) seconds between points. Plans of fewer than 4 valid
+    points pass every check (as in HUGSIM); the lateral acceleration is taken as 0 (HUGSIM's)."""
+    dt = dt[:, None]
     v = np.diff(xy, axis=1) / dt[..., None]
     dyaw = np.diff(yaw, axis=1)
     dyaw = np.where(dyaw > np.pi, dyaw - 2 * np.pi, dyaw)
@@ -244,15 +243,49 @@ def comfort(pf: PreparedFrames, cfg: ScoreConfig) -> MetricResult:
     speed = np.linalg.norm(v, axis=-1)
     acc = np.diff(speed, axis=1) / dt
     jerk = np.diff(acc, axis=1) / dt
-    m = pf.mask
-    ok_rate = np.where(m[:, 1:], np.abs(yaw_rate) <= b.max_abs_yaw_rate, True).all(1)
-    ok_yaw_acc = np.where(m[:, 2:], np.abs(yaw_acc) <= b.max_abs_yaw_accel, True).all(1)
-    ok_acc = np.where(m[:, 2:], (acc <= b.max_lon_accel) & (acc >= b.min_lon_accel), True).all(1)
-    ok_jerk = np.where(m[:, 3:], np.abs(jerk) <= b.max_abs_lon_jerk, True).all(1)
-    ok_lat = 0.0 <= b.max_abs_lat_accel
-    ok = ok_rate & ok_yaw_acc & ok_acc & ok_jerk & ok_lat
-    ok |= m.sum(1) < 4  # HUGSIM: trajectories shorter than 4 points are comfortable
+    m = mask
+    checks = np.stack(
+        [
+            np.where(m[:, 1:], np.abs(yaw_rate) <= b.max_abs_yaw_rate, True).all(1),
+            np.where(m[:, 2:], np.abs(yaw_acc) <= b.max_abs_yaw_accel, True).all(1),
+            np.where(m[:, 2:], (acc <= b.max_lon_accel) & (acc >= b.min_lon_accel), True).all(1),
+            np.where(m[:, 3:], np.abs(jerk) <= b.max_abs_lon_jerk, True).all(1),
+            np.full(len(m), 0.0 <= b.max_abs_lat_accel),
+        ],
+        1,
+    )
+    return checks | (m.sum(1) < 4)[:, None]
+
+
+COMFORT_CHECKS = ("yaw_rate", "yaw_acc", "lon_acc", "lon_jerk", "lat_acc")
+
+
+def comfort(pf: PreparedFrames, cfg: ScoreConfig) -> MetricResult:
+    """HUGSIM's comfort check on the plan in the current ego frame (lateral accel is 0)."""
+    ego_pose = pf.ego_box[:, [OBJ_X, OBJ_Y, OBJ_YAW]]
+    xy = world_to_ego(pf.traj[..., :2], ego_pose)
+    yaw = pf.traj[..., 2] - ego_pose[:, None, 2]
+    ok = comfort_checks(xy, yaw, pf.mask, pf.dt, cfg.comfort).all(1)
     return MetricResult(ok.astype(float), np.ones(len(ok), bool))
+
+
+def plan_comfort(plans: np.ndarray, dt: float, cfg: ScoreConfig = ScoreConfig()) -> np.ndarray:
+    """(..., 5) bool: HUGSIM's comfort checks (``COMFORT_CHECKS``) of ego-frame plans (..., H, 2)
+    made at the ego's pose, scored as the evaluator scores an executed plan: the current pose,
+    then the first H-1 waypoints, each headed to the next one (every heading the current one
+    when the plan spans less than ``cfg.short_plan_distance``). ``.all(-1)`` is the frame's COM."""
+    plans = np.asarray(plans, float)
+    lead, (h, _) = plans.shape[:-2], plans.shape[-2:]
+    flat = plans.reshape(-1, h, 2)
+    d = np.diff(flat, axis=1)
+    heading = np.arctan2(d[..., 1], d[..., 0])
+    xy = np.concatenate([np.zeros((len(flat), 1, 2)), flat[:, :-1]], 1)
+    yaw = np.concatenate([np.zeros((len(flat), 1)), heading], 1)
+    short = np.linalg.norm(xy[:, -1], axis=-1) < cfg.short_plan_distance
+    yaw = np.where(short[:, None], 0.0, yaw)
+    mask = np.ones(xy.shape[:2], bool)
+    checks = comfort_checks(xy, yaw, mask, np.full(len(flat), float(dt)), cfg.comfort)
+    return checks.reshape(*lead, len(COMFORT_CHECKS))
 
 
 METRICS: dict[str, Callable[[PreparedFrames, ScoreConfig], MetricResult]] = {
