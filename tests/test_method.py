@@ -352,6 +352,36 @@ def test_margin_keeps_the_base_plan_unless_a_sample_beats_it(engine_state):
             MPAConfig.parse(bad)
 
 
+def test_comfort_ranks_only_the_comfortable_candidates(engine_state):
+    """With ``comfort``, the argmax (and the margin's comparison) runs over the candidates that
+    pass HUGSIM's comfort checks; a world with none ranks all of them."""
+    from mpa.metrics.hugsim import plan_comfort
+
+    eng, st = engine_state
+    # the base plan competes (margin 0): candidate 0; the same samples come for every table below
+    cands = _decide(_agent(np.zeros((7, 4)), margin=0.0), eng, st).candidates
+    ok = plan_comfort(cands, eng.config.plan_dt).all(-1)
+    assert ok[0] and not ok[1:].any(), ok  # ad-mlp's plan is comfortable, the untrained adapter's samples are not
+    table = np.zeros((7, 4))
+    table[3, 2], table[0, 2] = 9.0, 4.0  # a sample has the best Q, the base plan the second best
+    assert _decide(_agent(table, margin=0.0), eng, st).chosen == 3
+    d = _decide(_agent(table, margin=0.0, comfort=True), eng, st)
+    assert d.chosen == 0 and np.allclose(d.totals, table.sum(1))  # the totals shown stay the learned ones
+    assert _decide(_agent(table[1:], comfort=True), eng, st).chosen == 2  # samples only, none comfortable: all rank
+    # two worlds of three plans: a steady one and two that brake at 12 m/s^2; the second world has none steady
+    steady = np.stack([np.arange(1, 7) * 4.0, np.zeros(6)], -1)
+    harsh = steady.copy()
+    harsh[2:, 0] = harsh[1, 0] + np.arange(1, 5) * 1.0  # 8 m/s, then 2 m/s
+    plans = np.stack([[harsh, steady, harsh], [harsh, harsh, harsh]])
+    totals = np.array([[3.0, 1.0, 2.0], [3.0, 1.0, 2.0]])
+    ranked = _agent(table, comfort=True)._comfortable_only(totals, plans, 0.5)
+    np.testing.assert_array_equal(ranked, [[-np.inf, 1.0, -np.inf], [3.0, 1.0, 2.0]])
+    np.testing.assert_array_equal(_agent(table)._comfortable_only(totals, plans, 0.5), totals)
+    assert MPAConfig.parse("mpa:ltf+paper+comfort").comfort and not MPAConfig.parse("mpa:ltf+paper").comfort
+    with pytest.raises(InputError, match="comfort"):
+        MPAConfig.parse("mpa:ltf+comfortable")
+
+
 def test_an_ensemble_ranks_by_its_mean_or_pessimistically(engine_state):
     """Two Q members agree on candidate 1 (total 4 each) and disagree on candidate 0 (8 and 2):
     the mean prefers 0 (5 > 4), pessimism = 1 (mean - std: 5 - 3 = 2 < 4) prefers 1."""

@@ -15,7 +15,9 @@ competes with the samples and is kept unless the best sample's weighted Q beats 
 adapter's only), ``PRINCIPLE=W`` (e.g. ``route=1``: that principle's
 weight multiplier), ``ensemble=N`` (N Q models ``VALUE``, ``VALUE-e1``, ... read as one: their mean per
 principle), ``pessimism=P`` (with an ensemble, rank by the mean minus P times the std of the
-members' weighted totals), ``paper`` (the paper's configuration: all four principles with the caller's
+members' weighted totals), ``comfort`` (rank only the candidates that pass HUGSIM's comfort
+checks, computed exactly from each plan (``mpa.metrics.hugsim.plan_comfort``), when any does;
+nothing is learned), ``paper`` (the paper's configuration: all four principles with the caller's
 weights unscaled, plain argmax over K = 20 adapter samples, no base-plan fallback; later
 options still apply, e.g. ``paper+k=40``).
 
@@ -37,6 +39,7 @@ import torch
 
 from mpa.agents.base import Agent, Decision, episode_seeds
 from mpa.errors import InputError
+from mpa.metrics.hugsim import plan_comfort
 from mpa.policies.agent import PolicyAgent
 from mpa.policies.models import POLICY_NAMES
 from mpa.sim.rewards import PRINCIPLE_NAMES, PrincipleWeights, check_weights
@@ -86,6 +89,7 @@ class MPAConfig:
     ensemble: int = 1  # Q models read as one: VALUE, VALUE-e1 .. VALUE-e{N-1} (1: VALUE alone)
     pessimism: float = 0.0  # with an ensemble: rank by mean - pessimism * std of the weighted totals
     train_seed: int = 0  # the checkpoints of this training seed: ADAPTER-eN and VALUE-eN (0: ADAPTER, VALUE)
+    comfort: bool = False  # rank only the comfortable candidates (HUGSIM's checks of each plan) when any is
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -133,6 +137,8 @@ class MPAConfig:
                 kw["value"] = False
             elif o == "no-base":
                 kw["margin"] = None
+            elif o == "comfort":
+                kw["comfort"] = True
             elif o.startswith("no-") and o[3:] in PRINCIPLE_NAMES:
                 enabled[PRINCIPLE_NAMES.index(o[3:])] = False
             elif o.startswith("k=") and o[2:].isdigit():
@@ -164,7 +170,7 @@ class MPAConfig:
                     weights[PRINCIPLE_NAMES.index(key)] = number
             else:
                 raise InputError(
-                    f"unknown MPA option {o!r} in {name!r}; known: paper, no-adapter, no-q, no-base, "
+                    f"unknown MPA option {o!r} in {name!r}; known: paper, no-adapter, no-q, no-base, comfort, "
                     + ", ".join(f"no-{p}" for p in PRINCIPLE_NAMES)
                     + ", k=N, steps=N, ddpm, ddim, guide=S, value=NAME, adapter=NAME, margin=M, "
                     + "ensemble=N, pessimism=P, train_seed=N, "
@@ -345,17 +351,27 @@ class MPAAgent(Agent):
             totals = np.stack([rank(q[i], w, on) for i in rows])
             if self.others:  # an ensemble: mean Q; totals mean - pessimism * std over the members
                 q, totals = self._ensemble(q, totals, torch.as_tensor(images), ego, cands, w, on)
+            ranked = self._comfortable_only(totals, cands, engine.config.plan_dt)
             if keep_base:  # candidate 0 is the base plan: a sample must beat it by the margin
-                best = 1 + np.argmax(totals[:, 1:], 1)
-                chosen = np.where(totals[rows, best] > totals[:, 0] + self.cfg.margin, best, 0)
+                best = 1 + np.argmax(ranked[:, 1:], 1)
+                chosen = np.where(ranked[rows, best] > ranked[:, 0] + self.cfg.margin, best, 0)
             else:
-                chosen = np.argmax(totals, 1)
+                chosen = np.argmax(ranked, 1)
         else:  # no value model: the sample nearest the mean of the samples
             q = np.zeros((*cands.shape[:2], 4))
             totals = np.stack([-np.abs(cands[i] - cands[i].mean(0)).sum((1, 2)) for i in rows])
-            chosen = np.argmax(totals, 1)
+            chosen = np.argmax(self._comfortable_only(totals, cands, engine.config.plan_dt), 1)
         chosen = chosen.astype(np.int64)
         return Decision(cands[rows, chosen], base_plan, cands, q, totals, chosen)
+
+    def _comfortable_only(self, totals: np.ndarray, cands: np.ndarray, plan_dt: float) -> np.ndarray:
+        """(B, K) the totals selection ranks: with ``comfort``, -inf for each candidate that fails
+        HUGSIM's comfort checks in a world where some candidate passes them (a world with no
+        comfortable candidate ranks them all). Without it, the totals."""
+        if not self.cfg.comfort:
+            return totals
+        ok = plan_comfort(cands, plan_dt).all(-1)  # (B, K)
+        return np.where(ok | ~ok.any(1, keepdims=True), totals, -np.inf)
 
     def _ensemble(self, q0, totals0, images, ego, cands, w, on) -> tuple[np.ndarray, np.ndarray]:
         """(B, K, 4) mean per-principle Q of the members and (B, K) pessimistic totals: the
