@@ -1,0 +1,86 @@
+"""The comfort-aware selection (``+comfort``) against the same agent without it, on the
+validation split: each ``+comfort`` agent of an ``mpa eval`` run is paired scene by scene with its
+twin in the committed validation episodes (same scenes, seed, checkpoints), and the protocol's
+rule is applied: per variant, the mean over the bases of the validation HDScore.
+
+    python -m bench.comfort_validation --run out/val-comfort --committed docs/results/validation.csv --seed 0
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import typer
+
+REPO = Path(__file__).resolve().parents[1]
+METRICS = ("hdscore", "rc", "nc", "dac", "ttc", "com")
+
+
+def main(
+    run: Path = typer.Option(..., help="an `mpa eval --out` folder of +comfort agents on the validation split"),
+    committed: Path = typer.Option(REPO / "docs" / "results" / "validation.csv", help="their twins' episodes"),
+    seed: int = typer.Option(0, help="bootstrap seed of the intervals"),
+    out: Path = typer.Option(REPO / "bench" / "results_comfort_validation.json", help="where the numbers go"),
+) -> None:
+    from mpa.errors import InputError
+    from mpa.evaluation.committed import finished_rows, read_committed
+    from mpa.evaluation.tables import bootstrap_interval, scene_means
+    from mpa.method.agent import MPAConfig
+    from mpa.storage.atomic import write_text
+
+    ours = [r for r in finished_rows(run) if r["split"] == "validation"]
+    theirs = [r for r in read_committed(committed) if r["split"] == "validation"]
+    agents = sorted({r["agent"] for r in ours if r["agent"].endswith("+comfort")})
+    if not agents:
+        raise InputError(f"{run}: no finished validation episodes of a +comfort agent")
+    results: dict = {}
+    for agent in agents:
+        twin = agent.removesuffix("+comfort")
+        mine = [r for r in ours if r["agent"] == agent]
+        other = [r for r in theirs if r["agent"] == twin]
+        if {r["models_sha256"] for r in mine} != {r["models_sha256"] for r in other}:
+            raise InputError(f"{agent}: its checkpoints differ from its twin's in {committed}: not a paired comparison")
+        row: dict = {"twin": twin}
+        for metric in METRICS:
+            a, b = scene_means(mine, metric), scene_means(other, metric)
+            common = sorted(set(a) & set(b))
+            diffs = np.array([a[s] - b[s] for s in common])
+            low, high = bootstrap_interval(diffs, seed=seed)
+            row[metric] = {
+                "with": float(np.mean([a[s] for s in common])),
+                "without": float(np.mean([b[s] for s in common])),
+                "difference": float(diffs.mean()),
+                "ci": [low, high],
+                "scenes": len(common),
+            }
+        results[agent] = row
+        h = row["hdscore"]
+        print(
+            f"{agent}: HDScore {h['with']:.1f} vs {h['without']:.1f} without, {h['difference']:+.1f} "
+            f"[{h['ci'][0]:+.1f}, {h['ci'][1]:+.1f}] over {h['scenes']} scenes; COM "
+            f"{row['com']['with']:.1f} vs {row['com']['without']:.1f}"
+        )
+    variants: dict = {}  # the options after the base, with and without +comfort: mean over the bases
+    for agent, row in results.items():
+        base = MPAConfig.parse(agent).base
+        option = agent.removeprefix(f"mpa:{base}")
+        variants.setdefault(option, {})[base] = row["hdscore"]["with"]
+        variants.setdefault(option.removesuffix("+comfort"), {})[base] = row["hdscore"]["without"]
+    rule = {v: {"mean": float(np.mean(list(per.values()))), "per_base": per} for v, per in variants.items()}
+    for v, r in rule.items():
+        print(f"{v}: mean validation HDScore over the bases {r['mean']:.2f}")
+    text = json.dumps(
+        {
+            "command": f"python -m bench.comfort_validation --run {run} --committed {committed} --seed {seed}",
+            "agents": results,
+            "variants": rule,
+        },
+        indent=1,
+    )
+    write_text(out, text)
+
+
+if __name__ == "__main__":
+    typer.run(main)
