@@ -136,6 +136,7 @@ def test_the_paper_rows_use_their_validated_q_model():
     cfg = BenchmarkConfig(weights=(0.25, 1, 20, 1), selection="+value=value-dagger2", paper_variant=paper)
     main = part_agents("main", cfg)
     assert "mpa:ltf+paper+route=0.25+value=value-dagger2" in main and "mpa:ltf+paper+route=0.25" not in main
+    assert "mpa:ltf+paper+route=0.25+value=value-dagger2+comfort" in main  # the comfort row: the same Q, filtered
     seeded = part_agents("main", BenchmarkConfig(**{**cfg.__dict__, "training_seeds": (0, 1)}))
     assert "mpa:ltf+paper+route=0.25+value=value-dagger2+train_seed=1" in seeded
     ablations = part_agents("ablations", cfg)

@@ -229,12 +229,17 @@ def test_the_migration_keeps_only_rows_whose_checkpoints_are_proven_unchanged(tm
 
 
 def test_the_paper_comparison_pairs_each_mpa_row_with_its_base_by_hand():
-    """bench.results_report.paper_comparison: per split and base, the base, both MPA rows with
+    """bench.results_report.paper_comparison: per split and base, the base, the three MPA rows with
     their paired differences over common scenes (hand-computed), and the paper's VAD cells."""
     from bench.results_report import paper_comparison
 
     chosen, paper = "+ensemble=3+pessimism=1+value=value-final", "+paper+route=0.25+value=value-final"
-    scores = {"vad": (20.0, 30.0, 40.0), f"mpa:vad{chosen}": (50.0, 50.0, 80.0), f"mpa:vad{paper}": (30.0, 20.0)}
+    scores = {
+        "vad": (20.0, 30.0, 40.0),
+        f"mpa:vad{chosen}": (50.0, 50.0, 80.0),
+        f"mpa:vad{paper}": (30.0, 20.0),
+        f"mpa:vad{paper}+comfort": (26.0, 35.0, 50.0),
+    }
     rows = [
         {**row(agent, 0, "1" * 16), "scene": f"s{i}", "split": "unseen", "hdscore": h}
         for agent, hs in scores.items()
@@ -248,4 +253,5 @@ def test_the_paper_comparison_pairs_each_mpa_row_with_its_base_by_hand():
     assert cells[4].startswith("+30.0 [")  # the differences 30, 20, 40
     assert cells[5].startswith("25.0 [") and cells[5].endswith("(2 scenes)")
     assert cells[6] == "+0.0 [-10.0, +10.0]"  # on the two scenes both drove: 30 - 20 and 20 - 30
-    assert cells[7] == "29.3 -> 61.2 (+31.9)"
+    assert cells[7].startswith("37.0 [") and cells[8].startswith("+7.0 [")  # the comfort row: 6, 5, 10
+    assert cells[9] == "29.3 -> 61.2 (+31.9)"

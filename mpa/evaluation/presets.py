@@ -30,12 +30,15 @@ def selection_oracle(base: str, weights=None) -> str:
 
 def main_agents() -> list[str]:
     """The base policies, MPA in its validated default and in the paper's configuration
-    (``+paper``: both rows are reported), the baselines, and the privileged references: the
-    oracle over MPA's own candidates for every base, and over 21 augmentations of ltf's plan."""
+    (``+paper``: both rows are reported), the paper's configuration ranking only comfortable
+    candidates (``+paper+comfort``: a second row, the paper's own stays), the baselines, and the
+    privileged references: the oracle over MPA's own candidates for every base, and over 21
+    augmentations of ltf's plan."""
     return [
         *BASES,
         *(f"mpa:{b}" for b in BASES),
         *(f"mpa:{b}+paper" for b in BASES),
+        *(f"mpa:{b}+paper+comfort" for b in BASES),
         *BASELINES,
         *(selection_oracle(b) for b in BASES),
         "oracle:ltf",
