@@ -734,7 +734,8 @@ class ViewerApp:
             if terms:
                 q = (f.q_true if oracle else f.q)[k]
                 total = (f.oracle_totals if oracle else f.totals)[k]
-                bars.append(chart.Bar(label, np.asarray(q, float), np.array(list(terms.values())), float(total)))
+                ok = None if f.comfortable is None or not k < len(f.comfortable) else bool(f.comfortable[k])
+                bars.append(chart.Bar(label, np.asarray(q, float), np.array(list(terms.values())), float(total), ok))
         return bars
 
     def _draw_chart(self, f: Frame) -> None:

@@ -27,11 +27,13 @@ class Bar:
     q: np.ndarray
     terms: np.ndarray
     total: float
+    comfortable: bool | None = None  # HUGSIM's comfort checks of the plan (None: unknown)
 
 
 def breakdown_image(bars: list[Bar], size: tuple[int, int] = SIZE) -> np.ndarray:
     """(H, W, 3) uint8: the bars' terms stacked (positive up, negative down from 0), a black
-    diamond at each total, the weighted score on the y axis and a legend with units."""
+    diamond at each total (hollow where the plan fails HUGSIM's comfort checks), the weighted
+    score on the y axis and a legend with units."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -45,7 +47,20 @@ def breakdown_image(bars: list[Bar], size: tuple[int, int] = SIZE) -> np.ndarray
         bottom = np.where(v >= 0, up, down)
         ax.bar(x, v, 0.6, bottom=bottom, color=PRINCIPLE_COLORS[name], label=f"{name} [{PRINCIPLE_UNITS[name]}]")
         up, down = up + np.maximum(v, 0), down + np.minimum(v, 0)
-    ax.scatter(x, [b.total for b in bars], marker="D", s=36, color="black", zorder=3, label="total")
+    bad = np.array([b.comfortable is False for b in bars], bool)
+    totals = np.array([b.total for b in bars], float)
+    ax.scatter(x[~bad], totals[~bad], marker="D", s=36, color="black", zorder=3, label="total")
+    if bad.any():
+        ax.scatter(
+            x[bad],
+            totals[bad],
+            marker="D",
+            s=36,
+            facecolor="white",
+            edgecolor="black",
+            zorder=3,
+            label="total, uncomfortable plan",
+        )
     ax.axhline(0.0, color="0.3", lw=0.8)
     # long labels ("executed = base plan #0", "best #12 (oracle Q)") wrap rather than overlap
     ax.set_xticks(x, [textwrap.fill(b.label, 14, break_long_words=False) for b in bars], fontsize=9)
@@ -66,4 +81,8 @@ def breakdown_table(bars: list[Bar]) -> str:
         for i, n in enumerate(PRINCIPLE_NAMES)
     ]
     total = "| total w * Q | " + " | ".join(f"**{b.total:.2f}**" for b in bars) + " |"
-    return "\n".join(["Cells: Q / w * Q.", "", head, rule, *rows, total])
+    lines = ["Cells: Q / w * Q.", "", head, rule, *rows, total]
+    if any(b.comfortable is not None for b in bars):
+        comfort = {True: "pass", False: "fail", None: "-"}
+        lines.append("| HUGSIM comfort of the plan | " + " | ".join(comfort[b.comfortable] for b in bars) + " |")
+    return "\n".join(lines)

@@ -9,6 +9,7 @@ import numpy as np
 
 from mpa.errors import FormatError
 from mpa.geometry import ego_to_world
+from mpa.metrics.hugsim import plan_comfort
 from mpa.metrics.running import prefix_results
 from mpa.records.episode import RECORD_ARRAYS, RECORD_JSON, EpisodeRecord, RecordArrays
 from mpa.sim.rewards import PRINCIPLE_NAMES, PrincipleWeights
@@ -39,6 +40,7 @@ class Frame:
     q_true: np.ndarray | None = None
     oracle_totals: np.ndarray | None = None
     weights: np.ndarray | None = None
+    comfortable: np.ndarray | None = None  # (K,) bool: the candidate passes HUGSIM's comfort checks
 
     def contributions(self, index: int, oracle: bool = False) -> dict[str, float]:
         """Candidate ``index``'s weighted principle terms w_i * Q_i (they sum to its total);
@@ -224,6 +226,7 @@ class ReplayIndex:
             q_true=q_true,
             oracle_totals=None if q_true is None else q_true @ weights,
             weights=weights,
+            comfortable=plan_comfort(cand[valid_k], float(self.record.meta.get("plan_dt", 0.5))).all(-1),
         )
 
     def disagreements(self, weights=None, enabled=None) -> list[int]:

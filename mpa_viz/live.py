@@ -8,6 +8,7 @@ import numpy as np
 
 from mpa.config import SimConfig
 from mpa.episodes.runner import EpisodeDriver, SelectionConfig
+from mpa.metrics.hugsim import plan_comfort
 from mpa.metrics.running import RunningScore
 from mpa.records.episode import EpisodeRecord, hugsim_plan
 from mpa.registry import make_agent
@@ -140,6 +141,7 @@ class LiveSession:
                 trail=trail,
                 metrics=self.running_metrics(),
                 weights=self.driver.effective_weights(),
+                comfortable=plan_comfort(view.candidates, eng.config.plan_dt).all(-1),
             )
             if self.learned and view.q_true is not None and len(view.q_true):
                 frame.q_true = view.q_true

@@ -113,6 +113,9 @@ def test_replay_index_scrubs_and_keeps_running_metrics(tmp_path, demo):
     assert f.metrics["nc"] == pytest.approx(rec.meta["metrics"]["nc"], abs=1e-9)
     w = idx.frame(5, weights=[0, 0, 1, 0])
     np.testing.assert_allclose(w.totals, w.q[:, 2])
+    from mpa.metrics.hugsim import plan_comfort  # each candidate's comfort, as the evaluator would score it
+
+    np.testing.assert_array_equal(f.comfortable, plan_comfort(rec.arrays.candidates[39], 0.5).all(-1))
     with pytest.raises(IndexError):
         idx.frame(40)
 
@@ -299,6 +302,17 @@ def test_a_weight_change_moves_the_choice_visibly(tmp_path):
         image = np.asarray(app.chart_image.image)
         assert image.shape == (*reversed(chart.SIZE), 3) and image.std() > 10  # drawn, not blank
         assert "m progress" in app.chart_md.content and f"**{bars[0].total:.2f}**" in app.chart_md.content
+        # each bar says whether its plan passes HUGSIM's comfort checks, as plan_comfort computes them
+        from mpa.metrics.hugsim import plan_comfort
+
+        assert f.comfortable.shape == (len(f.q),)
+        ego = app.live.driver.last.candidates  # this frame's candidates in the ego frame
+        np.testing.assert_array_equal(f.comfortable, plan_comfort(ego, 0.5).all(-1))
+        for b in bars:  # "best #4", "executed = base plan #0", ...: the candidate's index follows '#'
+            assert b.comfortable == bool(f.comfortable[int(b.label.split("#")[1].split()[0])]), b.label
+        marks = {True: "pass", False: "fail"}
+        row = "| HUGSIM comfort of the plan | " + " | ".join(marks[b.comfortable] for b in bars)
+        assert row in app.chart_md.content
         assert f"was #{first}" in app.metrics_md.content
         app.step()  # a new frame: the previous choice belongs to the last one
         assert app._previous(app.frame) == -1 and not nodes["/episode/plans/previous"][1]["visible"]
