@@ -174,7 +174,8 @@ def check_variant(options, path, field: str) -> str:
 def installed_agents() -> list[str]:
     """The agents whose checkpoints are installed: the privileged driver, base policies,
     baselines, and MPA for every base with an adapter (and the Q model), as ``mpa:BASE`` and as
-    each shipped variant (``shipped_variants``) whose checkpoints are all there."""
+    each shipped variant (``shipped_variants``) whose checkpoints are all there, the paper
+    variant also with ``+comfort`` (the tables' second row of the paper's configuration)."""
     from mpa.method.agent import MPAConfig
     from mpa.resources import assets_root
 
@@ -187,7 +188,9 @@ def installed_agents() -> list[str]:
     bases = [b for b in BASE_POLICIES if have(f"mpa/adapter-{b}")]
     if have("mpa/value"):
         names += [f"{MPA_PREFIX}{b}" for b in bases]
-    for options in dict.fromkeys(shipped_variants().values()):
+    shipped = shipped_variants()
+    rows = [*shipped.values(), *([shipped["paper"] + "+comfort"] if shipped.get("paper") else [])]
+    for options in dict.fromkeys(rows):
         for b in bases:
             cfg = MPAConfig.parse(f"{MPA_PREFIX}{b}{options}")
             needed = ([cfg.adapter_folder] if cfg.adapter else []) + (list(cfg.value_folders) if cfg.value else [])

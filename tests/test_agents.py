@@ -244,6 +244,8 @@ def test_the_shipped_runs_validated_variants_are_installed_agents(tmp_path, monk
         f"mpa:vad{validated}",
         f"mpa:ltf{paper}",
         f"mpa:vad{paper}",
+        f"mpa:ltf{paper}+comfort",
+        f"mpa:vad{paper}+comfort",
     ]
     (tmp_path / "assets" / "mpa" / "value-final-e1" / "config.json").unlink()  # the ensemble's second member
     assert f"mpa:ltf{validated}" not in installed_agents() and f"mpa:ltf{paper}" in installed_agents()
