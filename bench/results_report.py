@@ -156,15 +156,16 @@ def paper_comparison(rows: list[dict], selection: dict, bases: tuple[str, ...], 
     """Markdown: per split and base, the base's HDScore, MPA's in the validated variant, in the
     paper's configuration (the selection's names) and in the paper's configuration ranking only
     comfortable candidates (``+comfort``), each MPA row's paired difference to the base over the
-    scenes both drove, and the paper's VAD cells beside ours."""
+    scenes both drove, the comfort row's paired difference to the paper's configuration, and the
+    paper's VAD cells beside ours."""
     from mpa.evaluation.tables import SPLIT_TITLES, paired_difference, row_name, summarize
     from mpa.method.agent import paper_weights
 
     summary = summarize(rows)
     lines = [
         "| split | base policy | its HDScore | validated variant | minus base | paper's configuration | minus base "
-        "| paper's, comfortable candidates only | minus base | the paper: VAD -> MPA on VAD |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| paper's, comfortable candidates only | minus base | minus paper's | the paper: VAD -> MPA on VAD |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     def cell(agent: str, split: str) -> str:
@@ -193,7 +194,8 @@ def paper_comparison(rows: list[dict], selection: dict, bases: tuple[str, ...], 
             lines.append(
                 f"| {SPLIT_TITLES[split]} | {b} | {cell(b, split)} | {cell(chosen, split)} | {diff(chosen, b, split)} "
                 f"| {cell(paper, split)} | {diff(paper, b, split)} "
-                f"| {cell(paper + '+comfort', split)} | {diff(paper + '+comfort', b, split)} | {quoted} |"
+                f"| {cell(paper + '+comfort', split)} | {diff(paper + '+comfort', b, split)} "
+                f"| {diff(paper + '+comfort', paper, split)} | {quoted} |"
             )
     return "\n".join(lines) + "\n"
 

@@ -230,7 +230,8 @@ def test_the_migration_keeps_only_rows_whose_checkpoints_are_proven_unchanged(tm
 
 def test_the_paper_comparison_pairs_each_mpa_row_with_its_base_by_hand():
     """bench.results_report.paper_comparison: per split and base, the base, the three MPA rows with
-    their paired differences over common scenes (hand-computed), and the paper's VAD cells."""
+    their paired differences over common scenes (hand-computed), the comfort row against the
+    paper's, and the paper's VAD cells."""
     from bench.results_report import paper_comparison
 
     chosen, paper = "+ensemble=3+pessimism=1+value=value-final", "+paper+route=0.25+value=value-final"
@@ -254,4 +255,59 @@ def test_the_paper_comparison_pairs_each_mpa_row_with_its_base_by_hand():
     assert cells[5].startswith("25.0 [") and cells[5].endswith("(2 scenes)")
     assert cells[6] == "+0.0 [-10.0, +10.0]"  # on the two scenes both drove: 30 - 20 and 20 - 30
     assert cells[7].startswith("37.0 [") and cells[8].startswith("+7.0 [")  # the comfort row: 6, 5, 10
-    assert cells[9] == "29.3 -> 61.2 (+31.9)"
+    assert cells[9] == "+5.5 [-4.0, +15.0]"  # comfort minus paper's on the scenes both drove: 26 - 30, 35 - 20
+    assert cells[10] == "29.3 -> 61.2 (+31.9)"
+
+
+def test_option_validation_pairs_each_agent_with_its_committed_twin_by_hand(tmp_path):
+    """bench.option_validation: each +OPTION agent of a run against the same agent without the
+    option in the committed episodes, scene by scene (hand-computed differences), the mean over
+    the bases per variant, and a clear error for a twin with other checkpoints."""
+    from bench.option_validation import main
+    from mpa.errors import InputError
+    from mpa.evaluation.tables import episodes_csv
+
+    variant = "+paper+route=0.25"
+    run_rows = {
+        "mpa:ltf" + variant + "+augment": (60.0, 70.0, 20.0),
+        "mpa:vad" + variant + "+augment": (40.0, 40.0, 40.0),
+    }
+    twin_rows = {"mpa:ltf" + variant: (50.0, 50.0, 50.0), "mpa:vad" + variant: (10.0, 40.0, 10.0), "ltf": (99.0,) * 3}
+    for agent, hs in run_rows.items():
+        for i, h in enumerate(hs):
+            path = tmp_path / "run" / "episodes" / agent.replace(":", "_").replace("+", "_") / f"s{i}" / "seed0"
+            path.mkdir(parents=True)
+            r = {**row(agent, 0, "1" * 16), "scene": f"s{i}", "hdscore": h}
+            (path / "metrics.json").write_text(json.dumps(r))
+    committed = tmp_path / "validation.csv"
+    committed.write_text(
+        episodes_csv(
+            [
+                {**row(a, 0, "1" * 16), "scene": f"s{i}", "hdscore": h}
+                for a, hs in twin_rows.items()
+                for i, h in enumerate(hs)
+            ]
+        )
+    )
+    out = tmp_path / "out.json"
+    main(option="augment", run=tmp_path / "run", committed=committed, seed=0, out=out)
+    got = json.loads(out.read_text())
+    ltf = got["agents"]["mpa:ltf" + variant + "+augment"]["hdscore"]
+    assert (ltf["with"], ltf["without"], ltf["difference"], ltf["scenes"]) == (50.0, 50.0, 0.0, 3)  # +10 +20 -30
+    vad = got["agents"]["mpa:vad" + variant + "+augment"]["hdscore"]
+    assert vad["difference"] == 20.0 and vad["ci"][0] <= 0.0 <= vad["ci"][1]  # +30, 0, +30
+    assert got["variants"][variant + "+augment"]["mean"] == 45.0 and got["variants"][variant]["mean"] == 35.0
+    assert "--option augment" in got["command"]
+    committed.write_text(
+        episodes_csv(
+            [
+                {**row(a, 0, "2" * 16), "scene": f"s{i}", "hdscore": h}
+                for a, hs in twin_rows.items()
+                for i, h in enumerate(hs)
+            ]
+        )
+    )
+    with pytest.raises(InputError, match="checkpoints differ"):
+        main(option="augment", run=tmp_path / "run", committed=committed, seed=0, out=out)
+    with pytest.raises(InputError, match="no finished validation episodes"):
+        main(option="comfort", run=tmp_path / "run", committed=committed, seed=0, out=out)

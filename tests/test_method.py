@@ -382,6 +382,33 @@ def test_comfort_ranks_only_the_comfortable_candidates(engine_state):
         MPAConfig.parse("mpa:ltf+comfortable")
 
 
+def test_augment_ranks_the_base_plans_augmentations_beside_the_samples(engine_state):
+    """With ``augment`` the candidates are the base plan (with the margin), the K samples (the
+    same as without it), then the 21 augmentations of the base plan, which are exactly what
+    ``+no-adapter`` ranks; the Q model's argmax may pick any of them."""
+    from mpa.counterfactual.augment import AugmentConfig, augment
+
+    eng, st = engine_state
+    n_aug = AugmentConfig().count
+    plain = _decide(_agent(np.zeros((7, 4)), margin=0.0), eng, st)
+    table = np.zeros((1 + 6 + n_aug, 4))
+    near_stop = 1 + 6 + 1 * 7 + 0  # rotation 0 deg, scale 0.1: the plan that nearly stops
+    table[near_stop, 2] = 5.0
+    d = _decide(_agent(table, margin=0.0, augment=True), eng, st)
+    assert d.candidates.shape == (1 + 6 + n_aug, 6, 2) and d.chosen == near_stop
+    np.testing.assert_array_equal(d.candidates[:7], plain.candidates)  # the base plan and the same samples
+    aug = d.candidates[7:]
+    alone = _decide(_agent(np.zeros((n_aug, 4)), adapter=False), eng, st).candidates
+    np.testing.assert_array_equal(aug, alone)  # the augmentations +no-adapter ranks, same noise
+    noiseless = augment(d.base_plan).plans
+    assert np.abs(aug - noiseless).max() < 0.5  # each is its behaviour plus centimetres of noise
+    np.testing.assert_allclose(np.linalg.norm(noiseless[near_stop - 7, -1]), 0.1 * np.linalg.norm(d.base_plan[-1]))
+    assert MPAConfig.parse("mpa:ltf+paper+augment").augment and not MPAConfig.parse("mpa:ltf+paper").augment
+    for bad in ("mpa:ltf+augment+no-adapter", "mpa:ltf+augment+no-q"):
+        with pytest.raises(InputError, match="augment"):
+            MPAConfig.parse(bad)
+
+
 def test_an_ensemble_ranks_by_its_mean_or_pessimistically(engine_state):
     """Two Q members agree on candidate 1 (total 4 each) and disagree on candidate 0 (8 and 2):
     the mean prefers 0 (5 > 4), pessimism = 1 (mean - std: 5 - 3 = 2 < 4) prefers 1."""

@@ -90,6 +90,9 @@ class MPAConfig:
     pessimism: float = 0.0  # with an ensemble: rank by mean - pessimism * std of the weighted totals
     train_seed: int = 0  # the checkpoints of this training seed: ADAPTER-eN and VALUE-eN (0: ADAPTER, VALUE)
     comfort: bool = False  # rank only the comfortable candidates (HUGSIM's checks of each plan) when any is
+    # the 21 augmentations of the base plan ranked beside the adapter's samples (among them the
+    # near-stop scale 0.1, which the samples lack: docs/method.md, "Candidates that can stop")
+    augment: bool = False
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -117,6 +120,11 @@ class MPAConfig:
             raise InputError(f"MPA train_seed must be 0..{MAX_TRAIN_SEED}, got {self.train_seed}")
         if self.ensemble > 1 and self.guidance:
             raise InputError("MPA gradient guidance uses one Q model: not with ensemble=N")
+        if self.augment and not (self.adapter and self.value):
+            raise InputError(
+                "MPA augment adds the base plan's augmentations to the adapter's samples for the Q model"
+                " to rank: not with no-adapter (they are the candidates already) or no-q"
+            )
 
     @staticmethod
     def parse(name: str, seed: int = 0) -> MPAConfig:
@@ -139,6 +147,8 @@ class MPAConfig:
                 kw["margin"] = None
             elif o == "comfort":
                 kw["comfort"] = True
+            elif o == "augment":
+                kw["augment"] = True
             elif o.startswith("no-") and o[3:] in PRINCIPLE_NAMES:
                 enabled[PRINCIPLE_NAMES.index(o[3:])] = False
             elif o.startswith("k=") and o[2:].isdigit():
@@ -170,7 +180,7 @@ class MPAConfig:
                     weights[PRINCIPLE_NAMES.index(key)] = number
             else:
                 raise InputError(
-                    f"unknown MPA option {o!r} in {name!r}; known: paper, no-adapter, no-q, no-base, comfort, "
+                    f"unknown MPA option {o!r} in {name!r}; known: paper, no-adapter, no-q, no-base, comfort, augment, "
                     + ", ".join(f"no-{p}" for p in PRINCIPLE_NAMES)
                     + ", k=N, steps=N, ddpm, ddim, guide=S, value=NAME, adapter=NAME, margin=M, "
                     + "ensemble=N, pessimism=P, train_seed=N, "
@@ -309,7 +319,6 @@ class MPAAgent(Agent):
         """weights / enabled (4,) from the caller multiply / restrict the agent's own. The B worlds'
         candidates are sampled and scored as one batch; what is per world (the base policy, the
         Q model's scene encoding, each world's random stream) runs per world."""
-        from mpa.counterfactual.augment import augment
         from mpa.counterfactual.oracle import rank
 
         b = state.batch_size
@@ -340,8 +349,10 @@ class MPAAgent(Agent):
                 )
             else:
                 cands = self.adapter.sample(latent, ego, waypoints, self.cfg.samples, gens, **sample).double().numpy()
+            if self.cfg.augment:  # the samples first, then the base plan's 21 behaviours
+                cands = np.concatenate([cands, self._augmentations(base_plan, streams)], 1)
         else:
-            cands = np.stack([augment(base_plan[i], rng=np.random.default_rng(s)).plans for i, s in enumerate(streams)])
+            cands = self._augmentations(base_plan, streams)
         keep_base = self.value is not None and self.cfg.margin is not None
         if keep_base:
             cands = np.concatenate([base_plan[:, None], cands], 1)
@@ -363,6 +374,13 @@ class MPAAgent(Agent):
             chosen = np.argmax(self._comfortable_only(totals, cands, engine.config.plan_dt), 1)
         chosen = chosen.astype(np.int64)
         return Decision(cands[rows, chosen], base_plan, cands, q, totals, chosen)
+
+    @staticmethod
+    def _augmentations(base_plan: np.ndarray, streams) -> np.ndarray:
+        """(B, 21, H, 2) the augmentations of each world's base plan, noise from its stream."""
+        from mpa.counterfactual.augment import augment
+
+        return np.stack([augment(base_plan[i], rng=np.random.default_rng(s)).plans for i, s in enumerate(streams)])
 
     def _comfortable_only(self, totals: np.ndarray, cands: np.ndarray, plan_dt: float) -> np.ndarray:
         """(B, K) the totals selection ranks: with ``comfort``, -inf for each candidate that fails

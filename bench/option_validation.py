@@ -1,9 +1,12 @@
-"""The comfort-aware selection (``+comfort``) against the same agent without it, on the
-validation split: each ``+comfort`` agent of an ``mpa eval`` run is paired scene by scene with its
-twin in the committed validation episodes (same scenes, seed, checkpoints), and the protocol's
-rule is applied: per variant, the mean over the bases of the validation HDScore.
+"""An MPA option added in a second round of validation (``+comfort``, ``+augment``) against the
+same agent without it: each agent of an ``mpa eval`` run whose name ends in ``+OPTION`` is paired
+scene by scene with its twin in the committed validation episodes (same scenes, seed,
+checkpoints), and the protocol's rule is applied: per variant, the mean over the bases of the
+validation HDScore.
 
-    python -m bench.comfort_validation --run out/val-comfort --committed docs/results/validation.csv --seed 0
+    python -m bench.option_validation --option comfort --run out/val-comfort --seed 0
+    python -m bench.option_validation --option augment --run out/val-augment --seed 0 \
+        --committed docs/results/validation.csv --out bench/results_augment_validation.json
 """
 
 from __future__ import annotations
@@ -19,7 +22,8 @@ METRICS = ("hdscore", "rc", "nc", "dac", "ttc", "com")
 
 
 def main(
-    run: Path = typer.Option(..., help="an `mpa eval --out` folder of +comfort agents on the validation split"),
+    option: str = typer.Option("comfort", help="the MPA option the run's agents end in (comfort, augment)"),
+    run: Path = typer.Option(..., help="an `mpa eval --out` folder of +OPTION agents on the validation split"),
     committed: Path = typer.Option(REPO / "docs" / "results" / "validation.csv", help="their twins' episodes"),
     seed: int = typer.Option(0, help="bootstrap seed of the intervals"),
     out: Path = typer.Option(REPO / "bench" / "results_comfort_validation.json", help="where the numbers go"),
@@ -30,14 +34,16 @@ def main(
     from mpa.method.agent import MPAConfig
     from mpa.storage.atomic import write_text
 
+    suffix = f"+{option}"
+    MPAConfig.parse(f"mpa:ltf{suffix}+paper")  # an option MPA knows (an InputError names the known ones)
     ours = [r for r in finished_rows(run) if r["split"] == "validation"]
     theirs = [r for r in read_committed(committed) if r["split"] == "validation"]
-    agents = sorted({r["agent"] for r in ours if r["agent"].endswith("+comfort")})
+    agents = sorted({r["agent"] for r in ours if r["agent"].endswith(suffix)})
     if not agents:
-        raise InputError(f"{run}: no finished validation episodes of a +comfort agent")
+        raise InputError(f"{run}: no finished validation episodes of a {suffix} agent")
     results: dict = {}
     for agent in agents:
-        twin = agent.removesuffix("+comfort")
+        twin = agent.removesuffix(suffix)
         mine = [r for r in ours if r["agent"] == agent]
         other = [r for r in theirs if r["agent"] == twin]
         if {r["models_sha256"] for r in mine} != {r["models_sha256"] for r in other}:
@@ -60,20 +66,22 @@ def main(
         print(
             f"{agent}: HDScore {h['with']:.1f} vs {h['without']:.1f} without, {h['difference']:+.1f} "
             f"[{h['ci'][0]:+.1f}, {h['ci'][1]:+.1f}] over {h['scenes']} scenes; COM "
-            f"{row['com']['with']:.1f} vs {row['com']['without']:.1f}"
+            f"{row['com']['with']:.1f} vs {row['com']['without']:.1f}; NC {row['nc']['with']:.1f} vs "
+            f"{row['nc']['without']:.1f}"
         )
-    variants: dict = {}  # the options after the base, with and without +comfort: mean over the bases
+    variants: dict = {}  # the options after the base, with and without +OPTION: mean over the bases
     for agent, row in results.items():
         base = MPAConfig.parse(agent).base
-        option = agent.removeprefix(f"mpa:{base}")
-        variants.setdefault(option, {})[base] = row["hdscore"]["with"]
-        variants.setdefault(option.removesuffix("+comfort"), {})[base] = row["hdscore"]["without"]
+        options = agent.removeprefix(f"mpa:{base}")
+        variants.setdefault(options, {})[base] = row["hdscore"]["with"]
+        variants.setdefault(options.removesuffix(suffix), {})[base] = row["hdscore"]["without"]
     rule = {v: {"mean": float(np.mean(list(per.values()))), "per_base": per} for v, per in variants.items()}
     for v, r in rule.items():
         print(f"{v}: mean validation HDScore over the bases {r['mean']:.2f}")
     text = json.dumps(
         {
-            "command": f"python -m bench.comfort_validation --run {run} --committed {committed} --seed {seed}",
+            "command": f"python -m bench.option_validation --option {option} --run {run} --committed {committed}"
+            f" --seed {seed} --out {out}",
             "agents": results,
             "variants": rule,
         },
