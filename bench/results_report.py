@@ -153,19 +153,22 @@ TARGET_GAIN = 15.0  # issue 17: +paper beats its base by this on unseen and safe
 
 
 def paper_comparison(rows: list[dict], selection: dict, bases: tuple[str, ...], weights) -> str:
-    """Markdown: per split and base, the base's HDScore, MPA's in the validated variant, in the
-    paper's configuration (the selection's names) and in the paper's configuration ranking only
-    comfortable candidates (``+comfort``), each MPA row's paired difference to the base over the
-    scenes both drove, the comfort row's paired difference to the paper's configuration, and the
+    """Markdown: per split and base, the base's HDScore, MPA's in the validated variant and in the
+    paper's configuration (the selection's names), each beside its second row (the registry's
+    ``DEFAULT_SECOND_ROW``, ``PAPER_SECOND_ROW``), each MPA row's paired difference to the base
+    over the scenes both drove, each second row's paired difference to its first, and the
     paper's VAD cells beside ours."""
     from mpa.evaluation.tables import SPLIT_TITLES, paired_difference, row_name, summarize
     from mpa.method.agent import paper_weights
 
     summary = summarize(rows)
+    from mpa.registry import DEFAULT_SECOND_ROW, PAPER_SECOND_ROW
+
     lines = [
-        "| split | base policy | its HDScore | validated variant | minus base | paper's configuration | minus base "
+        "| split | base policy | its HDScore | validated variant | minus base "
+        "| validated, augmentations where unsafe | minus base | minus validated | paper's configuration | minus base "
         "| paper's, comfortable candidates only | minus base | minus paper's | the paper: VAD -> MPA on VAD |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     def cell(agent: str, split: str) -> str:
@@ -191,11 +194,12 @@ def paper_comparison(rows: list[dict], selection: dict, bases: tuple[str, ...], 
             paper = row_name(paper_weights(f"mpa:{b}{selection['paper_chosen']}", weights))
             theirs = PAPER_VAD.get(split) if b == "vad" else None
             quoted = f"{theirs[0]} -> {theirs[1]} ({theirs[1] - theirs[0]:+.1f})" if theirs else ""
+            second, comfort = chosen + DEFAULT_SECOND_ROW, paper + PAPER_SECOND_ROW
             lines.append(
                 f"| {SPLIT_TITLES[split]} | {b} | {cell(b, split)} | {cell(chosen, split)} | {diff(chosen, b, split)} "
+                f"| {cell(second, split)} | {diff(second, b, split)} | {diff(second, chosen, split)} "
                 f"| {cell(paper, split)} | {diff(paper, b, split)} "
-                f"| {cell(paper + '+comfort', split)} | {diff(paper + '+comfort', b, split)} "
-                f"| {diff(paper + '+comfort', paper, split)} | {quoted} |"
+                f"| {cell(comfort, split)} | {diff(comfort, b, split)} | {diff(comfort, paper, split)} | {quoted} |"
             )
     return "\n".join(lines) + "\n"
 

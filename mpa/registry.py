@@ -138,6 +138,10 @@ def make_agent(name: str, seed: int = 0, models: tuple = ()) -> Agent:
 
 SHIPPED_SELECTION = "mpa/selection.json"  # under assets/: the shipped run's choices (bench.ship_models)
 SHIPPED_VARIANTS = {"chosen": "validated", "paper_chosen": "paper"}  # its fields -> what they name
+# the options of each variant's second row, chosen in the second round of validation
+# (docs/results.md); each stands beside its own row in the tables, which stays as first chosen
+DEFAULT_SECOND_ROW = "+augment=unsafe"  # the validated variant, ranking augmentations where no candidate is safe
+PAPER_SECOND_ROW = "+comfort"  # the paper's configuration, ranking only comfortable candidates
 
 
 def shipped_variants() -> dict[str, str]:
@@ -174,8 +178,8 @@ def check_variant(options, path, field: str) -> str:
 def installed_agents() -> list[str]:
     """The agents whose checkpoints are installed: the privileged driver, base policies,
     baselines, and MPA for every base with an adapter (and the Q model), as ``mpa:BASE`` and as
-    each shipped variant (``shipped_variants``) whose checkpoints are all there, the paper
-    variant also with ``+comfort`` (the tables' second row of the paper's configuration)."""
+    each shipped variant (``shipped_variants``) whose checkpoints are all there, each also with
+    its second row's option (``DEFAULT_SECOND_ROW``, ``PAPER_SECOND_ROW``)."""
     from mpa.method.agent import MPAConfig
     from mpa.resources import assets_root
 
@@ -189,7 +193,8 @@ def installed_agents() -> list[str]:
     if have("mpa/value"):
         names += [f"{MPA_PREFIX}{b}" for b in bases]
     shipped = shipped_variants()
-    rows = [*shipped.values(), *([shipped["paper"] + "+comfort"] if shipped.get("paper") else [])]
+    seconds = {"validated": DEFAULT_SECOND_ROW, "paper": PAPER_SECOND_ROW}  # the tables' second rows
+    rows = [*shipped.values(), *(shipped[v] + second for v, second in seconds.items() if v in shipped)]
     for options in dict.fromkeys(rows):
         for b in bases:
             cfg = MPAConfig.parse(f"{MPA_PREFIX}{b}{options}")

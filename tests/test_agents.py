@@ -244,6 +244,8 @@ def test_the_shipped_runs_validated_variants_are_installed_agents(tmp_path, monk
         f"mpa:vad{validated}",
         f"mpa:ltf{paper}",
         f"mpa:vad{paper}",
+        f"mpa:ltf{validated}+augment=unsafe",
+        f"mpa:vad{validated}+augment=unsafe",
         f"mpa:ltf{paper}+comfort",
         f"mpa:vad{paper}+comfort",
     ]

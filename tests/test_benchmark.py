@@ -232,3 +232,19 @@ def test_the_progress_of_a_folder_without_a_run_is_a_clear_error(tmp_path):
     cli.command()(main)
     result = CliRunner().invoke(cli, ["--results", str(tmp_path)])
     assert result.exit_code == 2 and "reproduce.json" in result.output and "Traceback" not in result.output
+
+
+def test_the_default_rows_second_row_takes_the_validated_selection():
+    """The main table's second row of the default variant is the validated selection with its
+    own option after it; the paper rows and the other agents are left as they are."""
+    from mpa.evaluation.benchmark import part_agents, with_selection
+    from mpa.registry import DEFAULT_SECOND_ROW
+
+    sel = "+ensemble=3+pessimism=1+value=value-final"
+    assert with_selection("mpa:ltf", sel) == f"mpa:ltf{sel}"
+    assert with_selection("mpa:ltf+augment=unsafe", sel) == f"mpa:ltf{sel}+augment=unsafe"
+    for other in ("mpa:ltf+paper+comfort", "ltf", "oracle:mpa:ltf+route=0.25"):
+        assert with_selection(other, sel) == other
+    main = part_agents("main", BenchmarkConfig(selection=sel, training_seeds=(0, 1)))
+    assert f"mpa:vad{sel}{DEFAULT_SECOND_ROW}" in main and f"mpa:vad{sel}{DEFAULT_SECOND_ROW}+train_seed=1" in main
+    assert f"mpa:vad{DEFAULT_SECOND_ROW}" not in main

@@ -240,6 +240,7 @@ def test_the_paper_comparison_pairs_each_mpa_row_with_its_base_by_hand():
         f"mpa:vad{chosen}": (50.0, 50.0, 80.0),
         f"mpa:vad{paper}": (30.0, 20.0),
         f"mpa:vad{paper}+comfort": (26.0, 35.0, 50.0),
+        f"mpa:vad{chosen}+augment=unsafe": (50.0, 60.0, 100.0),
     }
     rows = [
         {**row(agent, 0, "1" * 16), "scene": f"s{i}", "split": "unseen", "hdscore": h}
@@ -252,11 +253,13 @@ def test_the_paper_comparison_pairs_each_mpa_row_with_its_base_by_hand():
     assert cells[1] == "vad" and cells[2].startswith("30.0 [") and cells[2].endswith("(3 scenes)")
     assert cells[3].startswith("60.0 [")  # (50 + 50 + 80) / 3
     assert cells[4].startswith("+30.0 [")  # the differences 30, 20, 40
-    assert cells[5].startswith("25.0 [") and cells[5].endswith("(2 scenes)")
-    assert cells[6] == "+0.0 [-10.0, +10.0]"  # on the two scenes both drove: 30 - 20 and 20 - 30
-    assert cells[7].startswith("37.0 [") and cells[8].startswith("+7.0 [")  # the comfort row: 6, 5, 10
-    assert cells[9] == "+5.5 [-4.0, +15.0]"  # comfort minus paper's on the scenes both drove: 26 - 30, 35 - 20
-    assert cells[10] == "29.3 -> 61.2 (+31.9)"
+    assert cells[5].startswith("70.0 [") and cells[6].startswith("+40.0 [")  # its second row: 30, 30, 60
+    assert cells[7].startswith("+10.0 [")  # minus the validated variant: 0, 10, 20
+    assert cells[8].startswith("25.0 [") and cells[8].endswith("(2 scenes)")
+    assert cells[9] == "+0.0 [-10.0, +10.0]"  # on the two scenes both drove: 30 - 20 and 20 - 30
+    assert cells[10].startswith("37.0 [") and cells[11].startswith("+7.0 [")  # the comfort row: 6, 5, 10
+    assert cells[12] == "+5.5 [-4.0, +15.0]"  # comfort minus paper's on the scenes both drove: 26 - 30, 35 - 20
+    assert cells[13] == "29.3 -> 61.2 (+31.9)"
 
 
 def test_option_validation_pairs_each_agent_with_its_committed_twin_by_hand(tmp_path):

@@ -387,6 +387,7 @@ def test_augment_ranks_the_base_plans_augmentations_beside_the_samples(engine_st
     same as without it), then the 21 augmentations of the base plan, which are exactly what
     ``+no-adapter`` ranks; the Q model's argmax may pick any of them."""
     from mpa.counterfactual.augment import AugmentConfig, augment
+    from mpa.method.agent import UNSAFE_COLLISION_Q
 
     eng, st = engine_state
     n_aug = AugmentConfig().count
@@ -394,7 +395,7 @@ def test_augment_ranks_the_base_plans_augmentations_beside_the_samples(engine_st
     table = np.zeros((1 + 6 + n_aug, 4))
     near_stop = 1 + 6 + 1 * 7 + 0  # rotation 0 deg, scale 0.1: the plan that nearly stops
     table[near_stop, 2] = 5.0
-    d = _decide(_agent(table, margin=0.0, augment=True), eng, st)
+    d = _decide(_agent(table, margin=0.0, augment="always"), eng, st)
     assert d.candidates.shape == (1 + 6 + n_aug, 6, 2) and d.chosen == near_stop
     np.testing.assert_array_equal(d.candidates[:7], plain.candidates)  # the base plan and the same samples
     aug = d.candidates[7:]
@@ -403,8 +404,17 @@ def test_augment_ranks_the_base_plans_augmentations_beside_the_samples(engine_st
     noiseless = augment(d.base_plan).plans
     assert np.abs(aug - noiseless).max() < 0.5  # each is its behaviour plus centimetres of noise
     np.testing.assert_allclose(np.linalg.norm(noiseless[near_stop - 7, -1]), 0.1 * np.linalg.norm(d.base_plan[-1]))
-    assert MPAConfig.parse("mpa:ltf+paper+augment").augment and not MPAConfig.parse("mpa:ltf+paper").augment
-    for bad in ("mpa:ltf+augment+no-adapter", "mpa:ltf+augment+no-q"):
+    # augment=unsafe: the augmentations rank only where no own candidate's collision Q is safe
+    unsafe = UNSAFE_COLLISION_Q - 0.01
+    table[:7, 2] = unsafe  # the base plan and every sample predicted to collide
+    assert _decide(_agent(table, margin=0.0, augment="unsafe"), eng, st).chosen == near_stop
+    table[4, 2] = UNSAFE_COLLISION_Q + 0.01  # one sample is safe enough: the augmentations do not rank
+    gated = _decide(_agent(table, margin=0.0, augment="unsafe"), eng, st)
+    assert gated.chosen == 4 and np.allclose(gated.totals, table.sum(1))  # the totals shown stay the learned ones
+    assert _decide(_agent(table, margin=0.0, augment="always"), eng, st).chosen == near_stop
+    assert MPAConfig.parse("mpa:ltf+paper+augment").augment == "always" and not MPAConfig.parse("mpa:ltf+paper").augment
+    assert MPAConfig.parse("mpa:ltf+augment=unsafe").augment == "unsafe"
+    for bad in ("mpa:ltf+augment+no-adapter", "mpa:ltf+augment+no-q", "mpa:ltf+augment=sometimes"):
         with pytest.raises(InputError, match="augment"):
             MPAConfig.parse(bad)
 

@@ -91,14 +91,24 @@ def part_agents(part: str, cfg: BenchmarkConfig) -> list[str]:
     agents = [a for a in PRESETS[part]["agents"]() if a not in BASELINES or a in cfg.baselines]
     if cfg.paper_variant:  # the paper configuration's rows with their validated Q model
         agents = [a.replace("+paper", cfg.paper_variant, 1) if a.startswith("mpa:") else a for a in agents]
-    if part == "main" and cfg.selection:  # the validated variant replaces the code's default row
-        agents = [a + cfg.selection if a in (f"mpa:{b}" for b in BASES) else a for a in agents]
+    if part == "main" and cfg.selection:  # the validated variant replaces the code's default row (and its second)
+        agents = [with_selection(a, cfg.selection) for a in agents]
     oracles = {selection_oracle(b): selection_oracle(b, cfg.weights) for b in BASES}  # the run's weights
     agents = [oracles.get(a, a) for a in agents]
     agents = list(dict.fromkeys(paper_weights(a, cfg.weights) for a in agents))
     if part == "main":
         agents = with_training_seeds(agents, cfg.training_seeds, cfg.training_bases)
     return agents
+
+
+def with_selection(agent: str, selection: str) -> str:
+    """A main-table MPA row of the default variant (``mpa:BASE`` or ``mpa:BASE+OPTIONS``, not
+    ``+paper``) as the validated variant: ``selection``'s options right after the base, the
+    row's own after them (a later option wins). Every other agent as it is."""
+    if not agent.startswith("mpa:") or "+paper" in agent:
+        return agent
+    base, plus, rest = agent[len("mpa:") :].partition("+")
+    return f"mpa:{base}{selection}{plus}{rest}"
 
 
 def _split_scenes(scenes: list[tuple[str, str, str]], splits, limit: int = 0) -> list[tuple[str, str, str]]:

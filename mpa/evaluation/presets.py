@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from mpa.errors import InputError
 from mpa.registry import BASE_POLICIES as BASES
-from mpa.registry import BASELINES
+from mpa.registry import BASELINES, DEFAULT_SECOND_ROW, PAPER_SECOND_ROW
 from mpa.sim.rewards import PrincipleWeights, check_weights
 
 # Table 3: the paper's configuration (+paper: four principles, argmax over K = 20 samples) with
@@ -30,15 +30,16 @@ def selection_oracle(base: str, weights=None) -> str:
 
 def main_agents() -> list[str]:
     """The base policies, MPA in its validated default and in the paper's configuration
-    (``+paper``: both rows are reported), the paper's configuration ranking only comfortable
-    candidates (``+paper+comfort``: a second row, the paper's own stays), the baselines, and the
+    (``+paper``: both rows are reported), each beside its second row (``DEFAULT_SECOND_ROW``,
+    ``PAPER_SECOND_ROW``: chosen in a second round of validation), the baselines, and the
     privileged references: the oracle over MPA's own candidates for every base, and over 21
     augmentations of ltf's plan."""
     return [
         *BASES,
         *(f"mpa:{b}" for b in BASES),
+        *(f"mpa:{b}{DEFAULT_SECOND_ROW}" for b in BASES),
         *(f"mpa:{b}+paper" for b in BASES),
-        *(f"mpa:{b}+paper+comfort" for b in BASES),
+        *(f"mpa:{b}+paper{PAPER_SECOND_ROW}" for b in BASES),
         *BASELINES,
         *(selection_oracle(b) for b in BASES),
         "oracle:ltf",

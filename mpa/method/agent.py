@@ -38,11 +38,12 @@ import numpy as np
 import torch
 
 from mpa.agents.base import Agent, Decision, episode_seeds
+from mpa.counterfactual.augment import AugmentConfig
 from mpa.errors import InputError
 from mpa.metrics.hugsim import plan_comfort
 from mpa.policies.agent import PolicyAgent
 from mpa.policies.models import POLICY_NAMES
-from mpa.sim.rewards import PRINCIPLE_NAMES, PrincipleWeights, check_weights
+from mpa.sim.rewards import PRINCIPLE_NAMES, Principle, PrincipleWeights, check_weights
 
 
 def method_assets() -> Path:
@@ -70,6 +71,10 @@ def check_train_seeds(seeds, what: str) -> tuple[int, ...]:
 
 WEIGHT_SCALE = (0.0, 1.0, 1.0, 1.0)  # the agent's multipliers of the caller's weights: no progress term
 PAPER_SAMPLES = 20  # K of the paper's configuration
+# augment=unsafe: the augmentations rank only in a world whose best own candidate's predicted
+# collision return is below this: half the penalty of one doomed step (-gamma^T, T = 5, gamma = 0.9)
+UNSAFE_COLLISION_Q = -0.5 * 0.9**5
+AUGMENT_MODES = ("", "always", "unsafe")
 
 
 @dataclass(frozen=True)
@@ -91,8 +96,9 @@ class MPAConfig:
     train_seed: int = 0  # the checkpoints of this training seed: ADAPTER-eN and VALUE-eN (0: ADAPTER, VALUE)
     comfort: bool = False  # rank only the comfortable candidates (HUGSIM's checks of each plan) when any is
     # the 21 augmentations of the base plan ranked beside the adapter's samples (among them the
-    # near-stop scale 0.1, which the samples lack: docs/method.md, "Candidates that can stop")
-    augment: bool = False
+    # near-stop scale 0.1, which the samples lack: docs/method.md, "Candidates that can stop"):
+    # "always", or "unsafe" (only where the Q model finds no safe sample: UNSAFE_COLLISION_Q)
+    augment: str = ""
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -120,6 +126,8 @@ class MPAConfig:
             raise InputError(f"MPA train_seed must be 0..{MAX_TRAIN_SEED}, got {self.train_seed}")
         if self.ensemble > 1 and self.guidance:
             raise InputError("MPA gradient guidance uses one Q model: not with ensemble=N")
+        if self.augment not in AUGMENT_MODES:
+            raise InputError(f"MPA augment must be one of {AUGMENT_MODES[1:]}, got {self.augment!r}")
         if self.augment and not (self.adapter and self.value):
             raise InputError(
                 "MPA augment adds the base plan's augmentations to the adapter's samples for the Q model"
@@ -148,7 +156,9 @@ class MPAConfig:
             elif o == "comfort":
                 kw["comfort"] = True
             elif o == "augment":
-                kw["augment"] = True
+                kw["augment"] = "always"
+            elif o == "augment=unsafe":
+                kw["augment"] = "unsafe"
             elif o.startswith("no-") and o[3:] in PRINCIPLE_NAMES:
                 enabled[PRINCIPLE_NAMES.index(o[3:])] = False
             elif o.startswith("k=") and o[2:].isdigit():
@@ -181,6 +191,7 @@ class MPAConfig:
             else:
                 raise InputError(
                     f"unknown MPA option {o!r} in {name!r}; known: paper, no-adapter, no-q, no-base, comfort, augment, "
+                    + "augment=unsafe, "
                     + ", ".join(f"no-{p}" for p in PRINCIPLE_NAMES)
                     + ", k=N, steps=N, ddpm, ddim, guide=S, value=NAME, adapter=NAME, margin=M, "
                     + "ensemble=N, pessimism=P, train_seed=N, "
@@ -363,6 +374,10 @@ class MPAAgent(Agent):
             if self.others:  # an ensemble: mean Q; totals mean - pessimism * std over the members
                 q, totals = self._ensemble(q, totals, torch.as_tensor(images), ego, cands, w, on)
             ranked = self._comfortable_only(totals, cands, engine.config.plan_dt)
+            if self.cfg.augment == "unsafe":  # the augmentations (the last 21) only where no own candidate is safe
+                own = cands.shape[1] - AugmentConfig().count
+                safe = q[:, :own, Principle.COLLISION].max(1) >= UNSAFE_COLLISION_Q
+                ranked = np.where(safe[:, None] & (np.arange(cands.shape[1]) >= own), -np.inf, ranked)
             if keep_base:  # candidate 0 is the base plan: a sample must beat it by the margin
                 best = 1 + np.argmax(ranked[:, 1:], 1)
                 chosen = np.where(ranked[rows, best] > ranked[:, 0] + self.cfg.margin, best, 0)
