@@ -83,6 +83,13 @@ def available_agents() -> list[str]:
     return installed_agents()
 
 
+def _candidate_names(agent: str, k: int) -> list[str] | None:
+    """``mpa.method.agent.candidate_names`` (imported here: the module loads torch)."""
+    from mpa.method.agent import candidate_names
+
+    return candidate_names(agent, k)
+
+
 class ViewerApp:
     def __init__(
         self,
@@ -101,6 +108,7 @@ class ViewerApp:
         self._quiet = False  # set while the app itself changes a dropdown
         self.replay: ReplayIndex | None = None
         self.frame: Frame | None = None
+        self.candidate_names: list[str] | None = None  # what each candidate is (MPA agents), for the chart
         self._playing = False
         self.previous_choice: tuple[int, int] | None = None  # (step, best before the last weight change)
         self.ended: tuple[np.ndarray, str] | None = None  # (ego box, why) where the episode ended
@@ -415,6 +423,7 @@ class ViewerApp:
         frame = live.step()
         self.set_scene(scene)
         self.live, self.replay, self.frame, self.playing = live, None, frame, False
+        self.candidate_names = _candidate_names(agent, len(frame.q))
         self._quiet = True
         try:  # show what is loaded in the dropdowns
             entry = next((e for e in self._entries() if e["id"] == scene.id), None)
@@ -479,6 +488,7 @@ class ViewerApp:
         scene, note = self._record_scene(record)
         self.set_scene(scene)
         self.live, self.playing, self.replay, self.frame = None, False, replay, first
+        self.candidate_names = _candidate_names(str(record.meta.get("agent", "")), len(first.q))
         self._quiet = True
         try:
             self.timeline.value = 0
@@ -725,7 +735,7 @@ class ViewerApp:
         for label, k in picks:
             if 0 <= k < len(f.q):
                 labels.setdefault(k, []).append(label)
-        columns = [(f"{' = '.join(names)} #{k}", k, False) for k, names in labels.items()]
+        columns = [(f"{' = '.join(names)} #{k}{self._origin(k)}", k, False) for k, names in labels.items()]
         if f.q_true is not None and 0 <= f.best < len(f.q_true):
             columns.append((f"best #{f.best} (oracle Q)", f.best, True))
         bars = []
@@ -744,6 +754,14 @@ class ViewerApp:
         bars = self.chart_bars(f)
         self.chart_image.image = chart.breakdown_image(bars)
         self.chart_md.content = chart.breakdown_table(bars)
+
+    def _origin(self, k: int) -> str:
+        """ " (augmentation x0.1 +0 deg)" where candidate k is an augmentation of the base plan
+        that an MPA agent ranked beside its samples; "" otherwise (the label says the rest)."""
+        names = self.candidate_names
+        if names is None or not 0 <= k < len(names) or not names[k].startswith("augmentation"):
+            return ""
+        return f" ({names[k]})"
 
     @staticmethod
     def _base_candidate(f: Frame) -> int:

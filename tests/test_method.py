@@ -419,6 +419,28 @@ def test_augment_ranks_the_base_plans_augmentations_beside_the_samples(engine_st
             MPAConfig.parse(bad)
 
 
+def test_candidate_names_follow_the_layout_of_the_decisions(engine_state):
+    """``candidate_names``: the base plan (with the margin), the samples, the augmentations, in
+    the order ``act`` stacks them, checked against a real decision's candidates."""
+    from mpa.counterfactual.augment import augment
+    from mpa.method.agent import candidate_names
+
+    eng, st = engine_state
+    d = _decide(_agent(np.zeros((28, 4)), margin=0.0, augment="always"), eng, st)
+    names = candidate_names("mpa:ad-mlp+k=6+margin=0+augment", len(d.candidates))
+    assert names[:2] == ["base plan", "sample 1"] and names[6] == "sample 6" and len(names) == 28
+    np.testing.assert_array_equal(d.candidates[0], d.base_plan)
+    stop = names.index("augmentation x0.1 +0 deg")
+    want = augment(d.base_plan).plans[stop - 7]  # the noiseless near stop
+    assert np.abs(d.candidates[stop] - want).max() < 0.5 and np.linalg.norm(want[-1]) < 0.2 * np.linalg.norm(
+        d.base_plan[-1]
+    )
+    assert candidate_names("mpa:ltf+paper", 20) == [f"sample {i}" for i in range(1, 21)]
+    assert candidate_names("oracle:mpa:ltf+route=0.25", 21)[0] == "base plan"  # the oracle ranks MPA's own
+    assert candidate_names("mpa:ltf+paper", 21) is None and candidate_names("ltf", 21) is None
+    assert candidate_names("mpa:ltf+warp", 21) is None
+
+
 def test_an_ensemble_ranks_by_its_mean_or_pessimistically(engine_state):
     """Two Q members agree on candidate 1 (total 4 each) and disagree on candidate 0 (8 and 2):
     the mean prefers 0 (5 > 4), pessimism = 1 (mean - std: 5 - 3 = 2 < 4) prefers 1."""

@@ -313,6 +313,13 @@ def test_a_weight_change_moves_the_choice_visibly(tmp_path):
         marks = {True: "pass", False: "fail"}
         row = "| HUGSIM comfort of the plan | " + " | ".join(marks[b.comfortable] for b in bars)
         assert row in app.chart_md.content
+        # an MPA agent's augmentations say which behaviour they are (here all 21 candidates are)
+        from mpa.method.agent import candidate_names
+
+        app.candidate_names = candidate_names("mpa:ltf+no-adapter+no-base", len(f.q))
+        assert app.chart_bars(f)[0].label == f"best #{f.best} ({app.candidate_names[f.best]})"
+        assert app.candidate_names[7] == "augmentation x0.1 +0 deg"  # rotation 0, scale 0.1: the near stop
+        app.candidate_names = None
         assert f"was #{first}" in app.metrics_md.content
         app.step()  # a new frame: the previous choice belongs to the last one
         assert app._previous(app.frame) == -1 and not nodes["/episode/plans/previous"][1]["visible"]

@@ -214,6 +214,26 @@ class MPAConfig:
         return [member_name(self.value_name, i) for i in range(self.ensemble)]
 
 
+def candidate_names(agent: str, k: int) -> list[str] | None:
+    """What each of the ``k`` candidates of an MPA agent's decisions is, in order: "base plan"
+    (with the margin), "sample N", "augmentation xS +R deg" (``no-adapter``, ``augment``); an
+    oracle around an MPA agent ranks that agent's candidates. None for another agent, or when
+    ``k`` is not the agent's count (a record of other code)."""
+    name = agent.removeprefix("oracle:").removeprefix("oracle-tail:")
+    if not name.startswith("mpa:"):
+        return None
+    try:
+        cfg = MPAConfig.parse(name)
+    except InputError:
+        return None
+    aug = AugmentConfig()
+    augmentations = [f"augmentation x{s:g} {r:+g} deg" for r in aug.rotations_deg for s in aug.scales]
+    names = ["base plan"] if cfg.value and cfg.margin is not None else []
+    names += [f"sample {i + 1}" for i in range(cfg.samples)] if cfg.adapter else augmentations
+    names += augmentations if cfg.augment else []
+    return names if len(names) == k else None
+
+
 def weight_options(weights) -> str:
     """The options that make ``mpa:BASE+paper`` select with the principle ``weights`` (route,
     dist, collision, speed) where the caller passes the default ones (the episode runner's
