@@ -421,9 +421,10 @@ class ViewerApp:
         live = LiveSession(scene, agent, seed=self.seed, mode=mode)
         live.set_weights(self.weights, self.enabled)
         frame = live.step()
+        names = _candidate_names(agent, len(frame.q))
         self.set_scene(scene)
         self.live, self.replay, self.frame, self.playing = live, None, frame, False
-        self.candidate_names = _candidate_names(agent, len(frame.q))
+        self.candidate_names = names
         self._quiet = True
         try:  # show what is loaded in the dropdowns
             entry = next((e for e in self._entries() if e["id"] == scene.id), None)
@@ -485,10 +486,11 @@ class ViewerApp:
         record = EpisodeRecord.load(folder)
         replay = ReplayIndex(record, folder)
         first = replay.frame(0, self.weights, self.enabled)
+        names = _candidate_names(str(record.meta.get("agent", "")), len(first.q))  # before the swap: it may load torch
         scene, note = self._record_scene(record)
         self.set_scene(scene)
         self.live, self.playing, self.replay, self.frame = None, False, replay, first
-        self.candidate_names = _candidate_names(str(record.meta.get("agent", "")), len(first.q))
+        self.candidate_names = names
         self._quiet = True
         try:
             self.timeline.value = 0

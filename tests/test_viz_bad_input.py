@@ -311,8 +311,9 @@ def test_folders_typed_into_the_panel_stay_inside_the_allowed_roots(viewer, good
     a.set(app.record_path, str(inside))
     assert _wait(lambda: app.record_path.value == str(inside))
     a.click(app.open_btn)
-    assert _wait(lambda: app.replay is not None), _status(app)
-    assert app.live is None and not app.timeline.disabled
+    # the click is handled on the server's thread: the replay is set before the timeline opens
+    assert _wait(lambda: app.replay is not None and not app.timeline.disabled), _status(app)
+    assert app.live is None
     b.set(app.timeline, 3)
     assert _wait(lambda: app.frame.step == 3)
     _reset_works(app, a)

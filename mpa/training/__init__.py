@@ -58,9 +58,18 @@ def _world() -> tuple[int, int]:
 
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
         # an undestroyed gloo group aborts the interpreter at exit ("terminate called without an
-        # active exception"): tear it down first
-        atexit.register(dist.destroy_process_group)
+        # active exception"), and so does one torn down while a peer still talks to it: every
+        # rank waits for the others, then tears it down
+        atexit.register(_leave_process_group)
     return dist.get_rank(), dist.get_world_size()
+
+
+def _leave_process_group() -> None:
+    import torch.distributed as dist
+
+    if dist.is_initialized():
+        dist.barrier()
+        dist.destroy_process_group()
 
 
 def is_main_process() -> bool:
