@@ -38,7 +38,7 @@ import numpy as np
 import torch
 
 from mpa.agents.base import Agent, Decision, episode_seeds
-from mpa.counterfactual.augment import AugmentConfig
+from mpa.counterfactual.augment import AugmentConfig, augment
 from mpa.errors import InputError
 from mpa.metrics.hugsim import plan_comfort
 from mpa.policies.agent import PolicyAgent
@@ -413,8 +413,6 @@ class MPAAgent(Agent):
     @staticmethod
     def _augmentations(base_plan: np.ndarray, streams) -> np.ndarray:
         """(B, 21, H, 2) the augmentations of each world's base plan, noise from its stream."""
-        from mpa.counterfactual.augment import augment
-
         return np.stack([augment(base_plan[i], rng=np.random.default_rng(s)).plans for i, s in enumerate(streams)])
 
     def _comfortable_only(self, totals: np.ndarray, cands: np.ndarray, plan_dt: float) -> np.ndarray:
