@@ -54,12 +54,21 @@ def raster_agreement(predicted: np.ndarray, true: np.ndarray, channels: tuple[st
 
 def load_value(value: Path):
     """(the Q model of ``value``, the suite's scene entries); a clear error (exit 2) for a
-    checkpoint or scene manifest that cannot be read."""
+    checkpoint or scene manifest that cannot be read. ``value`` may be a perception checkpoint
+    (``mpa train perception``): then a Q model holding it as its encoder (only the encoder is read)."""
     from mpa.errors import MPAError
     from mpa.method.checkpoint import load_model
+    from mpa.method.qmodel import QConfig, QModel
+    from mpa.policies.perception import KIND, load_perception
     from mpa.scene.catalog import list_scenes
+    from mpa.storage.jsonfile import read_json
 
     try:
+        if read_json(Path(value) / "config.json", "checkpoint configuration", kind=dict).get("kind") == KIND:
+            perception = load_perception(value, device="cpu")
+            q = QModel(QConfig.for_perception(perception.cfg)).eval()
+            q.encoder.load_state_dict(perception.state_dict())
+            return q, list_scenes()
         return load_model(value, "value", device="cpu"), list_scenes()
     except MPAError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -104,7 +113,7 @@ def expert_states(q, rows: list[dict], stride: int) -> dict[str, np.ndarray]:
 
 
 def main(
-    value: Path = typer.Option(..., help="a Q checkpoint folder (its frozen encoder is read)"),
+    value: Path = typer.Option(..., help="a Q checkpoint folder (its frozen encoder is read) or a perception checkpoint"),
     split: list[str] = typer.Option(["in_domain", "unseen"], "--split", help="scene splits to compare (repeat)"),
     scenes: int = typer.Option(10, min=1, help="scenes per split, spread over the layouts"),
     stride: int = typer.Option(8, min=1, help="an expert state every this many steps"),

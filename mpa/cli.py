@@ -394,7 +394,11 @@ def train_adapter_cmd(
 def train_value_cmd(
     data: list[Path] = typer.Option(..., help=DATA_HELP),
     out: Path = typer.Option(None, help="checkpoint folder (default: assets/mpa/value)"),
-    encoder: str = typer.Option("ltf", help="ltf checkpoint whose camera backbone is frozen into the Q model"),
+    encoder: str = typer.Option(
+        "ltf",
+        help="the Q model's frozen scene encoder: an ltf policy checkpoint (its camera backbone, BEV lift and head)"
+        " or a perception checkpoint folder (`mpa train perception`)",
+    ),
     collision_weight: float = typer.Option(
         10.0, help="extra loss weight of colliding transitions on the collision head"
     ),
@@ -513,6 +517,31 @@ def train_baseline_cmd(
         ),
     )
     typer.echo(json.dumps({"checkpoint": str(folder), "epochs": info["epochs_run"]}))
+
+
+@train_app.command("perception")
+def train_perception_cmd(
+    data: Path = typer.Option(Path("data"), help="folder with train.zarr (and val.zarr) from `mpa dataset build`"),
+    out: Path = typer.Option(Path("models/perception"), help="checkpoint folder"),
+    epochs: int = typer.Option(15, min=1, max=100_000, help="epochs"),
+    batch_size: int = typer.Option(16, min=1, max=65_536, help="batch size"),
+    lr: float = typer.Option(2e-3, help="learning rate"),
+    seed: int = typer.Option(0, min=0, max=MAX_SEED, help="random seed"),
+) -> None:
+    """Train the geometric BEV perception (cameras -> BEV raster through the rig's projection),
+    the scene input of a Q model trained with --encoder on it."""
+    from mpa.policies.train import TrainConfig, train_perception
+
+    try:
+        target = _checkpoint_out(out)
+        cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=_positive(lr, "--lr"), seed=seed)
+    except MPAError as exc:
+        _fail(exc)
+    info = _train_run(
+        "BEV perception", epochs, lambda p: train_perception(data / "train.zarr", target, cfg, data / "val.zarr", p)
+    )
+    last = info["history"][-1]
+    typer.echo(json.dumps({"checkpoint": str(target), "epochs": info["epochs_run"], "last": last}))
 
 
 @train_app.command("base")
@@ -1166,6 +1195,12 @@ def reproduce_cmd(
         4.0,
         help="the final Q models (value-final): their within-state loss weight, on all the run's data (0: none)",
     ),
+    perception: bool = typer.Option(
+        False,
+        "--perception/--no-perception",
+        help="also train the geometric BEV perception and Q models that read the scene through it "
+        "(value-bev-final, ...: the final Q models' data and stages, another scene encoder)",
+    ),
     baseline_epochs: int = typer.Option(
         70, min=1, max=100_000, help="the baselines' training budget in epochs (about MPA's minutes per training seed)"
     ),
@@ -1203,6 +1238,7 @@ def reproduce_cmd(
             tail_counts=tail_counts,
             weights=_weights(weights),
             final_value_within_state_weight=final_q_within_state_weight,
+            perception=perception,
         )
         if quick:
             cfg = quick_config(seed=seed, workers=workers, **method)

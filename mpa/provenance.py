@@ -42,9 +42,14 @@ def sha256_file(path: Path) -> str:
 
 
 def data_fingerprint(folder: str | Path) -> dict:
-    """{"path", "manifest_sha256"} of a dataset folder (the hash None when it has no manifest)."""
+    """{"path", "manifest_sha256"} of a dataset folder (the hash None when it has no manifest;
+    an expert zarr dataset adds ``zarr_sha256``, the hash of its index)."""
     manifest = Path(folder) / MANIFEST
-    return {"path": str(folder), "manifest_sha256": sha256_file(manifest) if manifest.is_file() else None}
+    out = {"path": str(folder), "manifest_sha256": sha256_file(manifest) if manifest.is_file() else None}
+    index = Path(folder) / "zarr.json"  # an expert dataset: its attributes hold every array's checksum
+    if out["manifest_sha256"] is None and index.is_file():
+        out["zarr_sha256"] = sha256_file(index)
+    return out
 
 
 def provenance(data: list | tuple = (), seed: int | None = None) -> dict:

@@ -524,3 +524,34 @@ def test_a_baseline_added_to_a_run_later_is_chosen_and_the_frozen_choices_stay(t
     assert result["frozen_utc_of"]["bc-safe-anchored"] > "2026-12-20T10:00:00Z"
     assert (models / "bc-safe-anchored" / "model.safetensors").read_bytes() == b"weights after 3"
     assert json.loads((tmp_path / "baseline_selection.json").read_text()) == result
+
+
+def test_perception_q_models_learn_the_final_q_models_data_through_the_perception(tmp_path):
+    """--perception: the expert data of the training scenes trains models/perception; value-bev
+    learns from scratch and value-bev-final from it, on the final Q models' data, with the
+    perception's weights frozen in as their scene encoder; a second call trains nothing."""
+    from safetensors.numpy import load_file
+
+    from mpa.method.checkpoint import load_model
+
+    cfg = quick_config(bases=("ad-mlp",), baselines=(), train_scene_dirs=(STRAIGHT,), members=1, perception=True)
+    reproduce(tmp_path, cfg, [], until="onpolicy")
+    models = tmp_path / "models"
+    meta = lambda n: json.loads((models / n / "config.json").read_text())  # noqa: E731
+    assert meta("perception")["kind"] == "perception"
+    assert meta("perception")["training"]["data"] == [str(tmp_path / "data" / "expert" / "train.zarr")]
+    data_of = lambda n: [d["path"] for d in meta(n)["training"]["provenance"]["data"]]  # noqa: E731
+    assert data_of("value-bev") == data_of("value-bev-final") == data_of("value-final")
+    assert meta("value-bev-final")["training"]["init"] == str(models / "value-bev")
+    assert meta("value-bev-final")["training"]["within_state_weight"] == cfg.final_value_within_state_weight
+    perception = load_file(models / "perception" / "model.safetensors")
+    for name in ("value-bev", "value-bev-final"):
+        assert meta(name)["config"]["encoder"] == "perception"
+        q = load_model(models / name, "value", device="cpu")
+        for k, v in perception.items():  # frozen: the perception's weights
+            np.testing.assert_array_equal(q.encoder.state_dict()[k].numpy(), v)
+    stamps = {n: (models / n / "model.safetensors").stat().st_mtime_ns for n in ("perception", "value-bev-final")}
+    reproduce(tmp_path, cfg, [], until="onpolicy")
+    assert stamps == {n: (models / n / "model.safetensors").stat().st_mtime_ns for n in stamps}
+    with pytest.raises(InputError, match="perception"):
+        quick_config(perception=True, onpolicy=False)

@@ -15,6 +15,10 @@
       models/value-daggerR/ Q model, and the Q model on the expert data and rounds 1..R
       models/value-final/   the final Q models: from scratch on the expert data and every round,
                             on whole states with the within-state loss (value-final-e1, ...)
+      data/expert/          with --perception: the expert dataset of the training scenes (cameras,
+      models/perception/    true BEV rasters) and the geometric BEV perception trained on it
+      models/value-bev/     Q models that read the scene through that perception, trained on the
+      models/value-bev-final/  data and in the two stages value-dagger-R and value-final were
       validation/           the selection candidates on the validation split (an eval folder)
       selection.json        the choice (the MPA options of the validated row) and its evidence
       validation-baselines/ the baselines' snapshots on the validation split; baseline_selection.json
@@ -53,6 +57,10 @@ SELECTION_METRIC = "hdscore"
 STEPS = ("data", "models", "onpolicy", "selection", "benchmark")  # the run's steps, in order (``until``)
 DAGGER_VALUE = "value-dagger"  # the Q model trained on the expert and the on-policy data
 FINAL_VALUE = "value-final"  # the Q model on all of the run's data with the within-state loss
+# with --perception: the geometric BEV perception and the Q models that read the scene through it
+PERCEPTION = "perception"
+BEV_VALUE = "value-bev"  # on the data of the last round's Q models, as they were trained
+BEV_FINAL_VALUE = "value-bev-final"  # then as the final Q models (whole states, within-state loss)
 MAX_ONPOLICY_ROUNDS = 8
 
 
@@ -109,6 +117,12 @@ class ReproduceConfig:
     final_value_within_state_weight: float = 4.0
     final_value_epochs: int = 6
     final_value_lr: float = 5e-4
+    # a second family of Q models whose frozen scene encoder is the geometric BEV perception
+    # (mpa.policies.perception, trained here on the expert data of the training scenes) instead
+    # of LTF's, trained on the same data with the same two stages as value-dagger-R and
+    # value-final: only the scene input differs (docs/method.md, "What the Q model sees")
+    perception: bool = False
+    perception_epochs: int = 15
     selection_candidates: tuple[str, ...] = SELECTION_CANDIDATES
     validation_seeds: tuple[int, ...] = (0,)
     validation_limit: int = 0  # at most this many validation scenes (0: all)
@@ -146,6 +160,10 @@ class ReproduceConfig:
                 f"final_value_epochs must be >= 1 and final_value_lr a positive number, not "
                 f"{self.final_value_epochs!r} / {self.final_value_lr!r}"
             )
+        if self.perception and not has_final_values(self):
+            raise InputError("perception: its Q models follow the final ones (on-policy rounds and final Q models)")
+        if self.perception_epochs < 1:
+            raise InputError(f"perception_epochs must be >= 1, not {self.perception_epochs}")
         if self.onpolicy_stride < 1:
             raise InputError(f"onpolicy_stride must be >= 1, not {self.onpolicy_stride}")
         if not 1 <= self.onpolicy_rounds <= MAX_ONPOLICY_ROUNDS:
@@ -196,6 +214,7 @@ def quick_config(seed: int = 0, workers: int = 1, **overrides) -> ReproduceConfi
         adapter_epochs=1,
         value_epochs=1,
         final_value_epochs=1,
+        perception_epochs=1,
         onpolicy_stride=40,
         members=2,
         baseline_epochs=2,
@@ -228,6 +247,8 @@ def run_models(cfg: ReproduceConfig) -> list[str]:
         names += value_names(cfg, dagger_value(r))
     if has_final_values(cfg):
         names += value_names(cfg, FINAL_VALUE)
+    if cfg.perception:
+        names += [PERCEPTION, *value_names(cfg, BEV_VALUE), *value_names(cfg, BEV_FINAL_VALUE)]
     return names
 
 
@@ -345,6 +366,7 @@ class TrainJob:
     weights: tuple[float, ...] = PrincipleWeights.default_tuple()  # a*'s (adapters, policy baselines)
     folder: str = ""  # the checkpoint's folder under models (default: its name)
     snapshots: tuple[tuple[int, str], ...] = ()  # (epoch, folder under models): baselines' snapshots
+    encoder: str = ""  # Q models: a perception checkpoint folder under models ("": LTF's encoder)
 
     @property
     def path(self) -> str:
@@ -388,7 +410,9 @@ def train_jobs(cfg: ReproduceConfig, data: dict[str, Path]) -> list[TrainJob]:
     return jobs
 
 
-def value_jobs(cfg: ReproduceConfig, first: str, data: tuple[str, ...], within_state_weight: float = 0.0):
+def value_jobs(
+    cfg: ReproduceConfig, first: str, data: tuple[str, ...], within_state_weight: float = 0.0, encoder: str = ""
+):
     """The Q models ``first``, ``first-e1``, ...: an ensemble's members differ by their seed only."""
     return [
         TrainJob(
@@ -400,6 +424,7 @@ def value_jobs(cfg: ReproduceConfig, first: str, data: tuple[str, ...], within_s
             cfg.seed + i,
             collision_weight=cfg.value_collision_weight,
             within_state_weight=within_state_weight,
+            encoder=encoder,
         )
         for i, n in enumerate(value_names(cfg, first))
     ]
@@ -454,6 +479,7 @@ def run_train_job(job: TrainJob, models: str) -> str:
             resume=resume,
             within_state_weight=job.within_state_weight,
             init=Path(models) / job.init if job.init else None,
+            encoder=Path(models) / job.encoder if job.encoder else "ltf",
         )
     else:
         snapshots = {e: Path(models) / f for e, f in job.snapshots}
@@ -511,7 +537,7 @@ def onpolicy_rounds(
     later round's Q models, which train on it, are still missing (as in a session that goes on
     from committed checkpoints without the data)."""
     missing = [r for r in range(1, cfg.onpolicy_rounds + 1) if _missing_values(models, cfg, r)]
-    if _missing_final(models, cfg):  # the final Q models train on every round's data
+    if _missing_final(models, cfg) or _missing_bev(models, cfg):  # these train on every round's data
         missing.append(cfg.onpolicy_rounds)
     for r in range(1, max(missing, default=0) + 1):
         onpolicy_round(out, cfg, data, models, say, r)
@@ -525,6 +551,17 @@ def _missing_final(models: Path, cfg: ReproduceConfig) -> list[str]:
     return _untrained(models, value_names(cfg, FINAL_VALUE)) if has_final_values(cfg) else []
 
 
+def _missing_bev(models: Path, cfg: ReproduceConfig) -> list[str]:
+    return _untrained(models, value_names(cfg, BEV_FINAL_VALUE)) if cfg.perception else []
+
+
+def _final_data(out: Path, cfg: ReproduceConfig, data: dict[str, Path]) -> tuple[str, ...]:
+    """The data the final Q models learn from: the expert data, then every round's, by base."""
+    dirs = tuple(str(data[b]) for b in cfg.bases)
+    rounds = range(1, cfg.onpolicy_rounds + 1)
+    return dirs + tuple(str(out / "data" / onpolicy_folder(r, b)) for r in rounds for b in cfg.bases)
+
+
 def final_values(out: Path, cfg: ReproduceConfig, data: dict[str, Path], models: Path, say: Callable[[str], None]):
     """OUT/models/value-final, -e1, ...: the Q models the selection's ``+value=value-final``
     candidates rank with: each of the last round's Q models trained on, on the expert data and
@@ -534,15 +571,46 @@ def final_values(out: Path, cfg: ReproduceConfig, data: dict[str, Path], models:
     (docs/method.md); the rounds' Q models keep the loss they drove their rounds with."""
     if not _missing_final(models, cfg):
         return
-    rounds = range(1, cfg.onpolicy_rounds + 1)
-    dirs = tuple(str(data[b]) for b in cfg.bases)
-    dirs += tuple(str(out / "data" / onpolicy_folder(r, b)) for r in rounds for b in cfg.bases)
+    dirs = _final_data(out, cfg, data)
     last = value_names(cfg, dagger_value(cfg.onpolicy_rounds))  # each seed's member starts from its own
     jobs = [
         replace(job, epochs=cfg.final_value_epochs, lr=cfg.final_value_lr, init=start)
         for job, start in zip(value_jobs(cfg, FINAL_VALUE, dirs, cfg.final_value_within_state_weight), last)
     ]
     _train(jobs, models, cfg, say, " on every round's data, on whole states")
+
+
+def perception_values(out: Path, cfg: ReproduceConfig, data: dict[str, Path], models: Path, say: Callable[[str], None]):
+    """With ``cfg.perception``: OUT/data/expert/train.zarr (the expert states of the run's
+    training scenes, every second step: cameras and true BEV rasters), OUT/models/perception
+    trained on it, then OUT/models/value-bev, -e1, ... (from scratch, pointwise, for
+    ``value_epochs``, as the last round's Q models) and value-bev-final, -e1, ... (each from its
+    seed's value-bev, on whole states, as the final Q models), all on the final Q models' data
+    and with that perception frozen as their scene encoder. Finished parts are skipped."""
+    if not cfg.perception or not (_untrained(models, [PERCEPTION]) or _missing_bev(models, cfg)):
+        return
+    from mpa.policies.dataset import build_dataset
+    from mpa.policies.train import TrainConfig, train_perception
+
+    expert = out / "data" / "expert" / "train.zarr"
+    if _untrained(models, [PERCEPTION]):
+        if not (expert / "zarr.json").is_file():
+            dirs = _scene_dirs(cfg)
+            say(f"expert data of {len(dirs)} training scenes (cameras, BEV rasters)")
+            build_dataset(dirs, expert, stride=2, seed=cfg.seed, progress=_counter(say, "the expert", dirs))
+        say(f"training the BEV perception ({cfg.perception_epochs} epochs)")
+        tcfg = TrainConfig(epochs=cfg.perception_epochs, batch_size=16, lr=2e-3, seed=cfg.seed, max_minutes=None)
+        train_perception(expert, models / PERCEPTION, tcfg)
+    dirs = _final_data(out, cfg, data)
+    _train(value_jobs(cfg, BEV_VALUE, dirs, encoder=PERCEPTION), models, cfg, say, " on the BEV perception")
+    jobs = [
+        replace(job, epochs=cfg.final_value_epochs, lr=cfg.final_value_lr, init=start)
+        for job, start in zip(
+            value_jobs(cfg, BEV_FINAL_VALUE, dirs, cfg.final_value_within_state_weight, encoder=PERCEPTION),
+            value_names(cfg, BEV_VALUE),
+        )
+    ]
+    _train(jobs, models, cfg, say, " on the BEV perception, on whole states")
 
 
 def onpolicy_driver(cfg: ReproduceConfig, base: str, round_: int = 1) -> str:
@@ -880,6 +948,7 @@ def reproduce(
     if cfg.onpolicy:
         onpolicy_rounds(out, cfg, data, models, say)
         final_values(out, cfg, data, models, say)
+        perception_values(out, cfg, data, models, say)
     if until == "onpolicy":
         return reached
     reached["selection"] = selection = select(out, cfg, models, say)

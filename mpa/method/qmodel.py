@@ -1,9 +1,11 @@
 """The multi-principle Q model: Q_i(s, a) regresses the per-principle T-step discounted returns
 (route, dist, collision, speed) of executing plan a in state s; Q = sum_i w_i Q_i.
 
-State: a frozen image encoder (the camera backbone, BEV lift and BEV-semantics head of the
-trained LTF base policy, copied into this model and never updated) gives BEV tokens and a
-predicted BEV raster (drivable, lanes, route, vehicles, pedestrians, ego); the ego history is
+State: a frozen image encoder, copied into this model and never updated, gives BEV tokens and
+a predicted BEV raster (drivable, lanes, route, vehicles, pedestrians, ego): ``encoder="ltf"``
+the camera backbone, BEV lift and BEV-semantics head of the trained LTF base policy,
+``encoder="perception"`` the geometric BEV perception (``mpa.policies.perception``), whose
+raster follows the road and the traffic where LTF's is one prior map. The ego history is
 encoded by an MLP. Action: the candidate plan, plus the predicted raster looked up along it (at
 its waypoints and midpoints, on and 1 m beside the path: a cost-map read-out, as in planners
 that score trajectories on a learned BEV), encoded by an MLP, queries the BEV tokens by
@@ -21,12 +23,15 @@ from mpa import checks as c
 from mpa.method.adapter import _mlp
 from mpa.policies import features as F
 from mpa.policies.models import ImageBackbone, PolicyConfig
+from mpa.policies.perception import BEVPerception, PerceptionConfig
 from mpa.sim.rewards import PRINCIPLE_NAMES, Principle
+
+ENCODERS = ("ltf", "perception")
 
 
 @dataclass(frozen=True)
 class QConfig:
-    encoder: str = "ltf"  # the base policy whose backbone is frozen in
+    encoder: str = "ltf"  # the frozen scene encoder: "ltf" (the base policy's) or "perception"
     image_hw: tuple[int, int] = (48, 84)
     token_dim: int = 64
     bev_grid: int = 8
@@ -39,7 +44,7 @@ class QConfig:
     lookup_offsets: tuple[float, ...] = (-1.0, 0.0, 1.0)  # [m] beside the path
 
     def __post_init__(self) -> None:
-        c.check_choice(self.encoder, "encoder", ("ltf",))
+        c.check_choice(self.encoder, "encoder", ENCODERS)
         c.set_checked(self, "image_hw", c.check_ints(self.image_hw, "image_hw", 2, 1, c.MAX_IMAGE))
         c.check_int(self.token_dim, "token_dim", 4, c.MAX_WIDTH, multiple=4)  # 4 attention heads
         c.check_int(self.bev_grid, "bev_grid", 1, c.MAX_GRID)
@@ -50,6 +55,32 @@ class QConfig:
         c.check_float(self.bev_res, "bev_res", 0.0, 100.0, lo_open=True)
         c.check_int(self.bev_channels, "bev_channels", 1, c.MAX_CHANNELS)
         c.set_checked(self, "lookup_offsets", c.check_floats(self.lookup_offsets, "lookup_offsets", 16, -100.0, 100.0))
+
+    def perception(self) -> PerceptionConfig:
+        """The configuration of the perception encoder this Q model holds (``encoder="perception"``):
+        the raster and token layout are the Q model's, the rest the perception's defaults."""
+        return PerceptionConfig(
+            image_hw=tuple(self.image_hw),
+            width=self.token_dim,
+            bev_grid=self.bev_grid,
+            bev_size=self.bev_size,
+            bev_res=self.bev_res,
+            bev_channels=self.bev_channels,
+        )
+
+    @staticmethod
+    def for_perception(p: PerceptionConfig, **more) -> QConfig:
+        """The Q model's settings that hold a perception of settings ``p``."""
+        return QConfig(
+            encoder="perception",
+            image_hw=tuple(p.image_hw),
+            token_dim=p.width,
+            bev_grid=p.bev_grid,
+            bev_size=p.bev_size,
+            bev_res=p.bev_res,
+            bev_channels=p.bev_channels,
+            **more,
+        )
 
 
 class BEVEncoder(nn.Module):
@@ -92,7 +123,7 @@ class QModel(nn.Module):
         super().__init__()
         self.cfg = cfg
         h = cfg.hidden
-        self.encoder = BEVEncoder(cfg)
+        self.encoder = BEVEncoder(cfg) if cfg.encoder == "ltf" else BEVPerception(cfg.perception())
         self.encoder.requires_grad_(False)
         self.token_proj = nn.Linear(cfg.token_dim, h)
         self.token_pos = nn.Parameter(torch.randn(cfg.bev_grid**2, h) * 0.02)

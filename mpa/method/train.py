@@ -124,6 +124,37 @@ def train_adapter(
     return _done(_finish(model, out, history, f"adapter ({policy.cfg.name})", extra, clock), clock)
 
 
+def _is_perception(encoder: str | Path) -> bool:
+    """Whether ``encoder`` is a perception checkpoint folder (else: an ltf policy)."""
+    from mpa.policies.perception import KIND
+    from mpa.storage.jsonfile import read_json
+
+    config = Path(encoder) / "config.json"
+    return config.is_file() and read_json(config, "checkpoint configuration", kind=dict).get("kind") == KIND
+
+
+def _value_with_encoder(encoder: str | Path, q_cfg: QConfig | None) -> tuple[QModel, Path]:
+    """A fresh Q model holding the frozen scene encoder ``encoder``: an ltf policy (a name under
+    assets/policies or a folder) or a perception checkpoint folder (``mpa train perception``)."""
+    from mpa.policies.perception import load_perception
+
+    if _is_perception(encoder):
+        perception = load_perception(encoder, device="cpu")
+        qc = q_cfg or QConfig.for_perception(perception.cfg)
+        if qc.encoder != "perception" or qc.perception() != perception.cfg:
+            raise InputError(f"{encoder}: the perception's settings are not those of the Q model's encoder")
+        model = QModel(qc)
+        model.encoder.load_state_dict(perception.state_dict())
+        return model, Path(encoder)
+    policy, folder = _base_policy(encoder)
+    if policy.cfg.name != "ltf":
+        raise InputError(f"the Q model's frozen encoder comes from an ltf checkpoint, {folder} is {policy.cfg.name}")
+    qc = q_cfg or QConfig(image_hw=tuple(policy.cfg.image_hw), token_dim=policy.cfg.width, bev_grid=policy.cfg.bev_grid)
+    model = QModel(qc)
+    model.encoder.load_from_policy(policy)
+    return model, folder
+
+
 def train_value(
     data_dirs: list[Path],
     out: Path,
@@ -150,17 +181,11 @@ def train_value(
     data = load_counterfactual(data_dirs)
     if not braking_check:
         data = without_braking_check(data, [Path(d) for d in data_dirs])
-    policy, folder = _base_policy(encoder)
-    if policy.cfg.name != "ltf":
-        raise InputError(f"the Q model's frozen encoder comes from an ltf checkpoint, {folder} is {policy.cfg.name}")
     if init is not None:
-        model = load_model(init, "value", device="cpu")
+        model = load_model(init, "value", device="cpu")  # a fine-tune keeps its own encoder's weights
+        folder = Path(encoder) if _is_perception(encoder) else _base_policy(encoder)[1]
     else:
-        qc = q_cfg or QConfig(
-            image_hw=tuple(policy.cfg.image_hw), token_dim=policy.cfg.width, bev_grid=policy.cfg.bev_grid
-        )
-        model = QModel(qc)
-        model.encoder.load_from_policy(policy)
+        model, folder = _value_with_encoder(encoder, q_cfg)
     model.eval()
     tokens, bev = [], []
     for i in range(0, len(data["state_images"]), 64):  # the frozen encoder, once per state
