@@ -9,6 +9,9 @@ validation HDScore.
         --committed docs/results/validation.csv --out bench/results_augment_validation.json
     python -m bench.option_validation --option "ensemble=3+pessimism=1" --run out/val-paper-ensemble \
         --seed 0 --out bench/results_paper_ensemble_validation.json
+
+With ``--instead OLD`` the twin is the agent with ``+OLD`` in place of ``+OPTION`` (another Q
+model: ``--option value=value-bev-final --instead value=value-final``).
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ METRICS = ("hdscore", "rc", "nc", "dac", "ttc", "com")
 
 def main(
     option: str = typer.Option("comfort", help="the MPA option the run's agents end in (comfort, augment)"),
+    instead: str = typer.Option("", help="the twin has +INSTEAD where the agent has +OPTION ('': the twin lacks it)"),
     run: Path = typer.Option(..., help="an `mpa eval --out` folder of +OPTION agents on the validation split"),
     committed: Path = typer.Option(REPO / "docs" / "results" / "validation.csv", help="their twins' episodes"),
     seed: int = typer.Option(0, help="bootstrap seed of the intervals"),
@@ -34,7 +38,7 @@ def main(
     from mpa.errors import MPAError
 
     try:
-        compare(option, run, committed, seed, out)
+        compare(option, run, committed, seed, out, instead)
     except MPAError as exc:
         print(f"error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
@@ -57,7 +61,21 @@ def _same_checkpoints(mine: list[dict], twin: str, other: list[dict], run: Path)
     return agent_fingerprint(twin, tuple(models)) in theirs
 
 
-def compare(option: str, run: Path, committed: Path, seed: int, out: Path) -> None:
+def twin_of(agent: str, option: str, instead: str = "") -> str | None:
+    """The agent ``agent`` is compared with: without its final ``+option`` or, with ``instead``,
+    with ``+instead`` in its place; None where ``agent`` has no such option."""
+    suffix = f"+{option}"
+    if not instead:
+        return agent.removesuffix(suffix) if agent.endswith(suffix) else None
+    parts = agent.split("+")
+    opts = option.split("+")
+    for i in range(1, len(parts) - len(opts) + 1):  # whole options only: value=v does not match value=v2
+        if parts[i : i + len(opts)] == opts:
+            return "+".join(parts[:i] + instead.split("+") + parts[i + len(opts) :])
+    return None
+
+
+def compare(option: str, run: Path, committed: Path, seed: int, out: Path, instead: str = "") -> None:
     """The comparison ``main`` runs; an InputError for a run or twin that cannot be paired."""
     from mpa.errors import InputError
     from mpa.evaluation.committed import finished_rows, read_committed
@@ -69,12 +87,12 @@ def compare(option: str, run: Path, committed: Path, seed: int, out: Path) -> No
     MPAConfig.parse(f"mpa:ltf{suffix}+paper")  # an option MPA knows (an InputError names the known ones)
     ours = [r for r in finished_rows(run) if r["split"] == "validation"]
     theirs = [r for r in read_committed(committed) if r["split"] == "validation"]
-    agents = sorted({r["agent"] for r in ours if r["agent"].endswith(suffix)})
+    agents = sorted({r["agent"] for r in ours if twin_of(r["agent"], option, instead)})
     if not agents:
         raise InputError(f"{run}: no finished validation episodes of a {suffix} agent")
     results: dict = {}
     for agent in agents:
-        twin = agent.removesuffix(suffix)
+        twin = twin_of(agent, option, instead)
         mine = [r for r in ours if r["agent"] == agent]
         other = [r for r in theirs if r["agent"] == twin]
         if not _same_checkpoints(mine, twin, other, run):
@@ -105,14 +123,14 @@ def compare(option: str, run: Path, committed: Path, seed: int, out: Path) -> No
         base = MPAConfig.parse(agent).base
         options = agent.removeprefix(f"mpa:{base}")
         variants.setdefault(options, {})[base] = row["hdscore"]["with"]
-        variants.setdefault(options.removesuffix(suffix), {})[base] = row["hdscore"]["without"]
+        variants.setdefault(row["twin"].removeprefix(f"mpa:{base}"), {})[base] = row["hdscore"]["without"]
     rule = {v: {"mean": float(np.mean(list(per.values()))), "per_base": per} for v, per in variants.items()}
     for v, r in rule.items():
         print(f"{v}: mean validation HDScore over the bases {r['mean']:.2f}")
     text = json.dumps(
         {
             "command": f"python -m bench.option_validation --option {option} --run {run} --committed {committed}"
-            f" --seed {seed} --out {out}",
+            f" --seed {seed} --out {out}" + (f" --instead {instead}" if instead else ""),
             "agents": results,
             "variants": rule,
         },

@@ -377,7 +377,7 @@ def test_option_validation_pairs_each_agent_with_its_committed_twin_by_hand(tmp_
     with pytest.raises(InputError, match="no finished validation episodes"):
         compare(option="comfort", run=tmp_path / "run", committed=committed, seed=0, out=out)
     with pytest.raises(SystemExit) as exit_:  # the command: a clear error, exit 2
-        main(option="comfort", run=tmp_path / "run", committed=committed, seed=0, out=out)
+        main(option="comfort", instead="", run=tmp_path / "run", committed=committed, seed=0, out=out)
     assert exit_.value.code == 2 and "error: " in capsys.readouterr().err
     # an option that loads more checkpoints (an ensemble's members): the twin pairs when its
     # fingerprint is the one the run's model folders give it now, and only then
@@ -391,3 +391,31 @@ def test_option_validation_pairs_each_agent_with_its_committed_twin_by_hand(tmp_
     monkeypatch.setattr("mpa.evaluation.committed.agent_fingerprint", lambda agent, models: "3" * 16)
     with pytest.raises(InputError, match="checkpoints differ"):
         compare(option="augment", run=tmp_path / "run", committed=committed, seed=0, out=out)
+
+
+def test_option_validation_pairs_another_q_model_with_the_one_it_replaces(tmp_path):
+    """--instead: the twin has the replaced option where the agent has the new one (whole
+    options only), paired scene by scene (hand-computed)."""
+    from bench.option_validation import compare, twin_of
+    from mpa.evaluation.tables import episodes_csv
+
+    new, old = "value=value-bev-final", "value=value-final"
+    agent = "mpa:ltf+paper+route=0.25+value=value-bev-final+ensemble=3+pessimism=1"
+    assert twin_of(agent, new, old) == "mpa:ltf+paper+route=0.25+value=value-final+ensemble=3+pessimism=1"
+    assert twin_of("mpa:ltf+value=value-bev-final2", new, old) is None  # not the whole option
+    assert twin_of("mpa:ltf+paper+augment", "augment") == "mpa:ltf+paper" and twin_of("mpa:ltf", "augment") is None
+    twin = twin_of(agent, new, old)
+    for i, h in enumerate((70.0, 20.0)):
+        path = tmp_path / "run" / "episodes" / "a" / f"s{i}" / "seed0"
+        path.mkdir(parents=True)
+        (path / "metrics.json").write_text(json.dumps({**row(agent, 0, "1" * 16), "scene": f"s{i}", "hdscore": h}))
+    committed = tmp_path / "validation.csv"
+    rows = [{**row(twin, 0, "1" * 16), "scene": f"s{i}", "hdscore": h} for i, h in enumerate((50.0, 30.0))]
+    committed.write_text(episodes_csv(rows))
+    out = tmp_path / "out.json"
+    compare(option=new, run=tmp_path / "run", committed=committed, seed=0, out=out, instead=old)
+    got = json.loads(out.read_text())
+    h = got["agents"][agent]["hdscore"]
+    assert (h["with"], h["without"], h["difference"]) == (45.0, 40.0, 5.0)  # +20, -10
+    assert got["variants"]["+paper+route=0.25+value=value-final+ensemble=3+pessimism=1"]["mean"] == 40.0
+    assert "--instead value=value-final" in got["command"]
