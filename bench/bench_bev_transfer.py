@@ -113,7 +113,9 @@ def expert_states(q, rows: list[dict], stride: int) -> dict[str, np.ndarray]:
 
 
 def main(
-    value: Path = typer.Option(..., help="a Q checkpoint folder (its frozen encoder is read) or a perception checkpoint"),
+    value: Path = typer.Option(
+        ..., help="a Q checkpoint folder (its frozen encoder is read) or a perception checkpoint"
+    ),
     split: list[str] = typer.Option(["in_domain", "unseen"], "--split", help="scene splits to compare (repeat)"),
     scenes: int = typer.Option(10, min=1, help="scenes per split, spread over the layouts"),
     stride: int = typer.Option(8, min=1, help="an expert state every this many steps"),

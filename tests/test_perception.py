@@ -19,7 +19,7 @@ from mpa.policies.perception import (
     sampling_grid,
     save_perception,
 )
-from mpa.policies.train import TrainConfig, train_perception
+from mpa.policies.train import TrainConfig
 from mpa.scene.catalog import resolve_scene
 from tests.conftest import assert_refused, run_cli
 
