@@ -22,13 +22,20 @@ import typer
 REPO = Path(__file__).resolve().parents[1]
 
 
+def _bce(p: np.ndarray, t: np.ndarray) -> float:
+    """Mean binary cross-entropy of probabilities ``p`` for 0/1 ``t`` (p kept in [1e-6, 1 - 1e-6])."""
+    p = np.clip(np.asarray(p, float), 1e-6, 1 - 1e-6)
+    t = np.asarray(t) > 0
+    return float(-np.where(t, np.log(p), np.log(1 - p)).mean())
+
+
 def raster_agreement(predicted: np.ndarray, true: np.ndarray, channels: tuple[str, ...]) -> dict:
     """Per channel, over all frames and cells of ``predicted`` (N, C, S, S) probabilities and
     ``true`` (N, C, S, S) 0/1: the AUC of the probabilities for the true cells against the
     others (the share of (true, false) cell pairs ordered right, ties half: the head is trained
     with BCE on rare cells, so its probabilities rank well before they pass 0.5), the mean
-    probability on true and on false cells, and the true cells' share (NaN where a channel has
-    no true or no false cell)."""
+    probability on true and on false cells, the true cells' share (NaN where a channel has
+    no true or no false cell), the BCE and the BCE of the per-cell prior of these frames."""
     from scipy.stats import rankdata
 
     out = {}
@@ -48,6 +55,10 @@ def raster_agreement(predicted: np.ndarray, true: np.ndarray, channels: tuple[st
             # frames, predicted and true (a head that outputs one prior map has ~0)
             "frame_std_predicted": float(predicted[:, i].std(0).mean()),
             "frame_std_true": float(true[:, i].astype(float).std(0).mean()),
+            # the raster's BCE, and that of the best map that ignores the cameras: each cell's
+            # true share over these frames (a head that learned only the prior scores about this)
+            "bce": _bce(predicted[:, i], true[:, i]),
+            "prior_bce": _bce(np.broadcast_to(true[:, i].mean(0), true[:, i].shape), true[:, i]),
         }
     return out
 

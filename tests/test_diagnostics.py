@@ -252,7 +252,8 @@ def test_the_principle_influence_script_reads_records_by_agent_and_split(tmp_pat
 def test_raster_agreement_by_hand():
     """bench.bench_bev_transfer.raster_agreement on a two-frame, one-channel raster: the AUC is
     the share of (true, false) cell pairs ordered right (ties half), the means and the
-    frame-to-frame spread as computed here by hand; a channel without true cells gives NaN."""
+    frame-to-frame spread and the BCEs as computed here by hand; a channel without true cells
+    gives NaN."""
     from bench.bench_bev_transfer import raster_agreement
 
     true = np.zeros((2, 2, 2, 2), np.uint8)
@@ -270,6 +271,10 @@ def test_raster_agreement_by_hand():
     assert np.isclose(out["a"]["frame_std_predicted"], np.mean(np.abs(pred[0, 0] - pred[1, 0]) / 2))
     assert np.isclose(out["a"]["frame_std_true"], 0.5 * 2 / 4)  # two cells differ (std 0.5), two do not
     assert np.isnan(out["b"]["auc"]) and np.isnan(out["b"]["probability_on_true"])
+    # BCE: frame 0 -ln(.9 .9 .8 .1), frame 1 -ln(.5 .7 .7 .4), over 8 cells
+    assert np.isclose(out["a"]["bce"], (2.73653 + 2.32279) / 8, atol=1e-4)
+    # the prior: the two true cells 0.5 in both frames (-ln 0.5 four times), the rest ~0
+    assert np.isclose(out["a"]["prior_bce"], 4 * np.log(2) / 8, atol=1e-4)
 
 
 def test_town_separation_by_hand():
