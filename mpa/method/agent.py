@@ -289,6 +289,9 @@ class MPAAgent(Agent):
         self.others = list(ensemble)
         if value is not None and len(self.others) + 1 != cfg.ensemble:
             raise InputError(f"MPA ensemble={cfg.ensemble} needs {cfg.ensemble} Q models, got {len(self.others) + 1}")
+        # members whose frozen encoder is the first member's (the same LTF or perception weights:
+        # every member of a run) reuse its scene encoding, the same numbers without the work
+        self._same_scene = [_same_encoder(value, m) for m in self.others]
         self._seeds = np.zeros(0, np.int64)  # the worlds' episode seeds, set by reset
         if adapter is not None and cfg.inference_steps and cfg.inference_steps > adapter.cfg.diffusion.train_steps:
             raise InputError(
@@ -392,7 +395,7 @@ class MPAAgent(Agent):
             q = self.value(*scene, ego, torch.as_tensor(cands)).double().numpy()  # (B, K, 4)
             totals = np.stack([rank(q[i], w, on) for i in rows])
             if self.others:  # an ensemble: mean Q; totals mean - pessimism * std over the members
-                q, totals = self._ensemble(q, totals, torch.as_tensor(images), ego, cands, w, on)
+                q, totals = self._ensemble(q, totals, scene, torch.as_tensor(images), ego, cands, w, on)
             ranked = self._comfortable_only(totals, cands, engine.config.plan_dt)
             if self.cfg.augment == "unsafe":  # the augmentations (the last 21) only where no own candidate is safe
                 own = cands.shape[1] - AugmentConfig().count
@@ -424,14 +427,16 @@ class MPAAgent(Agent):
         ok = plan_comfort(cands, plan_dt).all(-1)  # (B, K)
         return np.where(ok | ~ok.any(1, keepdims=True), totals, -np.inf)
 
-    def _ensemble(self, q0, totals0, images, ego, cands, w, on) -> tuple[np.ndarray, np.ndarray]:
+    def _ensemble(self, q0, totals0, scene, images, ego, cands, w, on) -> tuple[np.ndarray, np.ndarray]:
         """(B, K, 4) mean per-principle Q of the members and (B, K) pessimistic totals: the
-        mean of the members' weighted totals minus ``pessimism`` times their std."""
+        mean of the members' weighted totals minus ``pessimism`` times their std. ``scene``:
+        the first member's encoding of ``images``."""
         from mpa.counterfactual.oracle import rank
 
         qs, tots = [q0], [totals0]
-        for member in self.others:
-            qm = member(*member.scene(images), ego, torch.as_tensor(cands)).double().numpy()
+        for member, same in zip(self.others, self._same_scene):
+            own = scene if same else member.scene(images)
+            qm = member(*own, ego, torch.as_tensor(cands)).double().numpy()
             qs.append(qm)
             tots.append(np.stack([rank(qm[i], w, on) for i in range(len(qm))]))
         tots = np.stack(tots)
@@ -450,3 +455,11 @@ class MPAAgent(Agent):
             latent[one], f, waypoints[one], self.cfg.samples, gen, score, self.cfg.guidance, **sample
         )
         return cands.double().numpy()
+
+
+def _same_encoder(a, b) -> bool:
+    """Whether two Q models hold the same frozen encoder: the same settings and every tensor equal."""
+    if a is None or b is None or a.cfg.encoder != b.cfg.encoder:
+        return False
+    sa, sb = a.encoder.state_dict(), b.encoder.state_dict()
+    return sa.keys() == sb.keys() and all(sa[k].shape == sb[k].shape and torch.equal(sa[k], sb[k]) for k in sa)
