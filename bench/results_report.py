@@ -295,6 +295,44 @@ def ablation_comparison(rows: list[dict], selection: dict, bases: tuple[str, ...
     return "\n".join(lines)
 
 
+def ablation_by_training_seed(rows: list[dict], selection: dict, bases: tuple[str, ...], weights) -> str:
+    """Markdown, one table per split: each ablation minus the full configuration, as in
+    :func:`ablation_comparison`, for each training seed alone (cells "seed 0 / seed 1 / ...",
+    each paired over the scenes both rows of that seed drove; '-' where a seed has none, and
+    "(N)" after a seed's cell on fewer scenes than another's). A Table 3 cell whose sign
+    follows one seed's models shows here."""
+    from mpa.evaluation.tables import SPLIT_TITLES, paired_difference, row_name, training_seed
+    from mpa.method.agent import paper_weights
+
+    full = {b: row_name(paper_weights(f"mpa:{b}{selection['paper_chosen']}", weights)) for b in bases}
+    seeds = sorted({training_seed(r["agent"])[1] for r in rows if row_name(r["agent"]) in full.values()})
+    by_seed = {n: [r for r in rows if training_seed(r["agent"])[1] == n] for n in seeds}
+    lines = []
+    for split in SPLIT_TITLES:
+        if not any(r["split"] == split for r in rows):
+            continue
+        title = " / ".join(map(str, seeds))
+        lines += [f"### {SPLIT_TITLES[split]}: each ablation minus the full configuration, training seed {title}", ""]
+        lines += ["| row | " + " | ".join(bases) + " |", "|---|" + "---|" * len(bases)]
+        for option, name in ABLATION_TITLES.items():
+            cells = []
+            for b in bases:
+                diffs = [paired_difference(by_seed[n], full[b] + option, full[b], split) for n in seeds]
+                most = max(d["scenes"] for d in diffs)  # a seed on fewer scenes says on how many
+
+                def cell(d, most=most):
+                    return (
+                        "-"
+                        if not d["scenes"]
+                        else f"{d['mean']:+.1f}" + (f" ({d['scenes']})" if d["scenes"] < most else "")
+                    )
+
+                cells.append(" / ".join(cell(d) for d in diffs))
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
 def results_page(results: Path = RESULTS, intro: Path = REPO / "docs" / "results_intro.md") -> Path:
     """docs/results.md from the committed results alone: the hand-written intro, the comparison
     with the paper, then the main and ablation tables and their paired differences as rebuilt
@@ -342,6 +380,7 @@ def results_page(results: Path = RESULTS, intro: Path = REPO / "docs" / "results
                 selection = read_json(run / "selection.json", "selection", kind=dict)
                 rows = read_committed(results / "ablations.csv")
                 parts += [ablation_comparison(rows, selection, tuple(cfg["bases"]), cfg["weights"]).rstrip(), ""]
+                parts += [ablation_by_training_seed(rows, selection, tuple(cfg["bases"]), cfg["weights"]).rstrip(), ""]
             if (folder / "differences.md").is_file():
                 parts += [(folder / "differences.md").read_text().rstrip(), ""]
     page = REPO / "docs" / "results.md"

@@ -324,6 +324,39 @@ def test_the_ablation_comparison_pairs_each_ablation_with_the_full_configuration
     assert cells["no collision principle"] == "-"
 
 
+def test_the_ablations_per_training_seed_pair_within_each_seed_by_hand():
+    """bench.results_report.ablation_by_training_seed: each ablation minus the full
+    configuration for each training seed alone (hand-computed), '-' for a seed without it."""
+    from bench.results_report import ablation_by_training_seed
+
+    paper = "+paper+route=0.25+value=value-final"
+    full = f"mpa:vad{paper}"
+    scores = {  # agent: {training seed: scores of scenes s0, s1}
+        full: {0: (40.0, 50.0), 1: (60.0, 20.0)},
+        full + "+no-collision": {0: (50.0, 70.0), 1: (40.0, 10.0)},
+        full + "+no-q": {0: (30.0, 30.0)},
+        full + "+no-speed": {0: (41.0, 52.0), 1: (61.0,)},
+    }
+    rows = [
+        {
+            **row(agent + (f"+train_seed={t}" if t else ""), 0, "1" * 16),
+            "scene": f"s{i}",
+            "split": "unseen",
+            "hdscore": h,
+        }
+        for agent, per in scores.items()
+        for t, hs in per.items()
+        for i, h in enumerate(hs)
+    ]
+    text = ablation_by_training_seed(rows, {"paper_chosen": paper}, ("vad",), (0.25, 1.0, 20.0, 1.0))
+    assert "training seed 0 / 1" in text
+    cells = {x.split("|")[1].strip(): x.split("|")[2].strip() for x in text.splitlines() if x.startswith("| ")}
+    assert cells["no collision principle"] == "+15.0 / -15.0"  # +10, +20; -20, -10
+    assert cells["no Q (the adapter sample nearest the samples' mean)"] == "-15.0 / -"
+    assert cells["no route principle"] == "- / -"
+    assert cells["no speed principle"] == "+1.5 / +1.0 (1)"  # seed 1 on one scene of two
+
+
 def test_option_validation_pairs_each_agent_with_its_committed_twin_by_hand(tmp_path, monkeypatch, capsys):
     """bench.option_validation: each +OPTION agent of a run against the same agent without the
     option in the committed episodes, scene by scene (hand-computed differences), the mean over
