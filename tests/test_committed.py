@@ -262,6 +262,16 @@ def test_the_paper_comparison_pairs_each_mpa_row_with_its_base_by_hand():
     assert cells[13] == "29.3 -> 61.2 (+31.9)"
 
 
+def rows_by_training_seed(scores: dict, split: str) -> list[dict]:
+    """Episode rows of ``scores`` {agent: {training seed: HDScore of scene s0, s1, ...}}."""
+    return [
+        {**row(agent + (f"+train_seed={t}" if t else ""), 0, "1" * 16), "scene": f"s{i}", "split": split, "hdscore": h}
+        for agent, per in scores.items()
+        for t, hs in per.items()
+        for i, h in enumerate(hs)
+    ]
+
+
 def test_the_ensemble_comparison_gives_each_training_seed_and_the_paired_difference_by_hand():
     """bench.results_report.ensemble_comparison: the paper's row with one Q model and with the
     ensemble, each training seed's mean over its scenes, their spread, and the ensemble minus
@@ -275,17 +285,7 @@ def test_the_ensemble_comparison_gives_each_training_seed_and_the_paired_differe
         single: {0: (10.0, 20.0), 1: (50.0, 60.0)},
         ensemble: {0: (40.0, 40.0), 1: (40.0, 50.0)},
     }
-    rows = [
-        {
-            **row(agent + (f"+train_seed={t}" if t else ""), 0, "1" * 16),
-            "scene": f"s{i}",
-            "split": "unseen",
-            "hdscore": h,
-        }
-        for agent, per in scores.items()
-        for t, hs in per.items()
-        for i, h in enumerate(hs)
-    ]
+    rows = rows_by_training_seed(scores, "unseen")
     text = ensemble_comparison(rows, {"paper_chosen": paper}, ("vad",), (0.25, 1.0, 20.0, 1.0))
     (line,) = [x for x in text.splitlines() if x.startswith("| Unseen")]
     cells = [c.strip() for c in line.strip("|").split("|")]
@@ -337,17 +337,7 @@ def test_the_ablations_per_training_seed_pair_within_each_seed_by_hand():
         full + "+no-q": {0: (30.0, 30.0)},
         full + "+no-speed": {0: (41.0, 52.0), 1: (61.0,)},
     }
-    rows = [
-        {
-            **row(agent + (f"+train_seed={t}" if t else ""), 0, "1" * 16),
-            "scene": f"s{i}",
-            "split": "unseen",
-            "hdscore": h,
-        }
-        for agent, per in scores.items()
-        for t, hs in per.items()
-        for i, h in enumerate(hs)
-    ]
+    rows = rows_by_training_seed(scores, "unseen")
     text = ablation_by_training_seed(rows, {"paper_chosen": paper}, ("vad",), (0.25, 1.0, 20.0, 1.0))
     assert "training seed 0 / 1" in text
     cells = {x.split("|")[1].strip(): x.split("|")[2].strip() for x in text.splitlines() if x.startswith("| ")}

@@ -27,6 +27,15 @@ from mpa.policies.perception import BEVPerception, PerceptionConfig
 from mpa.sim.rewards import PRINCIPLE_NAMES, Principle
 
 ENCODERS = ("ltf", "perception")
+# the Q model's settings a perception encoder shares (the Q model's name: the perception's)
+PERCEPTION_FIELDS = {
+    "image_hw": "image_hw",
+    "token_dim": "width",
+    "bev_grid": "bev_grid",
+    "bev_size": "bev_size",
+    "bev_res": "bev_res",
+    "bev_channels": "bev_channels",
+}
 
 
 @dataclass(frozen=True)
@@ -59,27 +68,13 @@ class QConfig:
     def perception(self) -> PerceptionConfig:
         """The configuration of the perception encoder this Q model holds (``encoder="perception"``):
         the raster and token layout are the Q model's, the rest the perception's defaults."""
-        return PerceptionConfig(
-            image_hw=tuple(self.image_hw),
-            width=self.token_dim,
-            bev_grid=self.bev_grid,
-            bev_size=self.bev_size,
-            bev_res=self.bev_res,
-            bev_channels=self.bev_channels,
-        )
+        return PerceptionConfig(**{theirs: getattr(self, ours) for ours, theirs in PERCEPTION_FIELDS.items()})
 
     @staticmethod
     def for_perception(p: PerceptionConfig, **more) -> QConfig:
         """The Q model's settings that hold a perception of settings ``p``."""
         return QConfig(
-            encoder="perception",
-            image_hw=tuple(p.image_hw),
-            token_dim=p.width,
-            bev_grid=p.bev_grid,
-            bev_size=p.bev_size,
-            bev_res=p.bev_res,
-            bev_channels=p.bev_channels,
-            **more,
+            encoder="perception", **{ours: getattr(p, theirs) for ours, theirs in PERCEPTION_FIELDS.items()}, **more
         )
 
 
