@@ -529,7 +529,8 @@ def test_a_baseline_added_to_a_run_later_is_chosen_and_the_frozen_choices_stay(t
 def test_perception_q_models_learn_the_final_q_models_data_through_the_perception(tmp_path):
     """--perception: the expert data of the training scenes trains models/perception; value-bev
     learns from scratch and value-bev-final from it, on the final Q models' data, with the
-    perception's weights frozen in as their scene encoder; a second call trains nothing."""
+    perception's weights frozen in as their scene encoder, and value-twin / value-twin-final the
+    same way with LTF's encoder; a second call trains nothing."""
     from safetensors.numpy import load_file
 
     from mpa.method.checkpoint import load_model
@@ -550,6 +551,10 @@ def test_perception_q_models_learn_the_final_q_models_data_through_the_perceptio
         q = load_model(models / name, "value", device="cpu")
         for k, v in perception.items():  # frozen: the perception's weights
             np.testing.assert_array_equal(q.encoder.state_dict()[k].numpy(), v)
+    # the twins: the same stages and data with LTF's encoder
+    assert data_of("value-twin") == data_of("value-twin-final") == data_of("value-bev")
+    assert meta("value-twin-final")["training"]["init"] == str(models / "value-twin")
+    assert meta("value-twin")["config"]["encoder"] == meta("value-final")["config"]["encoder"] == "ltf"
     stamps = {n: (models / n / "model.safetensors").stat().st_mtime_ns for n in ("perception", "value-bev-final")}
     reproduce(tmp_path, cfg, [], until="onpolicy")
     assert stamps == {n: (models / n / "model.safetensors").stat().st_mtime_ns for n in stamps}

@@ -18,7 +18,8 @@
       data/expert/          with --perception: the expert dataset of the training scenes (cameras,
       models/perception/    true BEV rasters) and the geometric BEV perception trained on it
       models/value-bev/     Q models that read the scene through that perception, trained on the
-      models/value-bev-final/  data and in the two stages value-dagger-R and value-final were
+      models/value-bev-final/  data and in the two stages value-dagger-R and value-final were;
+      models/value-twin[-final]/  the same with LTF's encoder (the encoder's effect alone)
       validation/           the selection candidates on the validation split (an eval folder)
       selection.json        the choice (the MPA options of the validated row) and its evidence
       validation-baselines/ the baselines' snapshots on the validation split; baseline_selection.json
@@ -61,6 +62,11 @@ FINAL_VALUE = "value-final"  # the Q model on all of the run's data with the wit
 PERCEPTION = "perception"
 BEV_VALUE = "value-bev"  # on the data of the last round's Q models, as they were trained
 BEV_FINAL_VALUE = "value-bev-final"  # then as the final Q models (whole states, within-state loss)
+# their twins with LTF's encoder, trained the same way on the same (this machine's) data: what
+# separates the encoder's effect from that of data generated again (docs/method.md)
+TWIN_VALUE, TWIN_FINAL_VALUE = "value-twin", "value-twin-final"
+# (first stage, second stage, encoder folder under models: "" is LTF's) of the --perception Q models
+PERCEPTION_FAMILIES = ((BEV_VALUE, BEV_FINAL_VALUE, PERCEPTION), (TWIN_VALUE, TWIN_FINAL_VALUE, ""))
 MAX_ONPOLICY_ROUNDS = 8
 
 
@@ -248,7 +254,10 @@ def run_models(cfg: ReproduceConfig) -> list[str]:
     if has_final_values(cfg):
         names += value_names(cfg, FINAL_VALUE)
     if cfg.perception:
-        names += [PERCEPTION, *value_names(cfg, BEV_VALUE), *value_names(cfg, BEV_FINAL_VALUE)]
+        names += [PERCEPTION]
+        names += [
+            n for first, final, _ in PERCEPTION_FAMILIES for n in value_names(cfg, first) + value_names(cfg, final)
+        ]
     return names
 
 
@@ -552,7 +561,8 @@ def _missing_final(models: Path, cfg: ReproduceConfig) -> list[str]:
 
 
 def _missing_bev(models: Path, cfg: ReproduceConfig) -> list[str]:
-    return _untrained(models, value_names(cfg, BEV_FINAL_VALUE)) if cfg.perception else []
+    finals = [n for _, final, _ in PERCEPTION_FAMILIES for n in value_names(cfg, final)]
+    return _untrained(models, finals) if cfg.perception else []
 
 
 def _final_data(out: Path, cfg: ReproduceConfig, data: dict[str, Path]) -> tuple[str, ...]:
@@ -586,7 +596,8 @@ def perception_values(out: Path, cfg: ReproduceConfig, data: dict[str, Path], mo
     trained on it, then OUT/models/value-bev, -e1, ... (from scratch, pointwise, for
     ``value_epochs``, as the last round's Q models) and value-bev-final, -e1, ... (each from its
     seed's value-bev, on whole states, as the final Q models), all on the final Q models' data
-    and with that perception frozen as their scene encoder. Finished parts are skipped."""
+    and with that perception frozen as their scene encoder; then value-twin and
+    value-twin-final the same way with LTF's encoder. Finished parts are skipped."""
     if not cfg.perception or not (_untrained(models, [PERCEPTION]) or _missing_bev(models, cfg)):
         return
     from mpa.policies.dataset import build_dataset
@@ -602,15 +613,17 @@ def perception_values(out: Path, cfg: ReproduceConfig, data: dict[str, Path], mo
         tcfg = TrainConfig(epochs=cfg.perception_epochs, batch_size=16, lr=2e-3, seed=cfg.seed, max_minutes=None)
         train_perception(expert, models / PERCEPTION, tcfg)
     dirs = _final_data(out, cfg, data)
-    _train(value_jobs(cfg, BEV_VALUE, dirs, encoder=PERCEPTION), models, cfg, say, " on the BEV perception")
-    jobs = [
-        replace(job, epochs=cfg.final_value_epochs, lr=cfg.final_value_lr, init=start)
-        for job, start in zip(
-            value_jobs(cfg, BEV_FINAL_VALUE, dirs, cfg.final_value_within_state_weight, encoder=PERCEPTION),
-            value_names(cfg, BEV_VALUE),
-        )
-    ]
-    _train(jobs, models, cfg, say, " on the BEV perception, on whole states")
+    for first, final, encoder in PERCEPTION_FAMILIES:
+        what = " on the BEV perception" if encoder else " on LTF's encoder, this run's data"
+        _train(value_jobs(cfg, first, dirs, encoder=encoder), models, cfg, say, what)
+        jobs = [
+            replace(job, epochs=cfg.final_value_epochs, lr=cfg.final_value_lr, init=start)
+            for job, start in zip(
+                value_jobs(cfg, final, dirs, cfg.final_value_within_state_weight, encoder=encoder),
+                value_names(cfg, first),
+            )
+        ]
+        _train(jobs, models, cfg, say, what + ", on whole states")
 
 
 def onpolicy_driver(cfg: ReproduceConfig, base: str, round_: int = 1) -> str:
