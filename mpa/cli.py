@@ -1199,7 +1199,8 @@ def reproduce_cmd(
         False,
         "--perception/--no-perception",
         help="also train the geometric BEV perception and Q models that read the scene through it "
-        "(value-bev-final, ...: the final Q models' data and stages, another scene encoder)",
+        "(value-bev-final, ...: the final Q models' data and stages, another scene encoder), and their twins "
+        "with LTF's encoder on the same data (value-twin-final, ...)",
     ),
     baseline_epochs: int = typer.Option(
         70, min=1, max=100_000, help="the baselines' training budget in epochs (about MPA's minutes per training seed)"
