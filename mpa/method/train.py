@@ -56,13 +56,20 @@ def _a_star_table(data: dict, weights) -> tuple[tuple[float, ...], dict]:
     return weights, per_state(data, np.asarray(weights))
 
 
-def _base_policy(base: str | Path):
+def _policy_folder(base: str | Path) -> Path:
+    """The checkpoint folder of base policy ``base`` (a name under assets/policies or a folder)."""
     from mpa.policies.agent import policy_assets
-    from mpa.policies.models import load_policy
 
     folder = Path(base) if Path(base).is_dir() else policy_assets() / str(base)
     if not (folder / "config.json").is_file():
         raise InputError(f"no base policy checkpoint {base!r} (looked in {folder})")
+    return folder
+
+
+def _base_policy(base: str | Path):
+    from mpa.policies.models import load_policy
+
+    folder = _policy_folder(base)
     return load_policy(folder, device="cpu"), folder
 
 
@@ -183,7 +190,7 @@ def train_value(
         data = without_braking_check(data, [Path(d) for d in data_dirs])
     if init is not None:
         model = load_model(init, "value", device="cpu")  # a fine-tune keeps its own encoder's weights
-        folder = Path(encoder) if _is_perception(encoder) else _base_policy(encoder)[1]
+        folder = Path(encoder) if _is_perception(encoder) else _policy_folder(encoder)  # recorded, not loaded
     else:
         model, folder = _value_with_encoder(encoder, q_cfg)
     model.eval()
