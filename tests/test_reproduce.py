@@ -536,7 +536,10 @@ def test_perception_q_models_learn_the_final_q_models_data_through_the_perceptio
     from mpa.method.checkpoint import load_model
 
     cfg = quick_config(bases=("ad-mlp",), baselines=(), train_scene_dirs=(STRAIGHT,), members=1, perception=True)
-    reproduce(tmp_path, cfg, [], until="onpolicy")
+    said: list[str] = []
+    reproduce(tmp_path, cfg, [], say=said.append, until="onpolicy")
+    epochs = [m for m in said if m.startswith("the BEV perception: epoch")]  # progress while it trains
+    assert len(epochs) == cfg.perception_epochs == 1 and epochs[0].startswith("the BEV perception: epoch 1/1, loss ")
     models = tmp_path / "models"
     meta = lambda n: json.loads((models / n / "config.json").read_text())  # noqa: E731
     assert meta("perception")["kind"] == "perception"

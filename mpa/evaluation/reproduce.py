@@ -611,7 +611,9 @@ def perception_values(out: Path, cfg: ReproduceConfig, data: dict[str, Path], mo
             build_dataset(dirs, expert, stride=2, seed=cfg.seed, progress=_counter(say, "the expert", dirs))
         say(f"training the BEV perception ({cfg.perception_epochs} epochs)")
         tcfg = TrainConfig(epochs=cfg.perception_epochs, batch_size=16, lr=2e-3, seed=cfg.seed, max_minutes=None)
-        train_perception(expert, models / PERCEPTION, tcfg)
+        n = cfg.perception_epochs
+        epoch = lambda row: say(f"the BEV perception: epoch {row['epoch']}/{n}, loss {row['loss']:.4f}")  # noqa: E731
+        train_perception(expert, models / PERCEPTION, tcfg, progress=epoch)
     dirs = _final_data(out, cfg, data)
     for first, final, encoder in PERCEPTION_FAMILIES:
         what = " on the BEV perception" if encoder else " on LTF's encoder, this run's data"
