@@ -290,3 +290,20 @@ def test_town_separation_by_hand():
     # a scene of b that lies among a's: left out, b's mean is the other b frame (12), a's is 1
     out = town_separation(xa, np.array([0, 1]), np.array([[1.5], [12.0]]), np.array([0, 1]))
     assert out["held_out_scene_accuracy"] == 0.75
+
+
+def test_adapter_braking_distance_ratio_by_hand():
+    """bench.bench_adapter_braking.distance_ratio: the distance to a plan's last waypoint over
+    its state's base plan's, the base floored at 0.5 m; summary's share below one half."""
+    from bench.bench_adapter_braking import distance_ratio, summary
+
+    base = np.zeros((2, 6, 2))
+    base[0, -1] = [30.0, 40.0]  # 50 m in 3 s
+    base[1, -1] = [0.1, 0.0]  # standing: the floor, 0.5 m
+    plans = np.zeros((2, 3, 6, 2))
+    plans[0, :, -1] = [[3.0, 4.0], [15.0, 20.0], [60.0, 80.0]]  # 5, 25, 100 m
+    plans[1, :, -1] = [[0.0, 0.25], [0.5, 0.0], [0.0, 1.0]]
+    ratio = distance_ratio(plans, base)
+    np.testing.assert_allclose(ratio, [[0.1, 0.5, 2.0], [0.5, 1.0, 2.0]])
+    np.testing.assert_allclose(distance_ratio(plans[:, 0], base), [0.1, 0.5])  # one plan per state
+    assert summary(ratio)["share_below_half"] == 1 / 6  # 0.5 is not below one half
