@@ -307,3 +307,28 @@ def test_adapter_braking_distance_ratio_by_hand():
     np.testing.assert_allclose(ratio, [[0.1, 0.5, 2.0], [0.5, 1.0, 2.0]])
     np.testing.assert_allclose(distance_ratio(plans[:, 0], base), [0.1, 0.5])  # one plan per state
     assert summary(ratio)["share_below_half"] == 1 / 6  # 0.5 is not below one half
+
+
+def test_sc_candidates_hazard_steps_and_speed_ratio_by_hand():
+    """bench.bench_sc_candidates: the first step with an unsafe candidate and the first with no
+    safe one (NaN rows: not computed), and a plan's 3 s distance over the speed held for 3 s."""
+    from bench.bench_sc_candidates import episode_summary, hazard_steps, speed_ratio
+
+    nan = np.nan
+    q = np.array([[0.0, 0.0], [nan, nan], [0.0, -0.5], [-0.2, -0.5], [-1.0, 0.0]])
+    assert hazard_steps(q) == (2, 3)
+    assert hazard_steps(np.zeros((3, 2))) == (None, None)
+    cand = np.zeros((2, 2, 6, 2))
+    cand[0, :, -1] = [[30.0, 0.0], [0.0, 15.0]]  # at 10 m/s: hold (1.0) and half (0.5)
+    cand[1, :, -1] = [[1.5, 0.0], [6.0, 0.0]]  # standing: the 1 m/s floor, 3 m
+    np.testing.assert_allclose(speed_ratio(cand, np.array([10.0, 0.0])), [[1.0, 0.5], [0.5, 2.0]])
+    ego = np.zeros((2, 5))
+    ego[:, 3] = [10.0, 0.0]
+    q_true = np.zeros((2, 2, 4))
+    q_true[0, 0, 2] = -0.3  # step 0: one unsafe; step 1: none safe
+    q_true[1, :, 2] = -1.0
+    arrays = {"candidates": cand, "ego_state": ego, "chosen": np.array([1, -1]), "candidate_q_true": q_true}
+    out = episode_summary(arrays)
+    assert (out["first_unsafe_step"], out["no_safe_step"]) == (0, 1)
+    assert out["at_first_unsafe"] == {"min_ratio": 0.5, "chosen_ratio": 0.5}
+    assert out["before_no_safe"] == out["at_first_unsafe"]
