@@ -558,6 +558,20 @@ def test_perception_q_models_learn_the_final_q_models_data_through_the_perceptio
     assert data_of("value-twin") == data_of("value-twin-final") == data_of("value-bev")
     assert meta("value-twin-final")["training"]["init"] == str(models / "value-twin")
     assert meta("value-twin")["config"]["encoder"] == meta("value-final")["config"]["encoder"] == "ltf"
+    # an MPA agent drives with either: the perception's and LTF's Q values of the same candidates differ
+    from mpa.config import SimConfig
+    from mpa.episodes.runner import run_episode
+    from mpa.registry import make_agent
+    from mpa.scene.io import load_scene
+
+    q = {}
+    for name in ("value-bev-final", "value-twin-final"):
+        agent = f"mpa:ad-mlp+value={name}"
+        driver = make_agent(agent, models=(str(models),))
+        rec = run_episode(load_scene(STRAIGHT), driver, 0, SimConfig(max_steps=3), agent)
+        q[name] = rec.arrays.candidate_q
+        assert rec.num_steps == 3 and q[name].shape[1] > 1 and np.isfinite(q[name]).all()
+    assert not np.allclose(q["value-bev-final"][0], q["value-twin-final"][0])
     stamps = {n: (models / n / "model.safetensors").stat().st_mtime_ns for n in ("perception", "value-bev-final")}
     reproduce(tmp_path, cfg, [], until="onpolicy")
     assert stamps == {n: (models / n / "model.safetensors").stat().st_mtime_ns for n in stamps}
