@@ -10,6 +10,9 @@ validation HDScore.
     python -m bench.option_validation --option "ensemble=3+pessimism=1" --run out/val-paper-ensemble \
         --seed 0 --out bench/results_paper_ensemble_validation.json
 
+``--committed`` repeats: the twins' rows of several CSVs together (the validation split's and a
+second round's, e.g. ``docs/results/validation-paper-ensemble.csv``).
+
 With ``--instead OLD`` the twin is the agent with ``+OLD`` in place of ``+OPTION`` (another Q
 model: ``--option value=value-bev-final --instead value=value-final``).
 """
@@ -31,7 +34,9 @@ def main(
     option: str = typer.Option("comfort", help="the MPA option the run's agents end in (comfort, augment)"),
     instead: str = typer.Option("", help="the twin has +INSTEAD where the agent has +OPTION ('': the twin lacks it)"),
     run: Path = typer.Option(..., help="an `mpa eval --out` folder of +OPTION agents on the validation split"),
-    committed: Path = typer.Option(REPO / "docs" / "results" / "validation.csv", help="their twins' episodes"),
+    committed: list[Path] = typer.Option(
+        [REPO / "docs" / "results" / "validation.csv"], "--committed", help="their twins' episodes (repeat)"
+    ),
     seed: int = typer.Option(0, help="bootstrap seed of the intervals"),
     out: Path = typer.Option(REPO / "bench" / "results_comfort_validation.json", help="where the numbers go"),
 ) -> None:
@@ -75,8 +80,9 @@ def twin_of(agent: str, option: str, instead: str = "") -> str | None:
     return None
 
 
-def compare(option: str, run: Path, committed: Path, seed: int, out: Path, instead: str = "") -> None:
-    """The comparison ``main`` runs; an InputError for a run or twin that cannot be paired."""
+def compare(option: str, run: Path, committed: Path | list[Path], seed: int, out: Path, instead: str = "") -> None:
+    """The comparison ``main`` runs; an InputError for a run or twin that cannot be paired.
+    ``committed``: one episodes CSV or several (their rows together)."""
     from mpa.errors import InputError
     from mpa.evaluation.committed import finished_rows, read_committed
     from mpa.evaluation.tables import bootstrap_interval, scene_means
@@ -86,7 +92,8 @@ def compare(option: str, run: Path, committed: Path, seed: int, out: Path, inste
     suffix = f"+{option}"
     MPAConfig.parse(f"mpa:ltf{suffix}+paper")  # an option MPA knows (an InputError names the known ones)
     ours = [r for r in finished_rows(run) if r["split"] == "validation"]
-    theirs = [r for r in read_committed(committed) if r["split"] == "validation"]
+    files = [Path(committed)] if isinstance(committed, (str, Path)) else [Path(c) for c in committed]
+    theirs = [r for f in files for r in read_committed(f) if r["split"] == "validation"]
     agents = sorted({r["agent"] for r in ours if twin_of(r["agent"], option, instead)})
     if not agents:
         raise InputError(f"{run}: no finished validation episodes of a {suffix} agent")
@@ -96,7 +103,8 @@ def compare(option: str, run: Path, committed: Path, seed: int, out: Path, inste
         mine = [r for r in ours if r["agent"] == agent]
         other = [r for r in theirs if r["agent"] == twin]
         if not _same_checkpoints(mine, twin, other, run):
-            raise InputError(f"{agent}: its checkpoints differ from its twin's in {committed}: not a paired comparison")
+            where = ", ".join(map(str, files))
+            raise InputError(f"{agent}: its checkpoints differ from its twin's in {where}: not a paired comparison")
         row: dict = {"twin": twin}
         for metric in METRICS:
             a, b = scene_means(mine, metric), scene_means(other, metric)
@@ -129,8 +137,10 @@ def compare(option: str, run: Path, committed: Path, seed: int, out: Path, inste
         print(f"{v}: mean validation HDScore over the bases {r['mean']:.2f}")
     text = json.dumps(
         {
-            "command": f"python -m bench.option_validation --option {option} --run {run} --committed {committed}"
-            f" --seed {seed} --out {out}" + (f" --instead {instead}" if instead else ""),
+            "command": f"python -m bench.option_validation --option {option} --run {run} "
+            + " ".join(f"--committed {f}" for f in files)
+            + f" --seed {seed} --out {out}"
+            + (f" --instead {instead}" if instead else ""),
             "agents": results,
             "variants": rule,
         },

@@ -432,13 +432,14 @@ def test_option_validation_pairs_another_q_model_with_the_one_it_replaces(tmp_pa
         path = tmp_path / "run" / "episodes" / "a" / f"s{i}" / "seed0"
         path.mkdir(parents=True)
         (path / "metrics.json").write_text(json.dumps({**row(agent, 0, "1" * 16), "scene": f"s{i}", "hdscore": h}))
-    committed = tmp_path / "validation.csv"
     rows = [{**row(twin, 0, "1" * 16), "scene": f"s{i}", "hdscore": h} for i, h in enumerate((50.0, 30.0))]
-    committed.write_text(episodes_csv(rows))
+    committed = [tmp_path / "validation.csv", tmp_path / "second-round.csv"]  # the twin's rows in two files
+    committed[0].write_text(episodes_csv(rows[:1]))
+    committed[1].write_text(episodes_csv(rows[1:]))
     out = tmp_path / "out.json"
     compare(option=new, run=tmp_path / "run", committed=committed, seed=0, out=out, instead=old)
     got = json.loads(out.read_text())
     h = got["agents"][agent]["hdscore"]
     assert (h["with"], h["without"], h["difference"]) == (45.0, 40.0, 5.0)  # +20, -10
     assert got["variants"]["+paper+route=0.25+value=value-final+ensemble=3+pessimism=1"]["mean"] == 40.0
-    assert "--instead value=value-final" in got["command"]
+    assert "--instead value=value-final" in got["command"] and "--committed " + str(committed[1]) in got["command"]
