@@ -51,20 +51,14 @@ def main(
     import torch
 
     from mpa.method.checkpoint import load_model
-    from mpa.method.data import batched, load_counterfactual, per_state
-    from mpa.method.train import _base_policy
+    from mpa.method.data import load_counterfactual, per_state
+    from mpa.method.train import _base_policy, base_encoding
     from mpa.sim.rewards import check_weights
     from mpa.storage.atomic import write_text
 
     w = np.asarray(check_weights(weights.split(","), "--weights"))
     model = load_model(adapter, "adapter", device="cpu").eval()
     policy, _ = _base_policy(model.cfg.base)
-    latent_dim = policy.cfg.latent_dim
-
-    def encode(images, ego):
-        o = policy.forward(images, ego)
-        return torch.cat([o["latent"], o["waypoints"].flatten(1)], -1)
-
     results = {}
     for d in data:
         cf = load_counterfactual([d])
@@ -73,13 +67,10 @@ def main(
         if len(idx) == 0:
             results[str(d)] = {"states": 0}
             continue
-        enc = batched(encode, [cf["state_images"][idx], cf["state_features"][idx]])
-        latent = torch.as_tensor(enc[:, :latent_dim]).float()
-        base_plan = torch.as_tensor(enc[:, latent_dim:]).reshape(len(idx), -1, 2).float()
+        latent, bp = base_encoding(policy, cf["state_images"][idx], cf["state_features"][idx])
         ego = torch.as_tensor(cf["state_features"][idx])
         gen = [torch.Generator().manual_seed(seed * 100_003 + int(i)) for i in idx]  # one stream per state
-        plans = model.sample(latent, ego, base_plan, samples, generator=gen).numpy()
-        bp = base_plan.numpy()
+        plans = model.sample(torch.as_tensor(latent), ego, torch.as_tensor(bp), samples, generator=gen).numpy()
         ratio = distance_ratio(plans, bp)  # (S, K)
         a_star = distance_ratio(table["best"][idx], bp)
         hard = a_star < 0.5

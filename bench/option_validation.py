@@ -80,9 +80,9 @@ def twin_of(agent: str, option: str, instead: str = "") -> str | None:
     return None
 
 
-def compare(option: str, run: Path, committed: Path | list[Path], seed: int, out: Path, instead: str = "") -> None:
+def compare(option: str, run: Path, committed: list[Path], seed: int, out: Path, instead: str = "") -> None:
     """The comparison ``main`` runs; an InputError for a run or twin that cannot be paired.
-    ``committed``: one episodes CSV or several (their rows together)."""
+    ``committed``: the episodes CSVs of the twins (their rows together)."""
     from mpa.errors import InputError
     from mpa.evaluation.committed import finished_rows, read_committed
     from mpa.evaluation.tables import bootstrap_interval, scene_means
@@ -92,7 +92,7 @@ def compare(option: str, run: Path, committed: Path | list[Path], seed: int, out
     suffix = f"+{option}"
     MPAConfig.parse(f"mpa:ltf{suffix}+paper")  # an option MPA knows (an InputError names the known ones)
     ours = [r for r in finished_rows(run) if r["split"] == "validation"]
-    files = [Path(committed)] if isinstance(committed, (str, Path)) else [Path(c) for c in committed]
+    files = [Path(c) for c in committed]
     theirs = [r for f in files for r in read_committed(f) if r["split"] == "validation"]
     agents = sorted({r["agent"] for r in ours if twin_of(r["agent"], option, instead)})
     if not agents:

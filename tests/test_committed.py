@@ -378,7 +378,7 @@ def test_option_validation_pairs_each_agent_with_its_committed_twin_by_hand(tmp_
         )
     )
     out = tmp_path / "out.json"
-    compare(option="augment", run=tmp_path / "run", committed=committed, seed=0, out=out)
+    compare(option="augment", run=tmp_path / "run", committed=[committed], seed=0, out=out)
     got = json.loads(out.read_text())
     ltf = got["agents"]["mpa:ltf" + variant + "+augment"]["hdscore"]
     assert (ltf["with"], ltf["without"], ltf["difference"], ltf["scenes"]) == (50.0, 50.0, 0.0, 3)  # +10 +20 -30
@@ -396,11 +396,11 @@ def test_option_validation_pairs_each_agent_with_its_committed_twin_by_hand(tmp_
         )
     )
     with pytest.raises(InputError, match="checkpoints differ"):
-        compare(option="augment", run=tmp_path / "run", committed=committed, seed=0, out=out)
+        compare(option="augment", run=tmp_path / "run", committed=[committed], seed=0, out=out)
     with pytest.raises(InputError, match="no finished validation episodes"):
-        compare(option="comfort", run=tmp_path / "run", committed=committed, seed=0, out=out)
+        compare(option="comfort", run=tmp_path / "run", committed=[committed], seed=0, out=out)
     with pytest.raises(SystemExit) as exit_:  # the command: a clear error, exit 2
-        main(option="comfort", instead="", run=tmp_path / "run", committed=committed, seed=0, out=out)
+        main(option="comfort", instead="", run=tmp_path / "run", committed=[committed], seed=0, out=out)
     assert exit_.value.code == 2 and "error: " in capsys.readouterr().err
     # an option that loads more checkpoints (an ensemble's members): the twin pairs when its
     # fingerprint is the one the run's model folders give it now, and only then
@@ -409,11 +409,11 @@ def test_option_validation_pairs_each_agent_with_its_committed_twin_by_hand(tmp_
     monkeypatch.setattr(
         "mpa.evaluation.committed.agent_fingerprint", lambda agent, models: asked.append((agent, models)) or "2" * 16
     )
-    compare(option="augment", run=tmp_path / "run", committed=committed, seed=0, out=out)
+    compare(option="augment", run=tmp_path / "run", committed=[committed], seed=0, out=out)
     assert ("mpa:ltf" + variant, ("/models",)) in asked
     monkeypatch.setattr("mpa.evaluation.committed.agent_fingerprint", lambda agent, models: "3" * 16)
     with pytest.raises(InputError, match="checkpoints differ"):
-        compare(option="augment", run=tmp_path / "run", committed=committed, seed=0, out=out)
+        compare(option="augment", run=tmp_path / "run", committed=[committed], seed=0, out=out)
 
 
 def test_option_validation_pairs_another_q_model_with_the_one_it_replaces(tmp_path):

@@ -255,9 +255,8 @@ def run_models(cfg: ReproduceConfig) -> list[str]:
         names += value_names(cfg, FINAL_VALUE)
     if cfg.perception:
         names += [PERCEPTION]
-        names += [
-            n for first, final, _ in PERCEPTION_FAMILIES for n in value_names(cfg, first) + value_names(cfg, final)
-        ]
+        for first, final, _ in PERCEPTION_FAMILIES:
+            names += value_names(cfg, first) + value_names(cfg, final)
     return names
 
 
@@ -611,8 +610,10 @@ def perception_values(out: Path, cfg: ReproduceConfig, data: dict[str, Path], mo
             build_dataset(dirs, expert, stride=2, seed=cfg.seed, progress=_counter(say, "the expert", dirs))
         say(f"training the BEV perception ({cfg.perception_epochs} epochs)")
         tcfg = TrainConfig(epochs=cfg.perception_epochs, batch_size=16, lr=2e-3, seed=cfg.seed, max_minutes=None)
-        n = cfg.perception_epochs
-        epoch = lambda row: say(f"the BEV perception: epoch {row['epoch']}/{n}, loss {row['loss']:.4f}")  # noqa: E731
+
+        def epoch(row: dict) -> None:
+            say(f"the BEV perception: epoch {row['epoch']}/{cfg.perception_epochs}, loss {row['loss']:.4f}")
+
         train_perception(expert, models / PERCEPTION, tcfg, progress=epoch)
     dirs = _final_data(out, cfg, data)
     for first, final, encoder in PERCEPTION_FAMILIES:

@@ -66,6 +66,20 @@ def _policy_folder(base: str | Path) -> Path:
     return folder
 
 
+def base_encoding(policy, images: np.ndarray, ego: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The frozen base policy on stored states (images (S, 6, H, W, 3), ego features (S, D)):
+    its scene latent (S, L) and base plan (S, horizon, 2), float32, exactly as at deployment."""
+
+    def encode(i, e):
+        out = policy.forward(i, e)
+        return torch.cat([out["latent"], out["waypoints"].flatten(1)], -1)
+
+    out = batched(encode, [images, ego])
+    latent_dim = policy.cfg.latent_dim
+    plan = out[:, latent_dim:].reshape(-1, policy.cfg.horizon, 2)
+    return out[:, :latent_dim].astype(np.float32), plan.astype(np.float32)
+
+
 def _base_policy(base: str | Path):
     from mpa.policies.models import load_policy
 
@@ -103,18 +117,10 @@ def train_adapter(
     if len(keep) < 2:
         raise InputError(f"{', '.join(map(str, data_dirs))}: fewer than 2 states with a safe best candidate")
     policy, folder = _base_policy(base)
-    images, ego = data["state_images"][keep], data["state_features"][keep]
-
-    def encode(i, e):
-        out = policy.forward(i, e)
-        return torch.cat([out["latent"], out["waypoints"].flatten(1)], -1)
-
-    out_base = batched(encode, [images, ego])
-    latent_dim = policy.cfg.latent_dim
-    latent = out_base[:, :latent_dim].astype(np.float32)
-    base_plan = out_base[:, latent_dim:].reshape(-1, policy.cfg.horizon, 2).astype(np.float32)
+    ego = data["state_features"][keep]
+    latent, base_plan = base_encoding(policy, data["state_images"][keep], ego)
     best = table["best"][keep]
-    acfg = adapter_cfg or AdapterConfig(base=policy.cfg.name, latent_dim=latent_dim)
+    acfg = adapter_cfg or AdapterConfig(base=policy.cfg.name, latent_dim=policy.cfg.latent_dim)
     model = ResidualAdapter(acfg)
     model.set_normalizer(ego, base_plan, best - base_plan)
     arrays = {"latent": latent, "ego": ego, "base_plan": base_plan, "best": best}
