@@ -9,6 +9,9 @@ list and the HUGSIM bridge read.
     mpa:BASE[+OPTION...]      the MPA agent (``mpa.method.agent``), assets/mpa/{adapter-BASE, value}
                               (the variants the shipped run chose on validation: ``shipped_variants``)
     oracle:AGENT              the privileged oracle wrapped around any agent (``mpa.counterfactual.oracle``)
+    oracle-tail:AGENT         the same, its values with the 28-step braking check (any collision or off-road)
+    oracle-ahead:AGENT        the same, the check counting only what braking cannot avoid: the values
+                              the run's Q models learn (``mpa reproduce --tail 28 --tail-counts obstacles_ahead``)
 
 Every agent implements the protocol of ``mpa.agents.base``; every checkpoint is a folder with
 ``config.json`` and ``model.safetensors`` found in the ``models`` folders given, then in the
@@ -31,6 +34,8 @@ POLICY_BASELINES = ("ad-mlp-cf", "ad-mlp-cf-anchored", "bc-safe", "bc-safe-ancho
 BASELINES = (*POLICY_BASELINES, "diffusion")
 MPA_PREFIX, ORACLE_PREFIX = "mpa:", "oracle:"
 ORACLE_TAIL_PREFIX = "oracle-tail:"  # the oracle whose values include the braking tail
+ORACLE_AHEAD_PREFIX = "oracle-ahead:"  # the same, the tail counting agents ahead and obstacles only
+ORACLE_PREFIXES = (ORACLE_PREFIX, ORACLE_TAIL_PREFIX, ORACLE_AHEAD_PREFIX)
 
 
 @dataclass(frozen=True)
@@ -90,12 +95,17 @@ def _oracle(name: str, seed: int, models: tuple) -> Agent:
     return OracleAgent(make_agent(name[len(ORACLE_PREFIX) :], seed=seed, models=models), seed=seed)
 
 
-def _oracle_tail(name: str, seed: int, models: tuple) -> Agent:
-    from mpa.counterfactual.oracle import OracleAgent
-    from mpa.counterfactual.returns import BRAKING_TAIL
+def _braking_oracle(prefix: str, tail_counts: str) -> Callable[[str, int, tuple], Agent]:
+    """The builder of an oracle family whose values carry the 28-step braking check."""
 
-    inner = make_agent(name[len(ORACLE_TAIL_PREFIX) :], seed=seed, models=models)
-    return OracleAgent(inner, seed=seed, tail=BRAKING_TAIL)
+    def build(name: str, seed: int, models: tuple) -> Agent:
+        from mpa.counterfactual.oracle import OracleAgent
+        from mpa.counterfactual.returns import BRAKING_TAIL
+
+        inner = make_agent(name[len(prefix) :], seed=seed, models=models)
+        return OracleAgent(inner, seed=seed, tail=BRAKING_TAIL, tail_counts=tail_counts)
+
+    return build
 
 
 ENTRIES: dict[str, AgentEntry] = {
@@ -110,7 +120,18 @@ FAMILIES: dict[str, AgentEntry] = {
     MPA_PREFIX: AgentEntry("mpa:BASE[+OPTION...]", "mpa", ("mpa/adapter-BASE", "mpa/value"), _mpa, "MPA"),
     ORACLE_PREFIX: AgentEntry("oracle:AGENT", "oracle", (), _oracle, "privileged oracle around an agent"),
     ORACLE_TAIL_PREFIX: AgentEntry(
-        "oracle-tail:AGENT", "oracle", (), _oracle_tail, "the oracle with T-step returns plus the braking tail"
+        "oracle-tail:AGENT",
+        "oracle",
+        (),
+        _braking_oracle(ORACLE_TAIL_PREFIX, "collision_or_off_road"),
+        "the oracle with T-step returns plus the braking tail",
+    ),
+    ORACLE_AHEAD_PREFIX: AgentEntry(
+        "oracle-ahead:AGENT",
+        "oracle",
+        (),
+        _braking_oracle(ORACLE_AHEAD_PREFIX, "obstacles_ahead"),
+        "the oracle with the braking tail counting only agents ahead and obstacles (the run's Q targets)",
     ),
 }
 

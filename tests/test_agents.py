@@ -266,3 +266,39 @@ def test_the_shipped_runs_validated_variants_are_installed_agents(tmp_path, monk
         shipped_variants()
     (run / "selection.json").unlink()
     assert not ship_selection(run) and not (tmp_path / "assets" / "mpa" / "selection.json").exists()
+
+
+def test_the_oracle_families_score_with_their_braking_check():
+    """``oracle:`` scores T-step returns, ``oracle-tail:`` adds the braking check counting any
+    collision or off-road step, ``oracle-ahead:`` the check counting only what braking cannot
+    avoid (the Q targets of ``--tail-counts obstacles_ahead``). A follower 20 m behind at
+    12 m/s runs into the braking fallback: only the second family calls the plans doomed."""
+    from mpa.counterfactual.returns import BRAKING_TAIL, candidate_returns
+    from tests.conftest import car, straight_scene
+
+    rows = np.zeros((1, 80, 4))
+    rows[0, :, 0] = -20.0 + 3.0 * np.arange(80)
+    rows[0, :, 3] = 12.0
+    engine = Engine(straight_scene([car("f")], rows))
+    state = engine.reset(1, seed=0)
+    q = {}
+    for family, tail, counts in (
+        ("oracle", 0, "collision_or_off_road"),
+        ("oracle-tail", BRAKING_TAIL, "collision_or_off_road"),
+        ("oracle-ahead", BRAKING_TAIL, "obstacles_ahead"),
+    ):
+        oracle = make_agent(f"{family}:route-follower", seed=0)
+        assert entry(f"{family}:route-follower").kind == "oracle"
+        oracle.reset(engine, state)
+        d = oracle.act(engine, state)
+        k = d.num_candidates
+        expected = candidate_returns(
+            engine, state.take(np.zeros(k, int)), d.candidates[0], 5, 0.9, tail, tail_counts=counts
+        )
+        np.testing.assert_allclose(d.q_true[0], expected.returns)
+        q[family] = d.q_true[0]
+    collision = {f: v[:, 2] for f, v in q.items()}
+    assert (collision["oracle-tail"] < collision["oracle"]).any()  # the follower hits the braking ego
+    np.testing.assert_allclose(collision["oracle-ahead"], collision["oracle"])  # which braking cannot avoid
+    with pytest.raises(InputError, match="obstacles_ahead"):
+        OracleAgent(make_agent("route-follower"), tail=BRAKING_TAIL, tail_counts="any")

@@ -125,6 +125,28 @@ def test_the_paper_rows_select_with_the_runs_weights():
         BenchmarkConfig(weights=(1.0, float("nan"), 20.0, 1.0))
 
 
+def test_a_run_with_the_braking_check_gets_the_oracle_of_its_q_targets():
+    """The main table's selection oracle ranks with T-step returns; a run whose Q models learn
+    returns with the braking check also gets, beside each, the oracle with those returns."""
+    from mpa.evaluation.benchmark import part_agents
+    from mpa.evaluation.presets import braking_oracle
+
+    w = (0.25, 1.0, 20.0, 1.0)
+    main = part_agents("main", BenchmarkConfig(weights=w, tail=28, tail_counts="obstacles_ahead"))
+    for base in ("ad-mlp", "ltf", "vad"):
+        i = main.index(f"oracle:mpa:{base}+route=0.25")
+        assert main[i + 1] == f"oracle-ahead:mpa:{base}+route=0.25"  # the twin right beside it
+    assert "oracle:ltf" in main and "oracle-ahead:ltf" not in main  # the augmentation oracle: no twin
+    tail = part_agents("main", BenchmarkConfig(weights=w, tail=28))
+    assert "oracle-tail:mpa:ltf+route=0.25" in tail and not any(a.startswith("oracle-ahead") for a in tail)
+    for no_check in (BenchmarkConfig(weights=w), BenchmarkConfig(weights=w, tail=12)):  # no family for 12
+        assert not any(a.startswith(("oracle-ahead", "oracle-tail")) for a in part_agents("main", no_check))
+    assert not any(a.startswith("oracle-") for a in part_agents("ablations", BenchmarkConfig(tail=28)))
+    assert braking_oracle("oracle:ltf", 28, "obstacles_ahead") is None  # the augmentation oracle stays as it is
+    with pytest.raises(InputError, match="obstacles_ahead"):
+        braking_oracle("oracle:mpa:ltf", 28, "anything")
+
+
 def test_the_paper_rows_use_their_validated_q_model():
     """With the paper configuration's validated form (its Q model chosen on validation), its main
     and ablation rows use it, per training seed in the main table; the default row takes the

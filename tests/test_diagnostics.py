@@ -312,7 +312,7 @@ def test_adapter_braking_distance_ratio_by_hand():
 def test_sc_candidates_hazard_steps_and_speed_ratio_by_hand():
     """bench.bench_sc_candidates: the first step with an unsafe candidate and the first with no
     safe one (NaN rows: not computed), and a plan's 3 s distance over the speed held for 3 s."""
-    from bench.bench_sc_candidates import episode_summary, hazard_steps, speed_ratio
+    from bench.bench_sc_candidates import episode_summary, hazard_steps, speed_ratio, step_table
 
     nan = np.nan
     q = np.array([[0.0, 0.0], [nan, nan], [0.0, -0.5], [-0.2, -0.5], [-1.0, 0.0]])
@@ -332,3 +332,7 @@ def test_sc_candidates_hazard_steps_and_speed_ratio_by_hand():
     assert (out["first_unsafe_step"], out["no_safe_step"]) == (0, 1)
     assert out["at_first_unsafe"] == {"min_ratio": 0.5, "chosen_ratio": 0.5}
     assert out["before_no_safe"] == out["at_first_unsafe"]
+    rows = step_table(arrays)
+    assert [(r["speed"], r["unsafe"], r["candidates"]) for r in rows] == [(10.0, 1, 2), (0.0, 2, 2)]
+    assert (rows[0]["chosen_collision"], rows[0]["chosen_ratio"], rows[0]["min_ratio"]) == (0.0, 0.5, 0.5)
+    assert rows[1]["chosen_collision"] is None and rows[1]["min_ratio"] == 0.5  # the base plan was driven

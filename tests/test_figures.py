@@ -11,6 +11,7 @@ def test_agents_are_told_apart_by_family_and_base():
     assert family("ltf") == ("base", "ltf")
     assert family("mpa:vad+no-q") == ("mpa", "vad")
     assert family("oracle:ltf") == ("oracle", "ltf")
+    assert family("oracle-ahead:mpa:vad+route=0.25") == family("oracle-tail:mpa:vad") == ("oracle", "vad")
     assert family("bc-safe") == ("baseline", "")
     agents = ["oracle:ltf", "bc-safe", "mpa:vad", "ltf", "vad", "mpa:ltf", "diffusion", "mpa:ltf+no-q"]
     # each base beside its MPA agents, then the baselines in their order, then the reference

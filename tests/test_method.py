@@ -419,6 +419,37 @@ def test_augment_ranks_the_base_plans_augmentations_beside_the_samples(engine_st
             MPAConfig.parse(bad)
 
 
+def test_fallback_ranks_the_braking_checks_own_stop_after_the_samples(engine_state):
+    """With ``fallback`` the candidates are the base plan (with the margin), the same K samples,
+    then the braking check's fallback (a stop on the route at the vehicle's limit), before any
+    augmentations; a Q table that favours it picks it."""
+    from mpa.counterfactual.augment import AugmentConfig
+    from mpa.counterfactual.returns import braking_plans
+    from mpa.method.agent import candidate_names
+
+    eng, st = engine_state
+    plain = _decide(_agent(np.zeros((7, 4)), margin=0.0), eng, st)
+    table = np.zeros((8, 4))
+    table[7, 2] = 5.0
+    d = _decide(_agent(table, margin=0.0, fallback=True), eng, st)
+    assert d.candidates.shape == (8, 6, 2) and d.chosen == 7
+    np.testing.assert_array_equal(d.candidates[:7], plain.candidates)
+    stop = braking_plans(eng, st)[0]
+    np.testing.assert_array_equal(d.candidates[7], stop)
+    # hand-computed: 8 m/s on a straight route at 2 m/s^2: 8 t - t^2 metres ahead
+    t = np.arange(1, 7) * 0.5
+    np.testing.assert_allclose(stop[:, 0], np.where(t < 4, 8 * t - t**2, 16.0), atol=1e-6)
+    both = _decide(
+        _agent(np.zeros((8 + AugmentConfig().count, 4)), margin=0.0, fallback=True, augment="always"), eng, st
+    )
+    np.testing.assert_array_equal(both.candidates[7], stop)  # the augmentations come after it
+    names = candidate_names("mpa:ad-mlp+k=6+margin=0+fallback+augment", len(both.candidates))
+    assert names[7] == "fallback: braking on the route" and names[8].startswith("augmentation")
+    assert MPAConfig.parse("mpa:ltf+paper+fallback").fallback and not MPAConfig.parse("mpa:ltf+paper").fallback
+    with pytest.raises(InputError, match="fallback"):
+        MPAConfig.parse("mpa:ltf+fallback+no-q")
+
+
 def test_candidate_names_follow_the_layout_of_the_decisions(engine_state):
     """``candidate_names``: the base plan (with the margin), the samples, the augmentations, in
     the order ``act`` stacks them, checked against a real decision's candidates."""
@@ -437,6 +468,7 @@ def test_candidate_names_follow_the_layout_of_the_decisions(engine_state):
     )
     assert candidate_names("mpa:ltf+paper", 20) == [f"sample {i}" for i in range(1, 21)]
     assert candidate_names("oracle:mpa:ltf+route=0.25", 21)[0] == "base plan"  # the oracle ranks MPA's own
+    assert candidate_names("oracle-ahead:mpa:ltf+route=0.25", 21) == candidate_names("oracle:mpa:ltf+route=0.25", 21)
     assert candidate_names("mpa:ltf+paper", 21) is None and candidate_names("ltf", 21) is None
     assert candidate_names("mpa:ltf+warp", 21) is None
 

@@ -22,7 +22,7 @@ import numpy as np
 
 from mpa.agents.base import Agent, Decision, episode_seeds
 from mpa.counterfactual.augment import augment
-from mpa.counterfactual.returns import candidate_returns
+from mpa.counterfactual.returns import TAIL_COUNTS, candidate_returns, check_tail_counts
 from mpa.sim.engine import Engine
 from mpa.sim.rewards import PrincipleWeights
 from mpa.sim.state import WorldState
@@ -53,11 +53,19 @@ class OracleAgent(Agent):
     selects = True
 
     def __init__(
-        self, inner: Agent, horizon: int = 5, gamma: float = 0.9, seed: int = 0, execute: bool = True, tail: int = 0
+        self,
+        inner: Agent,
+        horizon: int = 5,
+        gamma: float = 0.9,
+        seed: int = 0,
+        execute: bool = True,
+        tail: int = 0,
+        tail_counts: str = TAIL_COUNTS[0],
     ):
-        """``tail``: braking-tail steps after the ``horizon`` plan steps (``mpa.counterfactual.returns``)."""
+        """``tail``: braking-tail steps after the ``horizon`` plan steps; ``tail_counts``: what
+        makes the braking fallback count as doomed (both: ``mpa.counterfactual.returns``)."""
         self.inner, self.horizon, self.gamma, self.seed, self.execute = inner, horizon, gamma, seed, execute
-        self.tail = tail
+        self.tail, self.tail_counts = tail, check_tail_counts(tail_counts)
         self._seeds: np.ndarray | None = None  # the worlds' episode seeds, set by reset (None: ``seed``)
 
     @property
@@ -94,7 +102,9 @@ class OracleAgent(Agent):
         k = cands.shape[1]
         forks = state.take(np.repeat(np.arange(b), k))
         plans = cands.reshape(b * k, *cands.shape[2:])
-        q_true = candidate_returns(engine, forks, plans, self.horizon, self.gamma, self.tail).returns.reshape(b, k, 4)
+        q_true = candidate_returns(
+            engine, forks, plans, self.horizon, self.gamma, self.tail, tail_counts=self.tail_counts
+        ).returns.reshape(b, k, 4)
         w = PrincipleWeights().as_array() if weights is None else np.asarray(weights, float)
         on = np.ones(4, bool) if enabled is None else np.asarray(enabled, bool)
         totals = np.stack([rank(q_true[i], w * self.weight_scale, on & self.enabled) for i in range(b)])

@@ -85,9 +85,10 @@ class BenchmarkConfig:
 def part_agents(part: str, cfg: BenchmarkConfig) -> list[str]:
     """The agents of a table: the preset's (of its baselines, ``cfg.baselines``), the validated
     variant in place of the code's default MPA row (main), the +paper rows in their validated
-    form (``cfg.paper_variant``), they and the selection oracles ranking with ``cfg.weights``,
+    form (``cfg.paper_variant``), they and the selection oracles ranking with ``cfg.weights``
+    (in the main table each beside its twin with the run's braking check, ``braking_oracle``),
     the MPA rows of the main table and of the ablations once per training seed."""
-    from mpa.evaluation.presets import PRESETS, selection_oracle
+    from mpa.evaluation.presets import PRESETS, braking_oracle, selection_oracle
     from mpa.method.agent import paper_weights
 
     agents = [a for a in PRESETS[part]["agents"]() if a not in BASELINES or a in cfg.baselines]
@@ -97,6 +98,9 @@ def part_agents(part: str, cfg: BenchmarkConfig) -> list[str]:
         agents = [with_selection(a, cfg.selection) for a in agents]
     oracles = {selection_oracle(b): selection_oracle(b, cfg.weights) for b in BASES}  # the run's weights
     agents = [oracles.get(a, a) for a in agents]
+    if part == "main":  # beside each selection oracle, the one whose values are the run's Q targets
+        with_braking = [(a, braking_oracle(a, cfg.tail, cfg.tail_counts)) for a in agents]
+        agents = [x for a, b in with_braking for x in (a, b) if x is not None]
     agents = list(dict.fromkeys(paper_weights(a, cfg.weights) for a in agents))
     if part in ("main", "ablations"):
         agents = with_training_seeds(agents, cfg.training_seeds, cfg.training_bases)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mpa.registry import BASE_POLICIES, MPA_PREFIX
+from mpa.registry import BASE_POLICIES, MPA_PREFIX, ORACLE_PREFIXES
 
 BASE_HUES = {"ltf": ("#9ecae1", "#08519c"), "vad": ("#fdae6b", "#a63603"), "ad-mlp": ("#a1d99b", "#006d2c")}
 OTHER_HUES = ("#c6dbef", "#2171b5")  # a base without a hue of its own
@@ -31,7 +31,7 @@ def family(agent: str) -> tuple[str, str]:
         return "base", agent
     if agent.startswith(MPA_PREFIX):
         return "mpa", agent[len(MPA_PREFIX) :].split("+")[0]
-    if agent.startswith(("oracle:", "oracle-tail:")):  # around a base policy, or around an MPA agent (its candidates)
+    if agent.startswith(ORACLE_PREFIXES):  # around a base policy, or around an MPA agent (its candidates)
         inner = agent.split(":", 1)[1]
         return "oracle", family(inner)[1] or inner.split("+")[0]
     return "baseline", ""

@@ -28,6 +28,21 @@ def selection_oracle(base: str, weights=None) -> str:
     return f"oracle:mpa:{base}+route={w[0] / default[0]:g}{others}"
 
 
+def braking_oracle(oracle: str, tail: int, tail_counts: str) -> str | None:
+    """The selection oracle ``oracle`` (``oracle:mpa:...``) with the values a run's Q models
+    learn when their returns carry the braking check (``--tail 28``): ``oracle-ahead:`` for
+    ``tail_counts`` obstacles_ahead, ``oracle-tail:`` for collision_or_off_road. None without
+    the check, or for a tail length no oracle family has."""
+    from mpa.counterfactual.returns import BRAKING_TAIL, check_tail_counts
+    from mpa.registry import ORACLE_AHEAD_PREFIX, ORACLE_PREFIX, ORACLE_TAIL_PREFIX
+
+    check_tail_counts(tail_counts)
+    if tail != BRAKING_TAIL or not oracle.startswith(ORACLE_PREFIX + "mpa:"):
+        return None
+    family = ORACLE_AHEAD_PREFIX if tail_counts == "obstacles_ahead" else ORACLE_TAIL_PREFIX
+    return family + oracle[len(ORACLE_PREFIX) :]
+
+
 def main_agents() -> list[str]:
     """The base policies, MPA in its validated default and in the paper's configuration
     (``+paper``: both rows are reported), each beside its second row (``DEFAULT_SECOND_ROW``,

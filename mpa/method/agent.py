@@ -17,7 +17,9 @@ weight multiplier), ``ensemble=N`` (N Q models ``VALUE``, ``VALUE-e1``, ... read
 principle), ``pessimism=P`` (with an ensemble, rank by the mean minus P times the std of the
 members' weighted totals), ``comfort`` (rank only the candidates that pass HUGSIM's comfort
 checks, computed exactly from each plan (``mpa.metrics.hugsim.plan_comfort``), when any does;
-nothing is learned), ``paper`` (the paper's configuration: all four principles with the caller's
+nothing is learned), ``fallback`` (the braking check's fallback, a stop on the route as hard as
+the vehicle can, ranked beside the samples: ``mpa.counterfactual.returns.braking_plans``),
+``paper`` (the paper's configuration: all four principles with the caller's
 weights unscaled, plain argmax over K = 20 adapter samples, no base-plan fallback; later
 options still apply, e.g. ``paper+k=40``).
 
@@ -39,6 +41,7 @@ import torch
 
 from mpa.agents.base import Agent, Decision, episode_seeds
 from mpa.counterfactual.augment import AugmentConfig, augment
+from mpa.counterfactual.returns import braking_plans
 from mpa.errors import InputError
 from mpa.metrics.hugsim import plan_comfort
 from mpa.policies.agent import PolicyAgent
@@ -99,6 +102,9 @@ class MPAConfig:
     # near-stop scale 0.1, which the samples lack: docs/method.md, "Candidates that can stop"):
     # "always", or "unsafe" (only where the Q model finds no safe sample: UNSAFE_COLLISION_Q)
     augment: str = ""
+    # the braking check's own fallback (stop on the route as hard as the vehicle can) ranked beside
+    # the samples: the plan that keeps a state the check calls safe safe (docs/method.md)
+    fallback: bool = False
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -128,6 +134,8 @@ class MPAConfig:
             raise InputError("MPA gradient guidance uses one Q model: not with ensemble=N")
         if self.augment not in AUGMENT_MODES:
             raise InputError(f"MPA augment must be one of {AUGMENT_MODES[1:]}, got {self.augment!r}")
+        if self.fallback and not self.value:
+            raise InputError("MPA fallback adds a candidate for the Q model to rank: not with no-q")
         if self.augment and not (self.adapter and self.value):
             raise InputError(
                 "MPA augment adds the base plan's augmentations to the adapter's samples for the Q model"
@@ -159,6 +167,8 @@ class MPAConfig:
                 kw["augment"] = "always"
             elif o == "augment=unsafe":
                 kw["augment"] = "unsafe"
+            elif o == "fallback":
+                kw["fallback"] = True
             elif o.startswith("no-") and o[3:] in PRINCIPLE_NAMES:
                 enabled[PRINCIPLE_NAMES.index(o[3:])] = False
             elif o.startswith("k=") and o[2:].isdigit():
@@ -191,7 +201,7 @@ class MPAConfig:
             else:
                 raise InputError(
                     f"unknown MPA option {o!r} in {name!r}; known: paper, no-adapter, no-q, no-base, comfort, augment, "
-                    + "augment=unsafe, "
+                    + "augment=unsafe, fallback, "
                     + ", ".join(f"no-{p}" for p in PRINCIPLE_NAMES)
                     + ", k=N, steps=N, ddpm, ddim, guide=S, value=NAME, adapter=NAME, margin=M, "
                     + "ensemble=N, pessimism=P, train_seed=N, "
@@ -216,10 +226,12 @@ class MPAConfig:
 
 def candidate_names(agent: str, k: int) -> list[str] | None:
     """What each of the ``k`` candidates of an MPA agent's decisions is, in order: "base plan"
-    (with the margin), "sample N", "augmentation xS +R deg" (``no-adapter``, ``augment``); an
+    (with the margin), "sample N", "fallback: braking on the route" (``fallback``),
+    "augmentation xS +R deg" (``no-adapter``, ``augment``); an
     oracle around an MPA agent ranks that agent's candidates. None for another agent, or when
     ``k`` is not the agent's count (a record of other code)."""
-    name = agent.removeprefix("oracle:").removeprefix("oracle-tail:")
+    # an oracle family's name is "oracle[-VARIANT]:AGENT"
+    name = agent.split(":", 1)[1] if agent.startswith("oracle") and ":" in agent else agent
     if not name.startswith("mpa:"):
         return None
     try:
@@ -230,6 +242,7 @@ def candidate_names(agent: str, k: int) -> list[str] | None:
     augmentations = [f"augmentation x{s:g} {r:+g} deg" for r in aug.rotations_deg for s in aug.scales]
     names = ["base plan"] if cfg.value and cfg.margin is not None else []
     names += [f"sample {i + 1}" for i in range(cfg.samples)] if cfg.adapter else augmentations
+    names += ["fallback: braking on the route"] if cfg.fallback else []
     names += augmentations if cfg.augment else []
     return names if len(names) == k else None
 
@@ -383,10 +396,12 @@ class MPAAgent(Agent):
                 )
             else:
                 cands = self.adapter.sample(latent, ego, waypoints, self.cfg.samples, gens, **sample).double().numpy()
-            if self.cfg.augment:  # the samples first, then the base plan's 21 behaviours
-                cands = np.concatenate([cands, self._augmentations(base_plan, streams)], 1)
         else:
             cands = self._augmentations(base_plan, streams)
+        if self.cfg.fallback:  # after the own candidates: a stop on the route (the ego's speed and route only)
+            cands = np.concatenate([cands, braking_plans(engine, state)[:, None]], 1)
+        if self.cfg.augment:  # then the base plan's 21 behaviours, last (augment=unsafe counts them from the end)
+            cands = np.concatenate([cands, self._augmentations(base_plan, streams)], 1)
         keep_base = self.value is not None and self.cfg.margin is not None
         if keep_base:
             cands = np.concatenate([base_plan[:, None], cands], 1)
