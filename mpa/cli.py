@@ -1202,6 +1202,13 @@ def reproduce_cmd(
         "(value-bev-final, ...: the final Q models' data and stages, another scene encoder), and their twins "
         "with LTF's encoder on the same data (value-twin-final, ...)",
     ),
+    fallback_round: bool = typer.Option(
+        False,
+        "--fallback-round/--no-fallback-round",
+        help="after the final Q models, one more on-policy round driven by the paper's configuration with the "
+        "braking check's stop among the candidates (+fallback), and value-final-fb, ... fine-tuned on it; "
+        "their +fallback variants join the selection",
+    ),
     baseline_epochs: int = typer.Option(
         70, min=1, max=100_000, help="the baselines' training budget in epochs (about MPA's minutes per training seed)"
     ),
@@ -1240,6 +1247,7 @@ def reproduce_cmd(
             weights=_weights(weights),
             final_value_within_state_weight=final_q_within_state_weight,
             perception=perception,
+            fallback_round=fallback_round,
         )
         if quick:
             cfg = quick_config(seed=seed, workers=workers, **method)

@@ -577,3 +577,38 @@ def test_perception_q_models_learn_the_final_q_models_data_through_the_perceptio
     assert stamps == {n: (models / n / "model.safetensors").stat().st_mtime_ns for n in stamps}
     with pytest.raises(InputError, match="perception"):
         quick_config(perception=True, onpolicy=False)
+
+
+def test_the_fallback_round_drives_with_the_stop_and_fine_tunes_the_final_q_models_on_it(tmp_path):
+    """--fallback-round: after value-final, each base's paper configuration with value-final and
+    the braking check's stop among its candidates drives the training scenes, and value-final-fb
+    starts from value-final and learns on that round only; its +fallback variants are selection
+    candidates; a second call trains nothing; without final Q models it is refused."""
+    from mpa.evaluation.reproduce import candidates, run_models
+
+    cfg = quick_config(
+        bases=("ad-mlp",),
+        baselines=(),
+        train_scene_dirs=(STRAIGHT,),
+        members=1,
+        fallback_round=True,
+        weights=(0.25, 1, 20, 1),
+    )
+    reproduce(tmp_path, cfg, [], until="onpolicy")
+    folder = tmp_path / "data" / "onpolicy-fallback-ad-mlp"
+    settings = json.loads((folder / "settings.json").read_text())["settings"]
+    assert settings["base"] == "mpa:ad-mlp+paper+route=0.25+value=value-final+fallback"
+    assert settings["states"] == "agent" and settings.get("tail", 0) == cfg.tail
+    models = tmp_path / "models"
+    training = json.loads((models / "value-final-fb" / "config.json").read_text())["training"]
+    assert training["init"] == str(models / "value-final")
+    assert [d["path"] for d in training["provenance"]["data"]] == [str(folder)]
+    assert training["epochs_run"] == cfg.fallback_value_epochs
+    assert training["within_state_weight"] == cfg.final_value_within_state_weight
+    assert "value-final-fb" in run_models(cfg)
+    assert {"+value=value-final-fb+fallback", "+paper+route=0.25+value=value-final-fb+fallback"} <= set(candidates(cfg))
+    stamp = (models / "value-final-fb" / "model.safetensors").stat().st_mtime_ns
+    reproduce(tmp_path, cfg, [], until="onpolicy")
+    assert (models / "value-final-fb" / "model.safetensors").stat().st_mtime_ns == stamp
+    with pytest.raises(InputError, match="fallback_round"):
+        quick_config(fallback_round=True, onpolicy=False)

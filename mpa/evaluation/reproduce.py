@@ -65,6 +65,11 @@ BEV_FINAL_VALUE = "value-bev-final"  # then as the final Q models (whole states,
 # their twins with LTF's encoder, trained the same way on the same (this machine's) data: what
 # separates the encoder's effect from that of data generated again (docs/method.md)
 TWIN_VALUE, TWIN_FINAL_VALUE = "value-twin", "value-twin-final"
+# with --fallback-round: the final Q models fine-tuned on a round driven by the paper's
+# configuration with the braking check's stop among its candidates (+fallback), the states where
+# the stop is the way out (docs/method.md, "Candidates that can stop")
+FALLBACK_VALUE = "value-final-fb"
+FALLBACK_DRIVER = f"+paper+value={FINAL_VALUE}+fallback"
 # (first stage, second stage, encoder folder under models: "" is LTF's) of the --perception Q models
 PERCEPTION_FAMILIES = ((BEV_VALUE, BEV_FINAL_VALUE, PERCEPTION), (TWIN_VALUE, TWIN_FINAL_VALUE, ""))
 MAX_ONPOLICY_ROUNDS = 8
@@ -129,6 +134,11 @@ class ReproduceConfig:
     # value-final: only the scene input differs (docs/method.md, "What the Q model sees")
     perception: bool = False
     perception_epochs: int = 15
+    # after the final Q models: one more on-policy round of each base driven by FALLBACK_DRIVER
+    # (data/onpolicy-fallback-BASE) and value-final-fb, -e1, ..., each final member fine-tuned on
+    # those rounds for fallback_value_epochs at final_value_lr (whole states, within-state loss)
+    fallback_round: bool = False
+    fallback_value_epochs: int = 2
     selection_candidates: tuple[str, ...] = SELECTION_CANDIDATES
     validation_seeds: tuple[int, ...] = (0,)
     validation_limit: int = 0  # at most this many validation scenes (0: all)
@@ -168,6 +178,12 @@ class ReproduceConfig:
             )
         if self.perception and not has_final_values(self):
             raise InputError("perception: its Q models follow the final ones (on-policy rounds and final Q models)")
+        if self.fallback_round and not has_final_values(self):
+            raise InputError(
+                "fallback_round: its round drives with the final Q models (on-policy rounds, final Q models)"
+            )
+        if self.fallback_value_epochs < 1:
+            raise InputError(f"fallback_value_epochs must be >= 1, not {self.fallback_value_epochs}")
         if self.perception_epochs < 1:
             raise InputError(f"perception_epochs must be >= 1, not {self.perception_epochs}")
         if self.onpolicy_stride < 1:
@@ -253,6 +269,8 @@ def run_models(cfg: ReproduceConfig) -> list[str]:
         names += value_names(cfg, dagger_value(r))
     if has_final_values(cfg):
         names += value_names(cfg, FINAL_VALUE)
+    if cfg.fallback_round:
+        names += value_names(cfg, FALLBACK_VALUE)
     if cfg.perception:
         names += [PERCEPTION]
         for first, final, _ in PERCEPTION_FAMILIES:
@@ -535,6 +553,9 @@ def candidates(cfg: ReproduceConfig) -> tuple[str, ...]:
     if has_final_values(cfg):
         final = f"+value={FINAL_VALUE}"
         extra += (final, f"+paper{final}", *(f"{e}{final}" for e in ensemble))
+    if cfg.fallback_round:  # the Q models that learned the stop's value, with the stop as a candidate
+        fb = f"+value={FALLBACK_VALUE}+fallback"
+        extra += (fb, f"+paper{fb}", *(f"{e}{fb}" for e in ensemble))
     return tuple(dict.fromkeys(paper_weights(o, cfg.weights) for o in (*cfg.selection_candidates, *extra)))
 
 
@@ -627,6 +648,56 @@ def perception_values(out: Path, cfg: ReproduceConfig, data: dict[str, Path], mo
             )
         ]
         _train(jobs, models, cfg, say, what + ", on whole states")
+
+
+def fallback_folder(base: str) -> str:
+    """The data folder (under OUT/data) of ``base``'s fallback round."""
+    return f"onpolicy-fallback-{base}"
+
+
+def fallback_values(out: Path, cfg: ReproduceConfig, models: Path, say: Callable[[str], None]) -> None:
+    """With ``cfg.fallback_round``: OUT/data/onpolicy-fallback-BASE (each base's MPA agent in the
+    paper's configuration with value-final and the braking check's stop among its candidates
+    drives the training scenes), then value-final-fb, -e1, ..., each from its seed's value-final,
+    on those rounds only (the states the stop decides; the final models learned the rest) for
+    ``fallback_value_epochs`` at ``final_value_lr`` on whole states. Finished parts are skipped;
+    a round's data is made again only while its Q models are missing."""
+    if not cfg.fallback_round or not _untrained(models, value_names(cfg, FALLBACK_VALUE)):
+        return
+    import functools
+
+    from mpa.counterfactual.generate import GenerateConfig, generate
+    from mpa.method.agent import paper_weights
+    from mpa.registry import make_agent
+
+    maker = functools.partial(make_agent, models=(str(models),))  # picklable: the pool's workers build it
+    folders = []
+    for base in cfg.bases:
+        folder = out / "data" / fallback_folder(base)
+        folders.append(str(folder))
+        if (folder / "manifest.json").is_file():
+            continue
+        dirs = _scene_dirs(cfg)
+        agent = paper_weights(f"mpa:{base}{FALLBACK_DRIVER}", cfg.weights)
+        say(f"fallback round: on-policy data of {agent} ({len(dirs)} scenes)")
+        gcfg = GenerateConfig(
+            base=agent,
+            states="agent",
+            horizon=cfg.horizon,
+            frame_stride=cfg.onpolicy_stride,
+            seed=cfg.seed,
+            tail=cfg.tail,
+            tail_counts=cfg.tail_counts,
+        )
+        generate(dirs, folder, gcfg, workers=cfg.workers, make_agent=maker, progress=_counter(say, agent, dirs))
+    jobs = [
+        replace(job, epochs=cfg.fallback_value_epochs, lr=cfg.final_value_lr, init=start)
+        for job, start in zip(
+            value_jobs(cfg, FALLBACK_VALUE, tuple(folders), cfg.final_value_within_state_weight),
+            value_names(cfg, FINAL_VALUE),
+        )
+    ]
+    _train(jobs, models, cfg, say, " on the fallback rounds, on whole states")
 
 
 def onpolicy_driver(cfg: ReproduceConfig, base: str, round_: int = 1) -> str:
@@ -964,6 +1035,7 @@ def reproduce(
     if cfg.onpolicy:
         onpolicy_rounds(out, cfg, data, models, say)
         final_values(out, cfg, data, models, say)
+        fallback_values(out, cfg, models, say)
         perception_values(out, cfg, data, models, say)
     if until == "onpolicy":
         return reached
