@@ -650,6 +650,29 @@ def perception_values(out: Path, cfg: ReproduceConfig, data: dict[str, Path], mo
         _train(jobs, models, cfg, say, what + ", on whole states")
 
 
+def _drive_round(cfg: ReproduceConfig, agent: str, folder: Path, models: Path, say: Callable[[str], None]) -> None:
+    """FOLDER: the on-policy data of ``agent`` (an MPA agent with the run's checkpoints) driving
+    the run's training scenes, a state every ``onpolicy_stride`` steps, with the run's returns."""
+    import functools
+
+    from mpa.counterfactual.generate import GenerateConfig, generate
+    from mpa.registry import make_agent
+
+    maker = functools.partial(make_agent, models=(str(models),))  # picklable: the pool's workers build it
+    dirs = _scene_dirs(cfg)
+    say(f"on-policy data of {agent} ({len(dirs)} scenes)")
+    gcfg = GenerateConfig(
+        base=agent,
+        states="agent",
+        horizon=cfg.horizon,
+        frame_stride=cfg.onpolicy_stride,
+        seed=cfg.seed,
+        tail=cfg.tail,
+        tail_counts=cfg.tail_counts,
+    )
+    generate(dirs, folder, gcfg, workers=cfg.workers, make_agent=maker, progress=_counter(say, agent, dirs))
+
+
 def fallback_folder(base: str) -> str:
     """The data folder (under OUT/data) of ``base``'s fallback round."""
     return f"onpolicy-fallback-{base}"
@@ -664,32 +687,15 @@ def fallback_values(out: Path, cfg: ReproduceConfig, models: Path, say: Callable
     a round's data is made again only while its Q models are missing."""
     if not cfg.fallback_round or not _untrained(models, value_names(cfg, FALLBACK_VALUE)):
         return
-    import functools
-
-    from mpa.counterfactual.generate import GenerateConfig, generate
     from mpa.method.agent import paper_weights
-    from mpa.registry import make_agent
 
-    maker = functools.partial(make_agent, models=(str(models),))  # picklable: the pool's workers build it
     folders = []
     for base in cfg.bases:
         folder = out / "data" / fallback_folder(base)
         folders.append(str(folder))
         if (folder / "manifest.json").is_file():
             continue
-        dirs = _scene_dirs(cfg)
-        agent = paper_weights(f"mpa:{base}{FALLBACK_DRIVER}", cfg.weights)
-        say(f"fallback round: on-policy data of {agent} ({len(dirs)} scenes)")
-        gcfg = GenerateConfig(
-            base=agent,
-            states="agent",
-            horizon=cfg.horizon,
-            frame_stride=cfg.onpolicy_stride,
-            seed=cfg.seed,
-            tail=cfg.tail,
-            tail_counts=cfg.tail_counts,
-        )
-        generate(dirs, folder, gcfg, workers=cfg.workers, make_agent=maker, progress=_counter(say, agent, dirs))
+        _drive_round(cfg, paper_weights(f"mpa:{base}{FALLBACK_DRIVER}", cfg.weights), folder, models, say)
     jobs = [
         replace(job, epochs=cfg.fallback_value_epochs, lr=cfg.final_value_lr, init=start)
         for job, start in zip(
@@ -716,30 +722,12 @@ def onpolicy_round(
     with the models just trained; round R: ``onpolicy_driver``'s, data/onpolicyR-BASE), then
     that round's Q models on the expert data and the on-policy data of rounds 1..R of every base
     (finished parts skipped: the data where it has a manifest, the models where they exist)."""
-    import functools
-
-    from mpa.counterfactual.generate import GenerateConfig, generate
-    from mpa.registry import make_agent
-
-    maker = functools.partial(make_agent, models=(str(models),))  # picklable: the pool's workers build it
     onpolicy = [out / "data" / onpolicy_folder(r, b) for r in range(1, round_) for b in cfg.bases]
     for base in cfg.bases:
         folder = out / "data" / onpolicy_folder(round_, base)
         onpolicy.append(folder)
         if not (folder / "manifest.json").is_file():
-            dirs = _scene_dirs(cfg)
-            agent = onpolicy_driver(cfg, base, round_)
-            say(f"on-policy data of {agent} ({len(dirs)} scenes)")
-            gcfg = GenerateConfig(
-                base=agent,
-                states="agent",
-                horizon=cfg.horizon,
-                frame_stride=cfg.onpolicy_stride,
-                seed=cfg.seed,
-                tail=cfg.tail,
-                tail_counts=cfg.tail_counts,
-            )
-            generate(dirs, folder, gcfg, workers=cfg.workers, make_agent=maker, progress=_counter(say, agent, dirs))
+            _drive_round(cfg, onpolicy_driver(cfg, base, round_), folder, models, say)
             _compare_committed(out, cfg, folder, say)
     if not _missing_values(models, cfg, round_):
         return  # its data was needed by a later round only
