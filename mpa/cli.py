@@ -1206,8 +1206,8 @@ def reproduce_cmd(
         False,
         "--fallback-round/--no-fallback-round",
         help="after the final Q models, one more on-policy round driven by the paper's configuration with the "
-        "braking check's stop among the candidates (+fallback), and value-final-fb, ... fine-tuned on it; "
-        "their +fallback variants join the selection",
+        "braking check's stop among the candidates (+fallback), and value-final-fb, ... fine-tuned on the final "
+        "data and that round; their +fallback variants join the selection",
     ),
     baseline_epochs: int = typer.Option(
         70, min=1, max=100_000, help="the baselines' training budget in epochs (about MPA's minutes per training seed)"

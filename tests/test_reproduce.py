@@ -582,7 +582,7 @@ def test_perception_q_models_learn_the_final_q_models_data_through_the_perceptio
 def test_the_fallback_round_drives_with_the_stop_and_fine_tunes_the_final_q_models_on_it(tmp_path):
     """--fallback-round: after value-final, each base's paper configuration with value-final and
     the braking check's stop among its candidates drives the training scenes, and value-final-fb
-    starts from value-final and learns on that round only; its +fallback variants are selection
+    starts from value-final and learns on value-final's data and that round; its +fallback variants are selection
     candidates; a second call trains nothing; without final Q models it is refused."""
     from mpa.evaluation.reproduce import candidates, run_models
 
@@ -602,7 +602,9 @@ def test_the_fallback_round_drives_with_the_stop_and_fine_tunes_the_final_q_mode
     models = tmp_path / "models"
     training = json.loads((models / "value-final-fb" / "config.json").read_text())["training"]
     assert training["init"] == str(models / "value-final")
-    assert [d["path"] for d in training["provenance"]["data"]] == [str(folder)]
+    final = json.loads((models / "value-final" / "config.json").read_text())["training"]["provenance"]["data"]
+    # the final Q models' data, then the fallback round: on the round alone they learn to stop everywhere
+    assert [d["path"] for d in training["provenance"]["data"]] == [d["path"] for d in final] + [str(folder)]
     assert training["epochs_run"] == cfg.fallback_value_epochs
     assert training["within_state_weight"] == cfg.final_value_within_state_weight
     assert "value-final-fb" in run_models(cfg)

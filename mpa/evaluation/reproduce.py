@@ -136,7 +136,7 @@ class ReproduceConfig:
     perception_epochs: int = 15
     # after the final Q models: one more on-policy round of each base driven by FALLBACK_DRIVER
     # (data/onpolicy-fallback-BASE) and value-final-fb, -e1, ..., each final member fine-tuned on
-    # those rounds for fallback_value_epochs at final_value_lr (whole states, within-state loss)
+    # its data and those rounds for fallback_value_epochs at final_value_lr (whole states)
     fallback_round: bool = False
     fallback_value_epochs: int = 2
     selection_candidates: tuple[str, ...] = SELECTION_CANDIDATES
@@ -566,7 +566,8 @@ def onpolicy_rounds(
     later round's Q models, which train on it, are still missing (as in a session that goes on
     from committed checkpoints without the data)."""
     missing = [r for r in range(1, cfg.onpolicy_rounds + 1) if _missing_values(models, cfg, r)]
-    if _missing_final(models, cfg) or _missing_bev(models, cfg):  # these train on every round's data
+    fallback = _untrained(models, value_names(cfg, FALLBACK_VALUE)) if cfg.fallback_round else []
+    if _missing_final(models, cfg) or _missing_bev(models, cfg) or fallback:  # these train on every round's data
         missing.append(cfg.onpolicy_rounds)
     for r in range(1, max(missing, default=0) + 1):
         onpolicy_round(out, cfg, data, models, say, r)
@@ -678,13 +679,16 @@ def fallback_folder(base: str) -> str:
     return f"onpolicy-fallback-{base}"
 
 
-def fallback_values(out: Path, cfg: ReproduceConfig, models: Path, say: Callable[[str], None]) -> None:
+def fallback_values(
+    out: Path, cfg: ReproduceConfig, data: dict[str, Path], models: Path, say: Callable[[str], None]
+) -> None:
     """With ``cfg.fallback_round``: OUT/data/onpolicy-fallback-BASE (each base's MPA agent in the
     paper's configuration with value-final and the braking check's stop among its candidates
     drives the training scenes), then value-final-fb, -e1, ..., each from its seed's value-final,
-    on those rounds only (the states the stop decides; the final models learned the rest) for
-    ``fallback_value_epochs`` at ``final_value_lr`` on whole states. Finished parts are skipped;
-    a round's data is made again only while its Q models are missing."""
+    on the final Q models' data and those rounds for ``fallback_value_epochs`` at
+    ``final_value_lr`` on whole states. Not on the rounds alone: fine-tuned on them only, the Q
+    models learn to stop everywhere (docs/method.md, "The fallback in the Q model's data").
+    Finished parts are skipped; a round's data is made again only while its Q models are missing."""
     if not cfg.fallback_round or not _untrained(models, value_names(cfg, FALLBACK_VALUE)):
         return
     from mpa.method.agent import paper_weights
@@ -699,7 +703,9 @@ def fallback_values(out: Path, cfg: ReproduceConfig, models: Path, say: Callable
     jobs = [
         replace(job, epochs=cfg.fallback_value_epochs, lr=cfg.final_value_lr, init=start)
         for job, start in zip(
-            value_jobs(cfg, FALLBACK_VALUE, tuple(folders), cfg.final_value_within_state_weight),
+            value_jobs(
+                cfg, FALLBACK_VALUE, _final_data(out, cfg, data) + tuple(folders), cfg.final_value_within_state_weight
+            ),
             value_names(cfg, FINAL_VALUE),
         )
     ]
@@ -1023,7 +1029,7 @@ def reproduce(
     if cfg.onpolicy:
         onpolicy_rounds(out, cfg, data, models, say)
         final_values(out, cfg, data, models, say)
-        fallback_values(out, cfg, models, say)
+        fallback_values(out, cfg, data, models, say)
         perception_values(out, cfg, data, models, say)
     if until == "onpolicy":
         return reached
