@@ -336,3 +336,20 @@ def test_sc_candidates_hazard_steps_and_speed_ratio_by_hand():
     assert [(r["speed"], r["unsafe"], r["candidates"]) for r in rows] == [(10.0, 1, 2), (0.0, 2, 2)]
     assert (rows[0]["chosen_collision"], rows[0]["chosen_ratio"], rows[0]["min_ratio"]) == (0.0, 0.5, 0.5)
     assert rows[1]["chosen_collision"] is None and rows[1]["min_ratio"] == 0.5  # the base plan was driven
+
+
+def test_the_fallback_choice_counts_the_steps_that_drive_the_stop():
+    """bench.bench_fallback_choice: the stop is found by name among an MPA agent's candidates
+    (after the 20 samples of the paper's configuration, after the base plan and the samples with
+    the margin), and the speeds are those of the steps that chose it (hand-picked)."""
+    import numpy as np
+
+    from bench.bench_fallback_choice import FALLBACK, stop_speeds
+    from mpa.method.agent import candidate_names
+
+    assert candidate_names("mpa:ltf+paper+fallback", 21).index(FALLBACK) == 20
+    assert candidate_names("mpa:ltf+ensemble=3+pessimism=1+fallback", 22).index(FALLBACK) == 21
+    assert candidate_names("mpa:ltf+paper", 20).count(FALLBACK) == 0
+    speeds = stop_speeds(np.array([20, 3, 20, 20, 0]), np.array([5.0, 4.0, 1.0, 0.5, 0.2]), 20)
+    np.testing.assert_array_equal(speeds, [5.0, 1.0, 0.5])
+    assert stop_speeds(np.array([1, 2]), np.array([1.0, 2.0]), 20).size == 0
