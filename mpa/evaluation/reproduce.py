@@ -566,8 +566,9 @@ def onpolicy_rounds(
     later round's Q models, which train on it, are still missing (as in a session that goes on
     from committed checkpoints without the data)."""
     missing = [r for r in range(1, cfg.onpolicy_rounds + 1) if _missing_values(models, cfg, r)]
-    fallback = _untrained(models, value_names(cfg, FALLBACK_VALUE)) if cfg.fallback_round else []
-    if _missing_final(models, cfg) or _missing_bev(models, cfg) or fallback:  # these train on every round's data
+    if (
+        _missing_final(models, cfg) or _missing_bev(models, cfg) or _missing_fallback(models, cfg)
+    ):  # on every round's data
         missing.append(cfg.onpolicy_rounds)
     for r in range(1, max(missing, default=0) + 1):
         onpolicy_round(out, cfg, data, models, say, r)
@@ -579,6 +580,19 @@ def _missing_values(models: Path, cfg: ReproduceConfig, round_: int) -> list[str
 
 def _missing_final(models: Path, cfg: ReproduceConfig) -> list[str]:
     return _untrained(models, value_names(cfg, FINAL_VALUE)) if has_final_values(cfg) else []
+
+
+def _missing_fallback(models: Path, cfg: ReproduceConfig) -> list[str]:
+    return _untrained(models, value_names(cfg, FALLBACK_VALUE)) if cfg.fallback_round else []
+
+
+def _fine_tune_jobs(
+    cfg: ReproduceConfig, first: str, data: tuple[str, ...], starts: list[str], epochs: int, encoder=""
+):
+    """The Q models ``first``, -e1, ... on whole states, each fine-tuned from its seed's checkpoint
+    in ``starts`` for ``epochs`` at ``final_value_lr``."""
+    jobs = value_jobs(cfg, first, data, cfg.final_value_within_state_weight, encoder=encoder)
+    return [replace(job, epochs=epochs, lr=cfg.final_value_lr, init=start) for job, start in zip(jobs, starts)]
 
 
 def _missing_bev(models: Path, cfg: ReproduceConfig) -> list[str]:
@@ -604,10 +618,7 @@ def final_values(out: Path, cfg: ReproduceConfig, data: dict[str, Path], models:
         return
     dirs = _final_data(out, cfg, data)
     last = value_names(cfg, dagger_value(cfg.onpolicy_rounds))  # each seed's member starts from its own
-    jobs = [
-        replace(job, epochs=cfg.final_value_epochs, lr=cfg.final_value_lr, init=start)
-        for job, start in zip(value_jobs(cfg, FINAL_VALUE, dirs, cfg.final_value_within_state_weight), last)
-    ]
+    jobs = _fine_tune_jobs(cfg, FINAL_VALUE, dirs, last, cfg.final_value_epochs)
     _train(jobs, models, cfg, say, " on every round's data, on whole states")
 
 
@@ -641,13 +652,7 @@ def perception_values(out: Path, cfg: ReproduceConfig, data: dict[str, Path], mo
     for first, final, encoder in PERCEPTION_FAMILIES:
         what = " on the BEV perception" if encoder else " on LTF's encoder, this run's data"
         _train(value_jobs(cfg, first, dirs, encoder=encoder), models, cfg, say, what)
-        jobs = [
-            replace(job, epochs=cfg.final_value_epochs, lr=cfg.final_value_lr, init=start)
-            for job, start in zip(
-                value_jobs(cfg, final, dirs, cfg.final_value_within_state_weight, encoder=encoder),
-                value_names(cfg, first),
-            )
-        ]
+        jobs = _fine_tune_jobs(cfg, final, dirs, value_names(cfg, first), cfg.final_value_epochs, encoder)
         _train(jobs, models, cfg, say, what + ", on whole states")
 
 
@@ -689,7 +694,7 @@ def fallback_values(
     ``final_value_lr`` on whole states. Not on the rounds alone: fine-tuned on them only, the Q
     models learn to stop everywhere (docs/method.md, "The fallback in the Q model's data").
     Finished parts are skipped; a round's data is made again only while its Q models are missing."""
-    if not cfg.fallback_round or not _untrained(models, value_names(cfg, FALLBACK_VALUE)):
+    if not _missing_fallback(models, cfg):
         return
     from mpa.method.agent import paper_weights
 
@@ -700,16 +705,9 @@ def fallback_values(
         if (folder / "manifest.json").is_file():
             continue
         _drive_round(cfg, paper_weights(f"mpa:{base}{FALLBACK_DRIVER}", cfg.weights), folder, models, say)
-    jobs = [
-        replace(job, epochs=cfg.fallback_value_epochs, lr=cfg.final_value_lr, init=start)
-        for job, start in zip(
-            value_jobs(
-                cfg, FALLBACK_VALUE, _final_data(out, cfg, data) + tuple(folders), cfg.final_value_within_state_weight
-            ),
-            value_names(cfg, FINAL_VALUE),
-        )
-    ]
-    _train(jobs, models, cfg, say, " on the fallback rounds, on whole states")
+    dirs = _final_data(out, cfg, data) + tuple(folders)
+    jobs = _fine_tune_jobs(cfg, FALLBACK_VALUE, dirs, value_names(cfg, FINAL_VALUE), cfg.fallback_value_epochs)
+    _train(jobs, models, cfg, say, " on every round's data and the fallback rounds, on whole states")
 
 
 def onpolicy_driver(cfg: ReproduceConfig, base: str, round_: int = 1) -> str:
