@@ -260,3 +260,22 @@ def test_pyproject_lists_every_package():
         f"pyproject.toml [tool.setuptools] packages: missing {sorted(expected - set(listed))}, "
         f"extra {sorted(set(listed) - expected)}"
     )
+
+
+# the stages of `mpa reproduce` in run order (docs/architecture.md): a stage imports earlier ones only
+REPRODUCE_STAGES = ("config", "data", "training", "rounds", "selection", "pipeline")
+
+
+def test_the_reproduce_stages_import_earlier_stages_only():
+    folder = MPA / "evaluation" / "reproduce"
+    assert {p.stem for p in folder.glob("*.py")} == {"__init__", *REPRODUCE_STAGES}, "a stage missing from the list"
+    bad = []
+    for i, stage in enumerate(REPRODUCE_STAGES):
+        for line, mod in _imports(folder / f"{stage}.py"):
+            parts = mod.split(".")
+            if parts[:3] != ["mpa", "evaluation", "reproduce"]:
+                continue
+            other = parts[3] if len(parts) > 3 else "__init__"
+            if other not in REPRODUCE_STAGES[:i]:
+                bad.append(f"{stage}.py:{line} imports {mod}")
+    assert not bad, "a stage of mpa reproduce imports a later one or the package:\n" + "\n".join(bad)

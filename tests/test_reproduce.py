@@ -177,7 +177,8 @@ def test_one_weighting_chooses_a_star_and_the_paper_configurations_selection(tmp
     """``weights``: every adapter and policy baseline trains on the a* of those weights, and
     every +paper agent of the run (on-policy round, selection candidates) selects with them;
     a run goes on only with the weights it was made with."""
-    from mpa.evaluation.reproduce import _check_resume, candidates, train_jobs
+    from mpa.evaluation.reproduce import candidates, train_jobs
+    from mpa.evaluation.reproduce.config import check_resume
     from mpa.method.agent import MPAConfig
 
     w = (0.25, 1.0, 30.0, 1.0)
@@ -196,18 +197,18 @@ def test_one_weighting_chooses_a_star_and_the_paper_configurations_selection(tmp
 
     written = json.loads(json.dumps(asdict(cfg)))  # as reproduce writes it
     path.write_text(json.dumps(written))
-    _check_resume(path, cfg)
+    check_resume(path, cfg)
     with pytest.raises(InputError, match=r"reproduce.json: field 'weights'"):
-        _check_resume(path, replace(cfg, weights=(1.0, 1.0, 20.0, 1.0)))
+        check_resume(path, replace(cfg, weights=(1.0, 1.0, 20.0, 1.0)))
     with pytest.raises(InputError, match=r"field 'tail'"):
-        _check_resume(path, replace(cfg, tail=28))
+        check_resume(path, replace(cfg, tail=28))
     with pytest.raises(InputError, match=r"field 'tail_counts'"):
-        _check_resume(path, replace(cfg, tail_counts="obstacles_ahead"))
+        check_resume(path, replace(cfg, tail_counts="obstacles_ahead"))
     del written["weights"]  # a run from before the knob: made with the default weights
     path.write_text(json.dumps(written))
-    _check_resume(path, replace(cfg, weights=(1.0, 1.0, 20.0, 1.0)))
+    check_resume(path, replace(cfg, weights=(1.0, 1.0, 20.0, 1.0)))
     with pytest.raises(InputError, match=r"field 'weights'"):
-        _check_resume(path, cfg)
+        check_resume(path, cfg)
     with pytest.raises(InputError, match="not all 0"):
         quick_config(weights=(0, 0, 0, 0))
     with pytest.raises(InputError, match="reproduce weights"):
@@ -240,7 +241,7 @@ def test_reproduce_cli_picks_baselines_and_training_seeds(tmp_path, monkeypatch)
         return {}
 
     monkeypatch.setattr(rep, "reproduce", fake_reproduce)
-    monkeypatch.setattr("mpa.cli._eval_scenes", lambda splits, ids, limit: [])
+    monkeypatch.setattr("mpa.cli.evaluation._eval_scenes", lambda splits, ids, limit: [])
     base = ["reproduce", "--out", str(tmp_path / "run"), "--bases", "ltf"]
     r = CliRunner().invoke(app, [*base, "--baselines", "none", "--members", "1"])
     assert r.exit_code == 0, r.output
@@ -301,7 +302,8 @@ def test_dagger_rounds_drive_with_the_previous_rounds_q_and_aggregate_their_stat
     """--onpolicy-rounds 2: round 2 is driven by the MPA agent with round 1's value-dagger, and
     value-dagger2 learns on the expert data and both rounds' states; both rounds' Q models are
     selection candidates; a run goes on only with the driver it was made with."""
-    from mpa.evaluation.reproduce import _check_resume, candidates
+    from mpa.evaluation.reproduce import candidates
+    from mpa.evaluation.reproduce.config import check_resume
 
     cfg = quick_config(bases=("ad-mlp",), baselines=(), train_scene_dirs=(STRAIGHT,), members=1, onpolicy_rounds=2)
     reproduce(tmp_path, cfg, [], until="onpolicy")
@@ -320,7 +322,7 @@ def test_dagger_rounds_drive_with_the_previous_rounds_q_and_aggregate_their_stat
     ]
     assert {"+value=value-dagger", "+paper+value=value-dagger2"} <= set(candidates(cfg))
     with pytest.raises(InputError, match="field 'onpolicy_agent'"):
-        _check_resume(tmp_path / "reproduce.json", replace(cfg, onpolicy_agent=""))
+        check_resume(tmp_path / "reproduce.json", replace(cfg, onpolicy_agent=""))
     with pytest.raises(InputError, match="onpolicy_rounds"):
         quick_config(onpolicy_rounds=0)
     with pytest.raises(InputError, match="previous round"):
@@ -331,7 +333,8 @@ def test_per_round_drivers_and_a_run_goes_on_with_more_rounds(tmp_path):
     """One driver per round (the last drives the rounds after it); a run made with fewer rounds
     goes on with new drivers for the new rounds only, and a run file of before per-round drivers
     (one string) reads as that one driver."""
-    from mpa.evaluation.reproduce import _check_resume, onpolicy_driver
+    from mpa.evaluation.reproduce import onpolicy_driver
+    from mpa.evaluation.reproduce.config import check_resume
 
     cfg = quick_config(onpolicy_rounds=3, onpolicy_agent=("", "+paper"), weights=(0.25, 1, 20, 1))
     assert [onpolicy_driver(cfg, "ltf", r) for r in (1, 2, 3)] == [
@@ -354,10 +357,10 @@ def test_per_round_drivers_and_a_run_goes_on_with_more_rounds(tmp_path):
     old = json.loads(json.dumps(asdict(two), default=list))
     old["onpolicy_agent"] = ""  # as a run file of before per-round drivers holds it
     path.write_text(json.dumps(old))
-    _check_resume(path, replace(two, onpolicy_rounds=3, onpolicy_agent=("", "", "+paper")))
-    _check_resume(path, replace(two, onpolicy_rounds=1))
+    check_resume(path, replace(two, onpolicy_rounds=3, onpolicy_agent=("", "", "+paper")))
+    check_resume(path, replace(two, onpolicy_rounds=1))
     with pytest.raises(InputError, match="field 'onpolicy_agent'"):
-        _check_resume(path, replace(two, onpolicy_rounds=3, onpolicy_agent=("", "+paper")))
+        check_resume(path, replace(two, onpolicy_rounds=3, onpolicy_agent=("", "+paper")))
 
 
 def test_the_training_budget_table_adds_an_adapter_and_every_rounds_q_model(tmp_path):
@@ -394,8 +397,8 @@ def test_a_checkpoint_a_time_budget_stopped_early_is_trained_again(tmp_path, mon
     """A run's trainings are budgeted in epochs only (no wall-clock cap, which stops a training
     early on a busy machine); a checkpoint of an older run that such a cap stopped before its
     epochs is trained again, a finished one or a chosen baseline is not."""
-    import mpa.evaluation.reproduce as R
     from mpa.evaluation.reproduce import TrainJob, run_train_job
+    from mpa.evaluation.reproduce.training import train_pending
 
     models = tmp_path / "models"
     jobs = [
@@ -408,7 +411,7 @@ def test_a_checkpoint_a_time_budget_stopped_early_is_trained_again(tmp_path, mon
         (models / path / "config.json").write_text(json.dumps({"training": {"epochs_run": run}}))
     started, said = [], []
     monkeypatch.setattr("mpa.parallel.run_tasks", lambda fn, todo, *a, **k: started.extend(todo))
-    R._train(jobs, models, quick_config(), said.append)
+    train_pending(jobs, models, quick_config(), said.append)
     assert [j.name for j in started] == ["bc-safe"]  # diffusion was chosen already, value is finished
     assert any("stopped before its 70 epochs" in m and "bc-safe" in m for m in said)
     # and the trainings it runs have no time budget
