@@ -52,6 +52,18 @@ def data_fingerprint(folder: str | Path) -> dict:
     return out
 
 
+def command_of(argv: list[str], main_spec=None) -> list[str]:
+    """The command line that runs, as a user would type it again: the script's name (``mpa``,
+    ``bench_eval.py``) and its arguments, or ``python -m PACKAGE ...`` for a package run with ``-m``,
+    whose script is an anonymous ``__main__.py``."""
+    if not argv or not argv[0]:
+        return []
+    name = Path(argv[0]).name
+    if name == "__main__.py" and main_spec is not None and main_spec.name:
+        return ["python", "-m", main_spec.name.removesuffix(".__main__"), *argv[1:]]
+    return [name, *argv[1:]]
+
+
 def provenance(data: list | tuple = (), seed: int | None = None) -> dict:
     """The record a checkpoint keeps of how it was made."""
     import numpy
@@ -59,7 +71,7 @@ def provenance(data: list | tuple = (), seed: int | None = None) -> dict:
 
     return {
         "code": code_version(),
-        "command": [Path(sys.argv[0]).name, *sys.argv[1:]] if sys.argv and sys.argv[0] else [],
+        "command": command_of(sys.argv, getattr(sys.modules.get("__main__"), "__spec__", None)),
         "data": [data_fingerprint(d) for d in data],
         "seed": seed,
         "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),

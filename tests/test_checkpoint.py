@@ -3,6 +3,9 @@ config.json of an older format is refused with a message naming the format and h
 
 import dataclasses
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -170,3 +173,31 @@ def test_the_shipped_adapters_q_models_and_baselines_are_the_committed_runs():
     chosen = json.loads((run.parent / "selection.json").read_text())
     selection = json.loads((REPO / "assets" / "mpa" / "selection.json").read_text())
     assert (selection["chosen"], selection["paper_chosen"]) == (chosen["chosen"], chosen["paper_chosen"])
+
+
+def test_the_recorded_command_is_one_to_type_again(tmp_path):
+    """A run of ``python -m mpa.cli`` records that command, not the package's anonymous
+    ``__main__.py``; a script records its name; and a real ``-m`` run records its package."""
+    from importlib.machinery import ModuleSpec
+
+    from mpa.provenance import command_of
+
+    spec = ModuleSpec("mpa.cli.__main__", None)
+    main = str(REPO / "mpa" / "cli" / "__main__.py")
+    want = ["python", "-m", "mpa.cli", "reproduce", "--seed", "0"]
+    assert command_of([main, "reproduce", "--seed", "0"], spec) == want
+    assert command_of(["/venv/bin/mpa", "train", "value"], None) == ["mpa", "train", "value"]
+    assert command_of([main, "x"], None) == ["__main__.py", "x"]  # no spec: the file name, as it was
+    assert command_of([], None) == [] and command_of([""], None) == []
+    # a real `python -m` run of a package (a package of this test's own, nothing of mpa runs)
+    pkg = tmp_path / "pkgx"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "__main__.py").write_text(
+        "import json, sys\nfrom mpa.provenance import command_of\n"
+        "print(json.dumps(command_of(sys.argv, sys.modules['__main__'].__spec__)))\n"
+    )
+    env = {**os.environ, "PYTHONPATH": f"{tmp_path}{os.pathsep}{REPO}"}
+    out = subprocess.run([sys.executable, "-m", "pkgx", "--seed", "3"], capture_output=True, text=True, env=env)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout) == ["python", "-m", "pkgx", "--seed", "3"]
