@@ -20,6 +20,13 @@ from pathlib import Path
 
 import typer
 
+DROP_WEBGL_NOTICE = """() => {
+  let n = 0;
+  for (const el of document.querySelectorAll(".mantine-Notification-root")) {
+    if (el.textContent.includes("WebGL")) { el.remove(); n += 1; }
+  }
+  return n;
+}"""
 ARGS = [
     "--no-sandbox",
     "--no-first-run",
@@ -54,8 +61,21 @@ def main(
         if record is not None:
             if not (record / "record.json").is_file():
                 import subprocess
+                import sys
 
-                cmd = ["mpa", "sim", "run", "--scene", scene, "--agent", agent, "--seed", str(seed)]
+                cmd = [
+                    sys.executable,
+                    "-m",
+                    "mpa.cli",
+                    "sim",
+                    "run",
+                    "--scene",
+                    scene,
+                    "--agent",
+                    agent,
+                    "--seed",
+                    str(seed),
+                ]
                 subprocess.run([*cmd, "--candidates", "--out", str(record)], check=True)
             app.open_record(record)
             app.timeline.value = frame
@@ -81,13 +101,12 @@ def main(
             page.wait_for_timeout(3000)  # the client reports its camera: the view can follow the ego now
             app.draw()
             page.wait_for_timeout(20000)  # splats sort and upload on SwiftShader
-            close = page.locator("button.mantine-Notification-closeButton")
-            if close.count():  # the SwiftShader notice
-                try:
-                    close.first.click(timeout=3000, no_wait_after=True)
-                except Exception:  # a notice that will not close is only cosmetic
-                    pass
-                page.wait_for_timeout(500)
+            # the browser's notice that WebGL runs in software (SwiftShader) is about this headless
+            # machine, not the viewer: removed (it may appear late, so until it has been gone a while);
+            # any other notice stays in the shot
+            for _ in range(20):
+                removed = page.evaluate(DROP_WEBGL_NOTICE)
+                page.wait_for_timeout(250 if removed else 500)
             if record is not None:  # show the Replay tab's controls (timeline with its end mark)
                 page.get_by_role("tab", name="Replay").click()
                 page.wait_for_timeout(1000)

@@ -30,16 +30,13 @@ class Bar:
     comfortable: bool | None = None  # HUGSIM's comfort checks of the plan (None: unknown)
 
 
-def breakdown_image(bars: list[Bar], size: tuple[int, int] = SIZE) -> np.ndarray:
-    """(H, W, 3) uint8: the bars' terms stacked (positive up, negative down from 0), a black
-    diamond at each total (hollow where the plan fails HUGSIM's comfort checks), the weighted
-    score on the y axis and a legend with units."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
+def breakdown_figure(bars: list[Bar], size: tuple[int, int] = SIZE):
+    """The matplotlib Figure of :func:`breakdown_image` (no pyplot: no shared state). Its layout
+    is constrained: the legend sits below the candidates' labels however many lines they wrap to."""
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(size[0] / 100, size[1] / 100), dpi=100)  # no pyplot: no shared state
-    canvas = FigureCanvasAgg(fig)
-    ax = fig.add_axes((0.13, 0.3, 0.84, 0.66))
+    fig = Figure(figsize=(size[0] / 100, size[1] / 100), dpi=100, layout="constrained")
+    ax = fig.add_subplot()
     x = np.arange(len(bars))
     up, down = np.zeros(len(bars)), np.zeros(len(bars))
     for i, name in enumerate(PRINCIPLE_NAMES):
@@ -66,7 +63,17 @@ def breakdown_image(bars: list[Bar], size: tuple[int, int] = SIZE) -> np.ndarray
     ax.set_xticks(x, [textwrap.fill(b.label, 14, break_long_words=False) for b in bars], fontsize=9)
     ax.set_ylabel("weighted score w * Q", fontsize=9)
     ax.tick_params(axis="y", labelsize=9)
-    ax.legend(fontsize=8, ncol=2, loc="upper center", bbox_to_anchor=(0.45, -0.13), frameon=False)
+    fig.legend(fontsize=8, ncol=2, loc="outside lower center", frameon=False)
+    return fig
+
+
+def breakdown_image(bars: list[Bar], size: tuple[int, int] = SIZE) -> np.ndarray:
+    """(H, W, 3) uint8: the bars' terms stacked (positive up, negative down from 0), a black
+    diamond at each total (hollow where the plan fails HUGSIM's comfort checks), the weighted
+    score on the y axis and a legend with units."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    canvas = FigureCanvasAgg(breakdown_figure(bars, size))
     canvas.draw()
     return np.asarray(canvas.buffer_rgba())[..., :3].copy()
 

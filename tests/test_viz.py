@@ -72,6 +72,31 @@ def test_candidates_are_coloured_by_rank():
     np.testing.assert_array_equal(bar[0, -1], layers.RANK_RAMP[-1])
 
 
+@pytest.mark.parametrize("n_bars", [1, 3, 5])
+def test_the_chart_legend_sits_below_the_longest_labels(n_bars):
+    """Candidate labels wrap to up to three lines ("best = executed = base plan #20"); the legend
+    and the labels never overlap, and everything stays inside the image."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    labels = ["best = executed = base plan #20", "inspected #3", "best #20 (oracle Q)", "previous #7", "base plan #0"]
+    bars = [
+        chart.Bar(label, np.ones(4), np.array([1.0, -0.5, -20.0, -1.0]), -20.5, comfortable=i % 2 == 0)
+        for i, label in enumerate(labels[:n_bars])
+    ]
+    fig = chart.breakdown_figure(bars)
+    FigureCanvasAgg(fig).draw()
+    renderer = fig.canvas.get_renderer()
+    (ax,) = fig.axes
+    ticks = [t.get_window_extent(renderer) for t in ax.get_xticklabels()]
+    one_line = ax.get_yticklabels()[0].get_window_extent(renderer).height
+    assert ticks[0].height > 2.5 * one_line  # the first label wraps to three lines
+    legend = (fig.legends or [ax.get_legend()])[0].get_window_extent(renderer)
+    assert all(legend.y1 <= t.y0 for t in ticks), "the legend overlaps a candidate's label"
+    width, height = fig.canvas.get_width_height()
+    for box in [*ticks, legend]:
+        assert box.x0 >= 0 and box.y0 >= 0 and box.x1 <= width and box.y1 <= height, "drawn outside the image"
+
+
 def test_layer_builders_name_their_nodes(demo):
     srv = FakeServer()
     layers.add_static_scene(srv, demo)
