@@ -63,20 +63,9 @@ def main(
                 import subprocess
                 import sys
 
-                cmd = [
-                    sys.executable,
-                    "-m",
-                    "mpa.cli",
-                    "sim",
-                    "run",
-                    "--scene",
-                    scene,
-                    "--agent",
-                    agent,
-                    "--seed",
-                    str(seed),
-                ]
-                subprocess.run([*cmd, "--candidates", "--out", str(record)], check=True)
+                mpa = [sys.executable, "-m", "mpa.cli"]  # this interpreter's mpa, on PATH or not
+                run = ["sim", "run", "--scene", scene, "--agent", agent, "--seed", str(seed), "--candidates"]
+                subprocess.run([*mpa, *run, "--out", str(record)], check=True)
             app.open_record(record)
             app.timeline.value = frame
             app.show_replay(frame)
