@@ -16,6 +16,7 @@ from mpa.registry import BASE_POLICIES, MPA_PREFIX, ORACLE_PREFIXES
 BASE_HUES = {"ltf": ("#9ecae1", "#08519c"), "vad": ("#fdae6b", "#a63603"), "ad-mlp": ("#a1d99b", "#006d2c")}
 OTHER_HUES = ("#c6dbef", "#2171b5")  # a base without a hue of its own
 BASELINE_GREYS = ("#bdbdbd", "#969696", "#737373", "#525252")
+LEGEND_ROW = 4  # legend entries per row when the legend is one group's
 SPLIT_TITLES = {
     "validation": "validation",
     "in_domain": "in-domain",
@@ -90,9 +91,10 @@ def _patch(style: dict) -> dict:
 
 
 def metric_bars(summary: dict, agents: list[str], path: Path, metric: str = "hdscore", title: str = "") -> Path:
-    """One panel per split: a bar per agent (mean over seeds of the split's scene mean) with
-    the std over seeds, its value on top; a legend grouped into base policies, MPA, baselines
-    and reference. Written atomically as PNG."""
+    """One panel per split, side by side: a horizontal bar per agent (the mean over scenes) with
+    its 95 % interval over scenes (the std over seeds where there is none) and its value at the
+    end, the agents named once on the left; a legend grouped into base policies, MPA, baselines
+    and reference above the panels. Written atomically as PNG."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -108,30 +110,6 @@ def metric_bars(summary: dict, agents: list[str], path: Path, metric: str = "hds
     )
     baselines = [a for a in agents if family(a)[0] == "baseline"]
     styles = {a: agent_style(a, baselines.index(a) if a in baselines else 0) for a in agents}
-    n = max(len(splits), 1)
-    fig, axes = plt.subplots(1, n, figsize=(max(0.42 * len(agents), 3.0) * n + 1.6, 4.2), sharey=True, squeeze=False)
-    label = "HDScore" if metric == "hdscore" else metric.upper()
-    for ax, split in zip(axes[0], splits):
-        x = np.arange(len(agents))
-        for i, a in enumerate(agents):
-            e = summary[a].get(split)
-            if e is None:
-                continue
-            mean = float(e[metric]["mean"])
-            low, high = e[metric].get("ci", (np.nan, np.nan))
-            if not np.isfinite(low):  # no interval over scenes (one scene): the std over seeds
-                low, high = mean - float(e[metric]["std"]), mean + float(e[metric]["std"])
-            yerr = [[max(mean - low, 0.0)], [max(high - mean, 0.0)]]
-            ax.bar(i, mean, 0.8, yerr=yerr, capsize=2, error_kw={"lw": 0.8}, linewidth=0.8, **styles[a])
-            ax.text(i, min(high, 100) + 1.5, f"{mean:.0f}", ha="center", va="bottom", fontsize=7)
-        ax.set_title(SPLIT_TITLES.get(split, split.replace("_", " ")), fontsize=10)
-        ax.set_xticks(x, agents, rotation=60, ha="right", fontsize=7)
-        ax.set_ylim(0, 108)
-        ax.grid(axis="y", alpha=0.3)
-        ax.set_axisbelow(True)
-    with_ci = any(np.isfinite(summary[a][s][metric].get("ci", (np.nan,))[0]) for a in agents for s in summary[a])
-    spread = "95 % CI over scenes" if with_ci else "± std over seeds"
-    axes[0][0].set_ylabel(f"{label} (x100), mean, {spread}", fontsize=9)
     groups = [
         ("base policies", [a for a in agents if family(a)[0] == "base"]),
         ("MPA", [a for a in agents if family(a)[0] == "mpa"]),
@@ -149,12 +127,49 @@ def metric_bars(summary: dict, agents: list[str], path: Path, metric: str = "hds
     blank = Patch(facecolor="none", edgecolor="none", label="")
     handles = [h for c in columns for h in c + [blank] * (rows - len(c))]
     ncol = max(len(columns), 1)
-    if len(columns) == 1:  # one group (an ablation figure): its entries in one row
-        handles, ncol = columns[0], len(columns[0])
-    fig.legend(handles=handles, loc="upper center", ncol=ncol, fontsize=7, frameon=False)
+    if len(columns) == 1:  # one group (a validation figure): its entries in rows of at most four
+        handles, ncol = columns[0], min(len(columns[0]), LEGEND_ROW)
+    n = max(len(splits), 1)
+    # horizontal bars, the agents' names once on the left (read across the splits' panels): a
+    # column of 30 vertical bars per split was 40 inches wide with its names under each panel
+    fig, axes = plt.subplots(
+        1,
+        n,
+        # at least as wide as the legend's columns (about 2.4 inches each)
+        figsize=(max(3.2 * n + 3.6, 2.4 * ncol), 0.24 * len(agents) + 1.9),
+        sharey=True,
+        squeeze=False,
+        layout="constrained",
+    )
+    axes = axes[0]
+    label = "HDScore" if metric == "hdscore" else metric.upper()
+    y = np.arange(len(agents))
+    for ax, split in zip(axes, splits):
+        for i, a in enumerate(agents):
+            e = summary[a].get(split)
+            if e is None:
+                continue
+            mean = float(e[metric]["mean"])
+            low, high = e[metric].get("ci", (np.nan, np.nan))
+            if not np.isfinite(low):  # no interval over scenes (one scene): the std over seeds
+                low, high = mean - float(e[metric]["std"]), mean + float(e[metric]["std"])
+            xerr = [[max(mean - low, 0.0)], [max(high - mean, 0.0)]]
+            ax.barh(i, mean, 0.75, xerr=xerr, capsize=2, error_kw={"lw": 0.8}, linewidth=0.8, **styles[a])
+            ax.text(min(high, 100) + 1.5, i, f"{mean:.0f}", ha="left", va="center", fontsize=7)
+        ax.set_title(SPLIT_TITLES.get(split, split.replace("_", " ")), fontsize=10)
+        ax.set_yticks(y, agents, fontsize=7)
+        ax.set_ylim(len(agents) - 0.5, -0.5)  # the first agent on top
+        ax.set_xlim(0, 112)
+        ax.tick_params(axis="x", labelsize=8)
+        ax.grid(axis="x", alpha=0.3)
+        ax.set_axisbelow(True)
+    with_ci = any(np.isfinite(summary[a][s][metric].get("ci", (np.nan,))[0]) for a in agents for s in summary[a])
+    spread = "95 % CI over scenes" if with_ci else "± std over seeds"
+    for ax in axes:
+        ax.set_xlabel(f"{label} (x100): mean, {spread}", fontsize=8)
+    fig.legend(handles=handles, loc="outside upper center", ncol=ncol, fontsize=7, frameon=False)
     if title:
-        fig.suptitle(title, y=0.02, fontsize=9)
-    fig.tight_layout(rect=(0, 0.03 if title else 0, 1, 0.86))
+        fig.supxlabel(title, fontsize=9)
     with atomic_path(Path(path)) as tmp:
         fig.savefig(tmp, format="png", dpi=110)
     plt.close(fig)
