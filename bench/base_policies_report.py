@@ -119,40 +119,34 @@ def main(
     print(json.dumps({k: results[k] for k in ("open_loop_l2", "latency_ms")}, indent=1))
 
 
-def _plot(series: dict[str, list[float]], path: Path, title: str, xlabel: str, xs=None) -> None:
-    import cv2
+COLORS = {"ad-mlp": "#c83c28", "ltf": "#2878c8", "vad": "#28a03c"}
 
-    w, h, m = 640, 360, 50
-    img = np.full((h, w, 3), 255, np.uint8)
-    colors = {
-        "ad-mlp": (200, 60, 40),
-        "ltf": (40, 120, 200),
-        "vad": (40, 160, 60),
-        "ad-mlp closed": (240, 150, 130),
-        "ltf closed": (140, 180, 240),
-        "vad closed": (140, 210, 150),
-    }
-    vmax = max(max(np.nan_to_num(v)) for v in series.values()) * 1.1 + 1e-9
-    for j, (k, v) in enumerate(series.items()):
-        v = np.asarray(v, float)
+
+def _plot(series: dict[str, list[float]], path: Path, title: str, xlabel: str, xs=None) -> None:
+    """One line per series (``NAME closed``: dashed, the colour of NAME) on labelled axes (metres)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.4, 3.6), dpi=100, layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    for name, values in series.items():
+        v = np.asarray(values, float)
         x = np.arange(len(v)) if xs is None else np.asarray(xs)
-        pts = [
-            (int(m + (w - 2 * m) * (x[i] - x[0]) / max(x[-1] - x[0], 1e-9)), int(h - m - (h - 2 * m) * v[i] / vmax))
-            for i in range(len(v))
-            if np.isfinite(v[i])
-        ]
-        if len(pts) > 1:
-            cv2.polylines(img, [np.array(pts, np.int32)], False, colors.get(k, (0, 0, 0))[::-1], 2, cv2.LINE_AA)
-        cv2.putText(
-            img, k, (m + 100 * j, 25), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colors.get(k, (0, 0, 0))[::-1], 1, cv2.LINE_AA
-        )
-    cv2.rectangle(img, (m, m), (w - m, h - m), (0, 0, 0), 1)
-    cv2.putText(
-        img, f"{title}  (y max {vmax:.1f} m)", (m, h - 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA
-    )
-    cv2.putText(img, xlabel, (w - m - 160, h - 32), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-    ok, buf = cv2.imencode(".png", img)
-    path.write_bytes(buf.tobytes())
+        base = name.removesuffix(" closed")
+        ax.plot(x, v, "--" if name.endswith(" closed") else "-", color=COLORS.get(base, "black"), lw=1.8, label=name)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("L2 [m]")
+    ax.set_ylim(bottom=0)
+    if xs is not None:
+        ax.set_xticks(xs)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, ncol=2, frameon=False)
+    ax.set_title(title, fontsize=10)
+    from mpa.storage.atomic import atomic_path
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
 
 
 def _figures(r: dict) -> None:
@@ -161,7 +155,7 @@ def _figures(r: dict) -> None:
         {n: [v["1s"], v["2s"], v["3s"]] for n, v in r["open_loop_l2"].items()},
         fig / "base_policies_open_loop_l2.png",
         "open-loop L2 at 1/2/3 s (held-out frames)",
-        "horizon 1, 2, 3 s",
+        "horizon [s]",
         xs=[1, 2, 3],
     )
     series = {}
@@ -171,15 +165,15 @@ def _figures(r: dict) -> None:
     _plot(
         series,
         fig / "base_policies_l2_by_horizon.png",
-        "L2 by horizon: open loop vs along own rollouts",
-        "horizon 1, 2, 3 s",
+        "L2 by horizon: open loop (solid) vs along own rollouts (dashed)",
+        "horizon [s]",
         xs=[1, 2, 3],
     )
     _plot(
         {n: v for n, v in r["rollout_l2"].items()},
         fig / "base_policies_closed_loop_l2.png",
         "L2 of the 3 s waypoint vs the expert, along the own rollout",
-        "rollout step (0.25 s)",
+        "rollout step (0.25 s each)",
     )
 
 
