@@ -508,3 +508,30 @@ def test_an_anchored_baseline_is_its_plain_one_with_the_base_if_safe_target(cf_d
     assert forced["states"] == info["states"]  # the same states: the name only sets the default target
     # and the same model: with a zero learning rate both are the base policy
     assert (tmp_path / "a" / "model.safetensors").read_bytes() == (tmp_path / "c" / "model.safetensors").read_bytes()
+
+
+def test_the_loss_curve_plots_every_logged_component_on_a_log_axis(tmp_path):
+    """loss.png, beside every checkpoint: a line per logged component with the history's values
+    over its epochs (a zero clipped at 1e-4 for the log axis), and a real PNG on disk."""
+    import cv2
+
+    from mpa.training import loss_curve_figure, loss_curve_png
+
+    history = [
+        {"epoch": 1, "loss": 2.0, "q_route": 0.5, "q_collision": 1.0},
+        {"epoch": 2, "loss": 1.0, "q_route": 0.25, "q_collision": 0.0},
+        {"epoch": 3, "loss": 0.5, "q_route": 0.125, "q_collision": 0.5},
+    ]
+    fig = loss_curve_figure(history, "value")
+    (ax,) = fig.axes
+    assert ax.get_yscale() == "log" and ax.get_xlabel() == "epoch" and "value" in ax.get_title()
+    lines = {line.get_label(): line for line in ax.get_lines()}
+    assert list(lines) == ["loss", "q_route", "q_collision"]
+    np.testing.assert_array_equal(lines["loss"].get_xdata(), [1, 2, 3])
+    np.testing.assert_allclose(lines["q_route"].get_ydata(), [0.5, 0.25, 0.125])
+    np.testing.assert_allclose(lines["q_collision"].get_ydata(), [1.0, 1e-4, 0.5])
+    loss_curve_png(history, tmp_path / "loss.png", "value")
+    img = cv2.imread(str(tmp_path / "loss.png"))
+    assert img is not None and img.shape[:2] == (300, 520) and img.std() > 10
+    loss_curve_png([], tmp_path / "empty.png", "nothing trained")  # an empty history: axes, no lines
+    assert cv2.imread(str(tmp_path / "empty.png")) is not None

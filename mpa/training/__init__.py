@@ -172,37 +172,34 @@ def fit(
     return history
 
 
-def loss_curve_png(history: list[dict], path: Path, title: str) -> None:
-    """Every logged component per epoch on a log scale, as a PNG."""
-    import cv2
+def loss_curve_figure(history: list[dict], title: str):
+    """The matplotlib Figure of :func:`loss_curve_png` (no pyplot: no shared state): one line per
+    logged component over the epochs, on a log axis (values clipped at 1e-4)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
+    fig = Figure(figsize=(5.2, 3.0), dpi=100, layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    keys = [k for k in history[0] if k != "epoch"] if history else []
+    epochs = [r.get("epoch", i + 1) for i, r in enumerate(history)]
+    for k in keys:
+        values = np.maximum(np.array([r.get(k, np.nan) for r in history], float), 1e-4)
+        ax.plot(epochs, values, lw=1.5, marker="o" if len(history) < 12 else None, ms=3, label=k)
+    ax.set_yscale("log")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("per epoch (log scale)")  # losses, and metrics a training logs (val_l2_3s)
+    ax.grid(alpha=0.3, which="both")
+    if keys:
+        ax.legend(fontsize=7, ncol=3, frameon=False)
+    ax.set_title(f"{title}: training log", fontsize=10)
+    return fig
+
+
+def loss_curve_png(history: list[dict], path: Path, title: str) -> None:
+    """Every logged component per epoch on a log scale, as a PNG (written atomically)."""
     from mpa.storage.atomic import atomic_path
 
-    w, h, m = 520, 300, 40
-    img = np.full((h, w, 3), 255, np.uint8)
-    keys = [k for k in history[0] if k != "epoch"] if history else []
-    colors = [(200, 60, 40), (40, 120, 200), (40, 160, 60), (160, 60, 160), (120, 120, 0), (0, 140, 140)]
-    vals = np.log10(np.maximum(np.array([[r.get(k, np.nan) for k in keys] for r in history], float), 1e-4))
-    font = cv2.FONT_HERSHEY_SIMPLEX
-    if len(vals):
-        vmin = np.nanmin(vals) - 0.05
-        vals = vals - vmin
-        vmax = np.nanmax(vals) * 1.05 + 1e-9
-        for j, k in enumerate(keys):
-            pts = [
-                (int(m + (w - 2 * m) * i / max(len(vals) - 1, 1)), int(h - m - (h - 2 * m) * vals[i, j] / vmax))
-                for i in range(len(vals))
-                if np.isfinite(vals[i, j])
-            ]
-            color = colors[j % len(colors)]
-            if len(pts) > 1:
-                cv2.polylines(img, [np.array(pts, np.int32)], False, color, 2, cv2.LINE_AA)
-            cv2.putText(img, k, (m + 75 * (j % 6), 14 + 12 * (j // 6)), font, 0.4, color, 1, cv2.LINE_AA)
-    cv2.rectangle(img, (m, m), (w - m, h - m), (0, 0, 0), 1)
-    if len(vals):
-        cv2.putText(img, f"{10 ** (vmin + vmax):.3g}", (2, m + 4), font, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
-        cv2.putText(img, f"{10**vmin:.3g}", (2, h - m), font, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(img, f"{title}: loss per epoch (log scale)", (m, h - 10), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-    ok, buf = cv2.imencode(".png", img[..., ::-1])
+    fig = loss_curve_figure(history, title)
     with atomic_path(Path(path)) as tmp:
-        Path(tmp).write_bytes(buf.tobytes())
+        fig.savefig(tmp, format="png")
