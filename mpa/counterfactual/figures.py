@@ -100,7 +100,7 @@ def fan(data_dir: str | Path, scene, out: str | Path, frame: int | None = None, 
 
 
 def statistics(data_dir: str | Path, out: str | Path) -> dict:
-    """Counts per mode, weighted-return histogram and rejections per filter; PNG + dict."""
+    """Counts per mode, the histogram of the summed returns and rejections per filter; PNG + dict."""
     from mpa.counterfactual.generate import load_shards
 
     data_dir = Path(data_dir)
@@ -115,52 +115,10 @@ def statistics(data_dir: str | Path, out: str | Path) -> dict:
     rej_lat = sum(v["rejected_lateral"] for v in m["shards"].values())
     rej_rew = sum(v["rejected_reward"] for v in m["shards"].values())
     collided = int(d["collided"].sum())
-    w, h = 760, 300
-    img = np.full((h, w, 3), 255, np.uint8)
-    cmax = counts.max() or 1
-    for r in range(3):
-        for s in range(7):
-            x0, y0 = 20 + s * 44, 40 + r * 70
-            v = int(200 * (1 - counts[r, s] / cmax)) + 40
-            cv2.rectangle(img, (x0, y0), (x0 + 40, y0 + 60), (v, v, 255), -1)
-            cv2.putText(
-                img, str(counts[r, s]), (x0 + 3, y0 + 35), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 1, cv2.LINE_AA
-            )
-    cv2.putText(
-        img,
-        "count per mode (rows: rotation -5/0/+5 deg; cols: scale 0.1..2.0)",
-        (20, 25),
-        cv2.FONT_HERSHEY_SIMPLEX,
-        0.38,
-        (0, 0, 0),
-        1,
-        cv2.LINE_AA,
-    )
-    hmax = hist.max() or 1
-    for i, c in enumerate(hist):
-        x0 = 360 + i * 15
-        cv2.rectangle(img, (x0, 250 - int(190 * c / hmax)), (x0 + 12, 250), (240, 150, 40), -1)
-    cv2.putText(
-        img,
-        f"weighted T-step return: {edges[0]:.1f} .. {edges[-1]:.1f}",
-        (360, 25),
-        cv2.FONT_HERSHEY_SIMPLEX,
-        0.38,
-        (0, 0, 0),
-        1,
-        cv2.LINE_AA,
-    )
-    cv2.putText(
-        img,
-        f"rejected: lateral {rej_lat}, reward {rej_rew}; kept colliding {collided}; transitions {len(totals)}",
-        (20, 285),
-        cv2.FONT_HERSHEY_SIMPLEX,
-        0.42,
-        (0, 0, 0),
-        1,
-        cv2.LINE_AA,
-    )
-    write_png(Path(out), img)
+    augment = m.get("config", {}).get("augment", {})
+    rotations = augment.get("rotations_deg", [-5.0, 0.0, 5.0])
+    scales = augment.get("scales", [0.1, 0.4, 0.7, 1.0, 1.3, 1.6, 2.0])
+    _statistics_figure(counts, rotations, scales, hist, edges, len(totals), (rej_lat, rej_rew, collided), Path(out))
     return {
         "per_mode": counts.tolist(),
         "return_hist": hist.tolist(),
@@ -170,3 +128,41 @@ def statistics(data_dir: str | Path, out: str | Path) -> dict:
         "collided": collided,
         "transitions": int(len(totals)),
     }
+
+
+def _statistics_figure(counts, rotations, scales, hist, edges, n, rejected, out: Path) -> None:
+    """The PNG of :func:`statistics`: transitions per augmentation (rotation x scale, with their
+    values as ticks; an on-policy dataset's own candidates, labelled apart, are counted in the
+    caption) and the histogram of the summed T-step returns, on labelled axes."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from mpa.storage.atomic import atomic_path
+
+    grid = counts[: len(rotations), : len(scales)]
+    others = int(counts.sum() - grid.sum())  # an agent's own candidates (mpa.counterfactual.onpolicy)
+    fig = Figure(figsize=(9.0, 3.4), dpi=100, layout="constrained")
+    FigureCanvasAgg(fig)
+    left, right = fig.subplots(1, 2)
+    image = left.imshow(grid, cmap="Blues", aspect="auto", vmin=0)
+    for (r, c), v in np.ndenumerate(grid):
+        dark = v > 0.6 * max(grid.max(), 1)
+        left.text(c, r, str(v), ha="center", va="center", fontsize=8, color="white" if dark else "black")
+    left.set_xticks(range(len(scales)), [f"{x:g}" for x in scales], fontsize=8)
+    left.set_yticks(range(len(rotations)), [f"{x:+g}" for x in rotations], fontsize=8)
+    left.set_xlabel("scale of the base plan")
+    left.set_ylabel("rotation [deg]")
+    left.set_title("transitions per augmentation", fontsize=10)
+    fig.colorbar(image, ax=left, shrink=0.8)
+    right.stairs(hist, edges, fill=True, color="#f0962a")
+    right.set_xlabel("sum of the four principles' T-step returns")
+    right.set_ylabel("transitions")
+    right.set_title("returns", fontsize=10)
+    right.grid(alpha=0.3)
+    lateral, reward, collided = rejected
+    caption = f"{n} transitions; rejected: lateral {lateral}, reward {reward}; kept colliding {collided}"
+    if others:
+        caption += f"; {others} of the agent's own candidates (not augmentations)"
+    fig.supxlabel(caption, fontsize=9)
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, format="png")
