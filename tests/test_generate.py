@@ -136,3 +136,26 @@ def test_the_braking_tail_only_adds_doomed_collisions(dataset, tmp_path):
     assert settings(ahead)["tail_counts"] == "obstacles_ahead" and "tail_counts" not in settings(out)
     with pytest.raises(InputError, match="tail-counts"):
         GenerateConfig(tail=12, tail_counts="off_road")
+
+
+def test_statistics_figure_counts_an_agents_own_candidates_apart(tmp_path):
+    """On-policy data labels an agent's candidates (AGENT_MODE, k) beside the base plan's
+    augmentation mode: the heatmap holds the augmentations with their values as ticks, and the
+    caption counts the agent's candidates (they used to fall outside a fixed 3 x 7 grid)."""
+    import cv2
+
+    from mpa.counterfactual.figures import _statistics_figure
+    from mpa.counterfactual.onpolicy import AGENT_MODE, BASE_MODE
+
+    counts = np.zeros((AGENT_MODE + 1, 20), np.int64)
+    counts[AGENT_MODE, :] = 5  # 20 candidates, 5 states
+    counts[BASE_MODE] = 5  # the base plan: the identity augmentation
+    hist, edges = np.histogram(np.linspace(0, 10, 105), bins=24)
+    scales = [0.1, 0.4, 0.7, 1.0, 1.3, 1.6, 2.0]
+    fig = _statistics_figure(counts, [-5.0, 0.0, 5.0], scales, hist, edges, 105, (0, 0, 0), tmp_path / "s.png")
+    heat = fig.axes[0]
+    assert [t.get_text() for t in heat.get_xticklabels()] == ["0.1", "0.4", "0.7", "1", "1.3", "1.6", "2"]
+    assert [t.get_text() for t in heat.get_yticklabels()] == ["-5", "+0", "+5"]
+    assert heat.images[0].get_array().sum() == 5  # the base plan, at (0 deg, scale 1)
+    assert "100 of the agent's own candidates" in fig.get_supxlabel()
+    assert cv2.imread(str(tmp_path / "s.png")) is not None

@@ -130,7 +130,7 @@ def statistics(data_dir: str | Path, out: str | Path) -> dict:
     }
 
 
-def _statistics_figure(counts, rotations, scales, hist, edges, n, rejected, out: Path) -> None:
+def _statistics_figure(counts, rotations, scales, hist, edges, n, rejected, out: Path):
     """The PNG of :func:`statistics`: transitions per augmentation (rotation x scale, with their
     values as ticks; an on-policy dataset's own candidates, labelled apart, are counted in the
     caption) and the histogram of the summed T-step returns, on labelled axes."""
@@ -166,3 +166,4 @@ def _statistics_figure(counts, rotations, scales, hist, edges, n, rejected, out:
     fig.supxlabel(caption, fontsize=9)
     with atomic_path(out) as tmp:
         fig.savefig(tmp, format="png")
+    return fig
