@@ -52,6 +52,31 @@ def test_tile_rasterizer_matches_per_pixel_reference():
         assert fast.alpha.max() > 0.5  # the scene is actually visible
 
 
+def test_saturated_pixels_are_skipped_without_changing_the_image():
+    """Opaque splats in front saturate ragged parts of the tiles (the rasterizer then visits only
+    each tile row's span of unfinished pixels); the splats behind them and beside them must
+    still land exactly as in the per-pixel reference."""
+    rng = np.random.default_rng(7)
+    nf, n_back = 90, 120
+    front = np.column_stack([rng.uniform(4, 6, nf), rng.uniform(-2.5, 2.5, nf), rng.uniform(0.5, 2.5, nf)])
+    back = np.column_stack([rng.uniform(9, 14, n_back), rng.uniform(-6, 6, n_back), rng.uniform(-1, 4, n_back)])
+    means = np.vstack([front, back])
+    scales = np.vstack([rng.uniform(0.1, 0.35, (nf, 3)), rng.uniform(0.05, 0.6, (n_back, 3))])
+    opacity = np.r_[np.full(nf, 1.0), rng.uniform(0.2, 1.0, n_back)]
+    n = nf + n_back
+    cloud = cloud_of(means, scales, rng.uniform(0, 1, (n, 3)), opacity, rng.integers(0, 10, n))
+    cam = camera_from_spec(FRONT, np.zeros(3), 32, 48)
+    fast = SplatRenderer(cloud).render(cam)
+    ref = render_reference(cam, cloud)
+    saturated = ref.alpha > 1 - 1e-3
+    ragged_rows = (saturated.any(1) & ~saturated.all(1)).sum()
+    assert 0.1 < saturated.mean() < 0.9 and ragged_rows > 10  # the case the span skip is for
+    assert np.abs(fast.rgb.astype(int) - ref.rgb.astype(int)).max() <= 1
+    np.testing.assert_allclose(fast.alpha, ref.alpha, atol=1e-5)
+    np.testing.assert_allclose(fast.depth, ref.depth, rtol=1e-4, atol=1e-4)
+    assert (fast.semantic == ref.semantic).mean() > 0.999
+
+
 def test_single_gaussian_lands_at_its_projected_pixel_in_the_right_camera():
     p = np.array([10.0, 10.0, 1.5])  # 45 degrees to the left of the ego at the origin, facing +x
     cloud = cloud_of([p], [[0.2] * 3], [[1.0, 0.0, 0.0]], [0.99], [Semantic.POLE])

@@ -179,7 +179,13 @@ def rasterize(start, packed, packed_sem, n_cam, n_classes, width, height, backgr
     Two exact shortcuts: a pixel where alpha = op * exp(power) cannot reach ALPHA_MIN, and a
     row whose largest power (the peak of the row's parabola in dx) cannot, are skipped without
     computing exp: their test ``power < log(ALPHA_MIN / op) - SLACK`` implies ``alpha <
-    ALPHA_MIN`` with a margin far above rounding, so they are the pixels the full test skips."""
+    ALPHA_MIN`` with a margin far above rounding, so they are the pixels the full test skips.
+
+    A third skips finished pixels: each tile row keeps the span of its pixels that are not done
+    (transmittance still above T_MIN), and a splat visits only that part of its square. Done
+    pixels are skipped by the per-pixel test as well, so the images are the same; on the rig's
+    48 x 84 cameras about two thirds of the pixel visits were to done pixels (the road ahead
+    saturates early, the sky above it never does)."""
     tx = (width + TILE - 1) // TILE
     ty = (height + TILE - 1) // TILE
     tiles = tx * ty
@@ -201,6 +207,9 @@ def rasterize(start, packed, packed_sem, n_cam, n_classes, width, height, backgr
         acc = np.zeros((TILE, TILE, 4))  # r, g, b, depth
         weights = np.zeros((TILE, TILE, n_classes))
         done = np.zeros((TILE, TILE), np.bool_)
+        # per tile row, the first and last column (tile coordinates) not yet done
+        span_lo = np.zeros(TILE, np.int64)
+        span_hi = np.full(TILE, x1 - x0 - 1, np.int64)
         active = (x1 - x0) * (y1 - y0)
         for q in range(start[gt], start[gt + 1]):
             if active == 0:
@@ -211,17 +220,24 @@ def rasterize(start, packed, packed_sem, n_cam, n_classes, width, height, backgr
                 continue
             level = packed[q, 11]  # log(ALPHA_MIN / op) - SLACK
             flat = packed[q, 12]  # cc - cb^2 / ca: the row's peak power is -dy^2 flat / 2
+            # read once per entry: the compiler cannot hoist reads of ``packed`` past the writes
+            # to the tile's accumulators (they might alias)
+            cr, cg, cbl, cd, cls = packed[q, 8], packed[q, 9], packed[q, 10], packed[q, 7], packed_sem[q]
             # pixels whose centre lies within the gaussian's square: |px + 0.5 - u| <= r
             px0 = max(x0, int(math.ceil(u - rg - 0.5)))
             px1 = min(x1 - 1, int(math.floor(u + rg - 0.5)))
             py0 = max(y0, int(math.ceil(v - rg - 0.5)))
             py1 = min(y1 - 1, int(math.floor(v + rg - 0.5)))
             for py in range(py0, py1 + 1):
+                ly = py - y0
+                lo, hi = max(px0, x0 + span_lo[ly]), min(px1, x0 + span_hi[ly])
+                if lo > hi:  # the row's part of the square is done
+                    continue
                 dy = py + 0.5 - v
                 if -0.5 * dy * dy * flat < level:
                     continue
-                for px in range(px0, px1 + 1):
-                    ly, lx = py - y0, px - x0
+                for px in range(lo, hi + 1):
+                    lx = px - x0
                     if done[ly, lx]:
                         continue
                     dx = px + 0.5 - u
@@ -236,14 +252,18 @@ def rasterize(start, packed, packed_sem, n_cam, n_classes, width, height, backgr
                     if test_t < T_MIN:
                         done[ly, lx] = True
                         active -= 1
+                        while span_lo[ly] <= span_hi[ly] and done[ly, span_lo[ly]]:
+                            span_lo[ly] += 1
+                        while span_hi[ly] >= span_lo[ly] and done[ly, span_hi[ly]]:
+                            span_hi[ly] -= 1
                         continue
                     w = alpha * t_now
-                    acc[ly, lx, 0] += packed[q, 8] * w
-                    acc[ly, lx, 1] += packed[q, 9] * w
-                    acc[ly, lx, 2] += packed[q, 10] * w
-                    acc[ly, lx, 3] += packed[q, 7] * w
-                    if packed_sem[q] < n_classes:
-                        weights[ly, lx, packed_sem[q]] += w
+                    acc[ly, lx, 0] += cr * w
+                    acc[ly, lx, 1] += cg * w
+                    acc[ly, lx, 2] += cbl * w
+                    acc[ly, lx, 3] += cd * w
+                    if cls < n_classes:
+                        weights[ly, lx, cls] += w
                     T[ly, lx] = test_t
         for py in range(y0, y1):
             for px in range(x0, x1):
