@@ -147,6 +147,35 @@ def rebuild_studies(results: Path = RESULTS) -> list[Path]:
     return written
 
 
+def study_sections(results: Path, page_folder: Path) -> list[str]:
+    """The results page's part for each study rebuilt under RESULTS/studies/NAME (``rebuild_studies``)."""
+    import os
+
+    from mpa.evaluation.studies import STUDIES, markdown
+    from mpa.storage.jsonfile import read_json
+
+    parts = []
+    for name in STUDIES:
+        folder = results / "studies" / name
+        if not (folder / "study.json").is_file():
+            continue
+        result = read_json(folder / "study.json", "study", kind=dict)
+        figure = Path(os.path.relpath(folder / "study.png", page_folder)).as_posix()
+        parts += [
+            f"## {result['title']}",
+            "",
+            f"From `docs/results/studies/{name}.csv`: `mpa:{result['base']}{result['variant']}` with each point's "
+            "option, every point once per training seed (pooled); intervals over scenes, and each point "
+            "minus the first paired over scenes.",
+            "",
+            markdown(result).rstrip(),
+            "",
+            f"![{result['title']}]({figure})",
+            "",
+        ]
+    return parts
+
+
 # The paper's numbers this comparison can quote (HDScore of VAD and of MPA on VAD, Table 2):
 # {split: (base, MPA)}. Its other cells are not available offline, so they are left out, not guessed.
 PAPER_VAD = {"unseen": (29.3, 61.2), "safety_critical": (16.0, 74.7)}
@@ -333,10 +362,13 @@ def ablation_by_training_seed(rows: list[dict], selection: dict, bases: tuple[st
     return "\n".join(lines)
 
 
-def results_page(results: Path = RESULTS, intro: Path = REPO / "docs" / "results_intro.md") -> Path:
-    """docs/results.md from the committed results alone: the hand-written intro, the comparison
-    with the paper, then the main and ablation tables and their paired differences as rebuilt
-    (``rebuild``), each table saying on how many scenes its rows stand."""
+def results_page(
+    results: Path = RESULTS, intro: Path = REPO / "docs" / "results_intro.md", page: Path = REPO / "docs" / "results.md"
+) -> Path:
+    """docs/results.md (``page``) from the committed results alone: the hand-written intro, the
+    comparison with the paper, the main and ablation tables and their paired differences as
+    rebuilt (``rebuild``), each table saying on how many scenes its rows stand, then every
+    finished study's table and figure."""
     from bench.benchmark_progress import markdown as progress_markdown
     from bench.benchmark_progress import progress
     from mpa.evaluation.committed import read_committed
@@ -383,7 +415,7 @@ def results_page(results: Path = RESULTS, intro: Path = REPO / "docs" / "results
                 parts += [ablation_by_training_seed(rows, selection, tuple(cfg["bases"]), cfg["weights"]).rstrip(), ""]
             if (folder / "differences.md").is_file():
                 parts += [(folder / "differences.md").read_text().rstrip(), ""]
-    page = REPO / "docs" / "results.md"
+    parts += study_sections(results, page.parent)
     write_text(page, "\n".join(parts).rstrip() + "\n")
     return page
 

@@ -9,7 +9,7 @@ from typer.testing import CliRunner
 
 from mpa.cli import app
 from mpa.errors import InputError
-from mpa.evaluation.benchmark import BenchmarkConfig, run_benchmark, table_passes
+from mpa.evaluation.benchmark import BenchmarkConfig, passes, run_benchmark, table_passes
 from mpa.evaluation.presets import ablation_agents, main_agents
 from mpa.scene.catalog import resolve_scene
 
@@ -213,12 +213,16 @@ def test_the_studies_measure_the_runs_method(tmp_path, monkeypatch):
         )
 
 
-def test_every_table_covers_its_scenes_before_the_main_tables_get_more_seeds():
+def test_every_table_and_study_covers_its_scenes_before_the_main_tables_get_more_seeds():
     cfg = BenchmarkConfig(seeds=(0, 1, 2), ablation_seeds=(0,))
+    studies = [("samples", [0]), ("guidance", [0]), ("modes", [0]), ("steps", [0])]
+    assert passes(cfg) == [("main", [0]), ("ablations", [0]), *studies, ("main", [0, 1, 2])]
     assert table_passes(cfg) == [("main", [0]), ("ablations", [0]), ("main", [0, 1, 2])]
-    assert table_passes(BenchmarkConfig(seeds=(0,))) == [("main", [0]), ("ablations", [0])]
+    assert passes(BenchmarkConfig(seeds=(0,))) == [("main", [0]), ("ablations", [0]), *studies]
     assert table_passes(BenchmarkConfig(parts=("ablations",), seeds=(0, 1))) == [("ablations", [0])]
-    assert table_passes(BenchmarkConfig(parts=("main", "steps"), seeds=(0, 1))) == [("main", [0, 1])]
+    one_study = BenchmarkConfig(parts=("main", "steps"), seeds=(0, 1))
+    assert passes(one_study) == [("main", [0]), ("steps", [0]), ("main", [0, 1])]
+    assert passes(BenchmarkConfig(parts=("main",), seeds=(0, 1))) == [("main", [0, 1])]
 
 
 def test_the_progress_of_a_committed_benchmark_counts_its_passes(tmp_path):

@@ -199,6 +199,14 @@ def test_a_study_goes_on_from_its_committed_checkpoints_and_episodes(tmp_path):
     rebuilt = json.loads((committed / "studies" / "steps" / "study.json").read_text())
     assert rebuilt == json.loads((first / "benchmark" / "studies" / "steps" / "study.json").read_text())
     assert (committed / "studies" / "steps" / "study.png").read_bytes()[:4] == b"\x89PNG"
+    # and the results page shows it, its figure linked relative to the page
+    from bench.results_report import results_page
+    from mpa.evaluation.studies import markdown
+
+    (tmp_path / "intro.md").write_text("# Results\n")
+    page = results_page(committed, tmp_path / "intro.md", tmp_path / "page.md").read_text()
+    assert "## Counterfactual rollout steps T (Figure 7)" in page and markdown(rebuilt).rstrip() in page
+    assert "![Counterfactual rollout steps T (Figure 7)](docs_results/studies/steps/study.png)" in page
     import shutil
 
     shutil.rmtree(committed / "run" / "studies" / "steps" / "models" / "value-T2")  # the session stopped first
@@ -268,3 +276,55 @@ def test_the_guidance_study_ranks_with_one_q_model_under_an_ensemble_variant():
     assert [MPAConfig.parse(n).ensemble for n in names] == [1, 1, 1]
     assert MPAConfig.parse(names[2]).guidance == 0.3
     assert agent_for("samples", "ltf", 5, variant) == f"mpa:ltf{variant}+k=5"
+
+
+def test_a_study_reports_intervals_over_scenes_and_differences_paired_over_scenes(tmp_path):
+    """study.json and its table from hand-made episodes (2 points, 4 scenes, 2 training seeds,
+    one episode seed): each point's mean over scenes with the bootstrap interval of the scenes'
+    means, each training seed's mean, and the second point minus the first, scene by scene."""
+    from mpa.evaluation.run import METRICS
+    from mpa.evaluation.studies import finish_study, markdown
+    from mpa.evaluation.tables import bootstrap_interval
+
+    rng = np.random.default_rng(0)
+    score = {(v, s, n): float(rng.uniform(20, 90)) for v in (1, 20) for s in range(4) for n in (0, 1)}
+    rows = [
+        {
+            "agent": agent_for("samples", "ltf", v, "", n),
+            "scene": f"scene{s}",
+            "split": "unseen",
+            "seed": 0,
+            **{m: 50.0 for m in METRICS},
+            "hdscore": score[v, s, n],
+        }
+        for (v, s, n) in score
+    ]
+    spec = {
+        "study": "samples",
+        "title": "Inference samples K",
+        "base": "ltf",
+        "x_label": "samples K",
+        "values": [1, 20],
+        "agents": [agent_for("samples", "ltf", v, "", n) for v in (1, 20) for n in (0, 1)],
+        "variant": "",
+        "training_seeds": [0, 1],
+        "seeds": [0],
+        "scenes": [f"scene{s}" for s in range(4)],
+    }
+    result = finish_study(tmp_path / "samples", spec, rows)
+    d = result["splits"]["unseen"]["hdscore"]
+    for i, v in enumerate((1, 20)):
+        by_scene = [(score[v, s, 0] + score[v, s, 1]) / 2 for s in range(4)]
+        assert d["mean"][i] == pytest.approx(np.mean(by_scene))
+        assert (d["low"][i], d["high"][i]) == pytest.approx(bootstrap_interval(by_scene))
+        assert d["low"][i] < d["mean"][i] < d["high"][i]
+        assert d["per_training_seed"][i] == pytest.approx([np.mean([score[v, s, n] for s in range(4)]) for n in (0, 1)])
+    diffs = [(score[20, s, 0] + score[20, s, 1] - score[1, s, 0] - score[1, s, 1]) / 2 for s in range(4)]
+    assert d["vs_first"][1]["mean"] == pytest.approx(np.mean(diffs))
+    assert (d["vs_first"][1]["low"], d["vs_first"][1]["high"]) == pytest.approx(bootstrap_interval(diffs))
+    assert d["vs_first"][0]["mean"] == 0.0
+    text = markdown(result)
+    assert f"{d['mean'][1]:.1f} [{d['low'][1]:.1f}, {d['high'][1]:.1f}]" in text
+    assert f"{d['vs_first'][1]['mean']:+.1f} [" in text and "per training seed" in text
+    assert json.loads((tmp_path / "samples" / "study.json").read_text())["splits"] == result["splits"]
+    assert (tmp_path / "samples" / "study.png").read_bytes()[:4] == b"\x89PNG"

@@ -150,16 +150,26 @@ def with_training_seeds(agents: list[str], seeds: tuple[int, ...], bases=BASES) 
     return list(dict.fromkeys(out))
 
 
-def table_passes(cfg: BenchmarkConfig) -> list[tuple[str, list[int]]]:
-    """The table parts' evaluations in the order they run, (part, seeds) each: the main tables
-    with their first seed, the ablations, then the main tables' other seeds. A run that spans
-    many sessions thus has every table over all its scenes before it spends its time on more
-    seeds (the intervals are over scenes; the seeds only sharpen each scene's mean)."""
+STUDY_ORDER = ("samples", "guidance", "modes", "steps")  # the evaluation-only studies first
+
+
+def passes(cfg: BenchmarkConfig) -> list[tuple[str, list[int]]]:
+    """The benchmark's evaluations in the order they run, (part, seeds) each: the main tables
+    with their first seed, the ablations, the studies, then the main tables' other seeds. A run
+    that spans many sessions thus has every table and every study over all its scenes before
+    it spends its time on more seeds (the intervals are over scenes; the seeds only sharpen
+    each scene's mean)."""
     main = [("main", list(cfg.seeds))] if "main" in cfg.parts else []
     ablations = [("ablations", list(cfg.ablation_seeds))] if "ablations" in cfg.parts else []
-    if main and ablations and len(cfg.seeds) > 1:
-        return [("main", list(cfg.seeds[:1])), *ablations, *main]
-    return main + ablations
+    studies = [(name, list(cfg.study_seeds)) for name in STUDY_ORDER if name in cfg.parts]
+    if main and len(cfg.seeds) > 1 and (ablations or studies):
+        return [("main", list(cfg.seeds[:1])), *ablations, *studies, *main]
+    return main + ablations + studies
+
+
+def table_passes(cfg: BenchmarkConfig) -> list[tuple[str, list[int]]]:
+    """The passes of the table parts (main, ablations), in the order they run (:func:`passes`)."""
+    return [(part, seeds) for part, seeds in passes(cfg) if part in TABLE_PARTS]
 
 
 def _committed(cfg: BenchmarkConfig, part: str) -> Path | None:
@@ -173,71 +183,21 @@ def run_benchmark(
 ) -> str:
     """Runs the chosen parts over ``scenes`` ((id, path, split) of in_domain / unseen /
     safety_critical) and writes OUT/report.md; returns its text."""
-    from mpa.evaluation.presets import PRESETS
-    from mpa.evaluation.run import evaluate
-    from mpa.evaluation.studies import StudyConfig, quick_training, run_study
-    from mpa.evaluation.tables import write_tables
     from mpa.storage.atomic import write_text
     from mpa.storage.outputs import claim_output
 
     out = claim_output(Path(out), "mpa benchmark", legacy=("report.md", "main", "ablations", "studies"))
     say = say or (lambda _msg: None)
     tables: dict[str, str] = {}
-    for part, seeds in table_passes(cfg):
-        agents = part_agents(part, cfg)
-        chosen = part_scenes(part, scenes, cfg)
-        if not chosen:
-            splits = PRESETS[part]["splits"]
-            raise InputError(f"benchmark part {part!r}: no scenes of the splits {', '.join(splits)}")
-        label = f"{part}: {len(agents)} agents x {len(chosen)} scenes x {len(seeds)} seeds"
-        say(label)
-        rows = evaluate(
-            agents,
-            chosen,
-            seeds,
-            out / part,
-            cfg.workers,
-            cfg.ray_address,
-            cfg.max_steps,
-            progress,
-            models=tuple(cfg.models),
-            batch=cfg.batch,
-            committed=_committed(cfg, part),
-            say=lambda msg, label=label: say(f"{label}; {msg}"),  # the phase keeps its name
-            count=count,
-        )
-        write_tables(out / part, rows, agents)
-        tables[part] = _table_section(out / part, part)
-    sections = [tables[p] for p in TABLE_PARTS if p in tables]
+    studies: dict[str, str] = {}
     study_scenes = _split_scenes(scenes, ("unseen", "safety_critical"), cfg.study_limit)
-    for name in ("samples", "guidance", "modes", "steps"):
-        if name not in cfg.parts:
-            continue
-        if not study_scenes:
-            raise InputError("the studies need unseen or safety_critical scenes")
-        say(f"study {name}")
-        scfg = StudyConfig(
-            base=cfg.study_base,
-            seed=cfg.seed,
-            quick=cfg.quick,
-            train_scenes=cfg.train_scenes,
-            scene_dirs=cfg.train_scene_dirs,
-            workers=cfg.workers,
-            variant=cfg.selection,
-            models=tuple(cfg.models),
-            weights=cfg.weights,
-            tail=cfg.tail,
-            tail_counts=cfg.tail_counts,
-            training_seeds=cfg.study_training_seeds,
-            data=cfg.study_data if name == "modes" else (),
-            committed=cfg.committed,
-        )
-        if cfg.quick:
-            scfg = quick_training(scfg)
-        result = run_study(
-            name, out / "studies" / name, scfg, study_scenes, list(cfg.study_seeds), cfg.max_steps, progress, say, count
-        )
-        sections.append(_study_section(result, f"studies/{name}/study.png"))
+    for part, seeds in passes(cfg):
+        if part in TABLE_PARTS:
+            tables[part] = _run_table(out, part, seeds, scenes, cfg, progress, say, count)
+        else:
+            studies[part] = _run_study(out, part, study_scenes, cfg, progress, say, count)
+    sections = [tables[p] for p in TABLE_PARTS if p in tables]
+    sections += [studies[name] for name in STUDY_ORDER if name in studies]
     head = [
         "# MPA benchmark report",
         "",
@@ -249,6 +209,69 @@ def run_benchmark(
     text = "\n".join(head + sections)
     write_text(out / "report.md", text)
     return text
+
+
+def _run_table(out: Path, part: str, seeds: list[int], scenes, cfg: BenchmarkConfig, progress, say, count) -> str:
+    """One pass of a table part: its agents on its scenes with ``seeds``; returns its report section."""
+    from mpa.evaluation.presets import PRESETS
+    from mpa.evaluation.run import evaluate
+    from mpa.evaluation.tables import write_tables
+
+    agents = part_agents(part, cfg)
+    chosen = part_scenes(part, scenes, cfg)
+    if not chosen:
+        splits = PRESETS[part]["splits"]
+        raise InputError(f"benchmark part {part!r}: no scenes of the splits {', '.join(splits)}")
+    label = f"{part}: {len(agents)} agents x {len(chosen)} scenes x {len(seeds)} seeds"
+    say(label)
+    rows = evaluate(
+        agents,
+        chosen,
+        seeds,
+        out / part,
+        cfg.workers,
+        cfg.ray_address,
+        cfg.max_steps,
+        progress,
+        models=tuple(cfg.models),
+        batch=cfg.batch,
+        committed=_committed(cfg, part),
+        say=lambda msg, label=label: say(f"{label}; {msg}"),  # the phase keeps its name
+        count=count,
+    )
+    write_tables(out / part, rows, agents)
+    return _table_section(out / part, part)
+
+
+def _run_study(out: Path, name: str, study_scenes, cfg: BenchmarkConfig, progress, say, count) -> str:
+    """One study, its points the run's method (its variant, checkpoints and training); returns its section."""
+    from mpa.evaluation.studies import StudyConfig, quick_training, run_study
+
+    if not study_scenes:
+        raise InputError("the studies need unseen or safety_critical scenes")
+    say(f"study {name}")
+    scfg = StudyConfig(
+        base=cfg.study_base,
+        seed=cfg.seed,
+        quick=cfg.quick,
+        train_scenes=cfg.train_scenes,
+        scene_dirs=cfg.train_scene_dirs,
+        workers=cfg.workers,
+        variant=cfg.selection,
+        models=tuple(cfg.models),
+        weights=cfg.weights,
+        tail=cfg.tail,
+        tail_counts=cfg.tail_counts,
+        training_seeds=cfg.study_training_seeds,
+        data=cfg.study_data if name == "modes" else (),
+        committed=cfg.committed,
+    )
+    if cfg.quick:
+        scfg = quick_training(scfg)
+    result = run_study(
+        name, out / "studies" / name, scfg, study_scenes, list(cfg.study_seeds), cfg.max_steps, progress, say, count
+    )
+    return _study_section(result, f"studies/{name}/study.png")
 
 
 TITLES = {"main": "Main tables (Tables 1 and 2)", "ablations": "Ablations (Table 3 and appendix)"}

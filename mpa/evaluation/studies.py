@@ -8,7 +8,8 @@ need (data and checkpoints under ``STUDY/models``), evaluates one MPA agent per 
       models/adapter-BASE-T{T}, value-T{T}, adapter-BASE-N{N}   (-eN: training seed N)
       eval/                       an ordinary results folder (tables, summary.json, episodes)
       settings.json               what the data and checkpoints depend on (a resumed study must match)
-      study.json, study.png       HDScore (and RC / NC) per point and split, mean and std over seeds
+      study.json, study.png       HDScore (and RC / NC) per point and split: mean and 95 % CI over
+                                  scenes, each training seed's mean, the point minus the first (paired)
 
 Inside ``mpa benchmark`` and ``mpa reproduce`` a study measures the run's method: every point's
 agent is the validated variant (``variant``) with the run's checkpoints (``models``), the steps
@@ -286,16 +287,33 @@ def prepare(study: str, root: Path, cfg: StudyConfig, progress: Callable[[str], 
     return (models, *cfg.models)
 
 
-def collect(study: str, base: str, values: tuple, summary: dict, variant: str = "") -> dict:
-    """{split: {metric: {"mean": [...], "std": [...]}}} over the points, from an eval summary
-    (whose rows pool a point's training seeds)."""
+def collect(study: str, base: str, values: tuple, summary: dict, variant: str = "", rows=None) -> dict:
+    """{split: {metric: {"mean", "low", "high", "per_training_seed"[, "vs_first"]}}}, each a list
+    over the points, from an eval summary (whose rows pool a point's training seeds): the mean
+    over scenes and its 95 % bootstrap interval over scenes, each training seed's mean, and with
+    the episodes (``rows``) the point minus the first point, paired over scenes ({"mean",
+    "low", "high"} each). A study of one episode seed has no spread over seeds to show: the
+    scenes are what a new draw would change."""
+    from mpa.evaluation.tables import paired_difference
+
+    def finite(x):  # study.json stays JSON: an interval of one scene is null, not NaN
+        return float(x) if np.isfinite(x) else None
+
+    agents = [agent_for(study, base, v, variant) for v in values]
     out: dict = {}
-    for v in values:
-        for split, e in summary.get(agent_for(study, base, v, variant), {}).items():
+    for agent in agents:
+        for split, e in summary.get(agent, {}).items():
             for m in ("hdscore", "rc", "nc"):
-                d = out.setdefault(split, {}).setdefault(m, {"mean": [], "std": []})
+                fields = {"mean": [], "low": [], "high": [], "per_training_seed": []}
+                d = out.setdefault(split, {}).setdefault(m, fields)
+                low, high = e[m].get("ci", (float("nan"), float("nan")))
                 d["mean"].append(e[m]["mean"])
-                d["std"].append(e[m]["std"])
+                d["low"].append(finite(low))
+                d["high"].append(finite(high))
+                d["per_training_seed"].append(e[m].get("per_training_seed", [e[m]["mean"]]))
+                if rows is not None:
+                    diff = paired_difference(rows, agent, agents[0], split, m)
+                    d.setdefault("vs_first", []).append({k: finite(diff[k]) for k in ("mean", "low", "high")})
     return out
 
 
@@ -317,7 +335,10 @@ def plot(study: Study, values: tuple, table: dict, base: str, path: Path) -> Non
             if len(d["mean"]) != len(values):
                 continue
             label = m.upper() if m != "hdscore" else "HDScore"
-            ax.errorbar(xs, d["mean"], yerr=d["std"], fmt=style, capsize=3, label=label)
+            mean = np.asarray(d["mean"], float)
+            low, high = (np.array([np.nan if x is None else x for x in d[k]], float) for k in ("low", "high"))
+            spread = np.abs(np.stack([mean - low, high - mean]))
+            ax.errorbar(xs, mean, yerr=np.nan_to_num(spread), fmt=style, capsize=3, label=label)
         ax.set_title(f"mpa:{base}, {split.replace('_', ' ')}")
         ax.set_xlabel(study.x_label)
         ax.set_xticks(xs)
@@ -328,7 +349,7 @@ def plot(study: Study, values: tuple, table: dict, base: str, path: Path) -> Non
             ax.set_xticklabels([str(v) for v in values])
         ax.set_ylim(0, 100)
         ax.grid(alpha=0.3)
-    axes[0][0].set_ylabel("score (x100), mean ± std over seeds")
+    axes[0][0].set_ylabel("score (x100): mean, 95 % CI over scenes")
     axes[0][0].legend(fontsize=8)
     fig.suptitle(study.title)
     fig.tight_layout()
@@ -404,7 +425,7 @@ def finish_study(root: Path, spec: dict, rows: list[dict]) -> dict:
 
     summary = write_tables(root / "eval", rows, spec["agents"])
     values = tuple(spec["values"])
-    table = collect(spec["study"], spec["base"], values, summary, spec["variant"])
+    table = collect(spec["study"], spec["base"], values, summary, spec["variant"], rows)
     result = {**spec, "splits": table}
     write_text(root / "study.json", json.dumps(result, indent=1))
     plot(STUDIES[spec["study"]], values, table, spec["base"], root / "study.png")
@@ -412,13 +433,33 @@ def finish_study(root: Path, spec: dict, rows: list[dict]) -> dict:
 
 
 def markdown(result: dict) -> str:
-    """One table per split: the points as columns, HDScore mean ± std."""
+    """One table per split, the points as columns: HDScore (mean over scenes [95 % interval over
+    scenes]), each training seed's mean, and the point minus the first point, paired over scenes."""
+
+    def interval(mean, low, high, sign=""):
+        if mean is None:
+            return "-"
+        text = f"{mean:{sign}.1f}"
+        return text if low is None or high is None else f"{text} [{low:{sign}.1f}, {high:{sign}.1f}]"
+
     lines = []
+    seeds, trained = len(result["seeds"]), len(result.get("training_seeds", [0]))
     for split, t in sorted(result["splits"].items()):
-        lines += [f"**{split.replace('_', ' ')}** (HDScore, {len(result['seeds'])} seeds)", ""]
+        d = t["hdscore"]
+        scenes = f"{len(result['scenes'])} scenes of the study" if "scenes" in result else "the study's scenes"
+        lines += [
+            f"**{split.replace('_', ' ')}** (HDScore; {scenes}, {seeds} episode seed(s), {trained} training seed(s))",
+            "",
+        ]
         lines.append(f"| {result['x_label']} | " + " | ".join(str(v) for v in result["values"]) + " |")
         lines.append("|---" * (len(result["values"]) + 1) + "|")
-        d = t["hdscore"]
-        lines.append("| HDScore | " + " | ".join(f"{m:.1f} ± {s:.1f}" for m, s in zip(d["mean"], d["std"])) + " |")
+        cells = [interval(m, lo, hi) for m, lo, hi in zip(d["mean"], d["low"], d["high"])]
+        lines.append("| HDScore [95 % CI] | " + " | ".join(cells) + " |")
+        if trained > 1:
+            cells = [" / ".join(f"{x:.1f}" for x in per) for per in d["per_training_seed"]]
+            lines.append("| per training seed | " + " | ".join(cells) + " |")
+        if "vs_first" in d:
+            cells = ["-"] + [interval(x["mean"], x["low"], x["high"], "+") for x in d["vs_first"][1:]]
+            lines.append(f"| minus {result['values'][0]}, paired | " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines)
