@@ -353,3 +353,32 @@ def test_the_fallback_choice_counts_the_steps_that_drive_the_stop():
     speeds = stop_speeds(np.array([20, 3, 20, 20, 0]), np.array([5.0, 4.0, 1.0, 0.5, 0.2]), 20)
     np.testing.assert_array_equal(speeds, [5.0, 1.0, 0.5])
     assert stop_speeds(np.array([1, 2]), np.array([1.0, 2.0]), 20).size == 0
+
+
+def test_scene_kind_breakdown_pairs_scenes_within_each_town_and_kind():
+    """Hand-made episodes: the agent loses 30 on the two cut-in scenes and gains 10 elsewhere;
+    each group's difference is the mean of its scenes' differences (training seeds pooled), and
+    the collision shares count that group's episodes."""
+    from bench.scene_kind_breakdown import breakdown, kind_of
+
+    scenes = ["A_straight_sc_cut_in_1", "B_straight_sc_cut_in_2", "A_curve_sc_sudden_brake_3", "B_merge_sc_brake_4"]
+    rows = []
+
+    def episode(agent, scene, score, term):
+        return {"agent": agent, "scene": scene, "split": "safety_critical", "hdscore": score, "termination": term}
+
+    for s in scenes:
+        cut = kind_of(s) == "cut_in"
+        rows.append(episode("ltf", s, 50.0, "route_complete"))
+        for train_seed, delta in ((0, -25.0), (1, -35.0)) if cut else ((0, 10.0), (1, 10.0)):
+            agent = "mpa:ltf+paper" + (f"+train_seed={train_seed}" if train_seed else "")
+            rows.append(episode(agent, s, 50.0 + delta, "collision_agent" if cut else "route_complete"))
+    table = breakdown(rows, "mpa:ltf+paper", "ltf", "safety_critical")
+    assert kind_of("A_curve_0013") == "nominal"
+    assert table["cut_in"]["difference"]["mean"] == pytest.approx(-30.0)
+    assert table["all but cut_in"]["difference"]["mean"] == pytest.approx(10.0)
+    assert table["all"]["difference"]["mean"] == pytest.approx(-10.0)
+    town_a = table["town A"]["difference"]
+    assert town_a["scenes"] == 2 and town_a["mean"] == pytest.approx(-10.0)
+    assert table["cut_in"]["collisions"] == {"mpa:ltf+paper": 1.0, "ltf": 0.0}
+    assert table["all"]["collisions"]["mpa:ltf+paper"] == pytest.approx(0.5)
