@@ -18,7 +18,8 @@ import pytest
 from typer.testing import CliRunner
 
 from mpa.cli import app
-from mpa.counterfactual.generate import SHARDS, GenerateConfig, generate, load_shards
+from mpa.counterfactual.generate import GenerateConfig, generate
+from mpa.counterfactual.shards import SHARDS, load_shards
 from mpa.errors import FormatError, InputError
 from mpa.policies.dataset import build_dataset, load_dataset
 from mpa.registry import make_agent
@@ -330,7 +331,7 @@ def test_a_traversal_scene_id_never_addresses_a_path_outside_out(tmp_path):
     assert code == 2 and "not a safe name" in out and "scene.json" in out, out
     assert (victim / "keep.txt").read_text() == "mine" and not out_dir.exists()
     with pytest.raises(InputError, match="safe name"):
-        from mpa.counterfactual.generate import shard_path
+        from mpa.counterfactual.shards import shard_path
 
         shard_path(tmp_path, "../x")
 

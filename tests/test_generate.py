@@ -4,7 +4,8 @@ import shutil
 import numpy as np
 import pytest
 
-from mpa.counterfactual.generate import SHARDS, GenerateConfig, generate, load_shards
+from mpa.counterfactual.generate import GenerateConfig, generate
+from mpa.counterfactual.shards import SHARDS, load_shards
 from mpa.errors import FormatError, InputError
 from mpa.registry import make_agent
 from mpa.scene.catalog import resolve_scene
@@ -81,7 +82,7 @@ def test_fans_and_statistics(dataset, tmp_path):
 def test_torch_dataset_and_ego_history(dataset):
     import torch
 
-    from mpa.counterfactual.generate import TransitionDataset
+    from mpa.counterfactual.shards import TransitionDataset
     from mpa.policies import features as F
 
     full = TransitionDataset(dataset)

@@ -174,7 +174,7 @@ def test_stored_base_plans_come_from_each_beams_own_state_and_history(cf_data):
     """The base plan stored with every transition is what the base policy plans from the
     stored state's cameras and ego features (up to the 0.05 m augmentation noise): the
     parent-index -> stored-state mapping and the per-beam pose history are consistent."""
-    from mpa.counterfactual.generate import load_shards
+    from mpa.counterfactual.shards import load_shards
     from mpa.policies.agent import PolicyAgent
 
     d = load_shards(cf_data)

@@ -12,9 +12,10 @@ import sys
 import numpy as np
 import pytest
 
-from mpa.counterfactual.generate import GenerateConfig, _jsonable, generate, load_shards
+from mpa.counterfactual.generate import GenerateConfig, _jsonable, generate
 from mpa.counterfactual.onpolicy import AGENT_MODE, BASE_MODE, candidates_with_base
 from mpa.counterfactual.oracle import oracle_q
+from mpa.counterfactual.shards import load_shards
 from mpa.episodes.runner import run_episode
 from mpa.errors import InputError
 from mpa.registry import make_agent

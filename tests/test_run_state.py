@@ -12,7 +12,8 @@ from dataclasses import asdict, replace
 
 import pytest
 
-from mpa.counterfactual.generate import GenerateConfig, content_fingerprint, generate, shard_digest
+from mpa.counterfactual.generate import GenerateConfig, generate
+from mpa.counterfactual.shards import content_fingerprint, shard_digest
 from mpa.errors import FormatError, InputError
 from mpa.evaluation.committed import finished_rows, read_committed
 from mpa.evaluation.reproduce import frozen_difference, quick_config, reproduce

@@ -113,7 +113,7 @@ def test_steps_study_generates_data_per_horizon(tmp_path):
         manifest = json.loads((tmp_path / "s" / "data" / f"T{t}" / "manifest.json").read_text())
         assert manifest["config"]["horizon"] == t
         assert (manifest["config"]["tail"], manifest["config"]["tail_counts"]) == (4, "obstacles_ahead")
-        from mpa.counterfactual.generate import load_shards
+        from mpa.counterfactual.shards import load_shards
 
         data = load_shards(tmp_path / "s" / "data" / f"T{t}")
         assert data["rewards"].shape[1] == t and data["depth"].max() == 0  # T varies, the tree's depth not

@@ -111,7 +111,7 @@ def counterfactual_stats(
 ) -> None:
     """Dataset statistics and counterfactual fans as PNGs."""
     from mpa.counterfactual.figures import fan, scene_for_shard, statistics
-    from mpa.counterfactual.generate import load_manifest
+    from mpa.counterfactual.shards import load_manifest
     from mpa.errors import InputError
 
     try:

@@ -8,7 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mpa.counterfactual.generate import load_manifest, read_shard
+from mpa.counterfactual.shards import load_manifest, read_shard
 from mpa.errors import InputError, MPAError
 from mpa.geometry import box_corners, ego_to_world
 from mpa.render.canvas import canvas, write_png
@@ -101,7 +101,7 @@ def fan(data_dir: str | Path, scene, out: str | Path, frame: int | None = None, 
 
 def statistics(data_dir: str | Path, out: str | Path) -> dict:
     """Counts per mode, the histogram of the summed returns and rejections per filter; PNG + dict."""
-    from mpa.counterfactual.generate import load_shards
+    from mpa.counterfactual.shards import load_shards
 
     data_dir = Path(data_dir)
     m = load_manifest(data_dir)

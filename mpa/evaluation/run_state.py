@@ -245,7 +245,7 @@ def _restore_states(src: Path, dst: Path, say: Callable[[str], None]) -> list[st
 def _save_fingerprints(src: Path, dst: Path, say: Callable[[str], None]) -> list[str]:
     """DST/FOLDER.json: the content fingerprint of every finished dataset SRC/FOLDER that DST
     lacks (the first one stays: the data earlier models trained on); returns the folders."""
-    from mpa.counterfactual.generate import content_fingerprint
+    from mpa.counterfactual.shards import content_fingerprint
     from mpa.storage.atomic import write_text
     from mpa.storage.jsonfile import read_json
 
@@ -330,7 +330,7 @@ def check_regenerated(
     one the committed models trained on (in ``fingerprints``, default COMMITTED/run/data):
     True (the same data), False (different: said and recorded in OUT/regenerated.json), None
     (nothing committed to compare with)."""
-    from mpa.counterfactual.generate import content_fingerprint
+    from mpa.counterfactual.shards import content_fingerprint
     from mpa.storage.atomic import write_text
     from mpa.storage.jsonfile import read_json
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mpa.counterfactual.generate import load_shards
+from mpa.counterfactual.shards import load_shards
 from mpa.errors import InputError
 from mpa.sim.rewards import Principle
 
@@ -37,7 +37,7 @@ def without_braking_check(data: dict[str, np.ndarray], dirs: list[Path]) -> dict
     of the stored ones, i.e. without the braking check's colliding step at T
     (``mpa.counterfactual.returns``). Every stored return must be that plus at most the check's
     mark on the collision principle; anything else means the data are not what this assumes."""
-    from mpa.counterfactual.generate import load_manifest
+    from mpa.counterfactual.shards import load_manifest
 
     gammas = {float(load_manifest(d)["config"]["gamma"]) for d in dirs}
     if len(gammas) != 1:
