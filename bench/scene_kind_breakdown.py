@@ -25,7 +25,8 @@ def kind_of(scene: str) -> str:
 
 def breakdown(rows: list[dict], agent: str, reference: str, split: str, seed: int = 0) -> dict:
     """{group: {"difference": {mean, low, high, scenes}, "collisions": {agent: share}}} for the
-    groups "all", "town A", "town B", each kind of scene and "all but KIND" for each kind."""
+    groups "all", "town A", "town B", each kind of scene and "all but KIND" for each kind (a
+    group without scenes is left out)."""
     from mpa.evaluation.tables import bootstrap_interval, row_name, scene_means
 
     rows = [r for r in rows if r["split"] == split and row_name(r["agent"]) in (agent, reference)]
@@ -45,6 +46,8 @@ def breakdown(rows: list[dict], agent: str, reference: str, split: str, seed: in
     out = {}
     for name, keep in groups.items():
         chosen = [s for s in scenes if keep(s)]
+        if not chosen:  # e.g. town B on the validation split
+            continue
         diffs = [scores[agent][s] - scores[reference][s] for s in chosen]
         low, high = bootstrap_interval(diffs, seed)
         share = {
@@ -66,14 +69,17 @@ def main(
     agent: str = typer.Option(..., help="the agent (its training seeds pooled)"),
     reference: str = typer.Option(..., help="the agent it is compared with, scene by scene"),
     split: str = typer.Option("safety_critical"),
-    results: Path = typer.Option(Path("docs/results/main.csv"), help="committed per-episode results"),
+    results: list[Path] = typer.Option(
+        [Path("docs/results/main.csv")], help="committed per-episode results (repeat the flag for several)"
+    ),
     seed: int = typer.Option(0, help="the bootstrap's seed"),
     out: Path = typer.Option(Path("bench/results_scene_kind_breakdown.json")),
 ) -> None:
     from mpa.evaluation.committed import read_committed
     from mpa.storage.atomic import write_text
 
-    table = breakdown(read_committed(results), agent, reference, split, seed)
+    rows = [r for path in results for r in read_committed(path)]
+    table = breakdown(rows, agent, reference, split, seed)
     for name, g in table.items():
         d = g["difference"]
         crashes = ", ".join(f"{a} {100 * v:.0f} %" for a, v in g["collisions"].items())

@@ -382,3 +382,5 @@ def test_scene_kind_breakdown_pairs_scenes_within_each_town_and_kind():
     assert town_a["scenes"] == 2 and town_a["mean"] == pytest.approx(-10.0)
     assert table["cut_in"]["collisions"] == {"mpa:ltf+paper": 1.0, "ltf": 0.0}
     assert table["all"]["collisions"]["mpa:ltf+paper"] == pytest.approx(0.5)
+    only_a = breakdown([r for r in rows if r["scene"].startswith("A_")], "mpa:ltf+paper", "ltf", "safety_critical")
+    assert "town B" not in only_a and only_a["town A"]["difference"]["mean"] == pytest.approx(-10.0)

@@ -268,6 +268,28 @@ def test_train_seed_picks_the_checkpoints_of_that_seed():
             MPAConfig.parse(bad)
 
 
+def test_a_second_q_family_joins_the_ensemble_member_by_member():
+    both = MPAConfig.parse("mpa:ltf+ensemble=3+pessimism=1+value=value-final+value2=value-bev-final")
+    assert both.members == 6
+    assert both.value_folders == [
+        "value-final",
+        "value-final-e1",
+        "value-final-e2",
+        "value-bev-final",
+        "value-bev-final-e1",
+        "value-bev-final-e2",
+    ]
+    pair = MPAConfig.parse("mpa:vad+paper+value=value-final+value2=value-bev-final+pessimism=1+train_seed=2")
+    assert (pair.members, pair.value_folders) == (2, ["value-final-e2", "value-bev-final-e2"])  # a pessimistic pair
+    for bad, why in (
+        ("mpa:ltf+value2=value-bev-final+guide=1", "guidance"),
+        ("mpa:ltf+value2=value-bev-final+no-q", "not with no-q"),
+        ("mpa:ltf+value2=../x", "unknown MPA option"),
+    ):
+        with pytest.raises(InputError, match=why):
+            MPAConfig.parse(bad)
+
+
 def test_a_missing_training_seed_is_a_clear_error(tmp_path):
     from mpa.method.agent import MPAAgent
 

@@ -19,6 +19,8 @@ members' weighted totals), ``comfort`` (rank only the candidates that pass HUGSI
 checks, computed exactly from each plan (``mpa.metrics.hugsim.plan_comfort``), when any does;
 nothing is learned), ``fallback`` (the braking check's fallback, a stop on the route as hard as
 the vehicle can, ranked beside the samples: ``mpa.counterfactual.returns.braking_plans``),
+``value2=NAME`` (a second family of Q models read with ``VALUE``'s as one ensemble: NAME,
+NAME-e1, ... as many as ``VALUE``'s members, e.g. Q models with another scene encoder),
 ``paper`` (the paper's configuration: all four principles with the caller's
 weights unscaled, plain argmax over K = 20 adapter samples, no base-plan fallback; later
 options still apply, e.g. ``paper+k=40``).
@@ -92,6 +94,8 @@ class MPAConfig:
     scheduler: str | None = None
     guidance: float = 0.0  # gradient guidance on Q during sampling (0: off)
     value_name: str = "value"  # the Q checkpoint folder (model folders, then assets/mpa)
+    # a second Q family read with value_name's in one ensemble (its members as many as value_name's)
+    value2_name: str = ""
     adapter_name: str | None = None  # the adapter checkpoint folder; None: adapter-BASE
     margin: float | None = 1.0  # None: samples only; else the base plan competes, samples need +margin
     ensemble: int = 1  # Q models read as one: VALUE, VALUE-e1 .. VALUE-e{N-1} (1: VALUE alone)
@@ -126,12 +130,14 @@ class MPAConfig:
             raise InputError(f"MPA ensemble size must be 1..{MAX_ENSEMBLE}, got {self.ensemble}")
         if not (np.isfinite(self.pessimism) and 0 <= self.pessimism <= MAX_GUIDANCE):
             raise InputError(f"MPA pessimism must be a finite number in [0, {MAX_GUIDANCE}], got {self.pessimism}")
-        if self.pessimism and self.ensemble < 2:
-            raise InputError("MPA pessimism needs an ensemble of at least 2 Q models (ensemble=N)")
+        if self.pessimism and self.members < 2:
+            raise InputError("MPA pessimism needs an ensemble of at least 2 Q models (ensemble=N or value2=NAME)")
         if not 0 <= self.train_seed <= MAX_TRAIN_SEED:
             raise InputError(f"MPA train_seed must be 0..{MAX_TRAIN_SEED}, got {self.train_seed}")
-        if self.ensemble > 1 and self.guidance:
-            raise InputError("MPA gradient guidance uses one Q model: not with ensemble=N")
+        if self.members > 1 and self.guidance:
+            raise InputError("MPA gradient guidance uses one Q model: not with ensemble=N or value2=NAME")
+        if self.value2_name and not self.value:
+            raise InputError("MPA value2 adds Q models: not with no-q")
         if self.augment not in AUGMENT_MODES:
             raise InputError(f"MPA augment must be one of {AUGMENT_MODES[1:]}, got {self.augment!r}")
         if self.fallback and not self.value:
@@ -183,6 +189,8 @@ class MPAConfig:
                 kw["scheduler"] = o
             elif o.startswith("value=") and _is_folder_name(o[6:]):
                 kw["value_name"] = o[6:]
+            elif o.startswith("value2=") and _is_folder_name(o[7:]):
+                kw["value2_name"] = o[7:]
             elif o.startswith("adapter=") and _is_folder_name(o[8:]):
                 kw["adapter_name"] = o[8:]
             elif key in ("guide", "margin", "pessimism") or (key in PRINCIPLE_NAMES and val):
@@ -203,7 +211,7 @@ class MPAConfig:
                     f"unknown MPA option {o!r} in {name!r}; known: paper, no-adapter, no-q, no-base, comfort, augment, "
                     + "augment=unsafe, fallback, "
                     + ", ".join(f"no-{p}" for p in PRINCIPLE_NAMES)
-                    + ", k=N, steps=N, ddpm, ddim, guide=S, value=NAME, adapter=NAME, margin=M, "
+                    + ", k=N, steps=N, ddpm, ddim, guide=S, value=NAME, value2=NAME, adapter=NAME, margin=M, "
                     + "ensemble=N, pessimism=P, train_seed=N, "
                     + ", ".join(f"{p}=W" for p in PRINCIPLE_NAMES)
                 )
@@ -217,11 +225,18 @@ class MPAConfig:
         return member_name(self.adapter_name or f"adapter-{self.base}", self.train_seed)
 
     @property
+    def members(self) -> int:
+        """How many Q models are read as one: ``ensemble`` of each family (``value``, ``value2``)."""
+        return self.ensemble * (2 if self.value2_name else 1)
+
+    @property
     def value_folders(self) -> list[str]:
-        """The Q checkpoints' folder names: an ensemble's members (its seeds), else the training seed's."""
+        """The Q checkpoints' folder names: an ensemble's members (its seeds), else the training
+        seed's; with ``value2``, that family's the same way after them."""
+        names = [self.value_name, self.value2_name] if self.value2_name else [self.value_name]
         if self.train_seed and self.ensemble == 1:
-            return [member_name(self.value_name, self.train_seed)]
-        return [member_name(self.value_name, i) for i in range(self.ensemble)]
+            return [member_name(n, self.train_seed) for n in names]
+        return [member_name(n, i) for n in names for i in range(self.ensemble)]
 
 
 def candidate_names(agent: str, k: int) -> list[str] | None:
@@ -300,8 +315,8 @@ class MPAAgent(Agent):
         """``value``: the Q model (an ensemble's first member); ``ensemble``: its other members."""
         self.base, self.adapter, self.value, self.cfg = base_agent, adapter, value, cfg
         self.others = list(ensemble)
-        if value is not None and len(self.others) + 1 != cfg.ensemble:
-            raise InputError(f"MPA ensemble={cfg.ensemble} needs {cfg.ensemble} Q models, got {len(self.others) + 1}")
+        if value is not None and len(self.others) + 1 != cfg.members:
+            raise InputError(f"MPA needs {cfg.members} Q models (ensemble=N, value2=NAME), got {len(self.others) + 1}")
         # members whose frozen encoder is the first member's (the same LTF or perception weights:
         # every member of a run) reuse its scene encoding, the same numbers without the work
         self._same_scene = [_same_encoder(value, m) for m in self.others]
