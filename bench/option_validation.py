@@ -98,6 +98,7 @@ def compare(option: str, run: Path, committed: list[Path], seed: int, out: Path,
     if not agents:
         raise InputError(f"{run}: no finished validation episodes of a {suffix} agent")
     results: dict = {}
+    per_scene: dict = {}  # options -> scene -> [difference of each base]
     for agent in agents:
         twin = twin_of(agent, option, instead)
         mine = [r for r in ours if r["agent"] == agent]
@@ -119,6 +120,10 @@ def compare(option: str, run: Path, committed: list[Path], seed: int, out: Path,
                 "scenes": len(common),
             }
         results[agent] = row
+        a, b = scene_means(mine, "hdscore"), scene_means(other, "hdscore")
+        options = agent.removeprefix(f"mpa:{MPAConfig.parse(agent).base}")
+        for s in set(a) & set(b):
+            per_scene.setdefault(options, {}).setdefault(s, []).append(a[s] - b[s])
         h = row["hdscore"]
         print(
             f"{agent}: HDScore {h['with']:.1f} vs {h['without']:.1f} without, {h['difference']:+.1f} "
@@ -135,6 +140,12 @@ def compare(option: str, run: Path, committed: list[Path], seed: int, out: Path,
     rule = {v: {"mean": float(np.mean(list(per.values()))), "per_base": per} for v, per in variants.items()}
     for v, r in rule.items():
         print(f"{v}: mean validation HDScore over the bases {r['mean']:.2f}")
+    for v, scenes in per_scene.items():  # the gain averaged over the bases, paired over scenes
+        n_bases = max(len(d) for d in scenes.values())
+        diffs = [float(np.mean(d)) for d in scenes.values() if len(d) == n_bases]
+        low, high = bootstrap_interval(diffs, seed=seed)
+        rule[v]["difference_over_bases"] = {"mean": float(np.mean(diffs)), "ci": [low, high], "scenes": len(diffs)}
+        print(f"{v}: minus its twin, bases averaged per scene: {np.mean(diffs):+.1f} [{low:+.1f}, {high:+.1f}]")
     text = json.dumps(
         {
             "command": f"python -m bench.option_validation --option {option} --run {run} "

@@ -234,6 +234,60 @@ def paper_comparison(rows: list[dict], selection: dict, bases: tuple[str, ...], 
     return "\n".join(lines) + "\n"
 
 
+def third_row_comparison(rows: list[dict], selection: dict, bases: tuple[str, ...], weights) -> str:
+    """Markdown: per split, variant and base, the variant's row and its third row (the
+    registry's ``DEFAULT_THIRD_ROW`` for the validated variant, ``PAPER_THIRD_ROW`` for the
+    paper's configuration: a second family of Q models), each one's HDScore, the third row minus
+    the base and minus its variant, paired over the scenes both drove, and the collision counts;
+    "" before any third-row episode."""
+    from mpa.evaluation.tables import SPLIT_TITLES, paired_difference, row_name, summarize
+    from mpa.method.agent import paper_weights
+    from mpa.registry import DEFAULT_THIRD_ROW, PAPER_THIRD_ROW
+
+    summary = summarize(rows)
+    lines = [
+        "| split | variant | base policy | its HDScore | the variant | with the second Q family | minus base "
+        "| minus the variant | collisions (episodes): the variant -> with it |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+
+    def cell(agent: str, split: str) -> str:
+        e = summary.get(agent, {}).get(split)
+        if not e:
+            return "-"
+        m = e["hdscore"]
+        ci = f" [{m['ci'][0]:.1f}, {m['ci'][1]:.1f}]" if m["ci"][0] == m["ci"][0] else ""
+        return f"{m['mean']:.1f}{ci} ({e['scenes']} scenes)"
+
+    def diff(agent: str, reference: str, split: str) -> str:
+        d = paired_difference(rows, agent, reference, split)
+        if not d["scenes"]:
+            return "-"
+        ci = f" [{d['low']:+.1f}, {d['high']:+.1f}]" if d["low"] == d["low"] else ""
+        return f"{d['mean']:+.1f}{ci}"
+
+    def collisions(agent: str, split: str) -> str:
+        ends = [r["termination"] for r in rows if row_name(r["agent"]) == agent and r["split"] == split]
+        return f"{sum(t.startswith('collision') for t in ends)} / {len(ends)}"
+
+    variants = (("validated", "chosen", DEFAULT_THIRD_ROW), ("paper's", "paper_chosen", PAPER_THIRD_ROW))
+    found = False
+    for split in SPLIT_TITLES:
+        for label, field, extra in variants:
+            for b in bases:
+                first = row_name(paper_weights(f"mpa:{b}{selection[field]}", weights))
+                third = first + extra
+                if third not in summary or split not in summary[third]:
+                    continue
+                found = True
+                lines.append(
+                    f"| {SPLIT_TITLES[split]} | {label} | {b} | {cell(b, split)} | {cell(first, split)} "
+                    f"| {cell(third, split)} | {diff(third, b, split)} | {diff(third, first, split)} "
+                    f"| {collisions(first, split)} -> {collisions(third, split)} |"
+                )
+    return "\n".join(lines) + "\n" if found else ""
+
+
 def ensemble_comparison(rows: list[dict], selection: dict, bases: tuple[str, ...], weights) -> str:
     """Markdown: per split and base, the paper's configuration with its own training seed's Q
     model and with the ensemble of the three (``PAPER_ENSEMBLE_ROW``): each training seed's
@@ -400,6 +454,18 @@ def results_page(
             "",
             ensemble_comparison(read_committed(main_csv), selection, tuple(cfg["bases"]), cfg["weights"]),
         ]
+        third = third_row_comparison(read_committed(main_csv), selection, tuple(cfg["bases"]), cfg["weights"])
+        if third:
+            parts += [
+                "### Both variants with a second family of Q models",
+                "",
+                "`+value2=value-bev-final`: the perception's three Q models read beside the variant's three as one "
+                "pessimistic ensemble; the paper's configuration also ranks only comfortable candidates "
+                "(`+comfort+ensemble=3+pessimism=1+value2=value-bev-final`). A fourth round of validation chose "
+                "both (the introduction says why). Differences paired over the scenes both drove.",
+                "",
+                third,
+            ]
     for part, title in (("main", "Main tables (Tables 1 and 2)"), ("ablations", "Ablations (Table 3)")):
         folder = results / part
         if (folder / "tables.md").is_file():

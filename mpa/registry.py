@@ -167,6 +167,14 @@ PAPER_SECOND_ROW = "+comfort"  # the paper's configuration, ranking only comfort
 # models instead of its own seed's one: a third row, which tests whether the single Q model is
 # what makes that row's scores on the unseen town differ so much between training seeds
 PAPER_ENSEMBLE_ROW = "+ensemble=3+pessimism=1"
+# the validated variant with the perception's Q models read beside its own as one ensemble: a
+# third row, chosen in a fourth round of validation after a diagnosis on the evaluation splits
+# (the cut-ins; docs/results.md), which stands beside the frozen row and does not replace it
+DEFAULT_THIRD_ROW = "+value2=value-bev-final"
+# the paper's configuration (all four principles, argmax over its K = 20 samples, no base plan)
+# with the same two families as one pessimistic ensemble of six, ranking only comfortable
+# candidates: its third row, chosen in the same round
+PAPER_THIRD_ROW = "+comfort+ensemble=3+pessimism=1+value2=value-bev-final"
 
 
 def shipped_variants() -> dict[str, str]:
@@ -204,8 +212,9 @@ def installed_agents() -> list[str]:
     """The agents whose checkpoints are installed: the privileged driver, base policies,
     baselines, and MPA for every base with an adapter (and the Q model), as ``mpa:BASE`` and as
     each shipped variant (``shipped_variants``) whose checkpoints are all there, each also with
-    its second row's option (``DEFAULT_SECOND_ROW``, ``PAPER_SECOND_ROW``), the paper variant
-    also with ``PAPER_ENSEMBLE_ROW``."""
+    its second row's option (``DEFAULT_SECOND_ROW``, ``PAPER_SECOND_ROW``), the validated variant
+    also with ``DEFAULT_THIRD_ROW`` and the paper variant with ``PAPER_ENSEMBLE_ROW`` and
+    ``PAPER_THIRD_ROW``."""
     from mpa.method.agent import MPAConfig
     from mpa.resources import assets_root
 
@@ -219,7 +228,13 @@ def installed_agents() -> list[str]:
     if have("mpa/value"):
         names += [f"{MPA_PREFIX}{b}" for b in bases]
     shipped = shipped_variants()
-    seconds = [("validated", DEFAULT_SECOND_ROW), ("paper", PAPER_SECOND_ROW), ("paper", PAPER_ENSEMBLE_ROW)]
+    seconds = [
+        ("validated", DEFAULT_SECOND_ROW),
+        ("validated", DEFAULT_THIRD_ROW),
+        ("paper", PAPER_SECOND_ROW),
+        ("paper", PAPER_ENSEMBLE_ROW),
+        ("paper", PAPER_THIRD_ROW),
+    ]
     rows = [*shipped.values(), *(shipped[v] + extra for v, extra in seconds if v in shipped)]
     for options in dict.fromkeys(rows):
         for b in bases:

@@ -11,6 +11,7 @@ from mpa.cli import app
 from mpa.errors import InputError
 from mpa.evaluation.benchmark import BenchmarkConfig, passes, run_benchmark, table_passes
 from mpa.evaluation.presets import ablation_agents, main_agents
+from mpa.method.agent import MPAConfig
 from mpa.scene.catalog import resolve_scene
 
 STRAIGHT, TURN = str(resolve_scene("straight_lead")), str(resolve_scene("intersection_left"))
@@ -279,3 +280,12 @@ def test_the_default_rows_second_row_takes_the_validated_selection():
     main = part_agents("main", BenchmarkConfig(selection=sel, training_seeds=(0, 1)))
     assert f"mpa:vad{sel}{DEFAULT_SECOND_ROW}" in main and f"mpa:vad{sel}{DEFAULT_SECOND_ROW}+train_seed=1" in main
     assert f"mpa:vad{DEFAULT_SECOND_ROW}" not in main
+    # the third row (a second Q family) likewise: the validated selection, its option after it
+    from mpa.registry import DEFAULT_THIRD_ROW
+
+    assert f"mpa:ltf{sel}{DEFAULT_THIRD_ROW}" in main and f"mpa:ltf{sel}{DEFAULT_THIRD_ROW}+train_seed=1" in main
+    assert MPAConfig.parse(f"mpa:ltf{sel}{DEFAULT_THIRD_ROW}").value_folders[3:] == [
+        "value-bev-final",
+        "value-bev-final-e1",
+        "value-bev-final-e2",
+    ]

@@ -262,6 +262,37 @@ def test_the_paper_comparison_pairs_each_mpa_row_with_its_base_by_hand():
     assert cells[13] == "29.3 -> 61.2 (+31.9)"
 
 
+def test_the_third_row_comparison_pairs_it_with_the_base_and_the_validated_variant_by_hand():
+    """bench.results_report.third_row_comparison: the validated variant with the second Q family
+    beside the validated variant, its paired differences (hand-computed) and the collision counts;
+    nothing before the third row has an episode."""
+    from bench.results_report import third_row_comparison
+    from mpa.registry import DEFAULT_THIRD_ROW
+
+    chosen = "+ensemble=3+pessimism=1+value=value-final"
+    scores = {"ltf": (20.0, 40.0, 60.0), f"mpa:ltf{chosen}": (30.0, 40.0, 50.0)}
+    selection = {"chosen": chosen, "paper_chosen": "+paper"}
+
+    def episodes(table):
+        return [
+            {**row(agent, 0, "1" * 16), "scene": f"s{i}", "split": "safety_critical", "hdscore": h}
+            | ({"termination": "collision_agent"} if h < 35 else {})
+            for agent, hs in table.items()
+            for i, h in enumerate(hs)
+        ]
+
+    weights = (0.25, 1.0, 20.0, 1.0)
+    assert third_row_comparison(episodes(scores), selection, ("ltf",), weights) == ""
+    scores[f"mpa:ltf{chosen}{DEFAULT_THIRD_ROW}"] = (45.0, 40.0, 65.0)
+    text = third_row_comparison(episodes(scores), selection, ("ltf",), weights)
+    (line,) = [x for x in text.splitlines() if x.startswith("| Safety")]  # no paper row without its episodes
+    cells = [c.strip() for c in line.strip("|").split("|")]
+    assert cells[1:3] == ["validated", "ltf"] and cells[4].startswith("40.0 [") and cells[5].startswith("50.0 [")
+    assert cells[6].startswith("+10.0 [")  # minus ltf: 25, 0, 5
+    assert cells[7].startswith("+10.0 [")  # minus the validated variant: 15, 0, 15
+    assert cells[8] == "1 / 3 -> 0 / 3"
+
+
 def rows_by_training_seed(scores: dict, split: str) -> list[dict]:
     """Episode rows of ``scores`` {agent: {training seed: HDScore of scene s0, s1, ...}}."""
     return [
@@ -385,6 +416,9 @@ def test_option_validation_pairs_each_agent_with_its_committed_twin_by_hand(tmp_
     vad = got["agents"]["mpa:vad" + variant + "+augment"]["hdscore"]
     assert vad["difference"] == 20.0 and vad["ci"][0] <= 0.0 <= vad["ci"][1]  # +30, 0, +30
     assert got["variants"][variant + "+augment"]["mean"] == 45.0 and got["variants"][variant]["mean"] == 35.0
+    # the gain averaged over the bases per scene (ltf's +10, +20, -30 and vad's +30, 0, +30): 20, 10, 0
+    pooled = got["variants"][variant + "+augment"]["difference_over_bases"]
+    assert (pooled["mean"], pooled["scenes"]) == (10.0, 3) and pooled["ci"][0] <= 10.0 <= pooled["ci"][1]
     assert "--option augment" in got["command"]
     committed.write_text(
         episodes_csv(

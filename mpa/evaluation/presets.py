@@ -5,7 +5,14 @@ from __future__ import annotations
 
 from mpa.errors import InputError
 from mpa.registry import BASE_POLICIES as BASES
-from mpa.registry import BASELINES, DEFAULT_SECOND_ROW, PAPER_ENSEMBLE_ROW, PAPER_SECOND_ROW
+from mpa.registry import (
+    BASELINES,
+    DEFAULT_SECOND_ROW,
+    DEFAULT_THIRD_ROW,
+    PAPER_ENSEMBLE_ROW,
+    PAPER_SECOND_ROW,
+    PAPER_THIRD_ROW,
+)
 from mpa.sim.rewards import PrincipleWeights, check_weights
 
 # Table 3: the paper's configuration (+paper: four principles, argmax over K = 20 samples) with
@@ -46,17 +53,21 @@ def braking_oracle(oracle: str, tail: int, tail_counts: str) -> str | None:
 def main_agents() -> list[str]:
     """The base policies, MPA in its validated default and in the paper's configuration
     (``+paper``: both rows are reported), each beside its second row (``DEFAULT_SECOND_ROW``,
-    ``PAPER_SECOND_ROW``: chosen in a second round of validation), the paper's configuration
-    with the ensemble of Q models (``PAPER_ENSEMBLE_ROW``), the baselines, and the
+    ``PAPER_SECOND_ROW``: chosen in a second round of validation), the validated variant with a
+    second family of Q models (``DEFAULT_THIRD_ROW``, a fourth round), the paper's configuration
+    with the ensemble of Q models (``PAPER_ENSEMBLE_ROW``) and with both families
+    (``PAPER_THIRD_ROW``, the same round), the baselines, and the
     privileged references: the oracle over MPA's own candidates for every base, and over 21
     augmentations of ltf's plan."""
     return [
         *BASES,
         *(f"mpa:{b}" for b in BASES),
         *(f"mpa:{b}{DEFAULT_SECOND_ROW}" for b in BASES),
+        *(f"mpa:{b}{DEFAULT_THIRD_ROW}" for b in BASES),
         *(f"mpa:{b}+paper" for b in BASES),
         *(f"mpa:{b}+paper{PAPER_SECOND_ROW}" for b in BASES),
         *(f"mpa:{b}+paper{PAPER_ENSEMBLE_ROW}" for b in BASES),
+        *(f"mpa:{b}+paper{PAPER_THIRD_ROW}" for b in BASES),
         *BASELINES,
         *(selection_oracle(b) for b in BASES),
         "oracle:ltf",
