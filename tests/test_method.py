@@ -496,30 +496,32 @@ def test_candidate_names_follow_the_layout_of_the_decisions(engine_state):
 
 
 def test_ensemble_members_with_the_first_ones_encoder_reuse_its_scene_encoding(engine_state):
-    """A member whose frozen encoder has the first member's weights reads the first member's
-    scene encoding (encoded once), one with another encoder encodes for itself; the decision is
-    the same to the last bit as when every member encodes the scene itself."""
+    """A member whose frozen encoder has an earlier member's weights reads that member's scene
+    encoding (encoded once per encoder: two families of two), one with a new encoder encodes for
+    itself; the decision is the same to the last bit as when every member encodes the scene."""
     from mpa.method.agent import _same_encoder
     from mpa.policies.agent import PolicyAgent
 
     eng, st = engine_state
     small = QConfig(token_dim=16, bev_grid=2, hidden=16)
     torch.manual_seed(0)
-    first, same, other = (QModel(small).eval() for _ in range(3))
+    first, same, other, other2 = (QModel(small).eval() for _ in range(4))
     same.encoder.load_state_dict(first.encoder.state_dict())  # the same encoder, its own heads
+    other2.encoder.load_state_dict(other.encoder.state_dict())  # the second family's encoder
     calls = []
-    for name, q in (("first", first), ("same", same), ("other", other)):
+    for name, q in (("first", first), ("same", same), ("other", other), ("other2", other2)):
         encode = q.scene
         q.scene = lambda images, name=name, encode=encode: calls.append(name) or encode(images)
     assert _same_encoder(first, same) and not _same_encoder(first, other) and not _same_encoder(first, None)
     ad = ResidualAdapter(AdapterConfig(base="ad-mlp", diffusion=TINY)).eval()
-    cfg = MPAConfig(base="ad-mlp", samples=6, weights=(1.0,) * 4, margin=None, ensemble=3, pessimism=1.0)
-    agent = MPAAgent(PolicyAgent.from_name("ad-mlp"), ad, first, cfg, ensemble=[same, other])
+    cfg = MPAConfig(base="ad-mlp", samples=6, weights=(1.0,) * 4, margin=None, ensemble=4, pessimism=1.0)
+    agent = MPAAgent(PolicyAgent.from_name("ad-mlp"), ad, first, cfg, ensemble=[same, other, other2])
     shared = _decide(agent, eng, st)
     assert calls == ["first", "other"]
-    agent._same_scene = [False, False]  # every member encodes for itself
+    assert agent._scene_source == [0, None, 2]
+    agent._scene_source = [None, None, None]  # every member encodes for itself
     alone = _decide(agent, eng, st)
-    assert calls[2:] == ["first", "same", "other"]
+    assert calls[2:] == ["first", "same", "other", "other2"]
     np.testing.assert_array_equal(shared.q, alone.q)
     np.testing.assert_array_equal(shared.totals, alone.totals)
     assert shared.chosen == alone.chosen

@@ -317,9 +317,13 @@ class MPAAgent(Agent):
         self.others = list(ensemble)
         if value is not None and len(self.others) + 1 != cfg.members:
             raise InputError(f"MPA needs {cfg.members} Q models (ensemble=N, value2=NAME), got {len(self.others) + 1}")
-        # members whose frozen encoder is the first member's (the same LTF or perception weights:
-        # every member of a run) reuse its scene encoding, the same numbers without the work
-        self._same_scene = [_same_encoder(value, m) for m in self.others]
+        # a member whose frozen encoder is an earlier member's (the same LTF or perception weights:
+        # every member of a family) reuses that one's scene encoding, the same numbers without the
+        # work: _scene_source[i] is the index (0: the first member, j: others[j - 1]) or None
+        models = [value, *self.others]
+        self._scene_source = [
+            next((j for j in range(i + 1) if _same_encoder(models[j], m)), None) for i, m in enumerate(self.others)
+        ]
         self._seeds = np.zeros(0, np.int64)  # the worlds' episode seeds, set by reset
         if adapter is not None and cfg.inference_steps and cfg.inference_steps > adapter.cfg.diffusion.train_steps:
             raise InputError(
@@ -463,9 +467,10 @@ class MPAAgent(Agent):
         the first member's encoding of ``images``."""
         from mpa.counterfactual.oracle import rank
 
-        qs, tots = [q0], [totals0]
-        for member, same in zip(self.others, self._same_scene):
-            own = scene if same else member.scene(images)
+        qs, tots, scenes = [q0], [totals0], [scene]
+        for member, source in zip(self.others, self._scene_source):
+            own = scenes[source] if source is not None else member.scene(images)
+            scenes.append(own)
             qm = member(*own, ego, torch.as_tensor(cands)).double().numpy()
             qs.append(qm)
             tots.append(np.stack([rank(qm[i], w, on) for i in range(len(qm))]))
