@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import re
 import shutil
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -182,13 +183,34 @@ PAPER_VAD = {"unseen": (29.3, 61.2), "safety_critical": (16.0, 74.7)}
 TARGET_GAIN = 15.0  # issue 17: +paper beats its base by this on unseen and safety-critical, CI above 0
 
 
+def score_cell(summary: dict, agent: str, split: str) -> str:
+    """A table cell: the agent's HDScore on the split, its interval and its number of scenes ("-": none)."""
+    e = summary.get(agent, {}).get(split)
+    if not e:
+        return "-"
+    m = e["hdscore"]
+    ci = f" [{m['ci'][0]:.1f}, {m['ci'][1]:.1f}]" if m["ci"][0] == m["ci"][0] else ""
+    return f"{m['mean']:.1f}{ci} ({e['scenes']} scenes)"
+
+
+def difference_cell(rows: list[dict], agent: str, reference: str, split: str) -> str:
+    """A table cell: ``agent`` minus ``reference`` paired over the scenes both drove, with its interval."""
+    from mpa.evaluation.tables import paired_difference
+
+    d = paired_difference(rows, agent, reference, split)
+    if not d["scenes"]:
+        return "-"
+    ci = f" [{d['low']:+.1f}, {d['high']:+.1f}]" if d["low"] == d["low"] else ""
+    return f"{d['mean']:+.1f}{ci}"
+
+
 def paper_comparison(rows: list[dict], selection: dict, bases: tuple[str, ...], weights) -> str:
     """Markdown: per split and base, the base's HDScore, MPA's in the validated variant and in the
     paper's configuration (the selection's names), each beside its second row (the registry's
     ``DEFAULT_SECOND_ROW``, ``PAPER_SECOND_ROW``), each MPA row's paired difference to the base
     over the scenes both drove, each second row's paired difference to its first, and the
     paper's VAD cells beside ours."""
-    from mpa.evaluation.tables import SPLIT_TITLES, paired_difference, row_name, summarize
+    from mpa.evaluation.tables import SPLIT_TITLES, row_name, summarize
     from mpa.method.agent import paper_weights
 
     summary = summarize(rows)
@@ -201,20 +223,7 @@ def paper_comparison(rows: list[dict], selection: dict, bases: tuple[str, ...], 
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
 
-    def cell(agent: str, split: str) -> str:
-        e = summary.get(agent, {}).get(split)
-        if not e:
-            return "-"
-        m = e["hdscore"]
-        ci = f" [{m['ci'][0]:.1f}, {m['ci'][1]:.1f}]" if m["ci"][0] == m["ci"][0] else ""
-        return f"{m['mean']:.1f}{ci} ({e['scenes']} scenes)"
-
-    def diff(agent: str, base: str, split: str) -> str:
-        d = paired_difference(rows, agent, base, split)
-        if not d["scenes"]:
-            return "-"
-        ci = f" [{d['low']:+.1f}, {d['high']:+.1f}]" if d["low"] == d["low"] else ""
-        return f"{d['mean']:+.1f}{ci}"
+    cell, diff = partial(score_cell, summary), partial(difference_cell, rows)
 
     for split in SPLIT_TITLES:
         if not any(r["split"] == split for r in rows):
@@ -240,7 +249,7 @@ def third_row_comparison(rows: list[dict], selection: dict, bases: tuple[str, ..
     paper's configuration: a second family of Q models), each one's HDScore, the third row minus
     the base and minus its variant, paired over the scenes both drove, and the collision counts;
     "" before any third-row episode."""
-    from mpa.evaluation.tables import SPLIT_TITLES, paired_difference, row_name, summarize
+    from mpa.evaluation.tables import SPLIT_TITLES, row_name, summarize
     from mpa.method.agent import paper_weights
     from mpa.registry import DEFAULT_THIRD_ROW, PAPER_THIRD_ROW
 
@@ -251,20 +260,7 @@ def third_row_comparison(rows: list[dict], selection: dict, bases: tuple[str, ..
         "|---|---|---|---|---|---|---|---|---|",
     ]
 
-    def cell(agent: str, split: str) -> str:
-        e = summary.get(agent, {}).get(split)
-        if not e:
-            return "-"
-        m = e["hdscore"]
-        ci = f" [{m['ci'][0]:.1f}, {m['ci'][1]:.1f}]" if m["ci"][0] == m["ci"][0] else ""
-        return f"{m['mean']:.1f}{ci} ({e['scenes']} scenes)"
-
-    def diff(agent: str, reference: str, split: str) -> str:
-        d = paired_difference(rows, agent, reference, split)
-        if not d["scenes"]:
-            return "-"
-        ci = f" [{d['low']:+.1f}, {d['high']:+.1f}]" if d["low"] == d["low"] else ""
-        return f"{d['mean']:+.1f}{ci}"
+    cell, diff = partial(score_cell, summary), partial(difference_cell, rows)
 
     def collisions(agent: str, split: str) -> str:
         ends = [r["termination"] for r in rows if row_name(r["agent"]) == agent and r["split"] == split]
