@@ -256,14 +256,21 @@ def third_row_comparison(rows: list[dict], selection: dict, bases: tuple[str, ..
     summary = summarize(rows)
     lines = [
         "| split | variant | base policy | its HDScore | the variant | with the second Q family | minus base "
-        "| minus the variant | collisions (episodes): the variant -> with it |",
+        "| minus the variant | collisions (episodes on the scenes both drove): the variant -> with it |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
 
     cell, diff = partial(score_cell, summary), partial(difference_cell, rows)
 
-    def collisions(agent: str, split: str) -> str:
-        ends = [r["termination"] for r in rows if row_name(r["agent"]) == agent and r["split"] == split]
+    def scenes_of(agent: str, split: str) -> set:
+        return {r["scene"] for r in rows if row_name(r["agent"]) == agent and r["split"] == split}
+
+    def collisions(agent: str, split: str, scenes: set) -> str:  # on the scenes both rows drove
+        ends = [
+            r["termination"]
+            for r in rows
+            if row_name(r["agent"]) == agent and r["split"] == split and r["scene"] in scenes
+        ]
         return f"{sum(t.startswith('collision') for t in ends)} / {len(ends)}"
 
     variants = (("validated", "chosen", DEFAULT_THIRD_ROW), ("paper's", "paper_chosen", PAPER_THIRD_ROW))
@@ -276,10 +283,11 @@ def third_row_comparison(rows: list[dict], selection: dict, bases: tuple[str, ..
                 if third not in summary or split not in summary[third]:
                     continue
                 found = True
+                both = scenes_of(first, split) & scenes_of(third, split)
                 lines.append(
                     f"| {SPLIT_TITLES[split]} | {label} | {b} | {cell(b, split)} | {cell(first, split)} "
                     f"| {cell(third, split)} | {diff(third, b, split)} | {diff(third, first, split)} "
-                    f"| {collisions(first, split)} -> {collisions(third, split)} |"
+                    f"| {collisions(first, split, both)} -> {collisions(third, split, both)} |"
                 )
     return "\n".join(lines) + "\n" if found else ""
 

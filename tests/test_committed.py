@@ -291,6 +291,10 @@ def test_the_third_row_comparison_pairs_it_with_the_base_and_the_validated_varia
     assert cells[6].startswith("+10.0 [")  # minus ltf: 25, 0, 5
     assert cells[7].startswith("+10.0 [")  # minus the validated variant: 15, 0, 15
     assert cells[8] == "1 / 3 -> 0 / 3"
+    scores[f"mpa:ltf{chosen}{DEFAULT_THIRD_ROW}"] = (45.0, 40.0)  # on two of the three scenes so far
+    text = third_row_comparison(episodes(scores), selection, ("ltf",), weights)
+    (line,) = [x for x in text.splitlines() if x.startswith("| Safety")]
+    assert line.rstrip(" |").endswith("1 / 2 -> 0 / 2")  # collisions counted on the scenes both drove
 
 
 def rows_by_training_seed(scores: dict, split: str) -> list[dict]:
