@@ -30,11 +30,8 @@ def breakdown(rows: list[dict], agent: str, reference: str, split: str, seed: in
     from mpa.evaluation.tables import bootstrap_interval, row_name, scene_means
 
     rows = [r for r in rows if r["split"] == split and row_name(r["agent"]) in (agent, reference)]
-    scores = {a: scene_means([r for r in rows if row_name(r["agent"]) == a], "hdscore") for a in (agent, reference)}
-    crash = {
-        a: [r["termination"].startswith("collision") for r in rows if row_name(r["agent"]) == a]
-        for a in (agent, reference)
-    }
+    by_agent = {a: [r for r in rows if row_name(r["agent"]) == a] for a in (agent, reference)}
+    scores = {a: scene_means(by_agent[a], "hdscore") for a in (agent, reference)}
     scenes = sorted(set(scores[agent]) & set(scores[reference]))
     if not scenes:
         raise typer.BadParameter(f"no {split} scene that both {agent!r} and {reference!r} drove")
@@ -51,11 +48,7 @@ def breakdown(rows: list[dict], agent: str, reference: str, split: str, seed: in
         diffs = [scores[agent][s] - scores[reference][s] for s in chosen]
         low, high = bootstrap_interval(diffs, seed)
         share = {
-            a: float(
-                np.mean(
-                    [c for r, c in zip([r for r in rows if row_name(r["agent"]) == a], crash[a]) if keep(r["scene"])]
-                )
-            )
+            a: float(np.mean([r["termination"].startswith("collision") for r in by_agent[a] if keep(r["scene"])]))
             for a in (agent, reference)
         }
         out[name] = {
