@@ -114,3 +114,34 @@ def test_metric_bars_legend_and_long_names_fit_without_overlap(tmp_path, monkeyp
     for box in [legend, *names]:
         assert box.x0 >= 0 and box.y0 >= 0 and box.x1 <= width and box.y1 <= height, "drawn outside the image"
     assert max(b.x1 for b in names) <= panels[0].get_window_extent(renderer).x0 + 1
+
+
+def test_metric_bars_marks_rows_on_fewer_scenes(tmp_path, monkeypatch):
+    """A row that a running benchmark has driven on 3 of a split's 30 scenes is drawn faded and
+    says so beside its value; rows on every scene are drawn as usual; where every row is on the
+    same scenes nothing is marked."""
+    from matplotlib.figure import Figure
+
+    from mpa.evaluation.figures import PARTIAL_ALPHA
+
+    drawn = []
+    save = Figure.savefig
+    monkeypatch.setattr(Figure, "savefig", lambda self, *a, **kw: (drawn.append(self), save(self, *a, **kw))[1])
+
+    def entry(m, scenes):
+        return {"hdscore": {"mean": m, "std": 1.0, "ci": [m - 5, m + 5]}, "scenes": scenes}
+
+    summary = {
+        "ltf": {"unseen": entry(22.0, 30), "in_domain": entry(70.0, 20)},
+        "mpa:ltf": {"unseen": entry(42.0, 30), "in_domain": entry(77.0, 20)},
+        "mpa:ltf+value2=x": {"unseen": entry(38.0, 3), "in_domain": entry(95.0, 20)},
+    }
+    metric_bars(summary, list(summary), tmp_path / "f.png")
+    (fig,) = drawn
+    panels = {ax.get_title(): ax for ax in fig.axes if ax.get_title()}
+    unseen, in_domain = panels["unseen town"], panels["in-domain"]
+    assert [b.get_alpha() for b in unseen.patches] == [None, None, PARTIAL_ALPHA]
+    assert [t.get_text() for t in unseen.texts] == ["22", "42", "38 (3/30)"]
+    assert [b.get_alpha() for b in in_domain.patches] == [None, None, None]
+    assert [t.get_text() for t in in_domain.texts] == ["70", "77", "95"]
+    assert "faded" in fig.get_supxlabel()

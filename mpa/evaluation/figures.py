@@ -17,6 +17,7 @@ BASE_HUES = {"ltf": ("#9ecae1", "#08519c"), "vad": ("#fdae6b", "#a63603"), "ad-m
 OTHER_HUES = ("#c6dbef", "#2171b5")  # a base without a hue of its own
 BASELINE_GREYS = ("#bdbdbd", "#969696", "#737373", "#525252")
 LEGEND_ROW = 4  # legend entries per row when the legend is one group's
+PARTIAL_ALPHA = 0.35  # the bars of rows on fewer scenes than the split's fullest
 SPLIT_TITLES = {
     "validation": "validation",
     "in_domain": "in-domain",
@@ -144,7 +145,10 @@ def metric_bars(summary: dict, agents: list[str], path: Path, metric: str = "hds
     axes = axes[0]
     label = "HDScore" if metric == "hdscore" else metric.upper()
     y = np.arange(len(agents))
+    partial_drawn = False
     for ax, split in zip(axes, splits):
+        # a row on fewer scenes than the split's fullest row is not comparable with the others
+        full = max((int(summary[a][split].get("scenes", 0)) for a in agents if split in summary[a]), default=0)
         for i, a in enumerate(agents):
             e = summary[a].get(split)
             if e is None:
@@ -154,8 +158,22 @@ def metric_bars(summary: dict, agents: list[str], path: Path, metric: str = "hds
             if not np.isfinite(low):  # no interval over scenes (one scene): the std over seeds
                 low, high = mean - float(e[metric]["std"]), mean + float(e[metric]["std"])
             xerr = [[max(mean - low, 0.0)], [max(high - mean, 0.0)]]
-            ax.barh(i, mean, 0.75, xerr=xerr, capsize=2, error_kw={"lw": 0.8}, linewidth=0.8, **styles[a])
-            ax.text(min(high, 100) + 1.5, i, f"{mean:.0f}", ha="left", va="center", fontsize=7)
+            scenes = int(e.get("scenes", full))
+            partial = scenes < full
+            partial_drawn |= partial
+            ax.barh(
+                i,
+                mean,
+                0.75,
+                xerr=xerr,
+                capsize=2,
+                error_kw={"lw": 0.8, "alpha": PARTIAL_ALPHA if partial else 1.0},
+                linewidth=0.8,
+                alpha=PARTIAL_ALPHA if partial else None,
+                **styles[a],
+            )
+            value = f"{mean:.0f} ({scenes}/{full})" if partial else f"{mean:.0f}"
+            ax.text(min(high, 100) + 1.5, i, value, ha="left", va="center", fontsize=7)
         ax.set_title(SPLIT_TITLES.get(split, split.replace("_", " ")), fontsize=10)
         ax.set_yticks(y, agents, fontsize=7)
         ax.set_ylim(len(agents) - 0.5, -0.5)  # the first agent on top
@@ -168,6 +186,9 @@ def metric_bars(summary: dict, agents: list[str], path: Path, metric: str = "hds
     for ax in axes:
         ax.set_xlabel(f"{label} (x100): mean, {spread}", fontsize=8)
     fig.legend(handles=handles, loc="outside upper center", ncol=ncol, fontsize=7, frameon=False)
+    if partial_drawn:
+        note = "faded, (n/N): a row on n of the N scenes of the split's fullest row (not comparable with it)"
+        title = f"{title}; {note}" if title else note
     if title:
         fig.supxlabel(title, fontsize=9)
     with atomic_path(Path(path)) as tmp:
