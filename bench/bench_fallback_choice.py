@@ -1,6 +1,6 @@
 """How often an MPA agent with ``+fallback`` drives the braking check's stop: over the episodes of
 an ``mpa eval --out`` folder, per agent, the share of steps whose chosen candidate is the stop
-(found by name: ``mpa.method.agent.candidate_names``), and the ego's median speed at those steps
+(found by name: ``mpa.method.options.candidate_names``), and the ego's median speed at those steps
 (a stop chosen at walking pace, again and again, is a stall).
 
     python -m bench.bench_fallback_choice --run out/val-fb3 --seed 0 \
@@ -33,7 +33,7 @@ def main(
 ) -> None:
     from safetensors.numpy import load_file
 
-    from mpa.method.agent import candidate_names
+    from mpa.method.options import candidate_names
     from mpa.storage.atomic import write_text
 
     per_agent: dict[str, dict] = {}

@@ -86,7 +86,7 @@ def compare(option: str, run: Path, committed: list[Path], seed: int, out: Path,
     from mpa.errors import InputError
     from mpa.evaluation.committed import finished_rows, read_committed
     from mpa.evaluation.tables import bootstrap_interval, scene_means
-    from mpa.method.agent import MPAConfig
+    from mpa.method.options import MPAConfig
     from mpa.storage.atomic import write_text
 
     suffix = f"+{option}"

@@ -211,7 +211,7 @@ def paper_comparison(rows: list[dict], selection: dict, bases: tuple[str, ...], 
     over the scenes both drove, each second row's paired difference to its first, and the
     paper's VAD cells beside ours."""
     from mpa.evaluation.tables import SPLIT_TITLES, row_name, summarize
-    from mpa.method.agent import paper_weights
+    from mpa.method.options import paper_weights
 
     summary = summarize(rows)
     from mpa.registry import DEFAULT_SECOND_ROW, PAPER_SECOND_ROW
@@ -250,7 +250,7 @@ def third_row_comparison(rows: list[dict], selection: dict, bases: tuple[str, ..
     the base and minus its variant, paired over the scenes both drove, and the collision counts;
     "" before any third-row episode."""
     from mpa.evaluation.tables import SPLIT_TITLES, row_name, summarize
-    from mpa.method.agent import paper_weights
+    from mpa.method.options import paper_weights
     from mpa.registry import DEFAULT_THIRD_ROW, PAPER_THIRD_ROW
 
     summary = summarize(rows)
@@ -298,7 +298,7 @@ def ensemble_comparison(rows: list[dict], selection: dict, bases: tuple[str, ...
     HDScore (mean over the scenes it drove), their spread (largest minus smallest), the pooled
     row, and the ensemble minus the single Q model and minus the base, paired over scenes."""
     from mpa.evaluation.tables import SPLIT_TITLES, paired_difference, row_name, scene_means, training_seed
-    from mpa.method.agent import paper_weights
+    from mpa.method.options import paper_weights
     from mpa.registry import PAPER_ENSEMBLE_ROW
 
     def per_seed(agent: str, split: str) -> tuple[str, str]:
@@ -355,7 +355,7 @@ def ablation_comparison(rows: list[dict], selection: dict, bases: tuple[str, ...
     configuration (``ABLATION_TITLES``) minus the full configuration, per base, paired over the
     scenes both drove, with its 95 % interval; a first line gives the full configuration's score."""
     from mpa.evaluation.tables import SPLIT_TITLES, paired_difference, row_name, summarize
-    from mpa.method.agent import paper_weights
+    from mpa.method.options import paper_weights
 
     summary = summarize(rows)
     full = {b: row_name(paper_weights(f"mpa:{b}{selection['paper_chosen']}", weights)) for b in bases}
@@ -389,7 +389,7 @@ def ablation_by_training_seed(rows: list[dict], selection: dict, bases: tuple[st
     "(N)" after a seed's cell on fewer scenes than another's). A Table 3 cell whose sign
     follows one seed's models shows here."""
     from mpa.evaluation.tables import SPLIT_TITLES, paired_difference, row_name, training_seed
-    from mpa.method.agent import paper_weights
+    from mpa.method.options import paper_weights
 
     full = {b: row_name(paper_weights(f"mpa:{b}{selection['paper_chosen']}", weights)) for b in bases}
     seeds = sorted({training_seed(r["agent"])[1] for r in rows if row_name(r["agent"]) in full.values()})

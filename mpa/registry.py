@@ -196,7 +196,7 @@ def check_variant(options, path, field: str) -> str:
     """``options`` if they are MPA options an agent name can carry ("" or "+..."), else a
     FormatError naming ``path`` and ``field``."""
     from mpa.errors import FormatError
-    from mpa.method.agent import MPAConfig
+    from mpa.method.options import MPAConfig
 
     if not isinstance(options, str) or (options and not options.startswith("+")):
         raise FormatError(path, field, f"expected MPA options such as '+paper', got {options!r:.80}")
@@ -215,7 +215,7 @@ def installed_agents() -> list[str]:
     its second row's option (``DEFAULT_SECOND_ROW``, ``PAPER_SECOND_ROW``), the validated variant
     also with ``DEFAULT_THIRD_ROW`` and the paper variant with ``PAPER_ENSEMBLE_ROW`` and
     ``PAPER_THIRD_ROW``."""
-    from mpa.method.agent import MPAConfig
+    from mpa.method.options import MPAConfig
     from mpa.resources import assets_root
 
     root = assets_root()

@@ -84,8 +84,8 @@ def available_agents() -> list[str]:
 
 
 def _candidate_names(agent: str, k: int) -> list[str] | None:
-    """``mpa.method.agent.candidate_names`` (imported here: the module loads torch)."""
-    from mpa.method.agent import candidate_names
+    """``mpa.method.options.candidate_names`` (imported here: the module loads torch)."""
+    from mpa.method.options import candidate_names
 
     return candidate_names(agent, k)
 

@@ -11,7 +11,7 @@ from mpa.cli import app
 from mpa.errors import InputError
 from mpa.evaluation.benchmark import BenchmarkConfig, passes, run_benchmark, table_passes
 from mpa.evaluation.presets import ablation_agents, main_agents
-from mpa.method.agent import MPAConfig
+from mpa.method.options import MPAConfig
 from mpa.scene.catalog import resolve_scene
 
 STRAIGHT, TURN = str(resolve_scene("straight_lead")), str(resolve_scene("intersection_left"))

@@ -345,7 +345,7 @@ def test_the_fallback_choice_counts_the_steps_that_drive_the_stop():
     import numpy as np
 
     from bench.bench_fallback_choice import FALLBACK, stop_speeds
-    from mpa.method.agent import candidate_names
+    from mpa.method.options import candidate_names
 
     assert candidate_names("mpa:ltf+paper+fallback", 21).index(FALLBACK) == 20
     assert candidate_names("mpa:ltf+ensemble=3+pessimism=1+fallback", 22).index(FALLBACK) == 21

@@ -9,9 +9,10 @@ import torch
 
 from mpa.errors import FormatError, InputError
 from mpa.method.adapter import AdapterConfig, ResidualAdapter
-from mpa.method.agent import MPAAgent, MPAConfig
+from mpa.method.agent import MPAAgent
 from mpa.method.checkpoint import load_model, save_model
 from mpa.method.diffusion import DiffusionConfig, MultiModeDenoiser, min_over_modes_loss
+from mpa.method.options import MPAConfig
 from mpa.method.qmodel import QConfig, QModel
 from mpa.training import TrainConfig, fit
 
@@ -409,7 +410,7 @@ def test_augment_ranks_the_base_plans_augmentations_beside_the_samples(engine_st
     same as without it), then the 21 augmentations of the base plan, which are exactly what
     ``+no-adapter`` ranks; the Q model's argmax may pick any of them."""
     from mpa.counterfactual.augment import AugmentConfig, augment
-    from mpa.method.agent import UNSAFE_COLLISION_Q
+    from mpa.method.options import UNSAFE_COLLISION_Q
 
     eng, st = engine_state
     n_aug = AugmentConfig().count
@@ -447,7 +448,7 @@ def test_fallback_ranks_the_braking_checks_own_stop_after_the_samples(engine_sta
     augmentations; a Q table that favours it picks it."""
     from mpa.counterfactual.augment import AugmentConfig
     from mpa.counterfactual.returns import braking_plans
-    from mpa.method.agent import candidate_names
+    from mpa.method.options import candidate_names
 
     eng, st = engine_state
     plain = _decide(_agent(np.zeros((7, 4)), margin=0.0), eng, st)
@@ -476,7 +477,7 @@ def test_candidate_names_follow_the_layout_of_the_decisions(engine_state):
     """``candidate_names``: the base plan (with the margin), the samples, the augmentations, in
     the order ``act`` stacks them, checked against a real decision's candidates."""
     from mpa.counterfactual.augment import augment
-    from mpa.method.agent import candidate_names
+    from mpa.method.options import candidate_names
 
     eng, st = engine_state
     d = _decide(_agent(np.zeros((28, 4)), margin=0.0, augment="always"), eng, st)
@@ -579,7 +580,7 @@ def test_driver_scores_with_the_agents_own_weight_multipliers(engine_state):
 def test_paper_weights_make_the_paper_configuration_select_with_those_weights(weights):
     """``paper_weights`` round trip: the runner's default selection weights times the agent's
     multipliers parsed back from the name are exactly the weights asked for."""
-    from mpa.method.agent import paper_weights
+    from mpa.method.options import paper_weights
     from mpa.sim.rewards import PrincipleWeights
 
     name = paper_weights("mpa:ltf+paper+no-dist+value=value-dagger", weights)

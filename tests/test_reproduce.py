@@ -179,7 +179,7 @@ def test_one_weighting_chooses_a_star_and_the_paper_configurations_selection(tmp
     a run goes on only with the weights it was made with."""
     from mpa.evaluation.reproduce import candidates, train_jobs
     from mpa.evaluation.reproduce.config import check_resume
-    from mpa.method.agent import MPAConfig
+    from mpa.method.options import MPAConfig
 
     w = (0.25, 1.0, 30.0, 1.0)
     cfg = quick_config(bases=("ltf",), baselines=("bc-safe",), train_scene_dirs=(STRAIGHT,), weights=w)

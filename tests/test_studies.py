@@ -264,7 +264,7 @@ def test_the_guidance_study_ranks_with_one_q_model_under_an_ensemble_variant():
     """Gradient guidance steers by one Q model: with an ensemble variant every guidance point
     drops the ensemble (all three alike, so they differ by the guidance only) and each agent
     name is a valid MPA configuration; other studies keep the ensemble."""
-    from mpa.method.agent import MPAConfig
+    from mpa.method.options import MPAConfig
 
     variant = "+ensemble=3+pessimism=1+value=value-final"
     names = [agent_for("guidance", "ltf", v, variant) for v in ("none", "Q-argmax", "gradient+argmax")]

@@ -339,7 +339,7 @@ def test_a_weight_change_moves_the_choice_visibly(tmp_path):
         row = "| HUGSIM comfort of the plan | " + " | ".join(marks[b.comfortable] for b in bars)
         assert row in app.chart_md.content
         # an MPA agent's augmentations say which behaviour they are (here all 21 candidates are)
-        from mpa.method.agent import candidate_names
+        from mpa.method.options import candidate_names
 
         app.candidate_names = candidate_names("mpa:ltf+no-adapter+no-base", len(f.q))
         assert app.chart_bars(f)[0].label == f"best #{f.best} ({app.candidate_names[f.best]})"

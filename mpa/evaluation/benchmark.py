@@ -70,7 +70,7 @@ class BenchmarkConfig:
         if unknown:
             raise InputError(f"unknown benchmark parts {unknown}; known: {', '.join(PARTS)}")
         object.__setattr__(self, "weights", check_weights(self.weights, "benchmark weights"))
-        from mpa.method.agent import check_train_seeds
+        from mpa.method.options import check_train_seeds
 
         check_train_seeds(self.training_seeds, "benchmark training seeds")
         check_train_seeds(self.study_training_seeds, "benchmark study training seeds")
@@ -89,7 +89,7 @@ def part_agents(part: str, cfg: BenchmarkConfig) -> list[str]:
     (in the main table each beside its twin with the run's braking check, ``braking_oracle``),
     the MPA rows of the main table and of the ablations once per training seed."""
     from mpa.evaluation.presets import PRESETS, braking_oracle, selection_oracle
-    from mpa.method.agent import paper_weights
+    from mpa.method.options import paper_weights
 
     agents = [a for a in PRESETS[part]["agents"]() if a not in BASELINES or a in cfg.baselines]
     if cfg.paper_variant:  # the paper configuration's rows with their validated Q model

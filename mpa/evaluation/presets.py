@@ -27,7 +27,7 @@ def selection_oracle(base: str, weights=None) -> str:
     base plan) scored by the simulator's true returns, argmax, with the principle ``weights``
     (route, dist, collision, speed; default the paper's). The route multiplier is always named:
     MPA's default variant leaves progress out."""
-    from mpa.method.agent import weight_options
+    from mpa.method.options import weight_options
 
     w = check_weights(PrincipleWeights.default_tuple() if weights is None else weights)
     default = PrincipleWeights.default_tuple()

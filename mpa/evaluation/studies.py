@@ -108,7 +108,7 @@ class StudyConfig:
         check_tail_counts(self.tail_counts, "study tail_counts")
         if self.variant and not self.variant.startswith("+"):
             raise InputError(f"study variant holds MPA options such as '+paper', not {self.variant!r}")
-        from mpa.method.agent import check_train_seeds
+        from mpa.method.options import check_train_seeds
 
         check_train_seeds(self.training_seeds, "study training seeds")
         if self.tail < 0:
@@ -226,7 +226,7 @@ def point_checkpoints(study: str, base: str, v, variant: str, training_seeds: tu
     """(folder, member index) of every checkpoint the study trains for point ``v``: those its
     agents load (one per training seed; with an ensemble ``variant``, all of the point's Q
     members), each seed's Q model before its adapter. Member N trains with seed + N, as `mpa reproduce` trains its."""
-    from mpa.method.agent import MPAConfig
+    from mpa.method.options import MPAConfig
 
     found: dict[str, int] = {}
     for n in training_seeds:

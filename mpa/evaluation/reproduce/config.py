@@ -76,14 +76,14 @@ def fallback_folder(base: str) -> str:
 
 def value_names(cfg: ReproduceConfig, first: str = "value") -> list[str]:
     """The Q checkpoints: ``first`` and the other members (``mpa:BASE+ensemble=N``, ``+train_seed=N``)."""
-    from mpa.method.agent import member_name
+    from mpa.method.options import member_name
 
     return [member_name(first, i) for i in range(cfg.members)]
 
 
 def adapter_names(cfg: ReproduceConfig, base: str) -> list[str]:
     """The adapters of ``base``: adapter-BASE and one per further training seed (``+train_seed=N``)."""
-    from mpa.method.agent import member_name
+    from mpa.method.options import member_name
 
     return [member_name(f"adapter-{base}", i) for i in range(cfg.members)]
 

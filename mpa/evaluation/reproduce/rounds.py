@@ -125,7 +125,7 @@ def fallback_values(
     Finished parts are skipped; a round's data is made again only while its Q models are missing."""
     if not _missing_fallback(models, cfg):
         return
-    from mpa.method.agent import paper_weights
+    from mpa.method.options import paper_weights
 
     folders = []
     for base in cfg.bases:
@@ -142,7 +142,7 @@ def fallback_values(
 def onpolicy_driver(cfg: ReproduceConfig, base: str, round_: int = 1) -> str:
     """The agent that drives round ``round_``: that round's configured MPA variant of ``base``,
     from round 2 on with the previous round's Q model."""
-    from mpa.method.agent import paper_weights
+    from mpa.method.options import paper_weights
 
     q = f"+value={dagger_value(round_ - 1)}" if round_ > 1 else ""
     return paper_weights(f"mpa:{base}{cfg.round_driver(round_)}{q}", cfg.weights)

@@ -30,7 +30,7 @@ def candidates(cfg: ReproduceConfig) -> tuple[str, ...]:
     in the default and the paper's form (the ensemble with the last round's), and the final Q
     models (``value=value-final``) in all three forms. The
     paper-configuration candidates select with the run's weights (``paper_weights``)."""
-    from mpa.method.agent import paper_weights
+    from mpa.method.options import paper_weights
 
     ensemble = (f"+ensemble={cfg.members}+pessimism=1",) if cfg.members > 1 else ()
     extra = ensemble
