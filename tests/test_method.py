@@ -254,6 +254,35 @@ def test_parse_agent_names():
             MPAConfig.parse(bad)
 
 
+def test_every_listed_option_parses_and_changes_the_config():
+    """The options the error message lists are the ones the parser reads: each, written as the
+    list says (N, NAME, X, W filled in), parses and changes the default configuration, and the
+    field it sets is the one named; a misspelt one is refused with the list."""
+    from mpa.method.options import known_options
+
+    default = MPAConfig.parse("mpa:ltf")
+    fill = {"=N": "=2", "=NAME": "=value-x", "=X": "=0.5", "=W": "=0.5"}
+    for option in known_options():
+        written = next((option[: -len(k)] + v for k, v in fill.items() if option.endswith(k)), option)
+        # pessimism needs an ensemble to rank by; that alone changes the config too
+        prefix = "ensemble=2+" if written.startswith("pessimism=") else ""
+        cfg = MPAConfig.parse(f"mpa:ltf+{prefix}{written}")
+        assert cfg != (MPAConfig.parse("mpa:ltf+ensemble=2") if prefix else default), written
+    assert MPAConfig.parse("mpa:ltf+steps=7").inference_steps == 7
+    assert MPAConfig.parse("mpa:ltf+value2=value-x").value2_name == "value-x"
+    assert MPAConfig.parse("mpa:ltf+ensemble=2+pessimism=0.5").pessimism == 0.5
+    assert MPAConfig.parse("mpa:ltf+speed=0.5").weights == (0.0, 1.0, 1.0, 0.5)
+    assert MPAConfig.parse("mpa:ltf+ddim").scheduler == "ddim"
+    with pytest.raises(InputError, match="known: paper, no-adapter") as err:
+        MPAConfig.parse("mpa:ltf+ensembel=3")
+    assert all(o in str(err.value) for o in known_options())
+    for bad in ("mpa:ltf+k=", "mpa:ltf+k=1.5", "mpa:ltf+adapter=a/b", "mpa:ltf+route="):
+        with pytest.raises(InputError, match="unknown MPA option"):
+            MPAConfig.parse(bad)
+    with pytest.raises(InputError, match="margin= needs a number"):
+        MPAConfig.parse("mpa:ltf+margin=wide")
+
+
 def test_train_seed_picks_the_checkpoints_of_that_seed():
     zero = MPAConfig.parse("mpa:vad+paper")
     assert (zero.adapter_folder, zero.value_folders) == ("adapter-vad", ["value"])

@@ -68,6 +68,36 @@ UNSAFE_COLLISION_Q = -0.5 * 0.9**5
 AUGMENT_MODES = ("", "always", "unsafe")
 
 
+# the option grammar of MPAConfig.parse, besides "paper", "no-PRINCIPLE" and "PRINCIPLE=W":
+# an option name -> the config fields it sets (flags) or the field its value goes to
+FLAG_OPTIONS = {
+    "no-adapter": {"adapter": False},
+    "no-q": {"value": False},
+    "no-base": {"margin": None},
+    "comfort": {"comfort": True},
+    "augment": {"augment": "always"},
+    "augment=unsafe": {"augment": "unsafe"},
+    "fallback": {"fallback": True},
+    "ddpm": {"scheduler": "ddpm"},
+    "ddim": {"scheduler": "ddim"},
+}
+COUNT_OPTIONS = {"k": "samples", "steps": "inference_steps", "ensemble": "ensemble", "train_seed": "train_seed"}
+FOLDER_OPTIONS = {"value": "value_name", "value2": "value2_name", "adapter": "adapter_name"}
+NUMBER_OPTIONS = {"guide": "guidance", "margin": "margin", "pessimism": "pessimism"}
+
+
+def known_options() -> list[str]:
+    """Every option ``MPAConfig.parse`` reads, as a user would write it."""
+    return (
+        ["paper", *FLAG_OPTIONS]
+        + [f"no-{p}" for p in PRINCIPLE_NAMES]
+        + [f"{k}=N" for k in COUNT_OPTIONS]
+        + [f"{k}=NAME" for k in FOLDER_OPTIONS]
+        + [f"{k}=X" for k in NUMBER_OPTIONS]
+        + [f"{p}=W" for p in PRINCIPLE_NAMES]
+    )
+
+
 @dataclass(frozen=True)
 class MPAConfig:
     base: str = "ltf"
@@ -147,60 +177,25 @@ class MPAConfig:
             if o == "paper":
                 kw.update(samples=PAPER_SAMPLES, margin=None)
                 weights = [1.0] * 4
-            elif o == "no-adapter":
-                kw["adapter"] = False
-            elif o == "no-q":
-                kw["value"] = False
-            elif o == "no-base":
-                kw["margin"] = None
-            elif o == "comfort":
-                kw["comfort"] = True
-            elif o == "augment":
-                kw["augment"] = "always"
-            elif o == "augment=unsafe":
-                kw["augment"] = "unsafe"
-            elif o == "fallback":
-                kw["fallback"] = True
+            elif o in FLAG_OPTIONS:
+                kw.update(FLAG_OPTIONS[o])
             elif o.startswith("no-") and o[3:] in PRINCIPLE_NAMES:
                 enabled[PRINCIPLE_NAMES.index(o[3:])] = False
-            elif o.startswith("k=") and o[2:].isdigit():
-                kw["samples"] = int(o[2:])
-            elif o.startswith("train_seed=") and o[11:].isdigit():
-                kw["train_seed"] = int(o[11:])
-            elif o.startswith("ensemble=") and o[9:].isdigit():
-                kw["ensemble"] = int(o[9:])
-            elif o.startswith("steps=") and o[6:].isdigit():
-                kw["inference_steps"] = int(o[6:])
-            elif o in ("ddpm", "ddim"):
-                kw["scheduler"] = o
-            elif o.startswith("value=") and _is_folder_name(o[6:]):
-                kw["value_name"] = o[6:]
-            elif o.startswith("value2=") and _is_folder_name(o[7:]):
-                kw["value2_name"] = o[7:]
-            elif o.startswith("adapter=") and _is_folder_name(o[8:]):
-                kw["adapter_name"] = o[8:]
-            elif key in ("guide", "margin", "pessimism") or (key in PRINCIPLE_NAMES and val):
+            elif key in COUNT_OPTIONS and val.isdigit():
+                kw[COUNT_OPTIONS[key]] = int(val)
+            elif key in FOLDER_OPTIONS and _is_folder_name(val):
+                kw[FOLDER_OPTIONS[key]] = val
+            elif key in NUMBER_OPTIONS or (key in PRINCIPLE_NAMES and val):
                 try:
                     number = float(val)
                 except ValueError:
                     raise InputError(f"{key}= needs a number in {name!r}") from None
-                if key == "guide":
-                    kw["guidance"] = number
-                elif key == "margin":
-                    kw["margin"] = number
-                elif key == "pessimism":
-                    kw["pessimism"] = number
+                if key in NUMBER_OPTIONS:
+                    kw[NUMBER_OPTIONS[key]] = number
                 else:
                     weights[PRINCIPLE_NAMES.index(key)] = number
             else:
-                raise InputError(
-                    f"unknown MPA option {o!r} in {name!r}; known: paper, no-adapter, no-q, no-base, comfort, augment, "
-                    + "augment=unsafe, fallback, "
-                    + ", ".join(f"no-{p}" for p in PRINCIPLE_NAMES)
-                    + ", k=N, steps=N, ddpm, ddim, guide=S, value=NAME, value2=NAME, adapter=NAME, margin=M, "
-                    + "ensemble=N, pessimism=P, train_seed=N, "
-                    + ", ".join(f"{p}=W" for p in PRINCIPLE_NAMES)
-                )
+                raise InputError(f"unknown MPA option {o!r} in {name!r}; known: {', '.join(known_options())}")
         if not any(enabled):
             raise InputError(f"{name!r} disables every principle")
         return MPAConfig(**kw, enabled=tuple(enabled), weights=tuple(weights))
