@@ -4,7 +4,8 @@
     python -m bench.results_report --benchmark out/benchmark [--seed 0]
     python -m bench.results_report --replot   # only the main / ablation figures, from docs/results.md's tables
     python -m bench.results_report --rebuild  # every table and figure of docs/results/ from its episode CSVs
-                                              # (the studies' too, from docs/results/studies/NAME.csv)
+                                              # (the studies' too, from docs/results/studies/NAME.csv),
+                                              # and README.md's results table (bench.results_headline)
 
 The first form also copies each part's episodes.csv to docs/results/PART.csv (and a reproduce
 run's validation episodes to docs/results/validation.csv): the committed per-episode results,
@@ -21,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 import typer
+
+from bench.results_headline import TARGET_GAIN, write_readme
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -180,7 +183,6 @@ def study_sections(results: Path, page_folder: Path) -> list[str]:
 # The paper's numbers this comparison can quote (HDScore of VAD and of MPA on VAD, Table 2):
 # {split: (base, MPA)}. Its other cells are not available offline, so they are left out, not guessed.
 PAPER_VAD = {"unseen": (29.3, 61.2), "safety_critical": (16.0, 74.7)}
-TARGET_GAIN = 15.0  # issue 17: +paper beats its base by this on unseen and safety-critical, CI above 0
 
 
 def score_cell(summary: dict, agent: str, split: str) -> str:
@@ -504,6 +506,7 @@ def main(
         for folder in rebuild():
             print(f"wrote {folder.relative_to(REPO)}/")
         print(f"wrote {results_page().relative_to(REPO)}")
+        print(f"wrote {write_readme().relative_to(REPO)} (its results table)")
         return
     for path in commit_episodes(benchmark):
         print(f"wrote {path.relative_to(REPO)}")

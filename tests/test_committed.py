@@ -481,3 +481,57 @@ def test_option_validation_pairs_another_q_model_with_the_one_it_replaces(tmp_pa
     assert (h["with"], h["without"], h["difference"]) == (45.0, 40.0, 5.0)  # +20, -10
     assert got["variants"]["+paper+route=0.25+value=value-final+ensemble=3+pessimism=1"]["mean"] == 40.0
     assert "--instead value=value-final" in got["command"] and "--committed " + str(committed[1]) in got["command"]
+
+
+def test_the_readme_headline_pairs_each_row_with_its_base_by_hand():
+    """bench.results_headline.headline_table: each row minus its base, paired over the scenes
+    both drove (training seeds pooled per scene; hand-computed), a partial row's n/N, bold only
+    for an MPA row at +15 or more with its interval above 0 on a split of the target."""
+    from bench.results_headline import headline_table
+    from mpa.registry import PAPER_THIRD_ROW
+
+    chosen, paper = "+ensemble=3+pessimism=1+value=value-final", "+paper+route=0.25+value=value-final"
+    selection = {"chosen": chosen, "paper_chosen": paper}
+    scores = {
+        "ltf": {0: (20.0, 40.0, 60.0)},
+        f"mpa:ltf{chosen}": {0: (40.0, 60.0, 80.0), 1: (50.0, 50.0, 90.0)},  # per scene +25, +15, +25
+        f"mpa:ltf{paper}{PAPER_THIRD_ROW}": {0: (30.0, 50.0)},  # two of three scenes: +10, +10
+        "bc-safe-anchored": {0: (40.0, 60.0, 80.0)},  # +20 each, but not an MPA row
+    }
+    rows = rows_by_training_seed(scores, "unseen") + rows_by_training_seed({"ltf": {0: (20.0, 40.0)}}, "in_domain")
+    rows += rows_by_training_seed({f"mpa:ltf{chosen}": {0: (40.0, 60.0)}}, "in_domain")  # +20 each
+    text = headline_table(rows, selection, (0.25, 1.0, 20.0, 1.0))
+    header, _, *lines = text.splitlines()
+    assert [c.strip() for c in header.strip("|").split("|")][2:5] == [
+        "base HDScore", "paper's configuration", "validated variant"]  # fmt: skip
+    cells = [[c.strip() for c in line.strip("|").split("|")] for line in lines]
+    (unseen,) = [c for c in cells if c[1].startswith("Unseen")]
+    (in_domain,) = [c for c in cells if c[1].startswith("In-domain")]
+    assert unseen[:2] == ["ltf", "Unseen nominal (Table 2, left)"] and unseen[2].startswith("40.0 [")
+    assert unseen[3] == "-"  # the paper's configuration has no episode
+    assert unseen[4].startswith("**+21.7 [") and unseen[4].endswith("]**")  # (25 + 15 + 25) / 3
+    assert unseen[5].startswith("+10.0 [") and unseen[5].endswith("] (2/3)")
+    assert unseen[7].startswith("+20.0 [") and "**" not in unseen[7]  # a baseline is never bold
+    assert in_domain[4].startswith("+20.0 [") and "**" not in in_domain[4]  # the target's splits only
+    assert not any(line.startswith("| vad") for line in lines)  # no vad episode, no vad line
+
+
+def test_the_readme_results_table_is_the_committed_results_one():
+    """README.md's table between its markers is what the committed main.csv gives now:
+    `python -m bench.results_report --rebuild` after every commit of episodes."""
+    from bench.results_headline import REPO, committed_headline, current_block
+
+    assert current_block((REPO / "README.md").read_text()) == committed_headline(), (
+        "README.md's results table is stale: run `python -m bench.results_report --rebuild`"
+    )
+
+
+def test_the_readme_block_is_replaced_between_its_markers_only():
+    from bench.results_headline import END, START, current_block, replace_block
+
+    text = f"intro\n{START}\nold\n{END}\noutro\n"
+    new = replace_block(text, "| new |\n")
+    assert new.startswith("intro\n") and new.endswith(f"{END}\noutro\n") and "old" not in new
+    assert current_block(new) == "| new |\n"
+    with pytest.raises(ValueError, match="README.md: the results-headline markers"):
+        replace_block("no markers", "| new |\n")
