@@ -37,46 +37,113 @@ def headline_rows(selection: dict) -> list[tuple[str, str]]:
     ]
 
 
-def _cell(rows: list[dict], agent: str, base: str, split: str, full: int) -> str:
-    from mpa.evaluation.tables import paired_difference
+def headline_differences(rows: list[dict], selection: dict, weights) -> list[dict]:
+    """Per base (``HEADLINE_BASES``) and split the base drove: {"base", "split", "own" (the
+    base's summary entry), "rows": [(label, agent, paired difference to the base)]}; each
+    difference is ``mpa.evaluation.tables.paired_difference`` over the scenes both drove."""
+    from mpa.evaluation.tables import SPLIT_TITLES, paired_difference, row_name, summarize
+    from mpa.method.options import paper_weights
 
-    d = paired_difference(rows, agent, base, split)
+    summary = summarize(rows)
+    out = []
+    for base in HEADLINE_BASES:
+        for split in SPLIT_TITLES:
+            own = summary.get(base, {}).get(split)
+            if not own:
+                continue
+            found = []
+            for label, pattern in headline_rows(selection):
+                name = pattern.format(base=base)
+                agent = row_name(paper_weights(name, weights)) if name.startswith("mpa:") else name
+                found.append((label, agent, paired_difference(rows, agent, base, split)))
+            out.append({"base": base, "split": split, "own": own, "rows": found})
+    return out
+
+
+def meets_target(agent: str, split: str, d: dict) -> bool:
+    """Issue 17's closed-loop target, for an MPA row: at least +15 over its base on a split of
+    the target, the interval above 0."""
+    return agent.startswith("mpa:") and split in TARGET_SPLITS and d["mean"] >= TARGET_GAIN and d["low"] > 0
+
+
+def _cell(agent: str, split: str, d: dict, full: int) -> str:
     if not d["scenes"]:
         return "-"
     text = f"{d['mean']:+.1f} [{d['low']:+.1f}, {d['high']:+.1f}]"
-    if agent.startswith("mpa:") and split in TARGET_SPLITS and d["mean"] >= TARGET_GAIN and d["low"] > 0:
+    if meets_target(agent, split, d):
         text = f"**{text}**"
     return text + (f" ({d['scenes']}/{full})" if d["scenes"] < full else "")
 
 
 def headline_table(rows: list[dict], selection: dict, weights) -> str:
-    """Markdown: per base (``HEADLINE_BASES``) and split, the base's HDScore (mean over scenes
-    [95 % interval]) and each of ``headline_rows`` minus the base, paired over the scenes both
-    drove (all training seeds pooled per scene); a cell on fewer scenes than the base drove
-    says how many; an MPA row's cell is bold where issue 17's target is met (at least +15, the
-    interval above 0, on unseen or safety-critical scenes)."""
-    from mpa.evaluation.tables import SPLIT_TITLES, row_name, summarize
-    from mpa.method.options import paper_weights
+    """Markdown: per base and split, the base's HDScore (mean over scenes [95 % interval]) and
+    each of ``headline_rows`` minus the base, paired over the scenes both drove (all training
+    seeds pooled per scene); a cell on fewer scenes than the base drove says how many; an MPA
+    row's cell is bold where issue 17's target is met (``meets_target``)."""
+    from mpa.evaluation.tables import SPLIT_TITLES
 
-    summary = summarize(rows)
-    columns = headline_rows(selection)
     lines = [
-        "| base | split | base HDScore | " + " | ".join(label for label, _ in columns) + " |",
-        "|---|---|---|" + "---|" * len(columns),
+        "| base | split | base HDScore | " + " | ".join(label for label, _ in headline_rows(selection)) + " |",
+        "|---|---|---|" + "---|" * len(headline_rows(selection)),
     ]
-    for base in HEADLINE_BASES:
-        for split, title in SPLIT_TITLES.items():
-            own = summary.get(base, {}).get(split)
-            if not own:
-                continue
-            m = own["hdscore"]
-            cells = [f"{m['mean']:.1f} [{m['ci'][0]:.1f}, {m['ci'][1]:.1f}]"]
-            for _, pattern in columns:
-                name = pattern.format(base=base)
-                agent = row_name(paper_weights(name, weights)) if name.startswith("mpa:") else name
-                cells.append(_cell(rows, agent, base, split, own["scenes"]))
-            lines.append(f"| {base} | {title} | " + " | ".join(cells) + " |")
+    for entry in headline_differences(rows, selection, weights):
+        split, own = entry["split"], entry["own"]
+        m = own["hdscore"]
+        cells = [f"{m['mean']:.1f} [{m['ci'][0]:.1f}, {m['ci'][1]:.1f}]"]
+        cells += [_cell(agent, split, d, own["scenes"]) for _, agent, d in entry["rows"]]
+        lines.append(f"| {entry['base']} | {SPLIT_TITLES[split]} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def headline_figure(rows: list[dict], selection: dict, weights, path: Path) -> Path:
+    """The table as a PNG: one panel per base and split, a bar per row (its difference to the
+    base with the 95 % interval), the target's +15 line on the target's splits, partial rows
+    faded with their n/N, rows that meet the target outlined. Written atomically."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mpa.evaluation.tables import SPLIT_TITLES
+    from mpa.storage.atomic import atomic_path
+
+    entries = headline_differences(rows, selection, weights)
+    bases = [b for b in HEADLINE_BASES if any(e["base"] == b for e in entries)]
+    splits = [s for s in SPLIT_TITLES if any(e["split"] == s for e in entries)]
+    labels = [label for label, _ in headline_rows(selection)]
+    colours = ["#c44e52", "#4c72b0", "#dd8452", "#55a868", "#7f7f7f", "#bbbbbb"]
+    fig, axes = plt.subplots(len(bases), len(splits), figsize=(4.2 * len(splits), 0.45 * len(labels) * len(bases) + 1.6),
+                             sharex=True, squeeze=False)  # fmt: skip
+    for entry in entries:
+        ax = axes[bases.index(entry["base"])][splits.index(entry["split"])]
+        full = entry["own"]["scenes"]
+        for i, (label, agent, d) in enumerate(entry["rows"]):
+            if not d["scenes"]:
+                continue
+            partial = d["scenes"] < full
+            ax.barh(i, d["mean"], color=colours[i % len(colours)], alpha=0.35 if partial else 1.0,
+                    edgecolor="black" if meets_target(agent, entry["split"], d) else "none", linewidth=1.5)  # fmt: skip
+            if d["low"] == d["low"]:
+                ax.errorbar(d["mean"], i, xerr=[[d["mean"] - d["low"]], [d["high"] - d["mean"]]], color="black",
+                            capsize=3, linewidth=1)  # fmt: skip
+            ax.text(max(d["high"], d["mean"]) + 1.5, i, f"{d['mean']:+.1f}" + (f" ({d['scenes']}/{full})" if partial else ""),
+                    va="center", fontsize=8)  # fmt: skip
+        ax.axvline(0, color="black", linewidth=0.8)
+        if entry["split"] in TARGET_SPLITS:
+            ax.axvline(TARGET_GAIN, color="black", linestyle="--", linewidth=0.8)
+        ax.set_yticks(range(len(labels)), labels if splits.index(entry["split"]) == 0 else [""] * len(labels))
+        ax.invert_yaxis()
+        ax.set_title(f"{entry['base']}: {SPLIT_TITLES[entry['split']].split(' (')[0]} (base {entry['own']['hdscore']['mean']:.1f})",
+                     fontsize=10)  # fmt: skip
+        ax.grid(axis="x", alpha=0.3)
+    fig.supxlabel("HDScore minus the base policy's, paired over scenes, with the 95 % interval", fontsize=10)
+    fig.suptitle("Each row minus its base policy; dashed: issue 17's +15 target; outlined: target met; faded: partial",
+                 fontsize=10)  # fmt: skip
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+    return path
 
 
 def committed_headline(results: Path = REPO / "docs" / "results") -> str:
@@ -107,10 +174,20 @@ def current_block(text: str, where: str = "README.md") -> str:
     return text[start + len(START) : end].strip() + "\n"
 
 
-def write_readme(readme: Path = REPO / "README.md", results: Path = REPO / "docs" / "results") -> Path:
+def write_readme(
+    readme: Path = REPO / "README.md",
+    results: Path = REPO / "docs" / "results",
+    figure: Path = REPO / "docs" / "figures" / "results_headline.png",
+) -> Path:
+    """README.md's table and its figure (``figure``) from the committed results."""
+    from mpa.evaluation.committed import read_committed
     from mpa.storage.atomic import write_text
+    from mpa.storage.jsonfile import read_json
 
     write_text(readme, replace_block(readme.read_text(), committed_headline(results), readme.name))
+    cfg = read_json(results / "run" / "reproduce.json", "reproduce configuration", kind=dict)
+    selection = read_json(results / "run" / "selection.json", "selection", kind=dict)
+    headline_figure(read_committed(results / "main.csv"), selection, cfg["weights"], figure)
     return readme
 
 

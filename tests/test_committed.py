@@ -483,11 +483,11 @@ def test_option_validation_pairs_another_q_model_with_the_one_it_replaces(tmp_pa
     assert "--instead value=value-final" in got["command"] and "--committed " + str(committed[1]) in got["command"]
 
 
-def test_the_readme_headline_pairs_each_row_with_its_base_by_hand():
+def test_the_readme_headline_pairs_each_row_with_its_base_by_hand(tmp_path):
     """bench.results_headline.headline_table: each row minus its base, paired over the scenes
     both drove (training seeds pooled per scene; hand-computed), a partial row's n/N, bold only
     for an MPA row at +15 or more with its interval above 0 on a split of the target."""
-    from bench.results_headline import headline_table
+    from bench.results_headline import headline_figure, headline_table
     from mpa.registry import PAPER_THIRD_ROW
 
     chosen, paper = "+ensemble=3+pessimism=1+value=value-final", "+paper+route=0.25+value=value-final"
@@ -514,6 +514,8 @@ def test_the_readme_headline_pairs_each_row_with_its_base_by_hand():
     assert unseen[7].startswith("+20.0 [") and "**" not in unseen[7]  # a baseline is never bold
     assert in_domain[4].startswith("+20.0 [") and "**" not in in_domain[4]  # the target's splits only
     assert not any(line.startswith("| vad") for line in lines)  # no vad episode, no vad line
+    figure = headline_figure(rows, selection, (0.25, 1.0, 20.0, 1.0), tmp_path / "headline.png")
+    assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and not list(tmp_path.glob("*.tmp*"))
 
 
 def test_the_readme_results_table_is_the_committed_results_one():
