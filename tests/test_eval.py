@@ -95,6 +95,19 @@ def test_bad_input_fails_before_any_episode(tmp_path):
     assert r.exit_code == 2 and "uniad" in r.output
 
 
+def test_eval_takes_one_seed_as_seed_and_refuses_it_beside_other_seeds(tmp_path):
+    scenes = tmp_path / "scenes"
+    scenes.mkdir()
+    shutil.copytree(SCENES[0][1], scenes / "straight_lead")
+    common = ["eval", "--scenes", str(scenes), "--max-steps", "2", "--agents", "route-follower"]
+    r = CliRunner().invoke(app, [*common, "--seed", "3", "--out", str(tmp_path / "a")])
+    assert r.exit_code == 0, r.output
+    assert [e["seeds"] for e in json.loads((tmp_path / "a" / "summary.json").read_text())["agents"]["route-follower"]
+            .values()] == [[3]]  # fmt: skip
+    r = CliRunner().invoke(app, [*common, "--seed", "3", "--seeds", "0", "1", "--out", str(tmp_path / "b")])
+    assert r.exit_code == 2 and "give --seed or --seeds" in r.output and not (tmp_path / "b").exists()
+
+
 def test_results_folder_lists_sortable_episodes_for_the_viewer(results, tmp_path):
     from mpa.records.episode import EpisodeRecord
     from mpa_viz.results import label, load_results, sort_rows

@@ -59,8 +59,9 @@ def eval_cmd(
     splits: list[str] = typer.Option(None, "--splits", help="scene splits: in_domain, unseen, safety_critical"),
     scenes: Path = typer.Option(None, help="a folder of scene folders instead of splits"),
     seeds: list[int] = typer.Option(
-        [0, 1, 2], "--seeds", min=0, max=MAX_SEED, help="episode seeds (one or more values, or repeat the flag)"
+        None, "--seeds", min=0, max=MAX_SEED, help="episode seeds (one or more, or repeat the flag; default 0 1 2)"
     ),
+    seed: int = typer.Option(None, "--seed", min=0, max=MAX_SEED, help="one episode seed: the same as --seeds SEED"),
     out: Path = typer.Option(Path("out/results"), help="results folder (resumable)"),
     limit: int = typer.Option(
         0, min=0, help="at most this many scenes per split (0: all), taken evenly over the split"
@@ -84,6 +85,9 @@ def eval_cmd(
     from mpa.progress import ProgressReport
 
     try:
+        if seed is not None and seeds and list(seeds) != [seed]:
+            raise MPAError(f"give --seed or --seeds, not both (--seed {seed}, --seeds {' '.join(map(str, seeds))})")
+        seeds = [seed] if seed is not None else list(seeds or (0, 1, 2))
         if preset is not None:
             from mpa.evaluation.presets import preset as load_preset
 
