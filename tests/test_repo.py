@@ -31,3 +31,23 @@ def test_manifest_lists_demo_scenes_and_the_suite_splits():
     assert {e["id"] for e in entries if e["split"] == "in_domain"} <= train
     assert all(e["id"].startswith("A_") for e in entries if e["split"] == "train")
     assert all(e["id"].startswith("B_") for e in entries if e["split"] == "unseen")
+
+
+def test_every_command_takes_seed():
+    """The project's rule: every `mpa` command takes --seed (walks the whole command tree)."""
+    import typer
+
+    import mpa.cli  # noqa: F401  (registers every command on the root group)
+    from mpa.cli.app import app
+
+    def leaves(command, path):
+        subs = getattr(command, "commands", None)
+        if not subs:
+            yield " ".join(path), {o for p in command.params for o in getattr(p, "opts", [])}
+            return
+        for name, sub in subs.items():
+            yield from leaves(sub, [*path, name])
+
+    commands = dict(leaves(typer.main.get_command(app), ["mpa"]))
+    assert len(commands) >= 20 and "mpa eval" in commands and "mpa train adapter" in commands
+    assert [name for name, opts in commands.items() if "--seed" not in opts] == []
