@@ -488,8 +488,25 @@ def results_page(
             if (folder / "differences.md").is_file():
                 parts += [(folder / "differences.md").read_text().rstrip(), ""]
     parts += study_sections(results, page.parent)
-    write_text(page, "\n".join(parts).rstrip() + "\n")
+    write_text(page, with_contents("\n".join(parts).rstrip() + "\n"))
     return page
+
+
+def heading_anchor(title: str) -> str:
+    """The anchor GitHub gives a heading: lower case, only letters, digits, ``-``, ``_`` and
+    spaces kept, spaces made ``-``."""
+    return re.sub(r"[^\w\- ]", "", title.lower()).replace(" ", "-")
+
+
+def with_contents(text: str) -> str:
+    """``text`` with a list of its ``## `` sections, linked, before the first of them (a long
+    page a reader can jump through); a page without sections is returned unchanged."""
+    lines = text.split("\n")
+    heads = [i for i, line in enumerate(lines) if line.startswith("## ")]
+    if not heads:
+        return text
+    links = [f"- [{lines[i][3:]}](#{heading_anchor(lines[i][3:])})" for i in heads]
+    return "\n".join(lines[: heads[0]] + ["On this page:", "", *links, ""] + lines[heads[0] :])
 
 
 def main(

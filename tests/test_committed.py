@@ -537,3 +537,14 @@ def test_the_readme_block_is_replaced_between_its_markers_only():
     assert current_block(new) == "| new |\n"
     with pytest.raises(ValueError, match="README.md: the results-headline markers"):
         replace_block("no markers", "| new |\n")
+
+
+def test_the_results_pages_contents_link_each_section_by_its_github_anchor():
+    from bench.results_report import heading_anchor, with_contents
+
+    assert heading_anchor("Side by side with the paper (HDScore, mean [95 % interval])") == (
+        "side-by-side-with-the-paper-hdscore-mean-95--interval"
+    )
+    text = with_contents("# Page\n\nintro\n\n## A, b (c)\n\nx\n\n### sub\n\n## D_e\n")
+    assert text.split("## A, b (c)")[0] == "# Page\n\nintro\n\nOn this page:\n\n- [A, b (c)](#a-b-c)\n- [D_e](#d_e)\n\n"
+    assert "[sub]" not in text and with_contents("# no sections\n") == "# no sections\n"

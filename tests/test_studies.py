@@ -207,6 +207,9 @@ def test_a_study_goes_on_from_its_committed_checkpoints_and_episodes(tmp_path):
     page = results_page(committed, tmp_path / "intro.md", tmp_path / "page.md").read_text()
     assert "## Counterfactual rollout steps T (Figure 7)" in page and markdown(rebuilt).rstrip() in page
     assert "![Counterfactual rollout steps T (Figure 7)](docs_results/studies/steps/study.png)" in page
+    # a contents list before the first section links each section by GitHub's anchor
+    assert page.index("On this page:") < page.index("\n## ")
+    assert "- [Counterfactual rollout steps T (Figure 7)](#counterfactual-rollout-steps-t-figure-7)" in page
     import shutil
 
     shutil.rmtree(committed / "run" / "studies" / "steps" / "models" / "value-T2")  # the session stopped first
