@@ -146,32 +146,41 @@ def headline_figure(rows: list[dict], selection: dict, weights, path: Path) -> P
     return path
 
 
-def committed_headline(results: Path = REPO / "docs" / "results") -> str:
-    """The table from ``results/main.csv`` and the run's frozen selection and weights."""
+def committed_inputs(results: Path = REPO / "docs" / "results") -> tuple[list[dict], dict, list]:
+    """(the rows of ``results/main.csv``, the run's frozen selection, its principle weights)."""
     from mpa.evaluation.committed import read_committed
     from mpa.storage.jsonfile import read_json
 
     run = results / "run"
     cfg = read_json(run / "reproduce.json", "reproduce configuration", kind=dict)
     selection = read_json(run / "selection.json", "selection", kind=dict)
-    return headline_table(read_committed(results / "main.csv"), selection, cfg["weights"])
+    return read_committed(results / "main.csv"), selection, cfg["weights"]
 
 
-def replace_block(text: str, table: str, where: str = "README.md") -> str:
-    """``text`` with the part between the markers replaced by ``table``; a ValueError naming
+def committed_headline(results: Path = REPO / "docs" / "results") -> str:
+    """The table from ``results/main.csv`` and the run's frozen selection and weights."""
+    return headline_table(*committed_inputs(results))
+
+
+def _block_span(text: str, where: str) -> tuple[int, int]:
+    """Where the table between the markers starts and ends in ``text``; a ValueError naming
     ``where`` when the markers are missing or out of order."""
     start, end = text.find(START), text.find(END)
     if start < 0 or end < start:
         raise ValueError(f"{where}: the results-headline markers are missing or out of order")
-    return text[: start + len(START)] + "\n\n" + table + "\n" + text[end:]
+    return start + len(START), end
+
+
+def replace_block(text: str, table: str, where: str = "README.md") -> str:
+    """``text`` with the part between the markers replaced by ``table``."""
+    start, end = _block_span(text, where)
+    return text[:start] + "\n\n" + table + "\n" + text[end:]
 
 
 def current_block(text: str, where: str = "README.md") -> str:
     """The table between the markers of ``text`` (as ``replace_block`` writes it)."""
-    start, end = text.find(START), text.find(END)
-    if start < 0 or end < start:
-        raise ValueError(f"{where}: the results-headline markers are missing or out of order")
-    return text[start + len(START) : end].strip() + "\n"
+    start, end = _block_span(text, where)
+    return text[start:end].strip() + "\n"
 
 
 def write_readme(
@@ -179,15 +188,12 @@ def write_readme(
     results: Path = REPO / "docs" / "results",
     figure: Path = REPO / "docs" / "figures" / "results_headline.png",
 ) -> Path:
-    """README.md's table and its figure (``figure``) from the committed results."""
-    from mpa.evaluation.committed import read_committed
+    """README.md's table and its figure (``figure``) from the committed results, read once."""
     from mpa.storage.atomic import write_text
-    from mpa.storage.jsonfile import read_json
 
-    write_text(readme, replace_block(readme.read_text(), committed_headline(results), readme.name))
-    cfg = read_json(results / "run" / "reproduce.json", "reproduce configuration", kind=dict)
-    selection = read_json(results / "run" / "selection.json", "selection", kind=dict)
-    headline_figure(read_committed(results / "main.csv"), selection, cfg["weights"], figure)
+    rows, selection, weights = committed_inputs(results)
+    write_text(readme, replace_block(readme.read_text(), headline_table(rows, selection, weights), readme.name))
+    headline_figure(rows, selection, weights, figure)
     return readme
 
 
